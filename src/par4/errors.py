@@ -1,0 +1,48 @@
+"""The few exceptions and warnings par4 raises, each a subclass of a built-in."""
+
+__all__ = [
+    "ConfigError",
+    "UnreachablePoseError",
+    "SingularPoseError",
+    "SingularityWarning",
+    "ForwardKinematicsError",
+    "SimulationError",
+]
+
+
+class ConfigError(ValueError):
+    """A parameter, gain, option or file value is not acceptable.
+
+    The message names the input (with its path in a file), the value and what
+    would be accepted.
+    """
+
+
+class UnreachablePoseError(ValueError):
+    """A plate pose that at least one arm cannot reach."""
+
+    def __init__(self, message: str, pose=None, arm: int | None = None):
+        super().__init__(message)
+        self.pose = pose
+        self.arm = arm
+
+
+class SingularPoseError(ValueError):
+    """A pose at (or numerically at) a kinematic singularity."""
+
+    def __init__(self, message: str, pose=None, condition: float | None = None):
+        super().__init__(message)
+        self.pose = pose
+        self.condition = condition
+
+
+class SingularityWarning(UserWarning):
+    """A pose close to a singularity: J_m is ill-conditioned."""
+
+
+class ForwardKinematicsError(ValueError):
+    """Joint angles that no plate pose satisfies (or Newton did not converge)."""
+
+
+class SimulationError(RuntimeError):
+    """A simulation could not be set up or run."""

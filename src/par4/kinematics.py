@@ -1,0 +1,383 @@
+"""Kinematics of the Delta/Par4-like robot: eqs (1)-(6).
+
+Conventions
+-----------
+* The base frame has its origin at the base centre, z up; the plate works
+  below the base (z < 0).
+* Arm i turns about the axis v_i through P_Ai = R_b u_i.  q_i is measured from
+  the horizontal, positive upwards, so the elbow is
+  P_Bi = P_Ai + l_A (cos q_i u_i + sin q_i e_z)  (eq 1).
+* The plate only translates; forearm i ends at P_Ci = X + R_tp u_i.
+* Loop closure for arm i: |P_Ci - P_Bi| = l_B.
+
+Every function takes the :class:`~par4.robot.Robot` first and is pure.
+Shapes: X is (3,), q is (4,), matrices are (4, 3) with one row per arm.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from par4.errors import (
+    ForwardKinematicsError,
+    SingularityWarning,
+    SingularPoseError,
+    UnreachablePoseError,
+)
+from par4.robot import Robot
+
+__all__ = [
+    "SINGULAR_JQ",
+    "COND_WARN",
+    "inverse_kinematics",
+    "reach_margin",
+    "is_reachable",
+    "forward_kinematics",
+    "elbow_points",
+    "plate_points",
+    "joint_jacobians",
+    "jacobian",
+    "jacobian_dot",
+    "joint_velocities",
+    "condition_number",
+    "check_singularity",
+    "NominalWorkspace",
+    "check_trajectory",
+]
+
+#: Smallest accepted |J_q,ii| / (l_A l_B): the cosine of the angle between the
+#: forearm and the direction the elbow moves.  At 0 the arm is stretched or
+#: folded along the forearm and q_i' is unbounded for a finite X'.
+SINGULAR_JQ = 1e-3
+#: cond(J_m) above which :func:`check_singularity` warns.
+COND_WARN = 100.0
+
+
+def _fmt(X) -> str:
+    return "(" + ", ".join(f"{float(v):.6g}" for v in np.ravel(X)) + ")"
+
+
+def _arm_frame(robot: Robot, X: np.ndarray):
+    """d_i = P_Ci - P_Ai and its components a_i (along u_i) and c_i (along z).
+
+    X may have leading batch dimensions: (..., 3) -> d (..., 4, 3).
+    """
+    u = robot.u
+    d = X[..., None, :] + (robot.R_tp - robot.R_b) * u
+    a = np.einsum("...ij,ij->...i", d, u)
+    c = d[..., 2]
+    return d, a, c
+
+
+def _closure_terms(robot: Robot, X: np.ndarray):
+    """Loop closure as a_i cos q_i + c_i sin q_i = K_i, with rho_i = |(a_i, c_i)|.
+
+    Expanding |d_i - l_A (cos q_i u_i + sin q_i e_z)|^2 = l_B^2 gives
+    K_i = (|d_i|^2 + l_A^2 - l_B^2) / (2 l_A).
+    """
+    d, a, c = _arm_frame(robot, X)
+    K = (np.einsum("...ij,...ij->...i", d, d) + robot.l_A**2 - robot.l_B**2) / (2 * robot.l_A)
+    rho = np.hypot(a, c)
+    return a, c, K, rho
+
+
+def reach_margin(robot: Robot, X) -> np.ndarray:
+    """How far inside its reach each arm is: 1 - |K_i| / rho_i, shape (..., 4).
+
+    Positive: reachable; 0: the arm is stretched or folded along the forearm
+    (a singularity); negative: unreachable.
+    """
+    X = np.asarray(X, dtype=float)
+    _, _, K, rho = _closure_terms(robot, X)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = 1.0 - np.abs(K) / rho
+    return np.where(rho > 0, m, -np.inf)
+
+
+def is_reachable(robot: Robot, X) -> np.ndarray | bool:
+    """Whether every arm reaches the pose (elementwise over leading dimensions)."""
+    X = np.asarray(X, dtype=float)
+    ok = np.all(reach_margin(robot, X) > 0, axis=-1) & np.all(np.isfinite(X), axis=-1)
+    return bool(ok) if ok.ndim == 0 else ok
+
+
+def _check_pose(X, name: str = "pose") -> np.ndarray:
+    X = np.asarray(X, dtype=float)
+    if X.shape[-1:] != (3,):
+        raise ValueError(f"{name} has shape {X.shape}: expected (..., 3) = (x, y, z) in metres")
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{name} = {X.tolist()}: expected finite numbers")
+    return X
+
+
+def inverse_kinematics(robot: Robot, X) -> np.ndarray:
+    """Joint angles q for plate position X on the elbows-outward branch.
+
+    From a_i cos q_i + c_i sin q_i = K_i (see :func:`_closure_terms`):
+    q_i = atan2(c_i, a_i) + acos(K_i / rho_i).  The + sign puts the elbow
+    outside the shoulder (cos q_i > 0 near the nominal pose), the working mode
+    of the paper's figures.
+
+    Parameters
+    ----------
+    X : array_like, shape (..., 3)
+        Plate position [m].
+
+    Returns
+    -------
+    q : ndarray, shape (..., 4)
+        Arm angles [rad] from the horizontal, positive upwards.
+
+    Raises
+    ------
+    UnreachablePoseError
+        If an arm cannot reach a pose; names the first such pose and arm.
+    """
+    X = _check_pose(X)
+    a, c, K, rho = _closure_terms(robot, X)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = K / rho
+    bad = ~(np.abs(ratio) <= 1.0)
+    if np.any(bad):
+        idx = np.argwhere(bad)[0]
+        pose = X[tuple(idx[:-1])]
+        arm = int(idx[-1]) + 1
+        raise UnreachablePoseError(
+            f"pose {_fmt(pose)} m is unreachable: arm {arm} cannot reach it "
+            f"(needs |K/rho| <= 1, got {float(np.abs(ratio[tuple(idx)])):.6g})",
+            pose=pose,
+            arm=arm,
+        )
+    return np.arctan2(c, a) + np.arccos(ratio)
+
+
+def elbow_points(robot: Robot, q) -> np.ndarray:
+    """Elbow positions P_Bi, eq (1), shape (4, 3) [m]."""
+    q = np.asarray(q, dtype=float)
+    ez = np.array([0.0, 0.0, 1.0])
+    return robot.P_A + robot.l_A * (np.cos(q)[:, None] * robot.u + np.sin(q)[:, None] * ez)
+
+
+def plate_points(robot: Robot, X) -> np.ndarray:
+    """Forearm attachments on the plate P_Ci, eq (1), shape (4, 3) [m]."""
+    return np.asarray(X, dtype=float) + robot.R_tp * robot.u
+
+
+def _arm_directions(robot: Robot, q: np.ndarray) -> np.ndarray:
+    """dP_Bi/dq_i = l_A (-sin q_i u_i + cos q_i e_z), shape (4, 3)."""
+    ez = np.array([0.0, 0.0, 1.0])
+    return robot.l_A * (-np.sin(q)[:, None] * robot.u + np.cos(q)[:, None] * ez)
+
+
+def joint_jacobians(robot: Robot, X, q=None) -> tuple[np.ndarray, np.ndarray]:
+    """J_x (4, 3) and the diagonal of J_q (4,) of eq (4): J_q q' = J_x X'.
+
+    Differentiating |P_Ci - P_Bi|^2 = l_B^2 in time gives
+    s_i . X' = (s_i . b_i) q_i' with s_i = P_Ci - P_Bi and b_i = dP_Bi/dq_i:
+    row i of J_x is s_i, and J_q,ii = s_i . b_i.
+    """
+    X = np.asarray(X, dtype=float)
+    if q is None:
+        q = inverse_kinematics(robot, X)
+    s = plate_points(robot, X) - elbow_points(robot, q)
+    b = _arm_directions(robot, q)
+    return s, np.einsum("ij,ij->i", s, b)
+
+
+def jacobian(robot: Robot, X, q=None) -> np.ndarray:
+    """J_m = J_q^-1 J_x, eq (5): q' = J_m X'.  Shape (4, 3) [rad/m]."""
+    Jx, jq = joint_jacobians(robot, X, q)
+    return Jx / jq[:, None]
+
+
+def joint_velocities(robot: Robot, X, Xd, q=None) -> np.ndarray:
+    """q' = J_m X', eq (5), shape (4,) [rad/s]."""
+    return jacobian(robot, X, q) @ np.asarray(Xd, dtype=float)
+
+
+def jacobian_dot(robot: Robot, X, Xd, q=None) -> np.ndarray:
+    """Time derivative J_m'(X, X') in closed form, shape (4, 3) [rad/(m s)].
+
+    Row i of J_m is s_i / D_i with D_i = s_i . b_i.  With l_i = P_Bi - P_Ai,
+    s_i' = X' - b_i q_i' and b_i' = -l_i q_i', so
+    D_i' = s_i' . b_i - (s_i . l_i) q_i' and
+    (s_i / D_i)' = s_i' / D_i - s_i D_i' / D_i^2.
+    """
+    X = np.asarray(X, dtype=float)
+    Xd = np.asarray(Xd, dtype=float)
+    if q is None:
+        q = inverse_kinematics(robot, X)
+    PB = elbow_points(robot, q)
+    s = plate_points(robot, X) - PB
+    b = _arm_directions(robot, q)
+    ell = PB - robot.P_A
+    D = np.einsum("ij,ij->i", s, b)
+    qd = s @ Xd / D
+    s_dot = Xd[None, :] - b * qd[:, None]
+    D_dot = np.einsum("ij,ij->i", s_dot, b) - np.einsum("ij,ij->i", s, ell) * qd
+    return s_dot / D[:, None] - s * (D_dot / D**2)[:, None]
+
+
+def condition_number(J: np.ndarray) -> float:
+    """2-norm condition number: largest over smallest singular value."""
+    sv = np.linalg.svd(J, compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
+
+
+def check_singularity(robot: Robot, X, q=None, *, warn: bool = True) -> float:
+    """Refuse a pose at a singularity; warn near one.  Returns cond(J_m).
+
+    Raises
+    ------
+    SingularPoseError
+        If an arm's normalised J_q entry is below :data:`SINGULAR_JQ`.
+    Warns
+    -----
+    SingularityWarning
+        If cond(J_m) exceeds :data:`COND_WARN`.
+    """
+    X = _check_pose(X)
+    Jx, jq = joint_jacobians(robot, X, q)
+    norm = np.abs(jq) / (robot.l_A * robot.l_B)
+    J = Jx / jq[:, None] if np.all(jq != 0) else None
+    cond = condition_number(J) if J is not None and np.all(np.isfinite(J)) else math.inf
+    i = int(np.argmin(norm))
+    if norm[i] < SINGULAR_JQ:
+        raise SingularPoseError(
+            f"pose {_fmt(X)} m is singular: arm {i + 1} has |J_q| / (l_A l_B) = {norm[i]:.3g} "
+            f"< {SINGULAR_JQ:g} (stretched or folded arm); cond(J_m) = {cond:.3g}",
+            pose=X,
+            condition=cond,
+        )
+    if warn and cond > COND_WARN:
+        warnings.warn(
+            f"pose {_fmt(X)} m is near a singularity: cond(J_m) = {cond:.3g} > {COND_WARN:g}",
+            SingularityWarning,
+            stacklevel=2,
+        )
+    return cond
+
+
+def forward_kinematics(
+    robot: Robot, q, X0=None, *, tol: float = 1e-13, max_iter: int = 50
+) -> np.ndarray:
+    """Plate position X for joint angles q (Gauss-Newton on the four closures).
+
+    The plate attachment of arm i, shifted by -R_tp u_i, lies on a sphere of
+    radius l_B about c_i = P_Bi - R_tp u_i; X is the common point of the four
+    spheres below the elbows.  Newton starts below the sphere centres, so it
+    converges to the lower (working) intersection.
+
+    Raises
+    ------
+    ForwardKinematicsError
+        If q is not finite, the spheres have no common point (q inconsistent
+        with a rigid plate), or the iteration does not converge.
+    """
+    q = np.asarray(q, dtype=float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise ForwardKinematicsError(f"q = {q.tolist()}: expected 4 finite joint angles [rad]")
+    centres = elbow_points(robot, q) - robot.R_tp * robot.u
+    if X0 is None:
+        X = centres.mean(axis=0) - np.array([0.0, 0.0, 0.9 * robot.l_B])
+    else:
+        X = np.array(X0, dtype=float)
+    res = np.inf
+    for _ in range(max_iter):
+        r = X - centres
+        f = 0.5 * (np.einsum("ij,ij->i", r, r) - robot.l_B**2) / robot.l_B
+        # Gauss-Newton step on f_i(X) = 0; rows of the Jacobian are r_i / l_B.
+        step, *_ = np.linalg.lstsq(r / robot.l_B, -f, rcond=None)
+        X = X + step
+        res = float(np.max(np.abs(f)))
+        if np.max(np.abs(step)) < tol:
+            break
+    r = X - centres
+    res = float(np.max(np.abs(np.sqrt(np.einsum("ij,ij->i", r, r)) - robot.l_B)))
+    if not np.all(np.isfinite(X)) or res > 1e-9:
+        raise ForwardKinematicsError(
+            f"q = {_fmt(q)} rad: no plate pose closes all four loops "
+            f"(largest forearm length error {res:.3g} m after {max_iter} Gauss-Newton steps)"
+        )
+    if np.any(X[2] >= centres[:, 2]):
+        raise ForwardKinematicsError(
+            f"q = {_fmt(q)} rad: the only solution found has the plate above an elbow"
+        )
+    return X
+
+
+@dataclass(frozen=True)
+class NominalWorkspace:
+    """The paper's nominal workspace: a vertical cylinder (section 1, section 6).
+
+    par4 centres it on the base axis with its top face at z = -0.53 m, the
+    plane of the paper's reference trajectory (eq 51), so it spans
+    z in [-0.63, -0.53] m.  It lies entirely in the reachable set of the
+    default robot (tested), with cond(J_m) below 4 everywhere in it.
+
+    Parameters
+    ----------
+    radius : float
+        Cylinder radius [m] (0.3).
+    height : float
+        Cylinder height [m] (0.1).
+    z_top : float
+        Height of the top face [m] (-0.53).
+    """
+
+    radius: float = 0.3
+    height: float = 0.1
+    z_top: float = -0.53
+
+    def contains(self, X, tol: float = 1e-12) -> np.ndarray | bool:
+        """Whether X (..., 3) lies in the closed cylinder."""
+        X = np.asarray(X, dtype=float)
+        rr = np.hypot(X[..., 0], X[..., 1])
+        ok = (rr <= self.radius + tol) & (X[..., 2] <= self.z_top + tol) & (
+            X[..., 2] >= self.z_top - self.height - tol
+        )
+        return bool(ok) if np.ndim(ok) == 0 else ok
+
+    def samples(self, n_r: int = 7, n_theta: int = 24, n_z: int = 5) -> np.ndarray:
+        """Points filling the cylinder and its boundary, shape (N, 3)."""
+        pts = [np.array([0.0, 0.0, z]) for z in np.linspace(self.z_top - self.height, self.z_top, n_z)]
+        for r in np.linspace(self.radius / (n_r - 1), self.radius, n_r - 1):
+            for th in np.linspace(0, 2 * np.pi, n_theta, endpoint=False):
+                for z in np.linspace(self.z_top - self.height, self.z_top, n_z):
+                    pts.append(np.array([r * np.cos(th), r * np.sin(th), z]))
+        return np.array(pts)
+
+
+def check_trajectory(robot: Robot, t, X, *, min_margin: float = 0.0) -> None:
+    """Refuse a sampled trajectory that leaves the reachable set.
+
+    Parameters
+    ----------
+    t : array_like, shape (N,)
+        Sample times [s].
+    X : array_like, shape (N, 3)
+        Positions [m].
+
+    Raises
+    ------
+    UnreachablePoseError
+        Naming the first time and pose that fail and the arm.
+    """
+    X = np.asarray(X, dtype=float)
+    t = np.asarray(t, dtype=float)
+    finite = np.all(np.isfinite(X), axis=-1)
+    margin = reach_margin(robot, np.where(finite[:, None], X, 0.0))
+    bad = ~finite | np.any(~(margin > min_margin), axis=-1)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        arm = int(np.argmin(margin[k])) + 1
+        why = "is not finite" if not finite[k] else f"is unreachable by arm {arm}"
+        raise UnreachablePoseError(
+            f"reference at t = {t[k]:.6g} s, pose {_fmt(X[k])} m, {why}",
+            pose=X[k],
+            arm=arm,
+        )

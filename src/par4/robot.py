@@ -1,0 +1,206 @@
+"""Robot description: geometry and inertial parameters of a Delta/Par4-like robot.
+
+The defaults are Table 1 of the paper.  Derived quantities (I_tot, eq 8, and
+M_tot, eq 10) are properties, never stored, so that ``dataclasses.replace``
+keeps them consistent.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from par4.errors import ConfigError
+
+__all__ = ["Robot", "DEFAULT_ROBOT"]
+
+
+def _exact_trig(angle: float) -> tuple[float, float]:
+    """cos and sin, snapped to exact 0/+-1 where the angle is a multiple of pi/2.
+
+    ``cos(pi/2)`` is 6e-17 in floating point.  Snapping keeps the mirror
+    symmetry of the default robot exact, so a reference with y = 0 produces a
+    y error of exactly zero (the paper's Matlab runs report 1e-17 instead).
+    """
+    c, s = math.cos(angle), math.sin(angle)
+    c = round(c) if abs(c - round(c)) < 1e-15 else c
+    s = round(s) if abs(s - round(s)) < 1e-15 else s
+    return float(c), float(s)
+
+
+@dataclass(frozen=True)
+class Robot:
+    """Geometry and inertia of a four-motor Delta/Par4-like robot (Table 1).
+
+    Parameters
+    ----------
+    R_b : float
+        Base radius: distance of each motor axis from the base centre [m].
+    R_tp : float
+        Travelling-plate radius: distance of each forearm attachment from the
+        plate centre [m].  Must be smaller than ``R_b``.
+    l_A : float
+        Arm length [m].
+    l_B : float
+        Forearm length [m].
+    m_tp : float
+        Travelling-plate mass [kg].
+    I_act : float
+        Motor rotor inertia [kg m^2].
+    I_arm : float
+        Arm inertia about the motor axis [kg m^2].
+    m_f : float
+        Forearm mass [kg]; half of it is lumped at each end (assumption 3).
+    tau_max : float
+        Torque limit of each motor [N m].
+    alpha : tuple of 4 floats
+        Motor-axis orientations alpha_i [rad], eq (2): (i-1) pi/2 by default.
+    """
+
+    R_b: float = 0.35
+    R_tp: float = 0.1
+    l_A: float = 0.35
+    l_B: float = 0.8
+    m_tp: float = 0.6
+    I_act: float = 0.003
+    I_arm: float = 0.071
+    m_f: float = 0.3
+    tau_max: float = 90.0
+    alpha: tuple[float, float, float, float] = field(
+        default=(0.0, math.pi / 2, math.pi, 3 * math.pi / 2)
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("R_b", "R_tp", "l_A", "l_B", "m_tp", "I_act", "I_arm", "m_f", "tau_max"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"robot.{name} = {value!r}: expected a number")
+            if not math.isfinite(value):
+                raise ConfigError(f"robot.{name} = {value!r}: expected a finite number")
+            if name in ("I_act", "I_arm", "m_f"):
+                if value < 0:
+                    raise ConfigError(f"robot.{name} = {value!r}: expected a value >= 0")
+            elif value <= 0:
+                raise ConfigError(f"robot.{name} = {value!r}: expected a value > 0")
+            object.__setattr__(self, name, float(value))
+        alpha = tuple(self.alpha)
+        if len(alpha) != 4 or not all(
+            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+            for a in alpha
+        ):
+            raise ConfigError(f"robot.alpha = {self.alpha!r}: expected 4 finite angles in radians")
+        object.__setattr__(self, "alpha", tuple(float(a) for a in alpha))
+        if self.R_tp >= self.R_b:
+            raise ConfigError(
+                f"robot.R_tp = {self.R_tp!r}: expected a value < R_b = {self.R_b!r} "
+                "(the plate must be smaller than the base)"
+            )
+        if self.m_tp + 2 * self.m_f <= 0:
+            raise ConfigError("robot: the plate and forearm masses must not all be zero")
+        if self.I_act + self.I_arm + self.m_f * self.l_A**2 / 2 <= 0:
+            raise ConfigError("robot: I_act, I_arm and m_f must not all be zero")
+        # The plate attachment of arm i lies R_b - R_tp inside its motor axis.
+        # With the plate on the base axis the forearm end is at least
+        # R_b - R_tp from the shoulder, so arm plus forearm must be longer
+        # than that or no arm angle closes the loop (the workspace is empty).
+        r = self.R_b - self.R_tp
+        if self.l_A + self.l_B <= r:
+            raise ConfigError(
+                f"robot.l_B = {self.l_B!r}: the forearm is too short to reach the plate "
+                f"from any arm angle; expected l_B > R_b - R_tp - l_A = {r - self.l_A:.6g} m"
+            )
+
+    # ---- derived quantities -------------------------------------------------
+
+    @property
+    def n(self) -> int:
+        """Number of actuators (4)."""
+        return 4
+
+    @property
+    def I_tot(self) -> float:
+        """Inertia about each motor axis, eq (8): I_act + I_arm + m_f l_A^2 / 2 [kg m^2]."""
+        return self.I_act + self.I_arm + self.m_f * self.l_A**2 / 2
+
+    @property
+    def M_tot(self) -> float:
+        """Translating mass, eq (10): m_tp + n m_f / 2 [kg]."""
+        return self.m_tp + self.n * self.m_f / 2
+
+    @property
+    def u(self) -> np.ndarray:
+        """Radial unit vectors u_i of eq (3), shape (4, 3)."""
+        return np.array([[c, s, 0.0] for c, s in map(_exact_trig, self.alpha)])
+
+    @property
+    def v(self) -> np.ndarray:
+        """Motor-axis unit vectors v_i of eq (3), shape (4, 3)."""
+        return np.array([[-s, c, 0.0] for c, s in map(_exact_trig, self.alpha)])
+
+    @property
+    def P_A(self) -> np.ndarray:
+        """Motor (shoulder) positions P_Ai, eq (1), shape (4, 3) [m]."""
+        return self.R_b * self.u
+
+    # ---- I/O ----------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the parameters (TOML/JSON-ready)."""
+        d = asdict(self)
+        d["alpha"] = list(self.alpha)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "robot") -> "Robot":
+        """Build from a mapping, refusing unknown keys with their path."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where} = {data!r}: expected a table of robot parameters")
+        known = {f.name for f in fields(cls)}
+        for key in data:
+            if key not in known:
+                raise ConfigError(
+                    f"{where}.{key}: unknown key; accepted keys are {', '.join(sorted(known))}"
+                )
+        kwargs = dict(data)
+        if "alpha" in kwargs:
+            a = kwargs["alpha"]
+            kwargs["alpha"] = tuple(a) if isinstance(a, (list, tuple)) else a
+        try:
+            return cls(**kwargs)
+        except ConfigError as exc:
+            msg = str(exc)
+            if where != "robot" and msg.startswith("robot"):
+                msg = where + msg[len("robot"):]
+            raise ConfigError(msg) from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Robot":
+        """Load from a TOML file; a ``[robot]`` table or top-level keys."""
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"robot file {str(path)!r}: no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"robot file {str(path)!r}: not valid TOML ({exc})") from None
+        if set(data) == {"robot"}:
+            return cls.from_dict(data["robot"], "robot")
+        return cls.from_dict(data, "robot")
+
+    def save(self, path: str | Path) -> None:
+        """Write the parameters as a TOML file with a ``[robot]`` table."""
+        import tomli_w
+
+        Path(path).write_text(tomli_w.dumps({"robot": self.to_dict()}))
+
+    def replace(self, **changes: Any) -> "Robot":
+        """A copy with some parameters changed (validated again)."""
+        return replace(self, **changes)
+
+
+DEFAULT_ROBOT = Robot()
