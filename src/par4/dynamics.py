@@ -14,6 +14,8 @@ M' - 2C is skew-symmetric (the property used in eq 46).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from par4.kinematics import inverse_kinematics, jacobian, jacobian_dot
@@ -29,6 +31,8 @@ __all__ = [
     "distribute",
     "null_space",
     "kinetic_energy",
+    "ModelState",
+    "model_state",
 ]
 
 
@@ -115,3 +119,26 @@ def distribute(J: np.ndarray, F, preload: float = 0.0) -> np.ndarray:
     if preload:
         tau = tau + preload * null_space(J)
     return tau
+
+
+class ModelState(NamedTuple):
+    """Everything the model gives at one plate state (X, X')."""
+
+    q: np.ndarray  # (4,) joint angles [rad]
+    qd: np.ndarray  # (4,) joint rates [rad/s]
+    J: np.ndarray  # (4, 3) J_m
+    Jd: np.ndarray  # (4, 3) J_m'
+    M: np.ndarray  # (3, 3)
+    C: np.ndarray  # (3, 3)
+
+
+def model_state(robot: Robot, X, Xd) -> ModelState:
+    """q, q', J_m, J_m', M and C at (X, X') with one inverse-kinematics solve."""
+    X = np.asarray(X, dtype=float)
+    Xd = np.asarray(Xd, dtype=float)
+    q = inverse_kinematics(robot, X)
+    J = jacobian(robot, X, q)
+    Jd = jacobian_dot(robot, X, Xd, q)
+    M = robot.M_tot * np.eye(3) + robot.I_tot * (J.T @ J)
+    C = robot.I_tot * (J.T @ Jd)
+    return ModelState(q, J @ Xd, J, Jd, M, C)

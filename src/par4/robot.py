@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,12 @@ def _exact_trig(angle: float) -> tuple[float, float]:
     c = round(c) if abs(c - round(c)) < 1e-15 else c
     s = round(s) if abs(s - round(s)) < 1e-15 else s
     return float(c), float(s)
+
+
+def _frozen(a) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
 
 
 @dataclass(frozen=True)
@@ -132,26 +139,26 @@ class Robot:
         """Translating mass, eq (10): m_tp + n m_f / 2 [kg]."""
         return self.m_tp + self.n * self.m_f / 2
 
-    @property
+    @cached_property
     def u(self) -> np.ndarray:
         """Radial unit vectors u_i of eq (3), shape (4, 3)."""
-        return np.array([[c, s, 0.0] for c, s in map(_exact_trig, self.alpha)])
+        return _frozen([[c, s, 0.0] for c, s in map(_exact_trig, self.alpha)])
 
-    @property
+    @cached_property
     def v(self) -> np.ndarray:
         """Motor-axis unit vectors v_i of eq (3), shape (4, 3)."""
-        return np.array([[-s, c, 0.0] for c, s in map(_exact_trig, self.alpha)])
+        return _frozen([[-s, c, 0.0] for c, s in map(_exact_trig, self.alpha)])
 
-    @property
+    @cached_property
     def P_A(self) -> np.ndarray:
         """Motor (shoulder) positions P_Ai, eq (1), shape (4, 3) [m]."""
-        return self.R_b * self.u
+        return _frozen(self.R_b * self.u)
 
     # ---- I/O ----------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict of the parameters (TOML/JSON-ready)."""
-        d = asdict(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["alpha"] = list(self.alpha)
         return d
 

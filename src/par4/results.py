@@ -1,0 +1,191 @@
+"""The result of one closed-loop run, its metrics, and its files."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["STATUSES", "SimulationResult", "Metrics", "compute_metrics", "improvement"]
+
+#: How a run can end.
+STATUSES = ("completed", "diverged", "left_workspace", "singular", "constraint_violated", "plant_error")
+
+
+@dataclass
+class SimulationResult:
+    """Time series of one run, sampled on the integration grid t_k = k dt.
+
+    Shapes: N samples (N = n_steps + 1 for a completed run; fewer when the run
+    stopped early: every sample up to the last good state is kept).
+
+    Attributes
+    ----------
+    t : (N,) [s]
+    X, V, A : (N, 3) plate position [m], velocity [m/s], acceleration [m/s^2]
+    X_ref, V_ref, A_ref : (N, 3) reference
+    error, error_rate : (N, 3) e = X_ref - X, e' = V_ref - V
+    tau_cmd : (N, 4) torques the controller asked for (eq 18) [N m]
+    tau : (N, 4) torques applied after saturation, held until the next sample
+    q, qd : (N, 4) joint angles [rad], rates [rad/s]
+    lyapunov, lyapunov_rate : (N,) V(t) of eq (39) and its time derivative
+    constraint_violation : (N,) largest loop-closure error [m] (MuJoCo plant),
+        or None for the simplified model (closed by construction)
+    status : str, one of :data:`STATUSES`
+    message : str, what happened, when and where
+    config : dict, the full scenario and par4 version
+    """
+
+    t: np.ndarray
+    X: np.ndarray
+    V: np.ndarray
+    A: np.ndarray
+    X_ref: np.ndarray
+    V_ref: np.ndarray
+    A_ref: np.ndarray
+    tau_cmd: np.ndarray
+    tau: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    lyapunov: np.ndarray
+    lyapunov_rate: np.ndarray
+    status: str = "completed"
+    message: str = ""
+    config: dict = field(default_factory=dict)
+    constraint_violation: np.ndarray | None = None
+
+    SERIES = ("t", "X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
+
+    @property
+    def error(self) -> np.ndarray:
+        return self.X_ref - self.X
+
+    @property
+    def error_rate(self) -> np.ndarray:
+        return self.V_ref - self.V
+
+    @property
+    def success(self) -> bool:
+        return self.status == "completed"
+
+    def metrics(self, tau_max: float | None = None) -> "Metrics":
+        if tau_max is None:
+            tau_max = self.config.get("robot", {}).get("tau_max", 90.0)
+        return compute_metrics(self, tau_max)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: getattr(self, k) for k in self.SERIES}
+        if self.constraint_violation is not None:
+            out["constraint_violation"] = self.constraint_violation
+        return out
+
+    def summary(self) -> dict:
+        """JSON-ready: controller, status, message and metrics."""
+        ctrl = self.config.get("controller", {}).get("name")
+        return {
+            "controller": ctrl,
+            "status": self.status,
+            "message": self.message,
+            "metrics": self.metrics().to_dict(),
+            "samples": int(len(self.t)),
+            "final_time": float(self.t[-1]) if len(self.t) else 0.0,
+        }
+
+    def save(self, directory: str | Path) -> Path:
+        """Write ``timeseries.csv``, ``timeseries.npz``, ``metrics.json`` and ``config.json``."""
+        d = Path(directory)
+        d.mkdir(parents=True, exist_ok=True)
+        arrays = self.arrays()
+        np.savez_compressed(d / "timeseries.npz", **arrays, status=self.status, message=self.message,
+                            config=json.dumps(self.config))
+        cols, data = [], []
+        for k, a in arrays.items():
+            a2 = a.reshape(len(a), -1)
+            if a2.shape[1] == 1:
+                cols.append(k)
+            else:
+                suffix = "xyz" if a2.shape[1] == 3 else "1234"
+                cols.extend(f"{k}_{s}" for s in suffix[: a2.shape[1]])
+            data.append(a2)
+        table = np.hstack(data) if data else np.empty((0, 0))
+        with open(d / "timeseries.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for row in table:
+                w.writerow([repr(float(v)) for v in row])
+        (d / "metrics.json").write_text(json.dumps(self.summary(), indent=2))
+        (d / "config.json").write_text(json.dumps(self.config, indent=2))
+        return d
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SimulationResult":
+        """Read back a result written by :meth:`save` (from its ``timeseries.npz``)."""
+        p = Path(path)
+        if p.is_dir():
+            p = p / "timeseries.npz"
+        with np.load(p, allow_pickle=False) as z:
+            kw = {k: z[k] for k in cls.SERIES}
+            cv = z["constraint_violation"] if "constraint_violation" in z.files else None
+            return cls(**kw, status=str(z["status"]), message=str(z["message"]),
+                       config=json.loads(str(z["config"])), constraint_violation=cv)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Tracking and effort figures of one run (errors in m, torques in N m).
+
+    rmse : eq (52), all three axes; rmse_xz: x and z only; rmse_axis (3,);
+    iae, ise : (3,) integrals of |e| and e^2 over time (trapezoidal) [m s, m^2 s];
+    max_abs_error : (3,); peak_torque : max |tau| over motors and time (applied);
+    peak_torque_motor, rms_torque_motor : (4,); saturated_fraction : fraction of
+    samples where some motor's commanded torque exceeds tau_max.
+    """
+
+    rmse: float
+    rmse_xz: float
+    rmse_axis: tuple
+    iae: tuple
+    ise: tuple
+    max_abs_error: tuple
+    peak_torque: float
+    peak_torque_motor: tuple
+    rms_torque_motor: tuple
+    saturated_fraction: float
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+def _trapz(y, t):
+    if len(t) < 2:
+        return np.zeros(y.shape[1:])
+    return np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)[:, None], axis=0)
+
+
+def compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
+    """Metrics of a run; a run that stopped early is measured over what it ran."""
+    e = result.error
+    n = max(len(e), 1)
+    rmse = float(np.sqrt(np.sum(e**2) / n))
+    rmse_xz = float(np.sqrt(np.sum(e[:, [0, 2]] ** 2) / n))
+    tau = result.tau
+    return Metrics(
+        rmse=rmse,
+        rmse_xz=rmse_xz,
+        rmse_axis=tuple(float(v) for v in np.sqrt(np.mean(e**2, axis=0))),
+        iae=tuple(float(v) for v in _trapz(np.abs(e), result.t)),
+        ise=tuple(float(v) for v in _trapz(e**2, result.t)),
+        max_abs_error=tuple(float(v) for v in np.max(np.abs(e), axis=0)),
+        peak_torque=float(np.max(np.abs(tau))) if tau.size else 0.0,
+        peak_torque_motor=tuple(float(v) for v in np.max(np.abs(tau), axis=0)),
+        rms_torque_motor=tuple(float(v) for v in np.sqrt(np.mean(tau**2, axis=0))),
+        saturated_fraction=float(np.mean(np.any(np.abs(result.tau_cmd) > tau_max * (1 + 1e-12), axis=1))),
+    )
+
+
+def improvement(baseline: float, better: float) -> float:
+    """Percentage reduction as Tables 3-4 compute it: 100 (baseline - better) / baseline."""
+    return 100.0 * (baseline - better) / baseline

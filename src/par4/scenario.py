@@ -1,0 +1,244 @@
+"""Scenario: everything a run needs (robot, trajectory, controller, settings), and its TOML file.
+
+A scenario file looks like::
+
+    [robot]                 # optional, Table 1 by default
+    m_tp = 0.8
+
+    [trajectory]            # optional, the paper's sinusoid by default
+    name = "sinusoid"
+    amplitude = 0.15
+
+    [simulation]            # optional
+    duration = 1.0
+    dt = 1e-4
+    control_dt = 1e-4       # 0 = continuous control
+    saturation = "clip"     # clip | scale | none
+    start = [-0.1, 0.0, -0.53]   # at rest there; omitted = on the reference
+    method = "rk4"          # rk4 | DOP853 | Radau
+    engine = "compiled"     # compiled | reference
+
+    [controllers.anpd]      # gain overrides per controller
+    preset = "paper-literal"
+    kp = 1e5
+
+    [compare]
+    controllers = ["apd", "anpd", "nanpd"]
+
+Unknown keys and bad values are refused with the key's path in the message.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
+from par4.errors import ConfigError
+from par4.robot import Robot
+from par4.trajectories import Sinusoid, make_trajectory
+
+__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file"]
+
+#: Integration methods: fixed-step RK4, or scipy's adaptive solvers.
+METHODS = ("rk4", "DOP853", "Radau")
+#: Simulation engines (see :mod:`par4.engine`).
+ENGINES = ("compiled", "reference")
+#: Plants the closed loop can run on.
+PLANTS = ("model", "mujoco")
+
+
+def _num(where, value, *, positive=False, nonneg=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where} = {value!r}: expected a finite number")
+    if positive and value <= 0:
+        raise ConfigError(f"{where} = {value!r}: expected a value > 0")
+    if nonneg and value < 0:
+        raise ConfigError(f"{where} = {value!r}: expected a value >= 0")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How a closed loop is simulated.
+
+    Parameters
+    ----------
+    duration : float
+        Horizon [s] (1.0).
+    dt : float
+        Integration step [s] (1e-4); the recording grid for every method.
+    control_dt : float or None
+        Controller sample period [s], a whole multiple of ``dt``; the torque is
+        held between samples (zero-order hold).  None means ``dt``; 0 means
+        continuous control (the controller is evaluated at every RK4 stage or
+        solver evaluation).
+    saturation : str
+        ``clip`` (per motor, default), ``scale`` (direction-preserving) or ``none``.
+    start : 3 floats or None
+        Start at rest at this plate position [m]; None starts on the reference
+        (its position and velocity at t = 0).
+    method : str
+        ``rk4`` (fixed step) or an adaptive scipy method, ``DOP853`` or ``Radau``
+        (always continuous control, reference engine).
+    rtol, atol : float
+        Tolerances of the adaptive methods.
+    max_speed : float
+        A plate speed above this [m/s] ends the run as ``diverged`` (100).
+    engine : str
+        ``compiled`` (numba) or ``reference`` (NumPy).
+    plant : str
+        ``model`` (the simplified model) or ``mujoco``.
+    """
+
+    duration: float = 1.0
+    dt: float = 1e-4
+    control_dt: float | None = None
+    saturation: str = "clip"
+    start: tuple | None = None
+    method: str = "rk4"
+    rtol: float = 1e-10
+    atol: float = 1e-12
+    max_speed: float = 100.0
+    engine: str = "compiled"
+    plant: str = "model"
+
+    def __post_init__(self):
+        w = "simulation"
+        object.__setattr__(self, "duration", _num(f"{w}.duration", self.duration, positive=True))
+        object.__setattr__(self, "dt", _num(f"{w}.dt", self.dt, positive=True))
+        if self.dt > self.duration:
+            raise ConfigError(f"{w}.dt = {self.dt!r}: expected a step no longer than duration = {self.duration!r}")
+        if self.control_dt is not None:
+            c = _num(f"{w}.control_dt", self.control_dt, nonneg=True)
+            if c > 0:
+                ratio = c / self.dt
+                if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                    raise ConfigError(
+                        f"{w}.control_dt = {c!r}: expected 0 (continuous) or a whole multiple "
+                        f"of dt = {self.dt!r} (got {ratio:.6g} steps)"
+                    )
+            object.__setattr__(self, "control_dt", c)
+        if self.saturation not in SATURATION_MODES:
+            raise ConfigError(
+                f"{w}.saturation = {self.saturation!r}: choose one of {', '.join(SATURATION_MODES)}"
+            )
+        if self.start is not None:
+            try:
+                st = tuple(float(v) for v in self.start)
+            except (TypeError, ValueError):
+                st = ()
+            if len(st) != 3 or not all(math.isfinite(v) for v in st):
+                raise ConfigError(f"{w}.start = {self.start!r}: expected 3 finite numbers (x, y, z) [m]")
+            object.__setattr__(self, "start", st)
+        if self.method not in METHODS:
+            raise ConfigError(f"{w}.method = {self.method!r}: choose one of {', '.join(METHODS)}")
+        object.__setattr__(self, "rtol", _num(f"{w}.rtol", self.rtol, positive=True))
+        object.__setattr__(self, "atol", _num(f"{w}.atol", self.atol, positive=True))
+        object.__setattr__(self, "max_speed", _num(f"{w}.max_speed", self.max_speed, positive=True))
+        if self.engine not in ENGINES:
+            raise ConfigError(f"{w}.engine = {self.engine!r}: choose one of {', '.join(ENGINES)}")
+        if self.plant not in PLANTS:
+            raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
+
+    @property
+    def n_steps(self) -> int:
+        """Number of integration steps (duration / dt, rounded)."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def hold_steps(self) -> int:
+        """Integration steps per controller sample; 0 for continuous control."""
+        if self.control_dt is None:
+            return 1
+        if self.control_dt == 0:
+            return 0
+        return int(round(self.control_dt / self.dt))
+
+    def to_dict(self) -> dict:
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        d["start"] = list(self.start) if self.start is not None else None
+        d["control_dt"] = self.dt if self.control_dt is None else self.control_dt
+        return d
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A robot, a reference, a controller and the simulation settings."""
+
+    robot: Robot = field(default_factory=Robot)
+    trajectory: Any = field(default_factory=Sinusoid)
+    controller: Any = field(default_factory=ANPD)
+    settings: Settings = field(default_factory=Settings)
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with some parts replaced; ``settings`` keys may be given directly."""
+        sk = {k: changes.pop(k) for k in list(changes) if k in {f.name for f in fields(Settings)}}
+        s = replace(self, **changes)
+        return replace(s, settings=replace(s.settings, **sk)) if sk else s
+
+    def to_dict(self) -> dict:
+        """The full configuration, ready for TOML/JSON."""
+        from par4 import __version__
+
+        return {
+            "par4_version": __version__,
+            "robot": self.robot.to_dict(),
+            "trajectory": self.trajectory.to_dict(),
+            "controller": self.controller.to_dict(),
+            "simulation": {k: v for k, v in self.settings.to_dict().items() if v is not None},
+        }
+
+
+_TOP = {"robot", "trajectory", "simulation", "controllers", "compare"}
+
+
+def load_scenario_file(path: str | Path) -> dict:
+    """Read and check a scenario TOML file.
+
+    Returns
+    -------
+    dict with keys ``robot`` (Robot), ``trajectory`` (object), ``settings``
+    (dict of Settings fields), ``gains`` (dict name -> overrides) and
+    ``controllers`` (list of names for ``par4 compare``, or None).
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"scenario file {str(path)!r}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario file {str(path)!r}: not valid TOML ({exc})") from None
+    for k in data:
+        if k not in _TOP:
+            raise ConfigError(f"{k}: unknown key in the scenario file; accepted: {', '.join(sorted(_TOP))}")
+    robot = Robot.from_dict(data.get("robot", {}), "robot")
+    traj = dict(data.get("trajectory", {}))
+    name = traj.pop("name", "sinusoid")
+    trajectory = make_trajectory(name, traj)
+    sim = dict(data.get("simulation", {}))
+    known = {f.name for f in fields(Settings)}
+    for k in sim:
+        if k not in known:
+            raise ConfigError(f"simulation.{k}: unknown key; accepted: {', '.join(sorted(known))}")
+    Settings(**sim)  # validate now, with paths
+    gains = data.get("controllers", {})
+    if not isinstance(gains, dict):
+        raise ConfigError(f"controllers = {gains!r}: expected tables [controllers.NAME]")
+    for cname, g in gains.items():
+        if cname not in CONTROLLERS:
+            raise ConfigError(f"controllers.{cname}: unknown controller; choose from {', '.join(CONTROLLERS)}")
+        make_controller(cname, g)  # validate
+    compare = data.get("compare", {})
+    for k in compare:
+        if k != "controllers":
+            raise ConfigError(f"compare.{k}: unknown key; accepted: controllers")
+    names = compare.get("controllers")
+    if names is not None:
+        for n in names:
+            if n not in CONTROLLERS:
+                raise ConfigError(f"compare.controllers: {n!r} is unknown; choose from {', '.join(CONTROLLERS)}")
+    return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names}
