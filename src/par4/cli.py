@@ -82,6 +82,129 @@ def _inspect(args) -> int:
     return 0
 
 
+# ---- simulate / compare ----------------------------------------------------
+
+
+def _scenario(args, controller_name=None):
+    """The scenario a command describes: config file first, then the options."""
+    from par4.control import make_controller
+    from par4.scenario import Scenario, Settings, load_scenario_file
+    from par4.trajectories import make_trajectory
+
+    cfg = load_scenario_file(args.config) if args.config else None
+    robot = cfg["robot"] if cfg else _load_robot(getattr(args, "robot", None))
+    if getattr(args, "robot", None) and cfg:
+        robot = _load_robot(args.robot)
+    traj = cfg["trajectory"] if cfg else make_trajectory("sinusoid")
+    if args.trajectory:
+        traj = make_trajectory(args.trajectory)
+    sim = dict(cfg["settings"]) if cfg else {}
+    for opt, key in [("duration", "duration"), ("dt", "dt"), ("control_dt", "control_dt"),
+                     ("saturation", "saturation"), ("engine", "engine"), ("plant", "plant"),
+                     ("method", "method")]:
+        v = getattr(args, opt, None)
+        if v is not None:
+            sim[key] = v
+    if args.start:
+        sim["start"] = tuple(parse_vector(args.start, "--start"))
+    settings = Settings(**sim)
+    gains = (cfg["gains"] if cfg else {}).get(controller_name, {}) if controller_name else {}
+    if getattr(args, "gains", None):
+        gains = {**gains, "preset": args.gains}
+    ctrl = make_controller(controller_name or "anpd", gains)
+    return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings), cfg
+
+
+def _summary_line(name, summ):
+    m = summ["metrics"]
+    return (f"{name:<7} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
+            f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
+            f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}")
+
+
+_HEADER = (f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e_x|':>10} "
+           f"{'max|e_z|':>10} {'peak tau':>9} {'sat %':>7}")
+
+
+def _simulate(args) -> int:
+    from par4.simulate import simulate
+
+    sc, _ = _scenario(args, args.controller.lower())
+    res = simulate(sc)
+    summ = res.summary()
+    if args.out:
+        res.save(args.out)
+        summ["out"] = str(args.out)
+    if args.json:
+        summ["config"] = res.config
+        print(json.dumps(summ))
+    else:
+        print(_HEADER)
+        print(_summary_line(sc.controller.name, summ))
+        if res.status != "completed":
+            print(f"stopped: {res.message}")
+        if args.out:
+            print(f"saved to {args.out}/ (timeseries.csv, timeseries.npz, metrics.json, config.json)")
+    return 0 if res.status == "completed" else 1
+
+
+def _compare(args) -> int:
+    from par4.control import CONTROLLERS
+    from par4.simulate import simulate
+
+    _, cfg = _scenario(args, "apd")
+    if args.controllers:
+        names = [n.strip().lower() for n in args.controllers.split(",") if n.strip()]
+    elif cfg and cfg["controllers"]:
+        names = cfg["controllers"]
+    else:
+        names = list(CONTROLLERS)
+    out = {}
+    for name in names:
+        sc, _ = _scenario(args, name)
+        res = simulate(sc)
+        out[name] = res.summary()
+        if args.out:
+            res.save(f"{args.out}/{name}")
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(_HEADER)
+        for name, summ in out.items():
+            print(_summary_line(name, summ))
+    return 0 if all(s["status"] == "completed" for s in out.values()) else 1
+
+
+def _reproduce(args) -> int:
+    from par4.reproduce import reproduce
+
+    out = reproduce(args.out, engine=args.engine, study=args.study, verbose=not args.quiet)
+    print(f"wrote {out}/report.md")
+    return 0
+
+
+def _add_run_options(sp, *, many=False):
+    if many:
+        sp.add_argument("--controllers", default=None, help="comma-separated names (default: all)")
+    else:
+        sp.add_argument("--controller", required=True, help="apd | anpd | nanpd | napd | ctc")
+    sp.add_argument("--config", default=None, help="scenario TOML file")
+    sp.add_argument("--robot", default=None, help="robot TOML file")
+    sp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
+    sp.add_argument("--duration", type=float, default=None, help="horizon [s] (1)")
+    sp.add_argument("--dt", type=float, default=None, help="RK4 step [s] (1e-4)")
+    sp.add_argument("--control-dt", dest="control_dt", type=float, default=None,
+                    help="controller period [s] (dt); 0 = continuous")
+    sp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m] (default: on the reference)")
+    sp.add_argument("--saturation", default=None, help="clip | scale | none (clip)")
+    sp.add_argument("--gains", default=None, help="gain preset: paper-literal (Table 2 with delta_y = 0)")
+    sp.add_argument("--engine", default=None, help="compiled | reference (compiled)")
+    sp.add_argument("--plant", default=None, help="model | mujoco (model)")
+    sp.add_argument("--method", default=None, help="rk4 | DOP853 | Radau (rk4)")
+    sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+
+
 # ---- parser ----------------------------------------------------------------
 
 
@@ -98,6 +221,22 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--robot", default=None, help="robot TOML file (default: Table 1)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_inspect)
+
+    sp = sub.add_parser("simulate", help="run one controller on a scenario")
+    _add_run_options(sp)
+    sp.set_defaults(func=_simulate)
+
+    sp = sub.add_parser("compare", help="run several controllers on the same scenario")
+    _add_run_options(sp, many=True)
+    sp.set_defaults(func=_compare)
+
+    sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
+    sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
+    sp.add_argument("--engine", default="compiled", help="compiled | reference")
+    sp.add_argument("--study", action="store_true",
+                    help="also run the assumption study of docs/reproduction.md (about a minute)")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(func=_reproduce)
 
     return p
 

@@ -1,0 +1,285 @@
+"""``par4 reproduce``: the paper's scenario, Tables 3-4, Figures 4 and 8-12, V(t), report.md.
+
+The scenario is par4's default (``Scenario()`` with each controller's
+defaults): the sinusoid of eq (51) for 1 s, RK4 at 1e-4 s with the controller
+sampled at the same rate (zero-order hold), start on the reference at rest,
+per-motor clipping at 90 N m.  ``docs/reproduction.md`` explains each choice;
+:func:`assumption_study` measures how the numbers move when each changes.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from par4 import __version__
+from par4.control import ANPD, NANPD, NonlinearGains, fal, make_controller
+from par4.results import improvement
+from par4.scenario import Scenario
+from par4.simulate import simulate
+
+__all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS"]
+
+#: The paper's reported RMSE [m] (Tables 3 and 4) and improvements [%].
+PAPER = {"apd": 0.0068, "anpd": 0.0013, "nanpd": 0.0052, "table3_improvement": 78.27, "table4_improvement": 75.0}
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.10g}"
+
+
+def _runs(engine: str) -> dict:
+    base = Scenario().replace(engine=engine)
+    out = {}
+    for name in ("apd", "anpd", "nanpd"):
+        out[name] = simulate(base.replace(controller=make_controller(name)))
+    return out
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _fig_fal(path: Path):
+    plt = _plt()
+    x = np.linspace(-1, 1, 801)
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for a in (0.1, 0.5, 1.0, 1.5):
+        ax.plot(x, fal(x, a, 0.1), label=f"alpha = {a:g}")
+    ax.axvspan(-0.1, 0.1, color="0.9", label="linear region |x| <= delta = 0.1")
+    ax.set(xlabel="x", ylabel="fal(x, alpha, delta)", title="Fig. 4: Han's fal function (eq 20)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fig_reference(res, path: Path):
+    plt = _plt()
+    fig, axs = plt.subplots(3, 1, figsize=(6, 6), sharex=True)
+    for i, lab in enumerate("xyz"):
+        axs[i].plot(res.t, res.X_ref[:, i])
+        axs[i].set_ylabel(f"{lab}_d [m]")
+        axs[i].grid(alpha=0.3)
+    axs[0].set_title("Fig. 8: reference trajectory (eq 51)")
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fig_errors(runs, names, title, path: Path):
+    plt = _plt()
+    fig, axs = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for name in names:
+        r = runs[name]
+        for i, lab in enumerate("xyz"):
+            axs[i].plot(r.t, r.error[:, i] * 1e3, label=name.upper(), lw=1)
+    for i, lab in enumerate("xyz"):
+        axs[i].set_ylabel(f"e_{lab} [mm]")
+        axs[i].grid(alpha=0.3)
+    axs[0].legend()
+    axs[0].set_title(title)
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fig_torques(runs, names, title, path: Path):
+    plt = _plt()
+    fig, axs = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
+    for name in names:
+        r = runs[name]
+        for m in range(4):
+            axs[m].plot(r.t, r.tau[:, m], label=name.upper(), lw=1)
+    for m in range(4):
+        axs[m].set_ylabel(f"tau_{m + 1} [N m]")
+        axs[m].grid(alpha=0.3)
+    axs[0].legend()
+    axs[0].set_title(title)
+    axs[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fig_lyapunov(runs, path: Path):
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, r in runs.items():
+        ax.semilogy(r.t, np.maximum(r.lyapunov, 1e-30), label=name.upper(), lw=1)
+    ax.set(xlabel="t [s]", ylabel="V(t) [J]", title="Lyapunov function of eq (39) along each run")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _table(rows, header):
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", study: bool = False,
+              verbose: bool = True) -> Path:
+    """Run the reproduction and write its files to ``out``; returns the directory.
+
+    Files: ``table3.md``, ``table4.md``, ``results.json`` (every metric and
+    configuration), ``fig04_fal.png``, ``fig08_reference.png``,
+    ``fig09_errors_apd_anpd.png``, ``fig10_torques_apd_anpd.png``,
+    ``fig11_errors_nanpd_anpd.png``, ``fig12_torques_nanpd_anpd.png``,
+    ``lyapunov.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = _runs(engine)
+    m = {k: r.metrics() for k, r in runs.items()}
+    for k, r in runs.items():
+        if verbose:
+            print(f"  {k:<6} {r.status:<10} RMSE {m[k].rmse:.4e} m, RMSE_xz {m[k].rmse_xz:.4e} m, "
+                  f"peak {m[k].peak_torque:.1f} N m")
+    imp3 = improvement(m["apd"].rmse, m["anpd"].rmse)
+    imp4 = improvement(m["nanpd"].rmse_xz, m["anpd"].rmse_xz)
+    t3 = _table(
+        [["APD", PAPER["apd"], _fmt(m["apd"].rmse)], ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse)],
+         ["improvement [%]", f"{PAPER['table3_improvement']} (80.9 recomputed)", f"{imp3:.2f}"]],
+        ["Table 3: RMSE, all axes [m]", "paper", "par4"],
+    )
+    t4 = _table(
+        [["NANPD", PAPER["nanpd"], _fmt(m["nanpd"].rmse_xz)], ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse_xz)],
+         ["improvement [%]", PAPER["table4_improvement"], f"{imp4:.2f}"]],
+        ["Table 4: RMSE, x and z [m]", "paper", "par4"],
+    )
+    (out / "table3.md").write_text(t3 + "\n")
+    (out / "table4.md").write_text(t4 + "\n")
+    results = {
+        "par4_version": __version__,
+        "runs": {k: {"summary": r.summary(), "config": r.config} for k, r in runs.items()},
+        "table3": {"apd": m["apd"].rmse, "anpd": m["anpd"].rmse, "improvement": imp3},
+        "table4": {"nanpd": m["nanpd"].rmse_xz, "anpd": m["anpd"].rmse_xz, "improvement": imp4},
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    _fig_fal(out / "fig04_fal.png")
+    _fig_reference(runs["apd"], out / "fig08_reference.png")
+    _fig_errors(runs, ["apd", "anpd"], "Fig. 9: tracking errors, APD vs ANPD", out / "fig09_errors_apd_anpd.png")
+    _fig_torques(runs, ["apd", "anpd"], "Fig. 10: motor torques, APD vs ANPD", out / "fig10_torques_apd_anpd.png")
+    _fig_errors(runs, ["nanpd", "anpd"], "Fig. 11: tracking errors, NANPD vs ANPD", out / "fig11_errors_nanpd_anpd.png")
+    _fig_torques(runs, ["nanpd", "anpd"], "Fig. 12: motor torques, NANPD vs ANPD", out / "fig12_torques_nanpd_anpd.png")
+    _fig_lyapunov(runs, out / "lyapunov.png")
+    study_md = ""
+    if study:
+        study_md = assumption_study(engine=engine, verbose=verbose)
+        (out / "assumptions.md").write_text(study_md)
+    s = Scenario().settings
+    rows = [[k.upper(), r.status, _fmt(m[k].rmse), _fmt(m[k].rmse_xz), f"{m[k].max_abs_error[0]:.3e}",
+             f"{m[k].max_abs_error[2]:.3e}", f"{m[k].peak_torque:.2f}", f"{100 * m[k].saturated_fraction:.1f}"]
+            for k, r in runs.items()]
+    report = f"""# par4 reproduction of the paper's simulations
+
+par4 {__version__}, engine `{engine}`.  Scenario: the sinusoid of eq (51) for
+{s.duration:g} s; RK4 at dt = {s.dt:g} s with the controller sampled every step
+(zero-order hold); start on the reference at rest, X0 = (-0.15, 0, -0.53) m;
+per-motor torque clipping at 90 N m; Table 1 robot; Table 2 gains with
+delta_y = delta_x for the nonlinear controllers (see `docs/reproduction.md`).
+
+## Results
+
+{_table(rows, ["controller", "status", "RMSE [m]", "RMSE_xz [m]", "max abs e_x [m]", "max abs e_z [m]", "peak torque [N m]", "saturated [%]"])}
+
+{t3}
+
+{t4}
+
+The paper's 78.27 % is not what its own RMSEs give: (0.0068 - 0.0013) / 0.0068 = 80.9 %.
+
+## What this shows
+
+par4's simplified model is the plant the controllers were designed on, and
+the paper's augmented controllers cancel it exactly: started on the reference,
+APD and ANPD track to within the zero-order-hold error of the sampled
+controller (micrometres for APD, nanometres for ANPD's far stiffer linear
+region), three orders of magnitude below the paper's millimetres.  The
+paper's numbers need some other assumption (a start off the reference, a
+slower controller, ...); `docs/reproduction.md` and, with `--study`,
+`assumptions.md` measure which.
+
+## Figures
+
+- Fig. 4, fal: ![](fig04_fal.png)
+- Fig. 8, reference: ![](fig08_reference.png)
+- Fig. 9, errors APD vs ANPD: ![](fig09_errors_apd_anpd.png)
+- Fig. 10, torques APD vs ANPD: ![](fig10_torques_apd_anpd.png)
+- Fig. 11, errors NANPD vs ANPD: ![](fig11_errors_nanpd_anpd.png)
+- Fig. 12, torques NANPD vs ANPD: ![](fig12_torques_nanpd_anpd.png)
+- V(t) of eq (39): ![](lyapunov.png)
+
+Every metric and the full configuration of each run are in `results.json`.
+"""
+    if study_md:
+        report += "\n## Assumption study\n\n" + study_md
+    (out / "report.md").write_text(report)
+    return out
+
+
+# ---- the assumption study --------------------------------------------------
+
+
+def _variants():
+    """(label, scenario changes, gain preset) for the study."""
+    return [
+        ("par4 default (on reference, 10 kHz ZOH, clip)", {}, None),
+        ("start at rest at the centre (0, 0, -0.53)", {"start": (0.0, 0.0, -0.53)}, None),
+        ("start at rest 5 mm off (-0.145, 0, -0.53)", {"start": (-0.145, 0.0, -0.53)}, None),
+        ("control 1 kHz (ZOH)", {"control_dt": 1e-3}, None),
+        ("control 5 kHz (ZOH)", {"control_dt": 2e-4}, None),
+        ("continuous control", {"control_dt": 0.0}, None),
+        ("no saturation", {"saturation": "none"}, None),
+        ("direction-preserving saturation", {"saturation": "scale"}, None),
+        ("delta_y literal (= 0)", {}, "paper-literal"),
+        ("delta_y literal, y start 1e-9 m off", {"start": (-0.15, 1e-9, -0.53)}, "paper-literal"),
+        ("centre start + no saturation", {"start": (0.0, 0.0, -0.53), "saturation": "none"}, None),
+        ("centre start + 1 kHz", {"start": (0.0, 0.0, -0.53), "control_dt": 1e-3}, None),
+    ]
+
+
+ASSUMPTIONS = [v[0] for v in _variants()]
+
+
+def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "nanpd", "napd", "ctc"),
+                     verbose: bool = False) -> str:
+    """RMSE of each controller as each unstated assumption changes; returns markdown."""
+    rows = []
+    claims = []
+    for label, changes, preset in _variants():
+        row = [label]
+        rm = {}
+        for name in controllers:
+            ctrl = make_controller(name, {"preset": preset} if preset and name in ("anpd", "nanpd") else None)
+            res = simulate(Scenario(controller=ctrl).replace(engine=engine, **changes))
+            mm = res.metrics()
+            rm[name] = mm
+            flag = "" if res.status == "completed" else f" ({res.status} at {res.t[-1]:.3g} s)"
+            row.append(f"{mm.rmse:.3e} / {mm.rmse_xz:.3e}{flag}")
+        rows.append(row)
+        a, b, c = rm["apd"].rmse, rm["anpd"].rmse, rm["nanpd"].rmse_xz
+        claims.append([label, "yes" if b < a else "no", "yes" if rm["anpd"].rmse_xz < c else "no",
+                       f"{improvement(a, b):.1f}", f"{improvement(c, rm['anpd'].rmse_xz):.1f}"])
+        if verbose:
+            print("  " + " | ".join(row))
+    t1 = _table(rows, ["assumption"] + [f"{n.upper()} RMSE / RMSE_xz [m]" for n in controllers])
+    t2 = _table(claims, ["assumption", "ANPD < APD (all axes)", "ANPD < NANPD (x, z)",
+                         "Table 3 improvement [%] (paper 80.9)", "Table 4 improvement [%] (paper 75)"])
+    return (f"Each cell: RMSE over all axes (eq 52) / over x and z only, 1 s, engine `{engine}`.\n\n"
+            f"{t1}\n\nWhich of the paper's claims hold under each assumption:\n\n{t2}\n")
