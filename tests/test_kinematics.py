@@ -180,5 +180,5 @@ def test_check_trajectory_names_first_failure(robot):
     X = np.tile([0.0, 0.0, -0.55], (11, 1))
     k.check_trajectory(robot, t, X)
     X[4:, 2] = 0.0
-    with pytest.raises(UnreachablePoseError, match=r"t = 0.4 s, pose \(0, 0, 0\) m"):
+    with pytest.raises(UnreachablePoseError, match=r"t = 0.4 s: pose \(0, 0, 0\) m is unreachable by arm 1"):
         k.check_trajectory(robot, t, X)

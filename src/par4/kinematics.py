@@ -377,7 +377,7 @@ def check_trajectory(robot: Robot, t, X, *, min_margin: float = 0.0) -> None:
         arm = int(np.argmin(margin[k])) + 1
         why = "is not finite" if not finite[k] else f"is unreachable by arm {arm}"
         raise UnreachablePoseError(
-            f"reference at t = {t[k]:.6g} s, pose {_fmt(X[k])} m, {why}",
+            f"reference at t = {t[k]:.6g} s: pose {_fmt(X[k])} m {why}",
             pose=X[k],
             arm=arm,
         )
