@@ -1,0 +1,164 @@
+"""par4 simulate / compare / reproduce end to end, scenario files, saved results."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from par4.cli import main
+from par4.errors import ConfigError
+from par4.results import SimulationResult
+from par4.scenario import load_scenario_file
+
+FIXED = {"rmse", "rmse_xz", "iae", "ise", "max_abs_error", "peak_torque", "saturated_fraction"}
+
+
+def run_json(capsys, argv):
+    rc = main(argv)
+    cap = capsys.readouterr()
+    return rc, json.loads(cap.out), cap.err
+
+
+def test_simulate_json_schema(capsys):
+    rc, out, _ = run_json(capsys, ["simulate", "--controller", "apd", "--duration", "0.05", "--json"])
+    assert rc == 0
+    assert {"controller", "status", "message", "metrics"} <= set(out)
+    assert out["controller"] == "apd" and out["status"] == "completed"
+    assert FIXED <= set(out["metrics"])
+    assert len(out["metrics"]["max_abs_error"]) == 3
+    assert out["config"]["simulation"]["duration"] == 0.05
+
+
+def test_simulate_out_saves_everything(tmp_path, capsys):
+    d = tmp_path / "run"
+    rc = main(["simulate", "--controller", "nanpd", "--duration", "0.02", "--start", "-0.149,0,-0.53",
+               "--saturation", "scale", "--out", str(d)])
+    assert rc == 0
+    for f in ("timeseries.csv", "timeseries.npz", "metrics.json", "config.json"):
+        assert (d / f).stat().st_size > 0
+    res = SimulationResult.load(d)
+    assert res.config["simulation"]["saturation"] == "scale"
+    assert res.config["simulation"]["start"] == [-0.149, 0.0, -0.53]
+    assert res.config["par4_version"]
+    header = (d / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["t", "X_x", "X_y", "X_z"] and "tau_4" in header
+    rows = np.loadtxt(d / "timeseries.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(rows[:, 1:4], res.X)
+    m = json.loads((d / "metrics.json").read_text())
+    assert m["metrics"]["rmse"] == pytest.approx(res.metrics().rmse, rel=1e-15)
+
+
+def test_a_failed_run_is_saved_with_its_status(tmp_path, capsys):
+    d = tmp_path / "bad"
+    rc = main(["simulate", "--controller", "anpd", "--start", "0,0,-0.53", "--duration", "0.2", "--out", str(d), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 1 and out["status"] == "left_workspace"
+    res = SimulationResult.load(d)
+    assert res.status == "left_workspace" and "t = 0.12" in res.message
+    assert len(res.t) == out["samples"]
+
+
+def test_compare_json_keyed_by_controller(capsys):
+    rc, out, _ = run_json(capsys, ["compare", "--controllers", "apd,anpd,ctc", "--duration", "0.03", "--json"])
+    assert rc == 0 and list(out) == ["apd", "anpd", "ctc"]
+    assert all(v["status"] == "completed" for v in out.values())
+
+
+def test_compare_table(capsys):
+    assert main(["compare", "--duration", "0.02"]) == 0
+    text = capsys.readouterr().out
+    for name in ("apd", "anpd", "nanpd", "napd", "ctc"):
+        assert re.search(rf"^{name}\s+completed", text, re.M)
+
+
+def test_scenario_file(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text(
+        """
+[robot]
+m_tp = 0.8
+[trajectory]
+name = "circle"
+radius = 0.08
+[simulation]
+duration = 0.03
+control_dt = 2e-4
+[controllers.anpd]
+preset = "paper-literal"
+kp = 5e4
+[compare]
+controllers = ["apd", "anpd"]
+"""
+    )
+    rc, out, _ = run_json(capsys, ["simulate", "--controller", "anpd", "--config", str(p), "--json"])
+    assert rc == 0
+    cfg = out["config"]
+    assert cfg["robot"]["m_tp"] == 0.8 and cfg["trajectory"]["radius"] == 0.08
+    assert cfg["controller"]["kp"] == [5e4] * 3 and cfg["controller"]["delta1"][1] == 0.0
+    assert cfg["simulation"]["control_dt"] == 2e-4
+    rc, out, _ = run_json(capsys, ["compare", "--config", str(p), "--json"])
+    assert list(out) == ["apd", "anpd"]
+
+
+@pytest.mark.parametrize(
+    "text, pattern",
+    [
+        ("[simulation]\nhorizon = 1\n", r"simulation.horizon: unknown key"),
+        ("[simulation]\ndt = -1\n", r"simulation.dt = -1: expected a value > 0"),
+        ("[robot]\nl_A = 0\n", r"robot.l_A = 0: expected a value > 0"),
+        ("[trajectory]\nname = \"spiral\"\n", r"trajectory 'spiral': unknown; choose one of"),
+        ("[trajectory]\nname = \"circle\"\nradius = -1\n", r"trajectory.radius = -1: expected a value > 0"),
+        ("[trajectory]\nspeed = 3\n", r"trajectory.speed: unknown key for sinusoid"),
+        ("[controllers.anpd]\nalpha1 = 3\n", r"controllers.anpd.alpha1 = 3: expected values <= 2"),
+        ("[controllers.lqr]\nk = 1\n", r"controllers.lqr: unknown controller"),
+        ("[plots]\nx = 1\n", r"plots: unknown key in the scenario file"),
+        ("[compare]\ncontrollers = [\"apd\", \"mpc\"]\n", r"compare.controllers: 'mpc' is unknown"),
+    ],
+)
+def test_bad_scenario_files(tmp_path, text, pattern):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=pattern):
+        load_scenario_file(p)
+
+
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["--controller", "pid"], r"controller 'pid': unknown"),
+        (["--controller", "apd", "--start", "0,0"], r"--start '0,0': expected 3"),
+        (["--controller", "apd", "--saturation", "soft"], r"simulation.saturation = 'soft'"),
+        (["--controller", "apd", "--control-dt", "1.5e-4"], r"whole multiple of dt"),
+        (["--controller", "apd", "--trajectory", "spiral"], r"trajectory 'spiral'"),
+        (["--controller", "apd", "--start", "0,0,-0.2"], r"cannot start there"),
+    ],
+)
+def test_simulate_bad_input(argv, pattern, capsys):
+    assert main(["simulate", *argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(pattern, err[0])
+
+
+@pytest.mark.slow
+def test_reproduce_end_to_end(tmp_path, capsys):
+    out = tmp_path / "repro"
+    assert main(["reproduce", "--out", str(out), "--quiet"]) == 0
+    names = ["table3.md", "table4.md", "results.json", "report.md", "fig04_fal.png", "fig08_reference.png",
+             "fig09_errors_apd_anpd.png", "fig10_torques_apd_anpd.png", "fig11_errors_nanpd_anpd.png",
+             "fig12_torques_nanpd_anpd.png", "lyapunov.png"]
+    for n in names:
+        assert (out / n).stat().st_size > 0, n
+    for png in [n for n in names if n.endswith(".png")]:
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    capsys.readouterr()
+    # the numbers in the report are those of `par4 simulate --json` on the same scenario
+    for name in ("apd", "anpd", "nanpd"):
+        rc, js, _ = run_json(capsys, ["simulate", "--controller", name, "--json"])
+        row = re.search(rf"^\| {name.upper()} \| completed \| (\S+) \| (\S+) \|", report, re.M)
+        assert row, name
+        assert float(row.group(1)) == pytest.approx(js["metrics"]["rmse"], rel=1e-9)
+        assert float(row.group(2)) == pytest.approx(js["metrics"]["rmse_xz"], rel=1e-9)
+    t3 = (out / "table3.md").read_text()
+    assert "0.0068" in t3 and "0.0013" in t3
