@@ -257,6 +257,15 @@ def _variants():
 ASSUMPTIONS = [v[0] for v in _variants()]
 
 
+def _verdict(baseline: float, candidate: float) -> str:
+    """Is candidate better than baseline?  'tie' within 1 %, 'both ~0' below 0.1 um."""
+    if max(baseline, candidate) < 1e-7:
+        return "both ~0"
+    if abs(candidate - baseline) <= 0.01 * max(baseline, candidate):
+        return "tie"
+    return "yes" if candidate < baseline else "no"
+
+
 def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "nanpd", "napd", "ctc"),
                      verbose: bool = False) -> str:
     """RMSE of each controller as each unstated assumption changes; returns markdown."""
@@ -274,7 +283,7 @@ def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "n
             row.append(f"{mm.rmse:.3e} / {mm.rmse_xz:.3e}{flag}")
         rows.append(row)
         a, b, c = rm["apd"].rmse, rm["anpd"].rmse, rm["nanpd"].rmse_xz
-        claims.append([label, "yes" if b < a else "no", "yes" if rm["anpd"].rmse_xz < c else "no",
+        claims.append([label, _verdict(a, b), _verdict(c, rm["anpd"].rmse_xz),
                        f"{improvement(a, b):.1f}", f"{improvement(c, rm['anpd'].rmse_xz):.1f}"])
         if verbose:
             print("  " + " | ".join(row))
