@@ -175,6 +175,50 @@ def _compare(args) -> int:
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
 
 
+def _parse_grid_value(text: str):
+    def one(v):
+        v = v.strip()
+        try:
+            return float(v)
+        except ValueError:
+            return v
+
+    if ";" in text:  # vectors: a,b,c;d,e,f
+        return [tuple(float(x) for x in part.split(",")) for part in text.split(";")]
+    return [one(v) for v in text.split(",")]
+
+
+def _batch(args) -> int:
+    from par4.batch import grid, run_batch
+
+    base, cfg = _scenario(args, None)
+    axes = dict(cfg["grid"]) if cfg else {}
+    for g in args.grid or []:
+        key, sep, vals = g.partition("=")
+        if not sep or not vals:
+            raise CLIError(f"--grid {g!r}: expected KEY=V1,V2,... (vectors: KEY=x,y,z;x,y,z)")
+        axes[key.strip()] = _parse_grid_value(vals)
+    if not axes:
+        raise CLIError("par4 batch needs at least one --grid KEY=V1,V2,... (or a [grid] table in --config)")
+    if "controller" not in axes and args.controller_name:
+        base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
+    items = grid(base, axes)
+    res = run_batch(items, workers=args.workers, keep_series=args.series, base=base)
+    if args.out:
+        res.save(args.out)
+    if args.json:
+        print(json.dumps({"rows": res.rows}))
+    else:
+        keys = list(axes)
+        print(" ".join(f"{k:>16}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
+        for r in res.rows:
+            cells = " ".join(f"{str(r.get(k))[:16]:>16}" for k in keys)
+            print(f"{cells} {r['status']:>15} {r.get('rmse', float('nan')):>11.4e} {r.get('peak_torque', float('nan')):>9.2f}")
+        if args.out:
+            print(f"saved to {args.out}/batch.csv")
+    return 0
+
+
 def _reproduce(args) -> int:
     from par4.reproduce import reproduce
 
@@ -184,7 +228,9 @@ def _reproduce(args) -> int:
 
 
 def _add_run_options(sp, *, many=False):
-    if many:
+    if many is None:  # batch: the base controller
+        sp.add_argument("--controller", dest="controller_name", default=None, help="base controller (anpd)")
+    elif many:
         sp.add_argument("--controllers", default=None, help="comma-separated names (default: all)")
     else:
         sp.add_argument("--controller", required=True, help="apd | anpd | nanpd | napd | ctc")
@@ -229,6 +275,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("compare", help="run several controllers on the same scenario")
     _add_run_options(sp, many=True)
     sp.set_defaults(func=_compare)
+
+    sp = sub.add_parser("batch", help="run a grid of scenario variants on all cores")
+    _add_run_options(sp, many=None)
+    sp.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                    help="an axis of the grid: controller, controller.<gain>, robot.<field>, "
+                         "trajectory.<field>, simulation.<setting> (repeatable)")
+    sp.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    sp.add_argument("--series", action="store_true", help="also save every run's time series")
+    sp.set_defaults(func=_batch)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
     sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")

@@ -25,6 +25,10 @@ A scenario file looks like::
     [compare]
     controllers = ["apd", "anpd", "nanpd"]
 
+    [grid]                  # for par4 batch: the Cartesian product of these
+    controller = ["apd", "anpd"]
+    "simulation.start" = [[-0.15, 0.0, -0.53], [-0.145, 0.0, -0.53]]
+
 Unknown keys and bad values are refused with the key's path in the message.
 """
 
@@ -193,7 +197,7 @@ class Scenario:
         }
 
 
-_TOP = {"robot", "trajectory", "simulation", "controllers", "compare"}
+_TOP = {"robot", "trajectory", "simulation", "controllers", "compare", "grid"}
 
 
 def load_scenario_file(path: str | Path) -> dict:
@@ -241,4 +245,9 @@ def load_scenario_file(path: str | Path) -> dict:
         for n in names:
             if n not in CONTROLLERS:
                 raise ConfigError(f"compare.controllers: {n!r} is unknown; choose from {', '.join(CONTROLLERS)}")
-    return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names}
+    grid = data.get("grid", {})
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
+    return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names,
+            "grid": grid}

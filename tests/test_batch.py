@@ -1,0 +1,81 @@
+import json
+
+import numpy as np
+import pytest
+
+from par4.batch import apply_change, grid, run_batch
+from par4.cli import main
+from par4.errors import ConfigError
+from par4.scenario import Scenario
+from par4.simulate import simulate
+
+BASE = Scenario().replace(duration=0.05)
+AXES = {
+    "controller": ["apd", "anpd"],
+    "simulation.start": [None, (0.0, 0.0, -0.2), (-0.149, 0.0, -0.53)],  # the middle one is unreachable
+    "controller.kd": [150.0, 3e4],  # 3e4 at 1 kHz without saturation diverges
+}
+
+
+def _scenarios():
+    base = BASE.replace(control_dt=1e-3, saturation="none", max_speed=20.0)
+    return grid(base, AXES)
+
+
+def test_failing_runs_are_rows_with_their_status():
+    res = run_batch(_scenarios(), workers=1)
+    assert len(res.rows) == 12 and [r["index"] for r in res.rows] == list(range(12))
+    by = {(r["controller"], r["simulation.start"], r["controller.kd"]): r for r in res.rows}
+    unreachable = [r for r in res.rows if r["simulation.start"] == json.dumps([0.0, 0.0, -0.2])]
+    assert len(unreachable) == 4 and all(r["status"] == "refused" for r in unreachable)
+    assert all("cannot start there" in r["message"] for r in unreachable)
+    assert by[("apd", None, 3e4)]["status"] == "diverged"
+    assert "max_speed" in by[("apd", None, 3e4)]["message"]
+    assert by[("apd", None, 150.0)]["status"] == "completed"
+
+
+def test_batch_rows_equal_single_runs():
+    items = _scenarios()
+    res = run_batch(items, workers=1)
+    for (changes, sc), row in list(zip(items, res.rows))[:3]:
+        if isinstance(sc, Exception) or row["status"] != "completed":
+            continue
+        m = simulate(sc).metrics()
+        assert row["rmse"] == m.rmse and row["peak_torque"] == m.peak_torque
+
+
+def test_bit_identical_whatever_the_workers():
+    a = run_batch(_scenarios(), workers=1)
+    b = run_batch(_scenarios(), workers=2, chunk_size=1)
+    c = run_batch(_scenarios(), workers=2)
+    assert a.rows == b.rows == c.rows
+
+
+def test_keep_series_and_save(tmp_path):
+    items = grid(BASE, {"controller": ["apd", "ctc"]})
+    res = run_batch(items, workers=2, keep_series=True)
+    assert all(r is not None and len(r.t) == 501 for r in res.results)
+    res.save(tmp_path)
+    assert (tmp_path / "batch.csv").read_text().splitlines()[0].startswith("index,controller,status")
+    assert (tmp_path / "series" / "run_00001" / "timeseries.npz").exists()
+    data = json.loads((tmp_path / "batch.json").read_text())
+    assert data["par4_version"] and len(data["rows"]) == 2
+
+
+def test_bad_grid_keys():
+    with pytest.raises(ConfigError, match="apd has no gain 'alpha1'"):
+        apply_change(apply_change(Scenario(), "controller", "apd"), "controller.alpha1", 0.5)
+    with pytest.raises(ConfigError, match="grid key 'horizon': unknown"):
+        apply_change(Scenario(), "horizon", 1.0)
+    # a bad value becomes a refused row, not an exception
+    res = run_batch(grid(BASE, {"controller.kp": [-1.0]}), workers=1)
+    assert res.rows[0]["status"] == "refused" and "expected values > 0" in res.rows[0]["message"]
+
+
+def test_par4_batch_cli(tmp_path, capsys):
+    rc = main(["batch", "--grid", "controller=apd,nanpd", "--grid", "simulation.dt=1e-4,5e-5", "--duration", "0.02",
+               "--workers", "2", "--json", "--out", str(tmp_path)])
+    assert rc == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert len(rows) == 4 and all(r["status"] == "completed" for r in rows)
+    assert (tmp_path / "batch.csv").exists()
