@@ -1,0 +1,112 @@
+"""Cost of one closed-loop RK4 step on the paper's scenario, three ways, measured in one run.
+
+* par4 compiled engine, full recording (every series the result holds);
+* the floor: an allocation-free numba kernel of the same loop (model,
+  controller, distribution, saturation, RK4, inline sinusoid) that records
+  nothing, written here;
+* the NumPy reference engine.
+
+Also: how the compiled cost grows with the horizon and the step.
+Usage: python benchmarks/bench_step.py [--reference-steps N]
+"""
+
+import argparse
+import math
+import time
+
+import numpy as np
+from numba import njit
+
+from par4.control import APD, ANPD, make_controller
+from par4.engine import _accel, _command, _model, geometry, pack_gains, controller_code
+from par4.scenario import Scenario
+from par4.simulate import simulate
+
+
+@njit(cache=True)
+def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
+    """The same closed loop with nothing recorded and the reference computed inline."""
+    R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], consts[6]
+    q = np.empty(4); qd = np.empty(4); J = np.empty((4, 3)); Jd = np.empty((4, 3))
+    M = np.empty((3, 3)); C = np.empty((3, 3)); G = np.empty((3, 3)); jqn = np.empty(4)
+    F = np.empty(3); tmp = np.empty(3); rhs = np.empty(3); acc = np.empty(3)
+    tau_cmd = np.zeros(4); tau = np.zeros(4); X = X0.copy(); V = V0.copy()
+    Xs = np.empty(3); Vs = np.empty(3); kx = np.empty((4, 3)); kv = np.empty((4, 3)); info = np.zeros(2)
+    ref = np.zeros((1, 9))
+    for k in range(n):
+        t = k * dt
+        th = w * t + ph
+        ref[0, 0] = amp * math.sin(th); ref[0, 2] = cz
+        ref[0, 3] = amp * w * math.cos(th); ref[0, 6] = -amp * w * w * math.sin(th)
+        if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info) != 0:
+            return k
+        _command(ctrl, gains, 0, tau_max, X, V, ref, 0, J, M, C, F, tmp, G, tau_cmd, tau)
+        for s in range(4):
+            h = 0.0 if s == 0 else (0.5 * dt if s < 3 else dt)
+            for i in range(3):
+                Xs[i] = X[i] + (h * kx[s - 1, i] if s > 0 else 0.0)
+                Vs[i] = V[i] + (h * kv[s - 1, i] if s > 0 else 0.0)
+            if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, info) != 0:
+                return k
+            _accel(J, M, C, Vs, tau, rhs, acc)
+            for i in range(3):
+                kx[s, i] = Vs[i]
+                kv[s, i] = acc[i]
+        for i in range(3):
+            X[i] += dt / 6 * (kx[0, i] + 2 * kx[1, i] + 2 * kx[2, i] + kx[3, i])
+            V[i] += dt / 6 * (kv[0, i] + 2 * kv[1, i] + 2 * kv[2, i] + kv[3, i])
+    return n
+
+
+def best_of(f, repeat):
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def floor_time(sc, repeat):
+    r, s = sc.robot, sc.settings
+    consts = np.array([r.R_tp, r.R_b, r.l_A, r.l_B, r.I_tot, r.M_tot, r.tau_max])
+    tr = sc.trajectory
+    args = (geometry(r), consts, controller_code(sc.controller), pack_gains(sc.controller), s.dt, s.n_steps,
+            np.array([-0.15, 0.0, -0.53]), np.zeros(3), tr.amplitude, 2 * math.pi * tr.frequency, tr.phase,
+            tr.centre[2])
+    assert floor_kernel(*args) == s.n_steps
+    return best_of(lambda: floor_kernel(*args), repeat)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--reference-steps", type=int, default=1000)
+    ap.add_argument("--repeat", type=int, default=7)
+    a = ap.parse_args()
+    print("per closed-loop RK4 step, paper's scenario (sinusoid, 1 s, dt = 1e-4 s, 10 kHz ZOH)\n")
+    print(f"{'controller':<10} {'path':<34} {'us/step':>9} {'steps/s':>11} {'real-time x':>11}")
+    for ctrl in (APD(), ANPD()):
+        sc = Scenario(controller=ctrl)
+        simulate(sc, duration=1e-3)  # compile / load
+        n = sc.settings.n_steps
+        t_comp = best_of(lambda: simulate(sc), a.repeat) / n
+        t_floor = floor_time(sc, a.repeat) / n
+        nref = a.reference_steps
+        t_ref = best_of(lambda: simulate(sc, engine="reference", duration=nref * 1e-4), 1) / nref
+        for name, t in [("compiled, full recording", t_comp), ("floor kernel, no recording", t_floor),
+                        ("NumPy reference", t_ref)]:
+            print(f"{ctrl.name:<10} {name:<34} {t * 1e6:>9.3f} {1 / t:>11.0f} {1e-4 / t:>11.1f}")
+        print(f"{'':<10} ratio compiled / floor = {t_comp / t_floor:.2f}  (target <= 1.5)")
+        print(f"{'':<10} ratio reference / compiled = {t_ref / t_comp:.0f}  (target >= 100)\n")
+
+    print("compiled cost against the horizon and the step (APD, full recording, whole run incl. set-up)")
+    print(f"{'duration [s]':>12} {'dt [s]':>8} {'steps':>8} {'ms/run':>9} {'us/step':>9}")
+    sc = Scenario(controller=APD())
+    for dur, dt in [(0.1, 1e-4), (1.0, 1e-4), (5.0, 1e-4), (1.0, 5e-5), (1.0, 2.5e-5), (1.0, 1e-5)]:
+        t = best_of(lambda: simulate(sc, duration=dur, dt=dt), 3)
+        n = int(round(dur / dt))
+        print(f"{dur:>12g} {dt:>8g} {n:>8d} {t * 1e3:>9.2f} {t / n * 1e6:>9.3f}")
+
+
+if __name__ == "__main__":
+    main()
