@@ -112,7 +112,25 @@ def _scenario(args, controller_name=None):
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
     ctrl = make_controller(controller_name or "anpd", gains)
-    return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings), cfg
+    mj = cfg["mujoco"] if cfg else None
+    if getattr(args, "mujoco", None):
+        from dataclasses import replace as _replace
+
+        from par4.plants.mujoco import options_from_pairs
+
+        given = options_from_pairs(args.mujoco)
+        changed = {k: v for k, v in given.to_dict().items() if v != type(given)().to_dict()[k]}
+        mj = _replace(mj, **changed) if mj else given
+    sc = Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings)
+    if mj is not None:
+        sc = _replace_mujoco(sc, mj)
+    return sc, cfg
+
+
+def _replace_mujoco(sc, mj):
+    from dataclasses import replace as _replace
+
+    return _replace(sc, mujoco=mj)
 
 
 def _summary_line(name, summ):
@@ -247,6 +265,9 @@ def _add_run_options(sp, *, many=False):
     sp.add_argument("--engine", default=None, help="compiled | reference (compiled)")
     sp.add_argument("--plant", default=None, help="model | mujoco (model)")
     sp.add_argument("--method", default=None, help="rk4 | DOP853 | Radau (rk4)")
+    sp.add_argument("--mujoco", action="append", metavar="KEY=VALUE",
+                    help="MuJoCo plant option, e.g. gravity=9.81, payload=0.5, viscous=0.05, coulomb=0.5, "
+                         "encoder_counts=65536, noise_std=1e-5, seed=1, delay=2, forearm_inertia=true")
     sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
 

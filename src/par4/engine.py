@@ -230,6 +230,75 @@ def _accel(J, M, C, V, tau, rhs, out):
 
 
 @njit(cache=True)
+def _lyapunov(ctrl, gains, I_tot, X, V, acc, ref, row, M, J, Jd):
+    """V = 1/2 e'^T M e' + potential(e) (eq 39) and V' = e'^T M e'' + 1/2 e'^T M' e' + e'^T K_p(e) e."""
+    lyap = 0.0
+    lyapd = 0.0
+    for r in range(3):
+        er = ref[row, 3 + r] - V[r]
+        mr = 0.0
+        mdr = 0.0
+        for c in range(3):
+            ec = ref[row, 3 + c] - V[c]
+            mr += M[r, c] * ec
+            # M' = I_tot (Jd^T J + J^T Jd)
+            s = 0.0
+            for i in range(4):
+                s += Jd[i, r] * J[i, c] + J[i, r] * Jd[i, c]
+            mdr += I_tot * s * ec
+        lyap += 0.5 * er * mr
+        lyapd += (ref[row, 6 + r] - acc[r]) * mr + 0.5 * er * mdr
+        e = ref[row, r] - X[r]
+        if ctrl == 1 or ctrl == 2:
+            lyap += gains[0, r] * _fal_integral(e, gains[2, r], gains[4, r])
+            lyapd += gains[0, r] * _fal(e, gains[2, r], gains[4, r]) * er
+        else:
+            lyap += 0.5 * gains[0, r] * e * e
+            lyapd += gains[0, r] * e * er
+    return lyap, lyapd
+
+
+@njit(cache=True)
+def control_sample(geo, consts, ctrl, gains, sat, X, V, ref, row, tau_cmd, tau, info):
+    """One controller sample at a measured state (for external plants): 0 or a status code."""
+    q = np.empty(4)
+    qd = np.empty(4)
+    J = np.empty((4, 3))
+    Jd = np.empty((4, 3))
+    M = np.empty((3, 3))
+    C = np.empty((3, 3))
+    G = np.empty((3, 3))
+    jqn = np.empty(4)
+    F = np.empty(3)
+    tmp = np.empty(3)
+    code = _model(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C,
+                  jqn, info)
+    if code != 0:
+        return code
+    _command(ctrl, gains, sat, consts[6], X, V, ref, row, J, M, C, F, tmp, G, tau_cmd, tau)
+    return 0
+
+
+@njit(cache=True)
+def lyapunov_sample(geo, consts, ctrl, gains, X, V, A, ref, row, out):
+    """V(t) and V'(t) of the simplified model at a plant state with acceleration A: out = (V, V')."""
+    q = np.empty(4)
+    qd = np.empty(4)
+    J = np.empty((4, 3))
+    Jd = np.empty((4, 3))
+    M = np.empty((3, 3))
+    C = np.empty((3, 3))
+    jqn = np.empty(4)
+    info = np.zeros(2)
+    code = _model(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C,
+                  jqn, info)
+    if code != 0:
+        return code
+    out[0], out[1] = _lyapunov(ctrl, gains, consts[4], X, V, A, ref, row, M, J, Jd)
+    return 0
+
+
+@njit(cache=True)
 def run_kernel(
     geo, consts, ctrl, gains, sat, dt, n, hold, X0, V0, ref,
     o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd, o_lyap, o_lyapd, metrics, info,
@@ -291,8 +360,6 @@ def run_kernel(
         _accel(J, M, C, V, tau, rhs, acc)
         # record
         o_t[k] = t
-        lyap = 0.0
-        lyapd = 0.0
         for i in range(3):
             o_X[k, i] = X[i]
             o_V[k, i] = V[i]
@@ -302,28 +369,9 @@ def run_kernel(
             o_tau[k, i] = tau[i]
             o_q[k, i] = q[i]
             o_qd[k, i] = qd[i]
-        # V = 1/2 e'^T M e' + potential(e); V' = e'^T M e'' + 1/2 e'^T M' e' + e'^T K_p(e) e
+        lyap, lyapd = _lyapunov(ctrl, gains, I_tot, X, V, acc, ref, row, M, J, Jd)
         for r in range(3):
-            er = ref[row, 3 + r] - V[r]
-            mr = 0.0
-            mdr = 0.0
-            for c in range(3):
-                ec = ref[row, 3 + c] - V[c]
-                mr += M[r, c] * ec
-                # M' = I_tot (Jd^T J + J^T Jd)
-                s = 0.0
-                for i in range(4):
-                    s += Jd[i, r] * J[i, c] + J[i, r] * Jd[i, c]
-                mdr += I_tot * s * ec
-            lyap += 0.5 * er * mr
-            lyapd += (ref[row, 6 + r] - acc[r]) * mr + 0.5 * er * mdr
             e = ref[row, r] - X[r]
-            if ctrl == 1 or ctrl == 2:
-                lyap += gains[0, r] * _fal_integral(e, gains[2, r], gains[4, r])
-                lyapd += gains[0, r] * _fal(e, gains[2, r], gains[4, r]) * er
-            else:
-                lyap += 0.5 * gains[0, r] * e * e
-                lyapd += gains[0, r] * e * er
             # metrics
             ae = abs(e)
             metrics[r] += e * e

@@ -263,7 +263,7 @@ def check_singularity(robot: Robot, X, q=None, *, warn: bool = True) -> float:
 
 
 def forward_kinematics(
-    robot: Robot, q, X0=None, *, tol: float = 1e-13, max_iter: int = 50
+    robot: Robot, q, X0=None, *, tol: float = 1e-13, max_iter: int = 50, max_residual: float = 1e-9
 ) -> np.ndarray:
     """Plate position X for joint angles q (Gauss-Newton on the four closures).
 
@@ -275,8 +275,11 @@ def forward_kinematics(
     Raises
     ------
     ForwardKinematicsError
-        If q is not finite, the spheres have no common point (q inconsistent
-        with a rigid plate), or the iteration does not converge.
+        If q is not finite, the spheres have no common point within
+        ``max_residual`` [m] (q inconsistent with a rigid plate), or the
+        iteration does not converge.  Measured (quantised, noisy) angles are
+        never exactly consistent: pass a larger ``max_residual`` to get their
+        least-squares pose.
     """
     q = np.asarray(q, dtype=float)
     if q.shape != (4,) or not np.all(np.isfinite(q)):
@@ -298,7 +301,7 @@ def forward_kinematics(
             break
     r = X - centres
     res = float(np.max(np.abs(np.sqrt(np.einsum("ij,ij->i", r, r)) - robot.l_B)))
-    if not np.all(np.isfinite(X)) or res > 1e-9:
+    if not np.all(np.isfinite(X)) or not res <= max_residual:
         raise ForwardKinematicsError(
             f"q = {_fmt(q)} rad: no plate pose closes all four loops "
             f"(largest forearm length error {res:.3g} m after {max_iter} Gauss-Newton steps)"

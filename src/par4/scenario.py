@@ -25,6 +25,10 @@ A scenario file looks like::
     [compare]
     controllers = ["apd", "anpd", "nanpd"]
 
+    [mujoco]                # options of the MuJoCo plant (plant = "mujoco")
+    gravity = 9.81
+    viscous = 0.05
+
     [grid]                  # for par4 batch: the Cartesian product of these
     controller = ["apd", "anpd"]
     "simulation.start" = [[-0.15, 0.0, -0.53], [-0.145, 0.0, -0.53]]
@@ -42,6 +46,7 @@ from typing import Any
 
 from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
 from par4.errors import ConfigError
+from par4.plants.mujoco import MujocoOptions
 from par4.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
 
@@ -177,6 +182,7 @@ class Scenario:
     trajectory: Any = field(default_factory=Sinusoid)
     controller: Any = field(default_factory=ANPD)
     settings: Settings = field(default_factory=Settings)
+    mujoco: MujocoOptions = field(default_factory=MujocoOptions)
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some parts replaced; ``settings`` keys may be given directly."""
@@ -188,16 +194,19 @@ class Scenario:
         """The full configuration, ready for TOML/JSON."""
         from par4 import __version__
 
-        return {
+        d = {
             "par4_version": __version__,
             "robot": self.robot.to_dict(),
             "trajectory": self.trajectory.to_dict(),
             "controller": self.controller.to_dict(),
             "simulation": {k: v for k, v in self.settings.to_dict().items() if v is not None},
         }
+        if self.settings.plant == "mujoco":
+            d["mujoco"] = self.mujoco.to_dict()
+        return d
 
 
-_TOP = {"robot", "trajectory", "simulation", "controllers", "compare", "grid"}
+_TOP = {"robot", "trajectory", "simulation", "controllers", "compare", "grid", "mujoco"}
 
 
 def load_scenario_file(path: str | Path) -> dict:
@@ -206,8 +215,9 @@ def load_scenario_file(path: str | Path) -> dict:
     Returns
     -------
     dict with keys ``robot`` (Robot), ``trajectory`` (object), ``settings``
-    (dict of Settings fields), ``gains`` (dict name -> overrides) and
-    ``controllers`` (list of names for ``par4 compare``, or None).
+    (dict of Settings fields), ``gains`` (dict name -> overrides),
+    ``controllers`` (list of names for ``par4 compare``, or None), ``grid``
+    (dict for ``par4 batch``) and ``mujoco`` (MujocoOptions).
     """
     path = Path(path)
     try:
@@ -249,5 +259,6 @@ def load_scenario_file(path: str | Path) -> dict:
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
+    mujoco = MujocoOptions.from_dict(data.get("mujoco", {}))
     return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names,
-            "grid": grid}
+            "grid": grid, "mujoco": mujoco}

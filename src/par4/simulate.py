@@ -244,7 +244,7 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     if s.plant == "mujoco":
         from par4.plants.mujoco import simulate_mujoco
 
-        return simulate_mujoco(scenario)
+        return simulate_mujoco(scenario, scenario.mujoco)
     if s.method != "rk4":
         return _run_adaptive(scenario)
     if s.engine == "compiled":
