@@ -5,9 +5,27 @@ The pieces, each in its own module:
 * :mod:`par4.robot` -- the robot description (Table 1).
 * :mod:`par4.kinematics` -- inverse/forward kinematics and Jacobians (eqs 1-6).
 * :mod:`par4.dynamics` -- the simplified dynamic model and torque distribution (eqs 7-18).
+* :mod:`par4.control` -- fal, APD, ANPD, NANPD and the baselines (eqs 19-50).
+* :mod:`par4.trajectories` -- references (eq 51 and the usual others).
+* :mod:`par4.scenario` -- a run's configuration and its TOML file.
+* :mod:`par4.simulate` -- the one entry point, :func:`par4.simulate.simulate`.
+* :mod:`par4.engine` -- the compiled (numba) engine.
+* :mod:`par4.results` -- the result type and the metrics.
+* :mod:`par4.batch` -- many runs on all cores.
+* :mod:`par4.plants.mujoco` -- the independent MuJoCo plant.
 """
 
+import os as _os
+from ctypes.util import find_library as _find_library
 from importlib.metadata import PackageNotFoundError, version
+
+# Headless rendering for MuJoCo: it reads MUJOCO_GL when it is first imported.
+# Without a display, use OSMesa (software, from Debian's libosmesa6) where it
+# is installed, EGL otherwise.  A value the user set is kept.
+if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
+    _gl = "osmesa" if _find_library("OSMesa") else "egl"
+    _os.environ["MUJOCO_GL"] = _gl
+    _os.environ.setdefault("PYOPENGL_PLATFORM", _gl)
 
 try:
     __version__ = version("par4")
