@@ -237,6 +237,33 @@ def _batch(args) -> int:
     return 0
 
 
+def _validate(args) -> int:
+    from par4.validation import validate
+
+    validate(args.out, n_states=args.states, realism=args.realism, verbose=True)
+    print(f"wrote {args.out}/validation.json and {args.out}/agreement.png"
+          + (f" and {args.out}/realism.md" if args.realism else ""))
+    return 0
+
+
+def _render(args) -> int:
+    from par4.render import render_frames, render_still
+
+    robot = _load_robot(args.robot)
+    X = parse_vector(args.pose, "--pose")
+    p = render_still(f"{args.out}/still.png", robot, X)
+    print(f"wrote {p}")
+    if args.frames:
+        from par4.control import make_controller
+        from par4.scenario import Scenario
+        from par4.simulate import simulate
+
+        res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
+        frames = render_frames(res, f"{args.out}/frames", n_frames=args.frames)
+        print(f"wrote {len(frames)} frames to {args.out}/frames/ (ffmpeg -framerate 25 -i frame_%04d.png motion.mp4)")
+    return 0
+
+
 def _reproduce(args) -> int:
     from par4.reproduce import reproduce
 
@@ -305,6 +332,21 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sp.add_argument("--series", action="store_true", help="also save every run's time series")
     sp.set_defaults(func=_batch)
+
+    sp = sub.add_parser("validate", help="check the simplified model against the MuJoCo plant")
+    sp.add_argument("--out", default="validation", help="output directory (validation/)")
+    sp.add_argument("--states", type=int, default=200, help="random states for the acceleration check")
+    sp.add_argument("--realism", action="store_true", help="also run the realism study (about a minute)")
+    sp.set_defaults(func=_validate)
+
+    sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
+    sp.add_argument("--out", default="render", help="output directory")
+    sp.add_argument("--pose", default="-0.15,0,-0.53", help="plate position of the still X,Y,Z [m]")
+    sp.add_argument("--robot", default=None, help="robot TOML file")
+    sp.add_argument("--frames", type=int, default=0, help="also write N frames of a run")
+    sp.add_argument("--controller", default="apd", help="controller of the run the frames show")
+    sp.add_argument("--duration", type=float, default=0.34, help="duration of that run [s]")
+    sp.set_defaults(func=_render)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
     sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
