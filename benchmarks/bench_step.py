@@ -99,6 +99,22 @@ def main():
         print(f"{'':<10} ratio compiled / floor = {t_comp / t_floor:.2f}  (target <= 1.5)")
         print(f"{'':<10} ratio reference / compiled = {t_ref / t_comp:.0f}  (target >= 100)\n")
 
+    print("MuJoCo plant (same model of the robot, RK4 at 1e-4 s, 4 loop constraints)")
+    from par4.plants.mujoco import MujocoPlant
+
+    plant = MujocoPlant(sc.robot)
+    plant.reset([-0.15, 0.0, -0.53], [0.0, 0.0, 0.0])
+    nmj = 5000
+    t_mj = best_of(lambda: plant.step(np.zeros(4), nmj), 3) / nmj
+    sc_mj = Scenario(controller=APD()).replace(plant="mujoco", duration=0.2)
+    simulate(sc_mj, duration=1e-3)
+    t_loop = best_of(lambda: simulate(sc_mj), 2) / sc_mj.settings.n_steps
+    t_comp = best_of(lambda: simulate(Scenario(controller=APD())), 3) / 10000
+    for name, t in [("mj_step alone (no controller)", t_mj), ("closed loop on MuJoCo, full recording", t_loop),
+                    ("closed loop, par4 compiled engine", t_comp)]:
+        print(f"{'apd':<10} {name:<38} {t * 1e6:>9.3f} {1 / t:>11.0f} {1e-4 / t:>11.2f}")
+    print(f"{'':<10} par4 engine / mj_step alone: {t_mj / t_comp:.1f}x faster per step\n")
+
     print("compiled cost against the horizon and the step (APD, full recording, whole run incl. set-up)")
     print(f"{'duration [s]':>12} {'dt [s]':>8} {'steps':>8} {'ms/run':>9} {'us/step':>9}")
     sc = Scenario(controller=APD())
