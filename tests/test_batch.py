@@ -1,6 +1,5 @@
 import json
 
-import numpy as np
 import pytest
 
 from par4.batch import apply_change, grid, run_batch

@@ -13,7 +13,6 @@ from par4.control import (
     NANPD,
     LinearGains,
     ModelTerms,
-    NonlinearGains,
     fal,
     fal_integral,
     make_controller,

@@ -5,7 +5,7 @@ import pytest
 from scipy.linalg import expm
 
 from par4 import dynamics
-from par4.control import APD, NANPD, ANPD, LinearGains, NonlinearGains, make_controller
+from par4.control import APD, NANPD, ANPD, make_controller
 from par4.errors import ConfigError, UnreachablePoseError
 from par4.scenario import Scenario, Settings
 from par4.simulate import simulate

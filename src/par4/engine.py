@@ -259,18 +259,16 @@ def _lyapunov(ctrl, gains, I_tot, X, V, acc, ref, row, M, J, Jd):
 
 
 @njit(cache=True)
+def _scratch():
+    """Work buffers of one model evaluation: q, q', J, J', M, C, G, |J_q| normalised, F, tmp."""
+    return (np.empty(4), np.empty(4), np.empty((4, 3)), np.empty((4, 3)), np.empty((3, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty(4), np.empty(3), np.empty(3))
+
+
+@njit(cache=True)
 def control_sample(geo, consts, ctrl, gains, sat, X, V, ref, row, tau_cmd, tau, info):
     """One controller sample at a measured state (for external plants): 0 or a status code."""
-    q = np.empty(4)
-    qd = np.empty(4)
-    J = np.empty((4, 3))
-    Jd = np.empty((4, 3))
-    M = np.empty((3, 3))
-    C = np.empty((3, 3))
-    G = np.empty((3, 3))
-    jqn = np.empty(4)
-    F = np.empty(3)
-    tmp = np.empty(3)
+    q, qd, J, Jd, M, C, G, jqn, F, tmp = _scratch()
     code = _model(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C,
                   jqn, info)
     if code != 0:
@@ -282,13 +280,7 @@ def control_sample(geo, consts, ctrl, gains, sat, X, V, ref, row, tau_cmd, tau, 
 @njit(cache=True)
 def lyapunov_sample(geo, consts, ctrl, gains, X, V, A, ref, row, out):
     """V(t) and V'(t) of the simplified model at a plant state with acceleration A: out = (V, V')."""
-    q = np.empty(4)
-    qd = np.empty(4)
-    J = np.empty((4, 3))
-    Jd = np.empty((4, 3))
-    M = np.empty((3, 3))
-    C = np.empty((3, 3))
-    jqn = np.empty(4)
+    q, qd, J, Jd, M, C, _, jqn, _, _ = _scratch()
     info = np.zeros(2)
     code = _model(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C,
                   jqn, info)
@@ -313,16 +305,7 @@ def run_kernel(
     R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed = (
         consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], consts[6], consts[7],
     )
-    q = np.empty(4)
-    qd = np.empty(4)
-    J = np.empty((4, 3))
-    Jd = np.empty((4, 3))
-    M = np.empty((3, 3))
-    C = np.empty((3, 3))
-    G = np.empty((3, 3))
-    jqn = np.empty(4)
-    F = np.empty(3)
-    tmp = np.empty(3)
+    q, qd, J, Jd, M, C, G, jqn, F, tmp = _scratch()
     rhs = np.empty(3)
     acc = np.empty(3)
     tau_cmd = np.zeros(4)

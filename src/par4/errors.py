@@ -46,3 +46,17 @@ class ForwardKinematicsError(ValueError):
 
 class SimulationError(RuntimeError):
     """A simulation could not be set up or run."""
+
+
+def read_toml(path, what: str) -> dict:
+    """Parse a TOML file, turning a missing file or bad syntax into a ConfigError naming it."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{what} file {str(path)!r}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} file {str(path)!r}: not valid TOML ({exc})") from None

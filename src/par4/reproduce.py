@@ -10,13 +10,12 @@ per-motor clipping at 90 N m.  ``docs/reproduction.md`` explains each choice;
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from par4 import __version__
-from par4.control import ANPD, NANPD, NonlinearGains, fal, make_controller
+from par4.control import fal, make_controller
 from par4.results import improvement
 from par4.scenario import Scenario
 from par4.simulate import simulate
@@ -77,34 +76,21 @@ def _fig_reference(res, path: Path):
     plt.close(fig)
 
 
-def _fig_errors(runs, names, title, path: Path):
+def _fig_series(runs, names, series, title, path: Path):
+    """Stacked panels, one per column of a series: ``error`` (mm, x y z) or ``tau`` (N m, 4 motors)."""
     plt = _plt()
-    fig, axs = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    errors = series == "error"
+    labels = [f"e_{a} [mm]" for a in "xyz"] if errors else [f"tau_{m} [N m]" for m in range(1, 5)]
+    scale = 1e3 if errors else 1.0
+    fig, axs = plt.subplots(len(labels), 1, figsize=(7, 2.0 * len(labels) + 1), sharex=True)
     for name in names:
         r = runs[name]
-        for i, lab in enumerate("xyz"):
-            axs[i].plot(r.t, r.error[:, i] * 1e3, label=name.upper(), lw=1)
-    for i, lab in enumerate("xyz"):
-        axs[i].set_ylabel(f"e_{lab} [mm]")
+        data = getattr(r, series)
+        for i in range(len(labels)):
+            axs[i].plot(r.t, data[:, i] * scale, label=name.upper(), lw=1)
+    for i, lab in enumerate(labels):
+        axs[i].set_ylabel(lab)
         axs[i].grid(alpha=0.3)
-    axs[0].legend()
-    axs[0].set_title(title)
-    axs[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _fig_torques(runs, names, title, path: Path):
-    plt = _plt()
-    fig, axs = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
-    for name in names:
-        r = runs[name]
-        for m in range(4):
-            axs[m].plot(r.t, r.tau[:, m], label=name.upper(), lw=1)
-    for m in range(4):
-        axs[m].set_ylabel(f"tau_{m + 1} [N m]")
-        axs[m].grid(alpha=0.3)
     axs[0].legend()
     axs[0].set_title(title)
     axs[-1].set_xlabel("t [s]")
@@ -140,7 +126,7 @@ def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", stu
     configuration), ``fig04_fal.png``, ``fig08_reference.png``,
     ``fig09_errors_apd_anpd.png``, ``fig10_torques_apd_anpd.png``,
     ``fig11_errors_nanpd_anpd.png``, ``fig12_torques_nanpd_anpd.png``,
-    ``lyapunov.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``.
+    ``lyapunov.png``, ``offset_errors.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -173,11 +159,17 @@ def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", stu
     (out / "results.json").write_text(json.dumps(results, indent=2))
     _fig_fal(out / "fig04_fal.png")
     _fig_reference(runs["apd"], out / "fig08_reference.png")
-    _fig_errors(runs, ["apd", "anpd"], "Fig. 9: tracking errors, APD vs ANPD", out / "fig09_errors_apd_anpd.png")
-    _fig_torques(runs, ["apd", "anpd"], "Fig. 10: motor torques, APD vs ANPD", out / "fig10_torques_apd_anpd.png")
-    _fig_errors(runs, ["nanpd", "anpd"], "Fig. 11: tracking errors, NANPD vs ANPD", out / "fig11_errors_nanpd_anpd.png")
-    _fig_torques(runs, ["nanpd", "anpd"], "Fig. 12: motor torques, NANPD vs ANPD", out / "fig12_torques_nanpd_anpd.png")
+    _fig_series(runs, ["apd", "anpd"], "error", "Fig. 9: tracking errors, APD vs ANPD", out / "fig09_errors_apd_anpd.png")
+    _fig_series(runs, ["apd", "anpd"], "tau", "Fig. 10: motor torques, APD vs ANPD", out / "fig10_torques_apd_anpd.png")
+    _fig_series(runs, ["nanpd", "anpd"], "error", "Fig. 11: tracking errors, NANPD vs ANPD",
+                out / "fig11_errors_nanpd_anpd.png")
+    _fig_series(runs, ["nanpd", "anpd"], "tau", "Fig. 12: motor torques, NANPD vs ANPD",
+                out / "fig12_torques_nanpd_anpd.png")
     _fig_lyapunov(runs, out / "lyapunov.png")
+    offset = {k: simulate(Scenario(controller=make_controller(k)).replace(engine=engine, start=(-0.145, 0.0, -0.53)))
+              for k in ("apd", "anpd", "nanpd")}
+    _fig_series(offset, ["apd", "anpd", "nanpd"], "error",
+                "Started at rest 5 mm off the reference (saturation on)", out / "offset_errors.png")
     study_md = ""
     if study:
         study_md = assumption_study(engine=engine, verbose=verbose)
@@ -224,6 +216,8 @@ slower controller, ...); `docs/reproduction.md` and, with `--study`,
 - Fig. 11, errors NANPD vs ANPD: ![](fig11_errors_nanpd_anpd.png)
 - Fig. 12, torques NANPD vs ANPD: ![](fig12_torques_nanpd_anpd.png)
 - V(t) of eq (39): ![](lyapunov.png)
+- the same controllers started at rest 5 mm off the reference, where the 90 N m
+  limit binds: ![](offset_errors.png)
 
 Every metric and the full configuration of each run are in `results.json`.
 """
@@ -249,6 +243,9 @@ def _variants():
         ("direction-preserving saturation", {"saturation": "scale"}, None),
         ("delta_y literal (= 0)", {}, "paper-literal"),
         ("delta_y literal, y start 1e-9 m off", {"start": (-0.15, 1e-9, -0.53)}, "paper-literal"),
+        ("5 mm off + direction-preserving saturation", {"start": (-0.145, 0.0, -0.53), "saturation": "scale"}, None),
+        ("5 mm off + continuous control", {"start": (-0.145, 0.0, -0.53), "control_dt": 0.0}, None),
+        ("5 mm off + no saturation", {"start": (-0.145, 0.0, -0.53), "saturation": "none"}, None),
         ("centre start + no saturation", {"start": (0.0, 0.0, -0.53), "saturation": "none"}, None),
         ("centre start + 1 kHz", {"start": (0.0, 0.0, -0.53), "control_dt": 1e-3}, None),
     ]

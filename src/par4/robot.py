@@ -8,7 +8,6 @@ keeps them consistent.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from par4.errors import ConfigError
+from par4.errors import ConfigError, read_toml
 
 __all__ = ["Robot", "DEFAULT_ROBOT"]
 
@@ -188,13 +187,7 @@ class Robot:
     @classmethod
     def load(cls, path: str | Path) -> "Robot":
         """Load from a TOML file; a ``[robot]`` table or top-level keys."""
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"robot file {str(path)!r}: no such file") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"robot file {str(path)!r}: not valid TOML ({exc})") from None
+        data = read_toml(path, "robot")
         if set(data) == {"robot"}:
             return cls.from_dict(data["robot"], "robot")
         return cls.from_dict(data, "robot")

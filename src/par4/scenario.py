@@ -39,13 +39,12 @@ Unknown keys and bad values are refused with the key's path in the message.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
-from par4.errors import ConfigError
+from par4.errors import ConfigError, read_toml
 from par4.plants.mujoco import MujocoOptions
 from par4.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
@@ -219,13 +218,7 @@ def load_scenario_file(path: str | Path) -> dict:
     ``controllers`` (list of names for ``par4 compare``, or None), ``grid``
     (dict for ``par4 batch``) and ``mujoco`` (MujocoOptions).
     """
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"scenario file {str(path)!r}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"scenario file {str(path)!r}: not valid TOML ({exc})") from None
+    data = read_toml(path, "scenario")
     for k in data:
         if k not in _TOP:
             raise ConfigError(f"{k}: unknown key in the scenario file; accepted: {', '.join(sorted(_TOP))}")

@@ -11,7 +11,6 @@ RK4 stage instead.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -136,7 +136,10 @@ def validate(out: str | Path = "validation", *, n_states: int = 200, realism: bo
     acc = acceleration_agreement(n_states)
     ol = open_loop_agreement()
     cl = closed_loop_agreement()
+    from par4 import __version__
+
     summary = {
+        "par4_version": __version__,
         "acceleration_rel_diff": {"median": float(np.median(acc)), "max": float(np.max(acc)), "n": len(acc)},
         "open_loop": {k: ol[k] for k in ("max_diff", "travel", "max_violation")},
         "closed_loop": cl,
