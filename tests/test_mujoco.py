@@ -221,3 +221,12 @@ def test_rendering_is_not_blank(tmp_path):
     frames = render_frames(res, tmp_path / "frames", n_frames=3, width=160, height=120)
     imgs = [mpimg.imread(f) for f in frames]
     assert len(frames) == 3 and not np.array_equal(imgs[0], imgs[2])  # the plate moved
+
+
+def test_a_mujoco_warning_stops_the_run_with_plant_error():
+    # loop constraints 100x too stiff for the step: MuJoCo's accelerations blow up
+    sc = Scenario(controller=make_controller("apd")).replace(plant="mujoco", duration=0.05, max_speed=1e300)
+    res = simulate(replace(sc, mujoco=MujocoOptions(timeconst=1e-6, max_violation=1e300)))
+    assert res.status == "plant_error"
+    assert "MuJoCo warned mjWARN_BADQACC during the step from t = " in res.message
+    assert len(res.t) >= 1 and len(res.constraint_violation) == len(res.t)

@@ -35,6 +35,7 @@ _SAT_IDS = {m: i for i, m in enumerate(SATURATION_MODES)}  # clip scale none
 
 
 def controller_code(controller) -> int:
+    """The kernel's integer code of a registered controller."""
     return _CTRL_IDS[controller.name]
 
 
