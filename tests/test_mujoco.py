@@ -90,7 +90,7 @@ def test_anpd_agrees_to_the_plants_own_fidelity():
 
 
 def test_literal_delta_y_limit_cycle_statistics_agree():
-    # not smooth: MuJoCo's 1e-12 y noise grows into a limit cycle; compare its statistics
+    # not smooth: MuJoCo's 1e-16 m y rounding grows into a limit cycle; compare its statistics
     # with the model plant's, excited by a 1 nm y offset
     ctrl = make_controller("anpd", {"preset": "paper-literal"})
     sc = Scenario(controller=ctrl).replace(duration=0.3)
