@@ -109,9 +109,6 @@ def _run_one(item) -> tuple[dict, Any]:
         row.update(status="refused", message=f"{type(sc).__name__}: {sc}")
         return row, None
     try:
-        from par4.simulate import check_reference
-
-        check_reference(sc)
         s = sc.settings
         if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and not keep:
             # fast path: the kernel's own metrics, no result object

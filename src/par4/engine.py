@@ -414,6 +414,27 @@ def run_kernel(
         k += 1
 
 
+@njit(cache=True)
+def first_unreachable(geo, consts, ref, n):
+    """Index of the first grid sample (rows 0, 2, ..., 2n) some arm cannot reach, or -1."""
+    R_tp, R_b, l_A, l_B = consts[0], consts[1], consts[2], consts[3]
+    for k in range(n + 1):
+        x, y, z = ref[2 * k, 0], ref[2 * k, 1], ref[2 * k, 2]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return k
+        for i in range(4):
+            ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
+            dx = x + (R_tp - R_b) * ux
+            dy = y + (R_tp - R_b) * uy
+            dz = z + (R_tp - R_b) * uz
+            a = dx * ux + dy * uy + dz * uz
+            K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) / (2.0 * l_A)
+            rho = math.hypot(a, dz)
+            if not (rho > 0 and abs(K) / rho < 1.0):
+                return k
+    return -1
+
+
 def _fmt(v) -> str:
     return "(" + ", ".join(f"{float(a):.6g}" for a in np.ravel(v)) + ")"
 
@@ -434,25 +455,33 @@ def _stop_message(code: int, info: np.ndarray, max_speed: float) -> str:
 
 def run_arrays(scenario: Scenario):
     """Run the kernel for a scenario; returns (arrays dict, samples, code, info, metrics vector)."""
-    from par4.simulate import initial_state
+    from par4.kinematics import check_trajectory
+    from par4.simulate import check_start, initial_state
 
     s = scenario.settings
     robot = scenario.robot
     n = s.n_steps
     N = n + 1
     ref = reference_table(scenario.trajectory, s.dt, n)
-    X0, V0 = initial_state(scenario)
     consts = np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot,
                        robot.tau_max, s.max_speed])
+    geo = geometry(robot)
+    # the reference must stay reachable (checked compiled; the message from the NumPy check)
+    bad = first_unreachable(geo, consts, ref, n)
+    if bad >= 0:
+        check_trajectory(robot, np.array([bad * s.dt]), ref[2 * bad : 2 * bad + 1, 0:3])
+    check_start(scenario)
+    X0, V0 = initial_state(scenario)
+    # every row up to the last recorded sample is written by the kernel
     out = {
-        "t": np.zeros(N), "X": np.zeros((N, 3)), "V": np.zeros((N, 3)), "A": np.zeros((N, 3)),
-        "tau_cmd": np.zeros((N, 4)), "tau": np.zeros((N, 4)), "q": np.zeros((N, 4)),
-        "qd": np.zeros((N, 4)), "lyapunov": np.zeros(N), "lyapunov_rate": np.zeros(N),
+        "t": np.empty(N), "X": np.empty((N, 3)), "V": np.empty((N, 3)), "A": np.empty((N, 3)),
+        "tau_cmd": np.empty((N, 4)), "tau": np.empty((N, 4)), "q": np.empty((N, 4)),
+        "qd": np.empty((N, 4)), "lyapunov": np.empty(N), "lyapunov_rate": np.empty(N),
     }
     metrics = np.zeros(21)
     info = np.zeros(6)
     samples, code = run_kernel(
-        geometry(robot), consts, controller_code(scenario.controller), pack_gains(scenario.controller),
+        geo, consts, controller_code(scenario.controller), pack_gains(scenario.controller),
         _SAT_IDS[s.saturation], s.dt, n, s.hold_steps, X0, V0, ref,
         out["t"], out["X"], out["V"], out["A"], out["tau_cmd"], out["tau"], out["q"], out["qd"],
         out["lyapunov"], out["lyapunov_rate"], metrics, info,

@@ -16,7 +16,7 @@ import numpy as np
 
 from par4 import dynamics
 from par4.control import saturate
-from par4.errors import SimulationError, UnreachablePoseError
+from par4.errors import UnreachablePoseError
 from par4.kinematics import SINGULAR_JQ, check_trajectory, joint_jacobians, reach_margin
 from par4.results import SimulationResult
 from par4.scenario import Scenario
@@ -48,6 +48,11 @@ def check_reference(scenario: Scenario) -> None:
     t = np.arange(s.n_steps + 1) * s.dt
     X, _, _ = scenario.trajectory.evaluate(t)
     check_trajectory(scenario.robot, t, X)
+    check_start(scenario)
+
+
+def check_start(scenario: Scenario) -> None:
+    """Refuse a start the robot cannot reach."""
     X0, _ = initial_state(scenario)
     if not np.all(reach_margin(scenario.robot, X0) > 0):
         raise UnreachablePoseError(
@@ -238,18 +243,16 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
         For bad settings.
     """
     scenario = (scenario or Scenario()).replace(**changes) if changes else (scenario or Scenario())
-    check_reference(scenario)
     s = scenario.settings
+    if s.plant == "model" and s.method == "rk4" and s.engine == "compiled":
+        from par4.engine import simulate_compiled
+
+        return simulate_compiled(scenario)  # checks the reference itself, compiled
+    check_reference(scenario)
     if s.plant == "mujoco":
         from par4.plants.mujoco import simulate_mujoco
 
         return simulate_mujoco(scenario, scenario.mujoco)
     if s.method != "rk4":
         return _run_adaptive(scenario)
-    if s.engine == "compiled":
-        from par4.engine import simulate_compiled
-
-        return simulate_compiled(scenario)
-    if s.engine == "reference":
-        return _run_fixed_step(scenario)
-    raise SimulationError(f"engine {s.engine!r}: unknown")  # pragma: no cover (Settings refuses it)
+    return _run_fixed_step(scenario)
