@@ -41,11 +41,15 @@ def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
         if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info) != 0:
             return k
         _command(ctrl, gains, 0, tau_max, X, V, ref, 0, J, M, C, F, tmp, G, tau_cmd, tau)
-        for s in range(4):
-            h = 0.0 if s == 0 else (0.5 * dt if s < 3 else dt)
+        _accel(J, M, C, V, tau, rhs, acc)
+        for i in range(3):
+            kx[0, i] = V[i]
+            kv[0, i] = acc[i]
+        for s in range(1, 4):
+            h = 0.5 * dt if s < 3 else dt
             for i in range(3):
-                Xs[i] = X[i] + (h * kx[s - 1, i] if s > 0 else 0.0)
-                Vs[i] = V[i] + (h * kv[s - 1, i] if s > 0 else 0.0)
+                Xs[i] = X[i] + h * kx[s - 1, i]
+                Vs[i] = V[i] + h * kv[s - 1, i]
             if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, info) != 0:
                 return k
             _accel(J, M, C, Vs, tau, rhs, acc)

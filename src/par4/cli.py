@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 import math
 import sys
 import warnings
@@ -92,19 +93,14 @@ def _scenario(args, controller_name=None):
     from par4.trajectories import make_trajectory
 
     cfg = load_scenario_file(args.config) if args.config else None
-    robot = cfg["robot"] if cfg else _load_robot(getattr(args, "robot", None))
-    if getattr(args, "robot", None) and cfg:
-        robot = _load_robot(args.robot)
+    robot = _load_robot(args.robot) if args.robot or not cfg else cfg["robot"]
     traj = cfg["trajectory"] if cfg else make_trajectory("sinusoid")
     if args.trajectory:
         traj = make_trajectory(args.trajectory)
     sim = dict(cfg["settings"]) if cfg else {}
-    for opt, key in [("duration", "duration"), ("dt", "dt"), ("control_dt", "control_dt"),
-                     ("saturation", "saturation"), ("engine", "engine"), ("plant", "plant"),
-                     ("method", "method")]:
-        v = getattr(args, opt, None)
-        if v is not None:
-            sim[key] = v
+    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method"):
+        if getattr(args, key, None) is not None:
+            sim[key] = getattr(args, key)
     if args.start:
         sim["start"] = tuple(parse_vector(args.start, "--start"))
     settings = Settings(**sim)
@@ -112,25 +108,14 @@ def _scenario(args, controller_name=None):
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
     ctrl = make_controller(controller_name or "anpd", gains)
-    mj = cfg["mujoco"] if cfg else None
+    from par4.plants.mujoco import MujocoOptions, options_from_pairs
+
+    mj = cfg["mujoco"] if cfg else MujocoOptions()
     if getattr(args, "mujoco", None):
-        from dataclasses import replace as _replace
-
-        from par4.plants.mujoco import options_from_pairs
-
-        given = options_from_pairs(args.mujoco)
-        changed = {k: v for k, v in given.to_dict().items() if v != type(given)().to_dict()[k]}
-        mj = _replace(mj, **changed) if mj else given
-    sc = Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings)
-    if mj is not None:
-        sc = _replace_mujoco(sc, mj)
-    return sc, cfg
-
-
-def _replace_mujoco(sc, mj):
-    from dataclasses import replace as _replace
-
-    return _replace(sc, mujoco=mj)
+        # options given on the command line override those of the file
+        given, default = options_from_pairs(args.mujoco).to_dict(), MujocoOptions().to_dict()
+        mj = replace(mj, **{k: v for k, v in given.items() if v != default[k]})
+    return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings, mujoco=mj), cfg
 
 
 def _summary_line(name, summ):

@@ -28,7 +28,7 @@ __all__ = ["simulate_compiled", "controller_code", "pack_gains", "reference_tabl
 
 #: Kernel status codes.
 STATUS_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular"}
-_NONFINITE, _SPEED = 1, 2  # sub-codes of "diverged"
+_NONFINITE = -2  # "arm" code of a non-finite state (a speed stop uses -1)
 
 _CTRL_IDS = {name: i for i, name in enumerate(CONTROLLERS)}  # apd anpd nanpd napd ctc
 _SAT_IDS = {m: i for i, m in enumerate(SATURATION_MODES)}  # clip scale none
@@ -91,13 +91,18 @@ def _fal_integral(x, alpha, delta):
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info):
-    """q, q', J_m, J_m', M, C at (X, V).  Returns 0 or a status code (info: arm, value)."""
+    """q, q', J_m, J_m', M, C at (X, V).  Returns 0 or a status code (info: arm, value).
+
+    Inlined at numba's IR level (as are the 3x3 solve and the acceleration):
+    called as a function, its 17 array arguments cost about 0.1 us a call,
+    a quarter of a step.
+    """
     for i in range(3):
         if not (math.isfinite(X[i]) and math.isfinite(V[i])):
-            info[0] = -1.0
-            info[1] = _NONFINITE
+            info[0] = _NONFINITE
+            info[1] = 0.0
             return 1
     for i in range(4):
         ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
@@ -152,6 +157,19 @@ def _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn
 
 
 @njit(cache=True)
+def _checked_model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, max_speed, X, V, q, qd, J, Jd, M, C, jqn, sinfo):
+    """:func:`_model` plus the speed limit: 0 or a status code (sinfo: arm or -1, value)."""
+    code = _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
+    if code == 0:
+        sp = math.sqrt(V[0] * V[0] + V[1] * V[1] + V[2] * V[2])
+        if sp > max_speed:
+            sinfo[0] = -1.0
+            sinfo[1] = sp
+            return 1
+    return code
+
+
+@njit(cache=True, inline="always")
 def _solve3(A, b, out):
     """out = A^-1 b for a 3x3 matrix (cofactors; A is SPD here)."""
     a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
@@ -221,7 +239,7 @@ def _command(ctrl, gains, sat, tau_max, X, V, ref, row, J, M, C, F, tmp, G, tau_
             tau[i] = tau_cmd[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _accel(J, M, C, V, tau, rhs, out):
     for r in range(3):
         rhs[r] = (J[0, r] * tau[0] + J[1, r] * tau[1] + J[2, r] * tau[2] + J[3, r] * tau[3]) - (
@@ -326,13 +344,7 @@ def run_kernel(
     while True:
         t = k * dt
         # model at the sample, controller (on a control sample), record
-        code = _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
-        if code == 0:
-            sp = math.sqrt(V[0] * V[0] + V[1] * V[1] + V[2] * V[2])
-            if sp > max_speed:
-                code = 1
-                sinfo[0] = -1.0
-                sinfo[1] = sp
+        code = _checked_model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, max_speed, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
         if code != 0:
             info[0] = t
             info[1], info[2], info[3] = X[0], X[1], X[2]
@@ -379,30 +391,25 @@ def run_kernel(
             metrics[20] += 1.0
         if k == n:
             return k + 1, 0
-        # RK4; stage s at time t + c_s dt, reference row 2k + {0, 1, 1, 2}
-        for s in range(4):
-            h = 0.0 if s == 0 else (0.5 * dt if s < 3 else dt)
+        # RK4.  Stage 1 is the sample just recorded (X'' = acc under tau); stage s
+        # at time t + c_s dt reads reference row 2k + {1, 1, 2}
+        for i in range(3):
+            kx[0, i] = V[i]
+            kv[0, i] = acc[i]
+        for s in range(1, 4):
+            h = 0.5 * dt if s < 3 else dt
             for i in range(3):
-                if s == 0:
-                    Xs[i] = X[i]
-                    Vs[i] = V[i]
-                else:
-                    Xs[i] = X[i] + h * kx[s - 1, i]
-                    Vs[i] = V[i] + h * kv[s - 1, i]
-            code = _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, sinfo)
-            if code == 0:
-                sp = math.sqrt(Vs[0] * Vs[0] + Vs[1] * Vs[1] + Vs[2] * Vs[2])
-                if sp > max_speed:
-                    code = 1
-                    sinfo[0] = -1.0
-                    sinfo[1] = sp
+                Xs[i] = X[i] + h * kx[s - 1, i]
+                Vs[i] = V[i] + h * kv[s - 1, i]
+            code = _checked_model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, max_speed, Xs, Vs, q, qd, J, Jd, M, C,
+                                  jqn, sinfo)
             if code != 0:
                 info[0] = t + h
                 info[1], info[2], info[3] = Xs[0], Xs[1], Xs[2]
                 info[4], info[5] = sinfo[0], sinfo[1]
                 return k + 1, code
             if hold == 0:
-                srow = row + (0 if s == 0 else (1 if s < 3 else 2))
+                srow = row + (1 if s < 3 else 2)
                 _command(ctrl, gains, sat, tau_max, Xs, Vs, ref, srow, J, M, C, F, tmp, G, tau_cmd, tau)
             _accel(J, M, C, Vs, tau, rhs, acc)
             for i in range(3):
@@ -435,22 +442,14 @@ def first_unreachable(geo, consts, ref, n):
     return -1
 
 
-def _fmt(v) -> str:
-    return "(" + ", ".join(f"{float(a):.6g}" for a in np.ravel(v)) + ")"
-
-
 def _stop_message(code: int, info: np.ndarray, max_speed: float) -> str:
+    from par4.simulate import stop_message
+
     t, X, arm, val = info[0], info[1:4], int(info[4]), info[5]
-    if code == 1:
-        if arm == -1 and val == _NONFINITE:
-            return f"the state became non-finite at t = {t:.6g} s"
-        return (f"plate speed {val:.4g} m/s exceeded max_speed = {max_speed:g} m/s "
-                f"at t = {t:.6g} s, pose {_fmt(X)} m")
-    if code == 2:
-        return (f"the plate left the reachable workspace at t = {t:.6g} s, "
-                f"pose {_fmt(X)} m (arm {arm} cannot reach it)")
-    return (f"arm {arm} reached a singularity at t = {t:.6g} s, "
-            f"pose {_fmt(X)} m (|J_q|/(l_A l_B) = {val:.3g})")
+    status = STATUS_CODES[code]
+    if code == 1 and arm == _NONFINITE:
+        status = "nonfinite"
+    return stop_message(status, t, X, arm=arm, value=val, max_speed=max_speed)
 
 
 def run_arrays(scenario: Scenario):
@@ -493,7 +492,7 @@ def run_arrays(scenario: Scenario):
     return out, int(samples), int(code), info, metrics
 
 
-def kernel_metrics(metrics: np.ndarray, samples: int, tau_max_unused=None) -> Metrics:
+def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:
     """The metrics the kernel accumulated, as :class:`~par4.results.Metrics`."""
     n = max(samples, 1)
     se = metrics[0:3]

@@ -10,6 +10,26 @@ __all__ = [
 ]
 
 
+def fmt_vector(v) -> str:
+    """A vector for a message: (x, y, z) with 6 significant digits."""
+    import numpy as np
+
+    return "(" + ", ".join(f"{float(a):.6g}" for a in np.ravel(v)) + ")"
+
+
+def check_number(where: str, value, *, positive: bool = False, nonneg: bool = False) -> float:
+    """A finite float, or a ConfigError naming ``where``, the value and what is accepted."""
+    import math
+
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where} = {value!r}: expected a finite number")
+    if positive and value <= 0:
+        raise ConfigError(f"{where} = {value!r}: expected a value > 0")
+    if nonneg and value < 0:
+        raise ConfigError(f"{where} = {value!r}: expected a value >= 0")
+    return float(value)
+
+
 class ConfigError(ValueError):
     """A parameter, gain, option or file value is not acceptable.
 

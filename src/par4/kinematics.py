@@ -24,6 +24,7 @@ import numpy as np
 
 from par4.errors import (
     ForwardKinematicsError,
+    fmt_vector as _fmt,
     SingularityWarning,
     SingularPoseError,
     UnreachablePoseError,
@@ -55,10 +56,6 @@ __all__ = [
 SINGULAR_JQ = 1e-3
 #: cond(J_m) above which :func:`check_singularity` warns.
 COND_WARN = 100.0
-
-
-def _fmt(X) -> str:
-    return "(" + ", ".join(f"{float(v):.6g}" for v in np.ravel(X)) + ")"
 
 
 def _arm_frame(robot: Robot, X: np.ndarray):

@@ -45,6 +45,7 @@ from typing import Any
 
 from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
 from par4.errors import ConfigError, read_toml
+from par4.errors import check_number as _num
 from par4.plants.mujoco import MujocoOptions
 from par4.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
@@ -57,16 +58,6 @@ METHODS = ("rk4", "DOP853", "Radau")
 ENGINES = ("compiled", "reference")
 #: Plants the closed loop can run on.
 PLANTS = ("model", "mujoco")
-
-
-def _num(where, value, *, positive=False, nonneg=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where} = {value!r}: expected a finite number")
-    if positive and value <= 0:
-        raise ConfigError(f"{where} = {value!r}: expected a value > 0")
-    if nonneg and value < 0:
-        raise ConfigError(f"{where} = {value!r}: expected a value >= 0")
-    return float(value)
 
 
 @dataclass(frozen=True)

@@ -17,11 +17,13 @@ import numpy as np
 from par4 import dynamics
 from par4.control import saturate
 from par4.errors import UnreachablePoseError
-from par4.kinematics import SINGULAR_JQ, check_trajectory, joint_jacobians, reach_margin
+from par4.errors import fmt_vector as _fmt
+from par4.kinematics import SINGULAR_JQ, check_trajectory, reach_margin
 from par4.results import SimulationResult
 from par4.scenario import Scenario
 
-__all__ = ["simulate", "initial_state", "check_reference", "StopRun"]
+__all__ = ["simulate", "initial_state", "check_reference", "check_start", "stop_message", "lyapunov", "rk4_step",
+           "StopRun"]
 
 
 class StopRun(Exception):
@@ -61,8 +63,21 @@ def check_start(scenario: Scenario) -> None:
         )
 
 
-def _fmt(v) -> str:
-    return "(" + ", ".join(f"{float(a):.6g}" for a in np.ravel(v)) + ")"
+def stop_message(status: str, t: float, X, *, arm: int = 0, value: float = 0.0, max_speed: float = 0.0) -> str:
+    """The words of a stopped run, shared by every engine and plant.
+
+    ``status`` is ``nonfinite`` (reported as diverged), ``diverged`` (speed
+    ``value``), ``left_workspace`` (``arm``) or ``singular`` (``arm``, the
+    normalised |J_q| ``value``).
+    """
+    if status == "nonfinite":
+        return f"the state became non-finite at t = {t:.6g} s"
+    if status == "diverged":
+        return (f"plate speed {value:.4g} m/s exceeded max_speed = {max_speed:g} m/s "
+                f"at t = {t:.6g} s, pose {_fmt(X)} m")
+    if status == "left_workspace":
+        return f"the plate left the reachable workspace at t = {t:.6g} s, pose {_fmt(X)} m (arm {arm} cannot reach it)"
+    return f"arm {arm} reached a singularity at t = {t:.6g} s, pose {_fmt(X)} m (|J_q|/(l_A l_B) = {value:.3g})"
 
 
 class _Loop:
@@ -82,29 +97,20 @@ class _Loop:
     def model(self, t, X, V) -> dynamics.ModelState:
         """Model terms at a state, or StopRun if the state is no longer physical."""
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(V))):
-            raise StopRun("diverged", f"the state became non-finite at t = {t:.6g} s")
+            raise StopRun("diverged", stop_message("nonfinite", t, X))
         speed = float(np.linalg.norm(V))
         if speed > self.s.max_speed:
-            raise StopRun(
-                "diverged",
-                f"plate speed {speed:.4g} m/s exceeded max_speed = {self.s.max_speed:g} m/s "
-                f"at t = {t:.6g} s, pose {_fmt(X)} m",
-            )
+            raise StopRun("diverged", stop_message("diverged", t, X, value=speed, max_speed=self.s.max_speed))
         try:
             ms = dynamics.model_state(self.robot, X, V)
         except UnreachablePoseError:
             arm = int(np.argmin(reach_margin(self.robot, X))) + 1
-            raise StopRun(
-                "left_workspace", f"the plate left the reachable workspace at t = {t:.6g} s, "
-                f"pose {_fmt(X)} m (arm {arm} cannot reach it)"
-            ) from None
-        _, jq = joint_jacobians(self.robot, X, ms.q)
-        norm = np.abs(jq) / (self.robot.l_A * self.robot.l_B)
+            raise StopRun("left_workspace", stop_message("left_workspace", t, X, arm=arm)) from None
+        # row i of J_m is s_i / D_i with |s_i| = l_B, so |D_i| / (l_A l_B) = 1 / (l_A |J_m,i|)
+        norm = 1.0 / (self.robot.l_A * np.linalg.norm(ms.J, axis=1))
         if norm.min() < SINGULAR_JQ:
-            raise StopRun(
-                "singular", f"arm {int(np.argmin(norm)) + 1} reached a singularity at t = {t:.6g} s, "
-                f"pose {_fmt(X)} m (|J_q|/(l_A l_B) = {norm.min():.3g})"
-            )
+            arm = int(np.argmin(norm)) + 1
+            raise StopRun("singular", stop_message("singular", t, X, arm=arm, value=float(norm.min())))
         return ms
 
     def command(self, t, X, V, ms):
@@ -125,24 +131,44 @@ class _Loop:
         return V, self.accel(ms, V, tau)
 
 
-def _record(loop: _Loop, t, X, V, tau_cmd, tau):
-    """One recorded sample: everything the result holds at (t, X, V) under tau."""
-    ms = loop.model(t, X, V)
-    A = loop.accel(ms, V, tau)
-    Xr, Vr, Ar = loop.ref(t)
+def lyapunov(robot, ctrl, ms: dynamics.ModelState, X, V, A, ref) -> tuple[float, float]:
+    """V of eq (39) and its time derivative along the motion (X'' = A), from the model terms ms.
+
+    V' = e'^T M e'' + 1/2 e'^T M' e' + e'^T K_p(e) e, with M' = I_tot (J_m'^T J_m + J_m^T J_m').
+    """
+    Xr, Vr, Ar = ref
     e, ed, edd = Xr - X, Vr - V, Ar - A
-    robot = loop.robot
     Md = robot.I_tot * (ms.Jd.T @ ms.J + ms.J.T @ ms.Jd)
-    lyap = 0.5 * ed @ ms.M @ ed + loop.ctrl.potential(e)
-    lyap_rate = ed @ ms.M @ edd + 0.5 * ed @ Md @ ed + loop.ctrl.potential_rate(e, ed)
-    return (t, X, V, A, Xr, Vr, Ar, tau_cmd, tau, ms.q, ms.qd, lyap, lyap_rate)
+    return (0.5 * ed @ ms.M @ ed + ctrl.potential(e),
+            ed @ ms.M @ edd + 0.5 * ed @ Md @ ed + ctrl.potential_rate(e, ed))
+
+
+def _record(loop: _Loop, ms, t, X, V, tau_cmd, tau):
+    """One recorded sample: everything the result holds at (t, X, V) under tau; ms is the model there."""
+    A = loop.accel(ms, V, tau)
+    ref = loop.ref(t)
+    lyap, lyap_rate = lyapunov(loop.robot, loop.ctrl, ms, X, V, A, ref)
+    return (t, X, V, A, *ref, tau_cmd, tau, ms.q, ms.qd, lyap, lyap_rate)
+
+
+def rk4_step(deriv, t, X, V, dt, k1=None):
+    """One classical RK4 step of X' = V, V' = deriv(t, X, V)[1]; k1 may be given (already known)."""
+    k1x, k1v = k1 if k1 is not None else deriv(t, X, V)
+    k2x, k2v = deriv(t + dt / 2, X + dt / 2 * k1x, V + dt / 2 * k1v)
+    k3x, k3v = deriv(t + dt / 2, X + dt / 2 * k2x, V + dt / 2 * k2v)
+    k4x, k4v = deriv(t + dt, X + dt * k3x, V + dt * k3v)
+    return (X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
+            V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v))
+
+
+_SHAPES = [(), (3,), (3,), (3,), (3,), (3,), (3,), (4,), (4,), (4,), (4,), (), ()]
 
 
 def _pack(rows, status, message, config) -> SimulationResult:
-    cols = list(zip(*rows)) if rows else [[]] * 13
-    arr = [np.array(c, dtype=float) for c in cols]
-    if not rows:
-        arr = [np.zeros((0,) + sh) for sh in [(), (3,), (3,), (3,), (3,), (3,), (3,), (4,), (4,), (4,), (4,), (), ()]]
+    if rows:
+        arr = [np.array(c, dtype=float) for c in zip(*rows)]
+    else:
+        arr = [np.zeros((0,) + sh) for sh in _SHAPES]
     names = SimulationResult.SERIES
     return SimulationResult(**dict(zip(names, arr)), status=status, message=message, config=config)
 
@@ -162,17 +188,13 @@ def _run_fixed_step(scenario: Scenario) -> SimulationResult:
             ms = loop.model(t, X, V)
             if hold == 0 or k % hold == 0:
                 tau_cmd, tau = loop.command(t, X, V, ms)
-            rows.append(_record(loop, t, X, V, tau_cmd, tau))
+            rows.append(_record(loop, ms, t, X, V, tau_cmd, tau))
             if k == n:
                 break
             held = None if hold == 0 else tau
-            # classical RK4, torque held over the step (ZOH) or re-evaluated per stage
-            k1x, k1v = loop.deriv(t, X, V, held)
-            k2x, k2v = loop.deriv(t + dt / 2, X + dt / 2 * k1x, V + dt / 2 * k1v, held)
-            k3x, k3v = loop.deriv(t + dt / 2, X + dt / 2 * k2x, V + dt / 2 * k2v, held)
-            k4x, k4v = loop.deriv(t + dt, X + dt * k3x, V + dt * k3v, held)
-            X = X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-            V = V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+            # classical RK4, torque held over the step (ZOH) or re-evaluated per stage;
+            # the first stage is the sample just recorded (its X'' under tau)
+            X, V = rk4_step(lambda tt, x, v: loop.deriv(tt, x, v, held), t, X, V, dt, k1=(V, rows[-1][3]))
             k += 1
     except StopRun as stop:
         status, message = stop.status, stop.message + f"; kept {len(rows)} samples up to t = {len(rows) and rows[-1][0]:.6g} s"
@@ -200,7 +222,7 @@ def _run_adaptive(scenario: Scenario) -> SimulationResult:
     status, message = "completed", f"completed with {s.method} (rtol {s.rtol:g}, atol {s.atol:g})"
     try:
         ms = loop.model(0.0, X, V)
-        rows.append(_record(loop, 0.0, X, V, *loop.command(0.0, X, V, ms)))
+        rows.append(_record(loop, ms, 0.0, X, V, *loop.command(0.0, X, V, ms)))
         for i0 in range(0, len(grid) - 1, 100):
             seg = grid[i0 : i0 + 101]
             sol = solve_ivp(rhs, (seg[0], seg[-1]), y, method=s.method, t_eval=seg, rtol=s.rtol, atol=s.atol)
@@ -209,7 +231,7 @@ def _run_adaptive(scenario: Scenario) -> SimulationResult:
             for j in range(1, sol.y.shape[1]):
                 Xj, Vj, tj = sol.y[:3, j], sol.y[3:, j], sol.t[j]
                 msj = loop.model(tj, Xj, Vj)
-                rows.append(_record(loop, tj, Xj, Vj, *loop.command(tj, Xj, Vj, msj)))
+                rows.append(_record(loop, msj, tj, Xj, Vj, *loop.command(tj, Xj, Vj, msj)))
             y = sol.y[:, -1]
     except StopRun as stop:
         status, message = stop.status, stop.message

@@ -14,7 +14,7 @@ from typing import Any, Callable, ClassVar
 
 import numpy as np
 
-from par4.errors import ConfigError
+from par4.errors import ConfigError, check_number
 
 __all__ = [
     "Sinusoid",
@@ -29,9 +29,7 @@ __all__ = [
 
 
 def _finite(name, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"trajectory.{name} = {value!r}: expected a finite number")
-    return float(value)
+    return check_number(f"trajectory.{name}", value)
 
 
 def _point(name, value):
@@ -45,10 +43,7 @@ def _point(name, value):
 
 
 def _positive(name, value):
-    v = _finite(name, value)
-    if v <= 0:
-        raise ConfigError(f"trajectory.{name} = {value!r}: expected a value > 0")
-    return v
+    return check_number(f"trajectory.{name}", value, positive=True)
 
 
 class _Trajectory:

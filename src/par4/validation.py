@@ -19,7 +19,7 @@ from par4.control import CONTROLLERS, make_controller
 from par4.plants.mujoco import MujocoOptions, MujocoPlant
 from par4.robot import Robot
 from par4.scenario import Scenario
-from par4.simulate import simulate
+from par4.simulate import rk4_step, simulate
 
 __all__ = ["random_states", "acceleration_agreement", "open_loop_agreement", "closed_loop_agreement",
            "validate", "REALISM_VARIANTS", "realism_study"]
@@ -64,15 +64,7 @@ def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | 
     Xs_model = [X.copy()]
     for tau in taus[:-1]:
         # RK4 of the simplified model with the torque held over the step
-        def f(x, v):
-            return v, dynamics.forward_dynamics(robot, x, v, tau)
-
-        k1x, k1v = f(X, V)
-        k2x, k2v = f(X + dt / 2 * k1x, V + dt / 2 * k1v)
-        k3x, k3v = f(X + dt / 2 * k2x, V + dt / 2 * k2v)
-        k4x, k4v = f(X + dt * k3x, V + dt * k3v)
-        X = X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        V = V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        X, V = rk4_step(lambda t, x, v: (v, dynamics.forward_dynamics(robot, x, v, tau)), 0.0, X, V, dt)
         Xs_model.append(X.copy())
     plant = MujocoPlant(robot, dt=dt)
     plant.reset(ref.X[0], ref.V[0])

@@ -375,13 +375,9 @@ class _Controller:
 
     def lyapunov(self, k, t, X, V, A):
         if not self.compiled:
-            ms = self.loop.model(t, X, V)
-            Xr, Vr, Ar = self.loop.ref(t)
-            e, ed = Xr - X, Vr - V
-            Md = self.sc.robot.I_tot * (ms.Jd.T @ ms.J + ms.J.T @ ms.Jd)
-            ctrl = self.loop.ctrl
-            return (0.5 * ed @ ms.M @ ed + ctrl.potential(e),
-                    ed @ ms.M @ (Ar - A) + 0.5 * ed @ Md @ ed + ctrl.potential_rate(e, ed))
+            from par4.simulate import lyapunov
+
+            return lyapunov(self.sc.robot, self.loop.ctrl, self.loop.model(t, X, V), X, V, A, self.loop.ref(t))
         code = self.eng.lyapunov_sample(self.geo, self.consts, self.code, self.gains, X, V, A, self.ref, 2 * k,
                                         self.out)
         if code != 0:
