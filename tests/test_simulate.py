@@ -190,3 +190,21 @@ def test_engines_stop_at_the_same_place():
     assert a.status == b.status and len(a.t) == len(b.t)
     # the same words up to the pose (whose y differs by rounding between the engines)
     assert a.message.split("pose")[0] == b.message.split("pose")[0]
+
+
+@pytest.mark.parametrize("engine", ["compiled", "reference"])
+def test_a_non_finite_state_stops_as_diverged(engine):
+    # a reference whose acceleration turns to NaN at t = 0.005 s poisons the feedforward
+    from par4.trajectories import Custom
+
+    base = Sinusoid()
+
+    def acc(t):
+        a = base.evaluate(t)[2]
+        return np.where(np.asarray(t)[..., None] >= 0.005, np.nan, a)
+
+    traj = Custom(lambda t: base.evaluate(t)[0], lambda t: base.evaluate(t)[1], acc)
+    res = simulate(Scenario(controller=APD(), trajectory=traj), duration=0.02, engine=engine)
+    assert res.status == "diverged"
+    assert res.message.startswith("the state became non-finite at t = 0.00")
+    assert np.all(np.isfinite(res.X)) and 45 <= len(res.t) <= 52
