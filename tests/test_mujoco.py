@@ -223,7 +223,8 @@ def test_rendering_is_not_blank(tmp_path):
     assert len(frames) == 3 and not np.array_equal(imgs[0], imgs[2])  # the plate moved
 
 
-def test_a_mujoco_warning_stops_the_run_with_plant_error():
+def test_a_mujoco_warning_stops_the_run_with_plant_error(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT in the working directory
     # loop constraints 100x too stiff for the step: MuJoCo's accelerations blow up
     sc = Scenario(controller=make_controller("apd")).replace(plant="mujoco", duration=0.05, max_speed=1e300)
     res = simulate(replace(sc, mujoco=MujocoOptions(timeconst=1e-6, max_violation=1e300)))
