@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from par4.batch import grid, run_batch
+from par4.studies.batch import grid, run_batch
 from par4.control import APD
-from par4.scenario import Scenario
+from par4.simulation.scenario import Scenario
 
 
 def scenarios(n):

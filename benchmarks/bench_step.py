@@ -18,9 +18,9 @@ import numpy as np
 from numba import njit
 
 from par4.control import APD, ANPD
-from par4.engine import _accel, _command, _model, geometry, pack_gains, controller_code
-from par4.scenario import Scenario
-from par4.simulate import simulate
+from par4.simulation.engine import _accel, _command, _model, geometry, pack_gains, controller_code
+from par4.simulation.scenario import Scenario
+from par4.simulation.loop import simulate
 
 
 @njit(cache=True)

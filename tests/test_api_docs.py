@@ -5,9 +5,9 @@ import inspect
 
 import pytest
 
-MODULES = ["par4.robot", "par4.kinematics", "par4.dynamics", "par4.control", "par4.trajectories", "par4.scenario",
-           "par4.simulate", "par4.results", "par4.engine", "par4.batch", "par4.plants.mujoco", "par4.validation",
-           "par4.render", "par4.reproduce", "par4.errors"]
+MODULES = ["par4.model.robot", "par4.model.kinematics", "par4.model.dynamics", "par4.control", "par4.trajectories", "par4.simulation.scenario",
+           "par4.simulation.loop", "par4.simulation.results", "par4.simulation.engine", "par4.studies.batch", "par4.plants.mujoco", "par4.studies.validation",
+           "par4.viz.render", "par4.studies.reproduce", "par4.errors"]
 
 
 @pytest.mark.parametrize("modname", MODULES)
@@ -20,7 +20,7 @@ def test_public_names_have_docstrings(modname):
             assert obj.__doc__ and obj.__doc__.strip(), f"{modname}.{name} has no docstring"
 
 
-@pytest.mark.parametrize("cls", ["par4.robot.Robot", "par4.scenario.Settings", "par4.plants.mujoco.MujocoOptions",
+@pytest.mark.parametrize("cls", ["par4.model.robot.Robot", "par4.simulation.scenario.Settings", "par4.plants.mujoco.MujocoOptions",
                                  "par4.control.LinearGains", "par4.control.NonlinearGains"])
 def test_every_field_is_documented(cls):
     from dataclasses import fields

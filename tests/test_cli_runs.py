@@ -8,8 +8,8 @@ import pytest
 
 from par4.cli import main
 from par4.errors import ConfigError
-from par4.results import SimulationResult
-from par4.scenario import load_scenario_file
+from par4.simulation.results import SimulationResult
+from par4.simulation.scenario import load_scenario_file
 
 FIXED = {"rmse", "rmse_xz", "iae", "ise", "max_abs_error", "peak_torque", "saturated_fraction"}
 

@@ -5,9 +5,9 @@ import pytest
 from hypothesis import given
 from scipy.integrate import solve_ivp
 
-from par4 import dynamics as d
-from par4 import kinematics as k
-from par4.robot import Robot
+from par4.model import dynamics as d
+from par4.model import kinematics as k
+from par4.model.robot import Robot
 
 from conftest import poses, random_states, velocities
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from par4.control import CONTROLLERS, make_controller
-from par4.engine import kernel_metrics, run_arrays
-from par4.results import compute_metrics
-from par4.scenario import Scenario
-from par4.simulate import simulate
+from par4.simulation.engine import kernel_metrics, run_arrays
+from par4.simulation.results import compute_metrics
+from par4.simulation.scenario import Scenario
+from par4.simulation.loop import simulate
 from par4.trajectories import TRAJECTORIES, Custom, make_trajectory
 
 SERIES = ("X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")

@@ -5,14 +5,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from par4 import dynamics
+from par4.model import dynamics
 from par4.control import make_controller
 from par4.errors import ConfigError
 from par4.plants.mujoco import MujocoOptions, MujocoPlant, build_mjcf, options_from_pairs
-from par4.robot import Robot
-from par4.scenario import Scenario
-from par4.simulate import simulate
-from par4.validation import open_loop_agreement, random_states
+from par4.model.robot import Robot
+from par4.simulation.scenario import Scenario
+from par4.simulation.loop import simulate
+from par4.studies.validation import open_loop_agreement, random_states
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -37,7 +37,7 @@ def test_mjcf_is_generated_from_the_description():
 
 
 def test_reset_closes_the_loops_and_matches_the_joint_angles(plant):
-    from par4 import kinematics
+    from par4.model import kinematics
 
     for X, V, _ in random_states(10, seed=3):
         plant.reset(X, V)
@@ -200,13 +200,13 @@ def test_cli_mujoco(tmp_path, capsys):
                "--mujoco", "gravity=9.81", "--json", "--out", str(tmp_path)])
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["config"]["mujoco"]["gravity"] == 9.81
-    from par4.results import SimulationResult
+    from par4.simulation.results import SimulationResult
 
     assert SimulationResult.load(tmp_path).constraint_violation.shape == (201,)
 
 
 def test_rendering_is_not_blank(tmp_path):
-    from par4.render import render_frames, render_still
+    from par4.viz.render import render_frames, render_still
 
     try:
         p = render_still(tmp_path / "still.png")

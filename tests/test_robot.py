@@ -3,7 +3,7 @@ import math
 import pytest
 
 from par4.errors import ConfigError
-from par4.robot import Robot
+from par4.model.robot import Robot
 
 
 def test_defaults_are_table_1():

@@ -2,16 +2,16 @@
 
 The pieces, each in its own module:
 
-* :mod:`par4.robot` -- the robot description (Table 1).
-* :mod:`par4.kinematics` -- inverse/forward kinematics and Jacobians (eqs 1-6).
-* :mod:`par4.dynamics` -- the simplified dynamic model and torque distribution (eqs 7-18).
+* :mod:`par4.model.robot` -- the robot description (Table 1).
+* :mod:`par4.model.kinematics` -- inverse/forward kinematics and Jacobians (eqs 1-6).
+* :mod:`par4.model.dynamics` -- the simplified dynamic model and torque distribution (eqs 7-18).
 * :mod:`par4.control` -- fal, APD, ANPD, NANPD and the baselines (eqs 19-50).
 * :mod:`par4.trajectories` -- references (eq 51 and the usual others).
-* :mod:`par4.scenario` -- a run's configuration and its TOML file.
-* :mod:`par4.simulate` -- the one entry point, :func:`par4.simulate.simulate`.
-* :mod:`par4.engine` -- the compiled (numba) engine.
-* :mod:`par4.results` -- the result type and the metrics.
-* :mod:`par4.batch` -- many runs on all cores.
+* :mod:`par4.simulation.scenario` -- a run's configuration and its TOML file.
+* :mod:`par4.simulation.loop` -- the one entry point, :func:`par4.simulation.loop.simulate`.
+* :mod:`par4.simulation.engine` -- the compiled (numba) engine.
+* :mod:`par4.simulation.results` -- the result type and the metrics.
+* :mod:`par4.studies.batch` -- many runs on all cores.
 * :mod:`par4.plants.mujoco` -- the independent MuJoCo plant.
 """
 
@@ -40,7 +40,7 @@ from par4.errors import (  # noqa: E402
     SingularPoseError,
     UnreachablePoseError,
 )
-from par4.robot import DEFAULT_ROBOT, Robot  # noqa: E402
+from par4.model.robot import DEFAULT_ROBOT, Robot  # noqa: E402
 
 __all__ = [
     "__version__",

@@ -34,7 +34,7 @@ def parse_vector(text: str, name: str, n: int = 3) -> np.ndarray:
 
 
 def _load_robot(path):
-    from par4.robot import Robot
+    from par4.model.robot import Robot
 
     return Robot() if path is None else Robot.load(path)
 
@@ -43,7 +43,7 @@ def _load_robot(path):
 
 
 def _inspect(args) -> int:
-    from par4 import dynamics, kinematics
+    from par4.model import dynamics, kinematics
 
     X = parse_vector(args.pose, "--pose")
     Xd = parse_vector(args.velocity, "--velocity") if args.velocity else np.zeros(3)
@@ -89,7 +89,7 @@ def _inspect(args) -> int:
 def _scenario(args, controller_name=None):
     """The scenario a command describes: config file first, then the options."""
     from par4.control import make_controller
-    from par4.scenario import Scenario, Settings, load_scenario_file
+    from par4.simulation.scenario import Scenario, Settings, load_scenario_file
     from par4.trajectories import make_trajectory
 
     cfg = load_scenario_file(args.config) if args.config else None
@@ -130,7 +130,7 @@ _HEADER = (f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e
 
 
 def _simulate(args) -> int:
-    from par4.simulate import simulate
+    from par4.simulation.loop import simulate
 
     sc, _ = _scenario(args, args.controller.lower())
     res = simulate(sc)
@@ -153,7 +153,7 @@ def _simulate(args) -> int:
 
 def _compare(args) -> int:
     from par4.control import CONTROLLERS
-    from par4.simulate import simulate
+    from par4.simulation.loop import simulate
 
     _, cfg = _scenario(args, "apd")
     if args.controllers:
@@ -192,7 +192,7 @@ def _parse_grid_value(text: str):
 
 
 def _batch(args) -> int:
-    from par4.batch import grid, run_batch
+    from par4.studies.batch import grid, run_batch
 
     base, cfg = _scenario(args, None)
     axes = dict(cfg["grid"]) if cfg else {}
@@ -223,7 +223,7 @@ def _batch(args) -> int:
 
 
 def _validate(args) -> int:
-    from par4.validation import validate
+    from par4.studies.validation import validate
 
     validate(args.out, n_states=args.states, realism=args.realism, verbose=True)
     print(f"wrote {args.out}/validation.json and {args.out}/agreement.png"
@@ -232,7 +232,7 @@ def _validate(args) -> int:
 
 
 def _render(args) -> int:
-    from par4.render import render_frames, render_still
+    from par4.viz.render import render_frames, render_still
 
     robot = _load_robot(args.robot)
     X = parse_vector(args.pose, "--pose")
@@ -240,8 +240,8 @@ def _render(args) -> int:
     print(f"wrote {p}")
     if args.frames:
         from par4.control import make_controller
-        from par4.scenario import Scenario
-        from par4.simulate import simulate
+        from par4.simulation.scenario import Scenario
+        from par4.simulation.loop import simulate
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
         frames = render_frames(res, f"{args.out}/frames", n_frames=args.frames)
@@ -250,7 +250,7 @@ def _render(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from par4.reproduce import reproduce
+    from par4.studies.reproduce import reproduce
 
     out = reproduce(args.out, engine=args.engine, study=args.study, verbose=not args.quiet)
     print(f"wrote {out}/report.md")

@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from par4 import kinematics
+from par4.model import kinematics
 from par4.errors import ConfigError, ForwardKinematicsError
-from par4.robot import Robot
+from par4.model.robot import Robot
 
 __all__ = ["MujocoOptions", "build_mjcf", "MujocoPlant", "simulate_mujoco", "MAX_VIOLATION"]
 
@@ -336,13 +336,13 @@ class _Controller:
     """The controller side of the loop at measured states: compiled or NumPy."""
 
     def __init__(self, scenario):
-        from par4.simulate import _Loop
+        from par4.simulation.loop import _Loop
 
         self.sc = scenario
         self.loop = _Loop(scenario)
         self.compiled = scenario.settings.engine == "compiled"
         if self.compiled:
-            from par4 import engine
+            from par4.simulation import engine
 
             r, s = scenario.robot, scenario.settings
             self.eng = engine
@@ -375,7 +375,7 @@ class _Controller:
 
     def lyapunov(self, k, t, X, V, A):
         if not self.compiled:
-            from par4.simulate import lyapunov
+            from par4.simulation.loop import lyapunov
 
             return lyapunov(self.sc.robot, self.loop.ctrl, self.loop.model(t, X, V), X, V, A, self.loop.ref(t))
         code = self.eng.lyapunov_sample(self.geo, self.consts, self.code, self.gains, X, V, A, self.ref, 2 * k,
@@ -399,7 +399,7 @@ def simulate_mujoco(scenario, options: MujocoOptions | None = None):
     the NumPy controller side.  Continuous control and the adaptive methods
     are refused (MuJoCo steps at a fixed dt with a held control).
     """
-    from par4.simulate import StopRun, _pack, initial_state
+    from par4.simulation.loop import StopRun, _pack, initial_state
 
     s = scenario.settings
     o = options if options is not None else getattr(scenario, "mujoco", None) or MujocoOptions()

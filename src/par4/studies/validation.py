@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from par4 import dynamics, kinematics
+from par4.model import dynamics, kinematics
 from par4.control import CONTROLLERS, make_controller
 from par4.plants.mujoco import MujocoOptions, MujocoPlant
-from par4.robot import Robot
-from par4.scenario import Scenario
-from par4.simulate import rk4_step, simulate
+from par4.model.robot import Robot
+from par4.simulation.scenario import Scenario
+from par4.simulation.loop import rk4_step, simulate
 
 __all__ = ["random_states", "acceleration_agreement", "open_loop_agreement", "closed_loop_agreement",
            "validate", "REALISM_VARIANTS", "realism_study"]

@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from par4 import dynamics
+from par4.model import dynamics
 from par4.control import saturate
 from par4.errors import UnreachablePoseError
 from par4.errors import fmt_vector as _fmt
-from par4.kinematics import SINGULAR_JQ, check_trajectory, reach_margin
-from par4.results import SimulationResult
-from par4.scenario import Scenario
+from par4.model.kinematics import SINGULAR_JQ, check_trajectory, reach_margin
+from par4.simulation.results import SimulationResult
+from par4.simulation.scenario import Scenario
 
 __all__ = ["simulate", "initial_state", "check_reference", "check_start", "stop_message", "lyapunov", "rk4_step",
            "StopRun"]
@@ -247,7 +247,7 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
         The default is the paper's scenario with ANPD.
     **changes
         Shortcuts for ``scenario.replace(...)``: ``controller=``,
-        ``trajectory=``, ``robot=`` or any :class:`~par4.scenario.Settings`
+        ``trajectory=``, ``robot=`` or any :class:`~par4.simulation.scenario.Settings`
         field (``duration=``, ``dt=``, ``engine=``, ...).
 
     Returns
@@ -267,7 +267,7 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     scenario = (scenario or Scenario()).replace(**changes) if changes else (scenario or Scenario())
     s = scenario.settings
     if s.plant == "model" and s.method == "rk4" and s.engine == "compiled":
-        from par4.engine import simulate_compiled
+        from par4.simulation.engine import simulate_compiled
 
         return simulate_compiled(scenario)  # checks the reference itself, compiled
     check_reference(scenario)

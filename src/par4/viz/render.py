@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.robot import Robot
+from par4.model.robot import Robot
 
 __all__ = ["render_pose", "render_still", "render_frames"]
 

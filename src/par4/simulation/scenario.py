@@ -47,14 +47,14 @@ from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
 from par4.errors import ConfigError, read_toml
 from par4.errors import check_number as _num
 from par4.plants.mujoco import MujocoOptions
-from par4.robot import Robot
+from par4.model.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
 
 __all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file"]
 
 #: Integration methods: fixed-step RK4, or scipy's adaptive solvers.
 METHODS = ("rk4", "DOP853", "Radau")
-#: Simulation engines (see :mod:`par4.engine`).
+#: Simulation engines (see :mod:`par4.simulation.engine`).
 ENGINES = ("compiled", "reference")
 #: Plants the closed loop can run on.
 PLANTS = ("model", "mujoco")

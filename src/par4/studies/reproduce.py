@@ -16,9 +16,9 @@ import numpy as np
 
 from par4 import __version__
 from par4.control import fal, make_controller
-from par4.results import improvement
-from par4.scenario import Scenario
-from par4.simulate import simulate
+from par4.simulation.results import improvement
+from par4.simulation.scenario import Scenario
+from par4.simulation.loop import simulate
 
 __all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS"]
 

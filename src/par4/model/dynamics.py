@@ -18,8 +18,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from par4.kinematics import inverse_kinematics, jacobian, jacobian_dot
-from par4.robot import Robot
+from par4.model.kinematics import inverse_kinematics, jacobian, jacobian_dot
+from par4.model.robot import Robot
 
 __all__ = [
     "mass_matrix",

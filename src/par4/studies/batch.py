@@ -1,7 +1,7 @@
 """Batch runs: many scenario variants on all cores, one table of metrics.
 
->>> from par4.batch import grid, run_batch
->>> from par4.scenario import Scenario
+>>> from par4.studies.batch import grid, run_batch
+>>> from par4.simulation.scenario import Scenario
 >>> scenarios = grid(Scenario(), {"controller": ["apd", "anpd"], "controller.kp": [1e4, 2e4]})
 >>> table = run_batch(scenarios, workers=2)          # doctest: +SKIP
 >>> table.rows[0]["rmse"]                            # doctest: +SKIP
@@ -29,8 +29,8 @@ import numpy as np
 
 from par4.control import make_controller
 from par4.errors import ConfigError
-from par4.robot import Robot
-from par4.scenario import Scenario, Settings
+from par4.model.robot import Robot
+from par4.simulation.scenario import Scenario, Settings
 
 __all__ = ["grid", "apply_change", "run_batch", "BatchResult", "METRIC_COLUMNS"]
 
@@ -112,14 +112,14 @@ def _run_one(item) -> tuple[dict, Any]:
         s = sc.settings
         if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and not keep:
             # fast path: the kernel's own metrics, no result object
-            from par4.engine import STATUS_CODES, _stop_message, kernel_metrics, run_arrays
+            from par4.simulation.engine import STATUS_CODES, _stop_message, kernel_metrics, run_arrays
 
             arrays, samples, code, info, mvec = run_arrays(sc)
             status = STATUS_CODES[code]
             message = "completed" if code == 0 else _stop_message(code, info, s.max_speed)
             row.update(status=status, message=message, samples=samples, **_row_from_metrics(kernel_metrics(mvec, samples)))
             return row, None
-        from par4.simulate import simulate
+        from par4.simulation.loop import simulate
 
         res = simulate(sc)
         row.update(status=res.status, message=res.message, samples=len(res.t), **_row_from_metrics(res.metrics()))
@@ -149,8 +149,8 @@ def _run_chunk(chunk):
 
 
 def _warm():
-    from par4.engine import run_kernel  # noqa: F401 - loads the cached kernel once per worker
-    from par4.simulate import simulate
+    from par4.simulation.engine import run_kernel  # noqa: F401 - loads the cached kernel once per worker
+    from par4.simulation.loop import simulate
 
     simulate(Scenario(), duration=2e-4)
 
@@ -159,7 +159,7 @@ def _warm():
 class BatchResult:
     """One row per run, in input order: its changes, status, message and metrics.
 
-    ``results`` holds the :class:`~par4.results.SimulationResult` of each run
+    ``results`` holds the :class:`~par4.simulation.results.SimulationResult` of each run
     when the batch was run with ``keep_series=True`` (None for failed runs).
     """
 

@@ -10,7 +10,7 @@ Conventions
 * The plate only translates; forearm i ends at P_Ci = X + R_tp u_i.
 * Loop closure for arm i: |P_Ci - P_Bi| = l_B.
 
-Every function takes the :class:`~par4.robot.Robot` first and is pure.
+Every function takes the :class:`~par4.model.robot.Robot` first and is pure.
 Shapes: X is (3,), q is (4,), matrices are (4, 3) with one row per arm.
 """
 
@@ -29,7 +29,7 @@ from par4.errors import (
     SingularPoseError,
     UnreachablePoseError,
 )
-from par4.robot import Robot
+from par4.model.robot import Robot
 
 __all__ = [
     "SINGULAR_JQ",

@@ -1,6 +1,6 @@
 """The compiled engine: the whole closed loop of one run in one numba kernel.
 
-It runs exactly the loop of :mod:`par4.simulate` (same model, controllers,
+It runs exactly the loop of :mod:`par4.simulation.loop` (same model, controllers,
 distribution, saturation, RK4, stop rules and recording), written as scalar
 loops over preallocated buffers so that a step allocates nothing.  The NumPy
 engine stays the reference it is tested against (``tests/test_engine.py``).
@@ -20,9 +20,9 @@ import numpy as np
 from numba import njit
 
 from par4.control import CONTROLLERS, SATURATION_MODES
-from par4.kinematics import SINGULAR_JQ
-from par4.results import Metrics, SimulationResult
-from par4.scenario import Scenario
+from par4.model.kinematics import SINGULAR_JQ
+from par4.simulation.results import Metrics, SimulationResult
+from par4.simulation.scenario import Scenario
 
 __all__ = ["simulate_compiled", "controller_code", "pack_gains", "reference_table", "run_kernel", "STATUS_CODES"]
 
@@ -443,7 +443,7 @@ def first_unreachable(geo, consts, ref, n):
 
 
 def _stop_message(code: int, info: np.ndarray, max_speed: float) -> str:
-    from par4.simulate import stop_message
+    from par4.simulation.loop import stop_message
 
     t, X, arm, val = info[0], info[1:4], int(info[4]), info[5]
     status = STATUS_CODES[code]
@@ -454,8 +454,8 @@ def _stop_message(code: int, info: np.ndarray, max_speed: float) -> str:
 
 def run_arrays(scenario: Scenario):
     """Run the kernel for a scenario; returns (arrays dict, samples, code, info, metrics vector)."""
-    from par4.kinematics import check_trajectory
-    from par4.simulate import check_start, initial_state
+    from par4.model.kinematics import check_trajectory
+    from par4.simulation.loop import check_start, initial_state
 
     s = scenario.settings
     robot = scenario.robot
@@ -493,7 +493,7 @@ def run_arrays(scenario: Scenario):
 
 
 def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:
-    """The metrics the kernel accumulated, as :class:`~par4.results.Metrics`."""
+    """The metrics the kernel accumulated, as :class:`~par4.simulation.results.Metrics`."""
     n = max(samples, 1)
     se = metrics[0:3]
     return Metrics(

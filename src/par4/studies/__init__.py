@@ -1,0 +1,1 @@
+"""Studies built on single runs: batches, the paper's reproduction and the validation against MuJoCo."""
