@@ -1,47 +1,65 @@
-"""Cost of one closed-loop RK4 step on the paper's scenario, three ways, measured in one run.
+"""Cost of one closed-loop RK4 step on the paper's scenario, measured in one run.
 
-* par4 compiled engine, full recording (every series the result holds);
+* par4's compiled loop, full recording (every series the result holds);
 * the floor: an allocation-free numba kernel of the same loop (model,
   controller, distribution, saturation, RK4, inline sinusoid) that records
   nothing, written here;
-* the NumPy reference engine.
+* the same loop run by the interpreter (``engine = "reference"``);
+* a user's controller (``examples/custom_controller.py``) against APD;
+* the MuJoCo plant; how the compiled cost grows with the horizon and the step.
 
-Also: how the compiled cost grows with the horizon and the step.
-Usage: python benchmarks/bench_step.py [--reference-steps N]
+Usage: python benchmarks/bench_step.py [--reference-steps N] [--repeat N]
 """
 
 import argparse
 import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
-from par4.control import APD, ANPD
-from par4.simulation.engine import _accel, _command, _model, geometry, pack_gains, controller_code
+from par4.control import ANPD, APD
+from par4.control.laws import anpd_law, apd_law
+from par4.model.terms import constants, geometry, model_terms, pinv_torques, plate_acceleration
+from par4.simulation import simulate
 from par4.simulation.scenario import Scenario
-from par4.simulation.loop import simulate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 @njit(cache=True)
 def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
     """The same closed loop with nothing recorded and the reference computed inline."""
-    R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], consts[6]
-    q = np.empty(4); qd = np.empty(4); J = np.empty((4, 3)); Jd = np.empty((4, 3))
-    M = np.empty((3, 3)); C = np.empty((3, 3)); G = np.empty((3, 3)); jqn = np.empty(4)
-    F = np.empty(3); tmp = np.empty(3); rhs = np.empty(3); acc = np.empty(3)
-    tau_cmd = np.zeros(4); tau = np.zeros(4); X = X0.copy(); V = V0.copy()
-    Xs = np.empty(3); Vs = np.empty(3); kx = np.empty((4, 3)); kv = np.empty((4, 3)); info = np.zeros(2)
-    ref = np.zeros((1, 9))
+    R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], \
+        consts[6]
+    m = geo.shape[0]
+    q, qd, jqn = np.empty(m), np.empty(m), np.empty(m)
+    J, Jd = np.empty((m, 3)), np.empty((m, 3))
+    M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    F, y, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    tau_cmd, tau = np.zeros(m), np.zeros(m)
+    X, V = X0.copy(), V0.copy()
+    Xs, Vs, kx, kv, info = np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.zeros(2)
+    Xr, Vr, Ar = np.zeros(3), np.zeros(3), np.zeros(3)
     for k in range(n):
         t = k * dt
         th = w * t + ph
-        ref[0, 0] = amp * math.sin(th); ref[0, 2] = cz
-        ref[0, 3] = amp * w * math.cos(th); ref[0, 6] = -amp * w * w * math.sin(th)
-        if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info) != 0:
+        Xr[0] = amp * math.sin(th)
+        Xr[2] = cz
+        Vr[0] = amp * w * math.cos(th)
+        Ar[0] = -amp * w * w * math.sin(th)
+        if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info) != 0:
             return k
-        _command(ctrl, gains, 0, tau_max, X, V, ref, 0, J, M, C, F, tmp, G, tau_cmd, tau)
-        _accel(J, M, C, V, tau, rhs, acc)
+        if ctrl == 0:
+            apd_law(t, X, V, Xr, Vr, Ar, M, C, gains, F)
+        else:
+            anpd_law(t, X, V, Xr, Vr, Ar, M, C, gains, F)
+        pinv_torques(J, F, G, y, tau_cmd)
+        for i in range(m):
+            tau[i] = min(max(tau_cmd[i], -tau_max), tau_max)
+        plate_acceleration(J, M, C, V, tau, rhs, acc)
         for i in range(3):
             kx[0, i] = V[i]
             kv[0, i] = acc[i]
@@ -50,9 +68,9 @@ def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
             for i in range(3):
                 Xs[i] = X[i] + h * kx[s - 1, i]
                 Vs[i] = V[i] + h * kv[s - 1, i]
-            if _model(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, info) != 0:
+            if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, info) != 0:
                 return k
-            _accel(J, M, C, Vs, tau, rhs, acc)
+            plate_acceleration(J, M, C, Vs, tau, rhs, acc)
             for i in range(3):
                 kx[s, i] = Vs[i]
                 kv[s, i] = acc[i]
@@ -73,18 +91,17 @@ def best_of(f, repeat):
 
 def floor_time(sc, repeat):
     r, s = sc.robot, sc.settings
-    consts = np.array([r.R_tp, r.R_b, r.l_A, r.l_B, r.I_tot, r.M_tot, r.tau_max])
     tr = sc.trajectory
-    args = (geometry(r), consts, controller_code(sc.controller), pack_gains(sc.controller), s.dt, s.n_steps,
-            np.array([-0.15, 0.0, -0.53]), np.zeros(3), tr.amplitude, 2 * math.pi * tr.frequency, tr.phase,
-            tr.centre[2])
+    args = (geometry(r), constants(r), 0 if sc.controller.name == "apd" else 1, sc.controller.packed_gains(), s.dt,
+            s.n_steps, np.array([-0.15, 0.0, -0.53]), np.zeros(3), tr.amplitude, 2 * math.pi * tr.frequency,
+            tr.phase, tr.centre[2])
     assert floor_kernel(*args) == s.n_steps
     return best_of(lambda: floor_kernel(*args), repeat)
 
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--reference-steps", type=int, default=1000)
+    ap.add_argument("--reference-steps", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=7)
     a = ap.parse_args()
     print("per closed-loop RK4 step, paper's scenario (sinusoid, 1 s, dt = 1e-4 s, 10 kHz ZOH)\n")
@@ -96,20 +113,38 @@ def main():
         t_comp = best_of(lambda: simulate(sc), a.repeat) / n
         t_floor = floor_time(sc, a.repeat) / n
         nref = a.reference_steps
+        simulate(sc, engine="reference", duration=1e-4)
         t_ref = best_of(lambda: simulate(sc, engine="reference", duration=nref * 1e-4), 1) / nref
         for name, t in [("compiled, full recording", t_comp), ("floor kernel, no recording", t_floor),
-                        ("NumPy reference", t_ref)]:
-            print(f"{ctrl.name:<10} {name:<34} {t * 1e6:>9.3f} {1 / t:>11.0f} {1e-4 / t:>11.1f}")
-        print(f"{'':<10} ratio compiled / floor = {t_comp / t_floor:.2f}  (target <= 1.5)")
-        print(f"{'':<10} ratio reference / compiled = {t_ref / t_comp:.0f}  (target >= 100)\n")
+                        ("interpreted (engine reference)", t_ref)]:
+            print(f"{ctrl.name:<10} {name:<34} {t * 1e6:>9.3f} {1 / t:>11.0f} {1e-4 / t:>11.2f}")
+        print(f"{'':<10} ratio compiled / floor = {t_comp / t_floor:.2f}  (target <= 1.3)")
+        print(f"{'':<10} ratio interpreted / compiled = {t_ref / t_comp:.0f}\n")
 
-    print("MuJoCo plant (same model of the robot, RK4 at 1e-4 s, 4 loop constraints)")
+    print("a user's controller (examples/custom_controller.py) against the built-in APD, interleaved")
+    from examples.custom_controller import SlidingPD
+
+    runs = {"apd": Scenario(controller=APD()), "sliding_pd": Scenario(controller=SlidingPD())}
+    for sc in runs.values():
+        simulate(sc, duration=1e-3)
+    best = {k: math.inf for k in runs}
+    for _ in range(a.repeat):
+        for k, sc in runs.items():
+            t0 = time.perf_counter()
+            simulate(sc)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    for k, t in best.items():
+        print(f"{k:<10} {'compiled, full recording':<34} {t / 1e4 * 1e6:>9.3f}")
+    print(f"{'':<10} ratio custom / APD = {best['sliding_pd'] / best['apd']:.2f}  (target <= 1.3)\n")
+
+    print("MuJoCo plant (same model of the robot, RK4 at 1e-4 s, n loop constraints)")
     from par4.plants.mujoco import MujocoPlant
 
+    sc = Scenario(controller=APD())
     plant = MujocoPlant(sc.robot)
     plant.reset([-0.15, 0.0, -0.53], [0.0, 0.0, 0.0])
     nmj = 5000
-    t_mj = best_of(lambda: plant.step(np.zeros(4), nmj), 3) / nmj
+    t_mj = best_of(lambda: plant.step(np.zeros(sc.robot.n), nmj), 3) / nmj
     sc_mj = Scenario(controller=APD()).replace(plant="mujoco", duration=0.2)
     simulate(sc_mj, duration=1e-3)
     t_loop = best_of(lambda: simulate(sc_mj), 2) / sc_mj.settings.n_steps

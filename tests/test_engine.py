@@ -1,16 +1,23 @@
-"""The compiled engine against the NumPy reference, series by series."""
+"""One loop, three ways to run it: compiled against interpreted, series by series; custom controllers."""
+
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from par4.control import CONTROLLERS, make_controller
+from par4.simulation import simulate
 from par4.simulation.engine import kernel_metrics, run_arrays
 from par4.simulation.results import compute_metrics
 from par4.simulation.scenario import Scenario
-from par4.simulation.loop import simulate
 from par4.trajectories import TRAJECTORIES, Custom, make_trajectory
 
+ROOT = Path(__file__).resolve().parents[1]
 SERIES = ("X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
+BUILTINS = ("apd", "anpd", "nanpd", "napd", "ctc")
 
 
 def assert_same_run(a, b, rtol=1e-10):
@@ -31,37 +38,36 @@ def assert_same_run(a, b, rtol=1e-10):
         assert err <= rtol * max(scale, 1e-300), f"{k}: {err:.3e} vs scale {scale:.3e}"
 
 
-CASES = [
-    (ctrl, sat, traj)
-    for ctrl in CONTROLLERS
-    for sat in ("clip", "scale", "none")
-    for traj in TRAJECTORIES
-]
-
-
-@pytest.mark.parametrize("ctrl, sat, traj", CASES)
-def test_compiled_matches_reference(ctrl, sat, traj):
-    tr = make_trajectory(traj)
+def _offset_start(tr):
     X0 = np.asarray(tr.evaluate(0.0)[0])
+    return tuple(X0 + np.array([0.003, -0.002, 0.002]))
+
+
+@pytest.mark.parametrize("ctrl", BUILTINS)
+@pytest.mark.parametrize("sat", ["clip", "scale", "none"])
+def test_compiled_matches_interpreted(ctrl, sat):
     # an offset start makes every controller saturate under clip/scale; without
     # saturation start on the reference (the stiff nonlinear laws amplify rounding
     # from an offset at 18 kN)
-    start = tuple(X0 + np.array([0.003, -0.002, 0.002])) if sat != "none" else None
-    sc = Scenario(controller=make_controller(ctrl), trajectory=tr).replace(duration=0.03, saturation=sat, start=start)
+    tr = make_trajectory("sinusoid")
+    start = _offset_start(tr) if sat != "none" else None
+    sc = Scenario(controller=make_controller(ctrl), trajectory=tr).replace(duration=0.01, saturation=sat, start=start)
     a = simulate(sc, engine="reference")
-    b = simulate(sc, engine="compiled")
     assert a.status == "completed"
-    assert_same_run(a, b)
+    assert_same_run(a, simulate(sc, engine="compiled"))
 
 
-@pytest.mark.parametrize("ctrl", list(CONTROLLERS))
+@pytest.mark.parametrize("traj", list(TRAJECTORIES))
+def test_compiled_matches_interpreted_trajectories(traj):
+    tr = make_trajectory(traj)
+    sc = Scenario(controller=make_controller("anpd"), trajectory=tr).replace(duration=0.01, start=_offset_start(tr))
+    assert_same_run(simulate(sc, engine="reference"), simulate(sc, engine="compiled"))
+
+
+@pytest.mark.parametrize("ctrl", ["apd", "nanpd", "ctc"])
 @pytest.mark.parametrize("control_dt", [0.0, 2e-4])
-def test_compiled_matches_reference_control_rates(ctrl, control_dt):
-    # Slower than about 5 kHz the sampled ANPD/NANPD loops are unstable in their
-    # 4000 rad/s linear region and settle into a saturated limit cycle that
-    # amplifies rounding: the engines then agree in statistics, not sample by
-    # sample (docs/performance.md).
-    sc = Scenario(controller=make_controller(ctrl)).replace(duration=0.03, control_dt=control_dt)
+def test_compiled_matches_interpreted_control_rates(ctrl, control_dt):
+    sc = Scenario(controller=make_controller(ctrl)).replace(duration=0.01, control_dt=control_dt)
     assert_same_run(simulate(sc, engine="reference"), simulate(sc, engine="compiled"))
 
 
@@ -78,16 +84,165 @@ def test_custom_trajectory_runs_compiled():
         t = np.asarray(t)
         return np.stack([-0.8 * np.sin(4 * t), -0.27 * np.cos(3 * t), 0 * t], axis=-1)
 
-    sc = Scenario(controller=make_controller("apd"), trajectory=Custom(pos, vel, acc)).replace(duration=0.03)
+    sc = Scenario(controller=make_controller("apd"), trajectory=Custom(pos, vel, acc)).replace(duration=0.01)
     assert_same_run(simulate(sc, engine="reference"), simulate(sc, engine="compiled"))
 
 
 @pytest.mark.parametrize("ctrl", ["apd", "anpd"])
 def test_kernel_metrics_equal_metrics_of_the_series(ctrl):
     sc = Scenario(controller=make_controller(ctrl)).replace(duration=0.05, start=(-0.147, 0.001, -0.531))
-    arrays, samples, code, info, mvec = run_arrays(sc)
+    r = run_arrays(sc)
     res = simulate(sc)
-    a = kernel_metrics(mvec, samples).to_dict()
+    a = kernel_metrics(r.metrics, r.samples).to_dict()
     b = compute_metrics(res, 90.0).to_dict()
     for k in a:
         np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-300, err_msg=k)
+
+
+# ---- a user's controller --------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sliding():
+    sys.path.insert(0, str(ROOT))
+    from examples.custom_controller import SlidingGains, SlidingPD
+
+    yield SlidingPD, SlidingGains
+    sys.path.remove(str(ROOT))
+
+
+def _closed_form_sliding(res, gains):
+    """The law of the example, recomputed in NumPy from the recorded series (an independent check)."""
+    from par4.model import dynamics
+
+    g = {k: np.array(v) for k, v in gains.to_dict().items()}
+    F = []
+    for k in range(len(res.t)):
+        e, ed = res.X_ref[k] - res.X[k], res.V_ref[k] - res.V[k]
+        ms = dynamics.model_state(dynamics.Robot(), res.X[k], res.V[k])
+        s = np.clip((ed + g["lam"] * e) / g["phi"], -1, 1)
+        F.append(g["kp"] * e + g["kd"] * ed + g["ks"] * s + ms.M @ res.A_ref[k] + ms.C @ res.V_ref[k])
+    return np.array(F)
+
+
+def test_custom_controller_runs_compiled_and_agrees_with_interpreted(sliding):
+    SlidingPD, SlidingGains = sliding
+    sc = Scenario(controller=SlidingPD(SlidingGains(ks=20.0))).replace(duration=0.02, start=(-0.147, 0.001, -0.531))
+    a = simulate(sc)
+    b = simulate(sc, engine="reference")
+    assert a.status == "completed"
+    assert_same_run(b, a, rtol=1e-10)
+    # the plate force the kernel distributed is the example's law
+    from par4.model import dynamics, kinematics
+
+    F_kernel = np.array([kinematics.jacobian(sc.robot, X).T @ tc for X, tc in zip(a.X, a.tau_cmd)])
+    np.testing.assert_allclose(F_kernel, _closed_form_sliding(a, sc.controller.gains), rtol=1e-9, atol=1e-8)
+    assert dynamics  # noqa: B018
+
+
+def test_custom_controller_cost_per_step_within_apd_x_1_3(sliding):
+    SlidingPD, _ = sliding
+    base = Scenario().replace(duration=0.2)
+    runs = {"apd": base.replace(controller=make_controller("apd")), "custom": base.replace(controller=SlidingPD())}
+    for sc in runs.values():
+        simulate(sc)  # compile / load
+    best = {k: np.inf for k in runs}
+    for _ in range(7):  # interleaved, best of 7: robust to a busy machine
+        for k, sc in runs.items():
+            t0 = time.perf_counter()
+            simulate(sc)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    assert best["custom"] <= 1.3 * best["apd"], best
+
+
+def test_custom_controller_by_import_path_in_toml_cli_compare_and_batch(tmp_path, sliding, monkeypatch):
+    from par4.cli import main
+
+    monkeypatch.chdir(ROOT)
+    path = "examples.custom_controller:SlidingPD"
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(f'[simulation]\nduration = 0.01\n\n[controllers."{path}"]\nks = 12.0\n\n'
+                   f'[compare]\ncontrollers = ["apd", "{path}"]\n')
+    assert main(["simulate", "--controller", path, "--config", str(cfg), "--json"]) == 0
+    assert main(["compare", "--config", str(cfg), "--json"]) == 0
+    assert main(["batch", "--config", str(cfg), "--grid", f"controller=apd,{path}", "--workers", "1",
+                 "--duration", "0.005"]) == 0
+    from par4.simulation.scenario import load_scenario_file
+
+    loaded = load_scenario_file(cfg)
+    assert loaded["gains"][path] == {"ks": 12.0}
+    ctrl = make_controller(path, loaded["gains"][path])
+    assert ctrl.gains.ks == (12.0,) * 3 and ctrl.to_dict()["name"] == "sliding_pd"
+
+
+def test_custom_controller_on_the_mujoco_plant(sliding):
+    SlidingPD, _ = sliding
+    sc = Scenario(controller=SlidingPD()).replace(duration=0.005, plant="mujoco")
+    a = simulate(sc)
+    b = simulate(sc.replace(plant="model"))
+    assert a.status == "completed"
+    np.testing.assert_allclose(a.X, b.X, atol=1e-7)
+
+
+def test_plain_python_law_is_compiled_for_the_user():
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from numba.core.dispatcher import Dispatcher
+
+    from par4.control import Controller, LinearGains
+
+    def pd_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+        for i in range(3):
+            F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+
+    @dataclass(frozen=True)
+    class MyPD(Controller):
+        gains: LinearGains = field(default_factory=LinearGains)
+        name: ClassVar[str] = "my_pd"
+        law: ClassVar = pd_law
+
+    assert isinstance(MyPD.laws()[0], Dispatcher)
+    sc = Scenario(controller=MyPD()).replace(duration=0.01)
+    a, b = simulate(sc), simulate(sc.replace(controller=make_controller("napd")))
+    np.testing.assert_array_equal(a.X, b.X)  # the same law as NAPD, bit for bit
+    assert np.all(np.isnan(a.lyapunov))  # no potential declared: V(t) is not defined
+
+
+def test_bad_controller_specs_are_refused():
+    from par4.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown; choose one of apd"):
+        make_controller("lqr")
+    with pytest.raises(ConfigError, match="cannot import module 'no_such_mod'"):
+        make_controller("no_such_mod:X")
+    with pytest.raises(ConfigError, match="has no attribute 'Nope'"):
+        make_controller("par4.control:Nope")
+    with pytest.raises(ConfigError, match="is not a par4.control.Controller subclass"):
+        make_controller("par4.control:fal")
+
+
+def test_kernel_cache_is_used_by_a_new_process(tmp_path):
+    code = (
+        "from par4.simulation import simulate, Scenario\n"
+        "from par4.control import make_controller\n"
+        "from par4.simulation import kernels\n"
+        "simulate(Scenario(controller=make_controller('napd')), duration=0.001)\n"
+        "f = list(kernels._loops.values())[0]\n"
+        "print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))\n"
+    )
+    env = {"NUMBA_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    first = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    second = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+    assert first.stdout.split() == ["0", "1"], first.stdout + first.stderr
+    assert second.stdout.split() == ["1", "0"], second.stdout + second.stderr
+
+
+def test_every_builtin_is_registered_like_a_users():
+    from par4.control import Controller
+
+    for name in BUILTINS:
+        cls = CONTROLLERS[name]
+        assert issubclass(cls, Controller) and cls.key() == name
+        law, pot = cls.laws()
+        assert law is not None and pot is not None

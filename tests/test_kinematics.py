@@ -160,7 +160,7 @@ def test_ill_conditioned_pose_warns(robot):
 
 def test_fk_refuses_inconsistent_and_bad_angles(robot):
     q = k.inverse_kinematics(robot, [0.0, 0.0, -0.55])
-    with pytest.raises(ForwardKinematicsError, match="no plate pose closes all four loops"):
+    with pytest.raises(ForwardKinematicsError, match="no plate pose closes all the loops"):
         k.forward_kinematics(robot, q + np.array([0.3, 0, 0, 0]))
     with pytest.raises(ForwardKinematicsError, match="4 finite joint angles"):
         k.forward_kinematics(robot, [0.0, np.inf, 0.0, 0.0])

@@ -11,7 +11,7 @@ from par4.errors import ConfigError
 from par4.plants.mujoco import MujocoOptions, MujocoPlant, build_mjcf, options_from_pairs
 from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 from par4.studies.validation import open_loop_agreement, random_states
 
 mujoco = pytest.importorskip("mujoco")

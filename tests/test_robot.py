@@ -37,7 +37,7 @@ def test_frozen_and_replace():
         ({"tau_max": math.inf}, r"robot.tau_max = inf: expected a finite number"),
         ({"R_tp": 0.4}, r"robot.R_tp = 0.4: expected a value < R_b = 0.35"),
         ({"l_B": 0.05, "l_A": 0.1}, r"robot.l_B = 0.05: the forearm is too short"),
-        ({"alpha": (0, 1, 2)}, r"robot.alpha = \(0, 1, 2\): expected 4 finite angles"),
+        ({"alpha": (0, 1)}, r"robot.alpha = \(0, 1\): expected 3 or more finite motor-axis angles"),
         ({"l_B": "long"}, r"robot.l_B = 'long': expected a number"),
     ],
 )

@@ -8,7 +8,7 @@ from par4.model import dynamics
 from par4.control import APD, NANPD, ANPD, make_controller
 from par4.errors import ConfigError, UnreachablePoseError
 from par4.simulation.scenario import Scenario, Settings
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 from par4.trajectories import PointToPoint, Sinusoid
 
 

@@ -33,10 +33,10 @@ def parse_vector(text: str, name: str, n: int = 3) -> np.ndarray:
     return np.array(vals)
 
 
-def _load_robot(path):
-    from par4.model.robot import Robot
+def _load_robot(spec):
+    from par4.model.robot import load_robot
 
-    return Robot() if path is None else Robot.load(path)
+    return load_robot(spec)
 
 
 # ---- inspect ---------------------------------------------------------------
@@ -130,9 +130,9 @@ _HEADER = (f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e
 
 
 def _simulate(args) -> int:
-    from par4.simulation.loop import simulate
+    from par4.simulation import simulate
 
-    sc, _ = _scenario(args, args.controller.lower())
+    sc, _ = _scenario(args, args.controller)
     res = simulate(sc)
     summ = res.summary()
     if args.out:
@@ -153,11 +153,11 @@ def _simulate(args) -> int:
 
 def _compare(args) -> int:
     from par4.control import CONTROLLERS
-    from par4.simulation.loop import simulate
+    from par4.simulation import simulate
 
     _, cfg = _scenario(args, "apd")
     if args.controllers:
-        names = [n.strip().lower() for n in args.controllers.split(",") if n.strip()]
+        names = [n.strip() for n in args.controllers.split(",") if n.strip()]
     elif cfg and cfg["controllers"]:
         names = cfg["controllers"]
     else:
@@ -168,7 +168,7 @@ def _compare(args) -> int:
         res = simulate(sc)
         out[name] = res.summary()
         if args.out:
-            res.save(f"{args.out}/{name}")
+            res.save(f"{args.out}/{sc.controller.name}")
     if args.json:
         print(json.dumps(out))
     else:
@@ -241,7 +241,7 @@ def _render(args) -> int:
     if args.frames:
         from par4.control import make_controller
         from par4.simulation.scenario import Scenario
-        from par4.simulation.loop import simulate
+        from par4.simulation import simulate
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
         frames = render_frames(res, f"{args.out}/frames", n_frames=args.frames)
@@ -261,11 +261,13 @@ def _add_run_options(sp, *, many=False):
     if many is None:  # batch: the base controller
         sp.add_argument("--controller", dest="controller_name", default=None, help="base controller (anpd)")
     elif many:
-        sp.add_argument("--controllers", default=None, help="comma-separated names (default: all)")
+        sp.add_argument("--controllers", default=None,
+                        help="comma-separated names or MODULE:CLASS (default: the built-ins)")
     else:
-        sp.add_argument("--controller", required=True, help="apd | anpd | nanpd | napd | ctc")
+        sp.add_argument("--controller", required=True,
+                        help="apd | anpd | nanpd | napd | ctc, or MODULE:CLASS of your own (docs/architecture.md)")
     sp.add_argument("--config", default=None, help="scenario TOML file")
-    sp.add_argument("--robot", default=None, help="robot TOML file")
+    sp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
     sp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
     sp.add_argument("--duration", type=float, default=None, help="horizon [s] (1)")
     sp.add_argument("--dt", type=float, default=None, help="RK4 step [s] (1e-4)")
@@ -297,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("inspect", help="kinematics and dynamics at one plate state")
     sp.add_argument("--pose", default="-0.15,0,-0.53", help="plate position X,Y,Z [m]")
     sp.add_argument("--velocity", default=None, help="plate velocity VX,VY,VZ [m/s]")
-    sp.add_argument("--robot", default=None, help="robot TOML file (default: Table 1)")
+    sp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (Table 1, default), delta3")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_inspect)
 
@@ -327,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
     sp.add_argument("--out", default="render", help="output directory")
     sp.add_argument("--pose", default="-0.15,0,-0.53", help="plate position of the still X,Y,Z [m]")
-    sp.add_argument("--robot", default=None, help="robot TOML file")
+    sp.add_argument("--robot", default=None, help="robot TOML file or name: par4, delta3")
     sp.add_argument("--frames", type=int, default=0, help="also write N frames of a run")
     sp.add_argument("--controller", default="apd", help="controller of the run the frames show")
     sp.add_argument("--duration", type=float, default=0.34, help="duration of that run [s]")

@@ -1,4 +1,32 @@
-"""Controllers: Han's fal gain (eq 20), APD/ANPD (eq 49), NANPD (eq 50), the baselines, saturation."""
+"""Controllers: Han's fal gain (eq 20), APD/ANPD (eq 49), NANPD (eq 50), the baselines, saturation.
 
-from par4.control.controllers import *  # noqa: F403
-from par4.control.controllers import __all__  # noqa: F401
+* :mod:`par4.control.laws` -- the laws themselves (compiled functions);
+* :mod:`par4.control.controllers` -- gains, the Controller base, the registry;
+* :mod:`par4.control.saturation` -- torque limits.
+"""
+
+from par4.control.controllers import (
+    ANPD,
+    APD,
+    CONTROLLERS,
+    CTC,
+    NANPD,
+    NAPD,
+    Controller,
+    Gains,
+    LinearGains,
+    ModelTerms,
+    NonlinearGains,
+    make_controller,
+    register,
+    resolve_controller,
+)
+from par4.control.laws import fal, fal_integral, linear_potential, fal_potential, nonlinear_gain
+from par4.control.saturation import SATURATION_MODES, saturate
+
+__all__ = [
+    "fal", "fal_integral", "nonlinear_gain", "linear_potential", "fal_potential",
+    "Gains", "LinearGains", "NonlinearGains", "ModelTerms", "Controller",
+    "APD", "ANPD", "NANPD", "NAPD", "CTC", "CONTROLLERS", "register", "resolve_controller", "make_controller",
+    "SATURATION_MODES", "saturate",
+]

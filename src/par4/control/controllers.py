@@ -1,110 +1,57 @@
-"""Controllers: Han's fal gain (eq 20), APD/ANPD (eq 49), NANPD (eq 50) and baselines.
+"""Controllers: a gains dataclass and a compiled law, registered by name.
 
-A controller is a frozen dataclass of gains with one method,
-``force(t, X, V, ref, terms) -> F``: the plate force [N] wanted at time t for
-plate position X and velocity V, given the reference ``ref = (X_d, X_d', X_d'')``
-and the model terms at the current state (``terms.M``, ``terms.C``).  The
-shared torque distribution (eq 18) and saturation turn F into motor torques;
-the controller knows nothing of the motors.
+A controller is a frozen dataclass with one field, ``gains`` (a frozen
+:class:`Gains` dataclass whose fields are numbers or 3-vectors, one value
+per axis), and three class attributes: ``name``, ``law`` and, optionally,
+``potential`` (the laws' signatures are in :mod:`par4.control.laws`).  The
+built-in APD, ANPD, NANPD, NAPD and CTC are defined exactly the way a user
+defines their own (``examples/custom_controller.py``)::
 
-Sign convention of the paper: e = X_d - X, e' = X_d' - X'.
+    @register
+    @dataclass(frozen=True)
+    class MyPD(Controller):
+        gains: MyGains = field(default_factory=MyGains)
+        name: ClassVar[str] = "my_pd"
+        law: ClassVar = my_law            # numba function or plain Python (compiled for you)
+        potential: ClassVar = linear_potential   # optional, for V(t)
+
+The shared torque distribution (eq 18) and saturation turn the plate force
+into motor torques; a controller knows nothing of the motors.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import inspect
+import sys
 from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
+from numba import njit
+from numba.core.dispatcher import Dispatcher
 
+from par4.control import laws
 from par4.errors import ConfigError
 
 __all__ = [
-    "fal",
-    "fal_integral",
-    "nonlinear_gain",
+    "Gains",
     "LinearGains",
     "NonlinearGains",
     "ModelTerms",
+    "Controller",
     "APD",
     "ANPD",
     "NANPD",
     "NAPD",
     "CTC",
     "CONTROLLERS",
+    "register",
+    "resolve_controller",
     "make_controller",
-    "SATURATION_MODES",
-    "saturate",
 ]
-
-
-# ---- Han's nonlinear function ---------------------------------------------
-
-
-def fal(x, alpha, delta):
-    """Han's nonlinear function, eq (20).
-
-    fal(x) = |x|^alpha sign(x)       for |x| >  delta
-             x delta^(alpha - 1)     for |x| <= delta
-
-    The two branches meet at |x| = delta (both give delta^alpha sign x).
-    With delta = 0 the linear region shrinks to the point x = 0, where
-    fal = 0: the pure power law, finite everywhere but, for alpha < 1, not
-    Lipschitz at 0 (its slope there is infinite).
-
-    Parameters
-    ----------
-    x : array_like
-        Error or error rate.
-    alpha, delta : array_like
-        Broadcast against x; alpha > 0, delta >= 0.
-    """
-    x, alpha, delta = np.broadcast_arrays(
-        np.asarray(x, dtype=float), np.asarray(alpha, dtype=float), np.asarray(delta, dtype=float)
-    )
-    ax = np.abs(x)
-    outer = ax > delta
-    with np.errstate(divide="ignore", invalid="ignore"):
-        nonlin = np.power(ax, alpha) * np.sign(x)
-        lin = x * np.power(np.where(delta > 0, delta, 1.0), alpha - 1.0)
-    out = np.where(outer, nonlin, np.where(delta > 0, lin, 0.0))
-    return out[()] if out.ndim == 0 else out
-
-
-def nonlinear_gain(x, k, alpha, delta):
-    """The gain K(x) of eqs (26)-(27): k |x|^(alpha-1) outside delta, k delta^(alpha-1) inside.
-
-    K(x) x = k fal(x, alpha, delta).  With delta = 0 the gain at x = 0 is
-    unbounded for alpha < 1; it only ever multiplies x = 0 there, so par4
-    returns 0 at that point rather than inf (the product, the force, is 0
-    either way and stays finite).
-    """
-    x, k, alpha, delta = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, k, alpha, delta)))
-    ax = np.abs(x)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        outer = k * np.power(ax, alpha - 1.0)
-        inner = k * np.power(np.where(delta > 0, delta, 1.0), alpha - 1.0)
-    out = np.where(ax > delta, outer, np.where(delta > 0, inner, 0.0))
-    return out[()] if out.ndim == 0 else out
-
-
-def fal_integral(x, alpha, delta):
-    """Phi(x) = integral_0^x fal(s) ds, the potential of eq (38), >= 0.
-
-    Inside delta: x^2 delta^(alpha-1) / 2; outside:
-    delta^(alpha+1)/2 + (|x|^(alpha+1) - delta^(alpha+1)) / (alpha+1).
-    """
-    x, alpha, delta = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, alpha, delta)))
-    ax = np.abs(x)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dpos = np.where(delta > 0, delta, 1.0)
-        inner = 0.5 * ax * ax * np.power(dpos, alpha - 1.0)
-        d1 = np.where(delta > 0, np.power(dpos, alpha + 1.0), 0.0)
-        outer = 0.5 * d1 + (np.power(ax, alpha + 1.0) - d1) / (alpha + 1.0)
-    out = np.where(ax > delta, outer, np.where(delta > 0, inner, 0.0))
-    return out[()] if out.ndim == 0 else out
-
-
 # ---- gains ----------------------------------------------------------------
 
 
@@ -124,24 +71,39 @@ def _vec3(name: str, value, *, positive: bool = False, nonneg: bool = False, upp
     return tuple(float(a) for a in arr)
 
 
-class _Gains:
-    """Shared helpers: per-axis vectors, validated on construction."""
+@dataclass(frozen=True)
+class Gains:
+    """Base of every gains dataclass: each field a number or 3 numbers (x, y, z), made a 3-tuple.
 
-    _spec: ClassVar[dict[str, dict]] = {}
+    Subclass it with frozen dataclass fields; ``limits`` (a class attribute)
+    may give per-field checks, ``{"kp": {"positive": True}, "alpha": {"upper": 2.0}}``
+    (keys ``positive``, ``nonneg``, ``upper``).  Every field must be finite.
+    The compiled law sees the gains as :meth:`packed`: one row per field, in
+    declaration order, one column per axis.
+    """
+
+    limits: ClassVar[dict[str, dict]] = {}
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            object.__setattr__(self, f.name, _vec3(f"gains.{f.name}", getattr(self, f.name), **self._spec[f.name]))
+            object.__setattr__(self, f.name, _vec3(f"gains.{f.name}", getattr(self, f.name),
+                                                   **self.limits.get(f.name, {})))
 
     def array(self, name: str) -> np.ndarray:
+        """One field as a (3,) array."""
         return np.array(getattr(self, name))
 
+    def packed(self) -> np.ndarray:
+        """(k, 3) float array: row j is field j (declaration order), column i axis i."""
+        return np.array([getattr(self, f.name) for f in fields(self)], dtype=float).reshape(-1, 3)
+
     def to_dict(self) -> dict[str, list[float]]:
+        """Plain dict, field -> [x, y, z]."""
         return {f.name: list(getattr(self, f.name)) for f in fields(self)}
 
 
 @dataclass(frozen=True)
-class LinearGains(_Gains):
+class LinearGains(Gains):
     """Constant PD gains per axis.
 
     Parameters
@@ -154,11 +116,11 @@ class LinearGains(_Gains):
 
     kp: Any = 2e4
     kd: Any = 150.0
-    _spec: ClassVar = {"kp": {"positive": True}, "kd": {"positive": True}}
+    limits: ClassVar = {"kp": {"positive": True}, "kd": {"positive": True}}
 
 
 @dataclass(frozen=True)
-class NonlinearGains(_Gains):
+class NonlinearGains(Gains):
     """Gains of the nonlinear PD, eqs (24)-(27): K_p(e) e = k_p fal(e, alpha1, delta1).
 
     Defaults are Table 2 except delta_y: the paper prints delta1_y = delta2_y = 0,
@@ -183,7 +145,7 @@ class NonlinearGains(_Gains):
     alpha2: Any = 0.5
     delta1: Any = (9e-4, 9e-4, 3e-4)
     delta2: Any = (416e-4, 416e-4, 324e-4)
-    _spec: ClassVar = {
+    limits: ClassVar = {
         "kp": {"positive": True},
         "kd": {"positive": True},
         "alpha1": {"positive": True, "upper": 2.0},
@@ -202,98 +164,194 @@ class NonlinearGains(_Gains):
 
 
 class ModelTerms(NamedTuple):
-    """Model quantities at the controller's sample of the state."""
+    """Model quantities a law sees at the controller's sample of the state."""
 
     M: np.ndarray  # (3, 3) mass matrix [kg]
     C: np.ndarray  # (3, 3) Coriolis matrix [kg/s]
 
 
-def _errors(X, V, ref):
-    Xr, Vr, _ = ref
-    return Xr - X, Vr - V
+def _static(cls, name):
+    v = inspect.getattr_static(cls, name, None)
+    return v.__func__ if isinstance(v, staticmethod) else v
+
+
+def _compiled(f, where: str):
+    if f is None or isinstance(f, Dispatcher):
+        return f
+    if not callable(f):
+        raise ConfigError(f"{where} = {f!r}: expected a function (a numba @njit function or plain Python)")
+    return njit(cache=True, error_model="numpy")(f)
 
 
 @dataclass(frozen=True)
-class _PD:
-    """Common parts: the feedback law and the potential of eq (39)."""
+class Controller:
+    """Base of every controller: ``gains`` plus the class attributes ``name``, ``law``, ``potential``.
 
+    Parameters
+    ----------
+    gains : Gains
+        The controller's gains (a subclass declares the type and default).
+
+    Notes
+    -----
+    ``law(t, X, V, Xr, Vr, Ar, M, C, g, F)`` writes the plate force F (3,)
+    [N]; ``potential(e, ed, g) -> (P, dP/dt)`` is the position part of the
+    Lyapunov function V = 1/2 e'^T M e' + P(e) of eq (39).  Without a
+    potential the recorded V(t) and V'(t) are NaN.  A plain Python law is
+    compiled with numba when the class is defined.
+    """
+
+    gains: Gains = field(default_factory=Gains)
     name: ClassVar[str] = ""
-    augmented: ClassVar[bool] = False
-    nonlinear: ClassVar[bool] = False
+    law: ClassVar[Any] = None
+    potential: ClassVar[Any] = None
 
-    def feedback(self, e, ed) -> np.ndarray:
-        g = self.gains
-        if self.nonlinear:
-            # K_p(e) e + K_d(e') e' = k_p fal(e) + k_d fal(e'), eqs (23)-(27)
-            return g.array("kp") * fal(e, g.array("alpha1"), g.array("delta1")) + g.array("kd") * fal(
-                ed, g.array("alpha2"), g.array("delta2")
-            )
-        return g.array("kp") * e + g.array("kd") * ed
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        law = _static(cls, "law")
+        if law is None:
+            return
+        cls.law = staticmethod(_compiled(law, f"{cls.__qualname__}.law"))  # type: ignore[assignment]
+        pot = _static(cls, "potential")
+        cls.potential = staticmethod(_compiled(pot, f"{cls.__qualname__}.potential"))  # type: ignore[assignment]
 
-    def force(self, t, X, V, ref, terms: ModelTerms) -> np.ndarray:
-        e, ed = _errors(X, V, ref)
-        F = self.feedback(e, ed)
-        if self.augmented:
-            # dynamic compensation along the reference, eq (22)
-            F = F + terms.M @ ref[2] + terms.C @ ref[1]
+    @classmethod
+    def laws(cls) -> tuple[Any, Any]:
+        """(law, potential or None), as numba dispatchers."""
+        return _static(cls, "law"), _static(cls, "potential")
+
+    @classmethod
+    def key(cls) -> str:
+        """How scenario files and the CLI name this controller: its registered name or ``module:Class``."""
+        if CONTROLLERS.get(cls.name) is cls:
+            return cls.name
+        return f"{cls.__module__}:{cls.__qualname__}"
+
+    @classmethod
+    def law_fingerprint(cls) -> str:
+        """A hash of the source files of the law and the potential (names a compiled kernel in the cache)."""
+        h = hashlib.sha1()
+        for f in cls.laws():
+            if f is None:
+                h.update(b"none")
+                continue
+            py = f.py_func
+            h.update(f"{py.__module__}:{py.__qualname__}".encode())
+            try:
+                h.update(Path(inspect.getfile(py)).read_bytes())
+            except (OSError, TypeError):
+                h.update(py.__code__.co_code)
+        return h.hexdigest()[:16]
+
+    @property
+    def nonlinear(self) -> bool:
+        """Whether the gains are those of the nonlinear laws (alpha, delta per axis)."""
+        return isinstance(self.gains, NonlinearGains)
+
+    def packed_gains(self) -> np.ndarray:
+        """The gains as the law sees them, (k, 3)."""
+        return self.gains.packed()
+
+    def force(self, t, X, V, ref, terms) -> np.ndarray:
+        """The plate force [N] of the law at (t, X, V), reference (X_d, X_d', X_d''), model terms (.M, .C)."""
+        F = np.empty(3)
+        law, _ = self.laws()
+        f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
+        law(float(t), f64(X), f64(V), f64(ref[0]), f64(ref[1]), f64(ref[2]), f64(terms.M), f64(terms.C),
+            self.packed_gains(), F)
         return F
 
-    def potential(self, e) -> float:
+    def potential_terms(self, e, ed) -> tuple[float, float]:
+        """(P(e), dP/dt) of eq (39); NaN without a potential."""
+        _, pot = self.laws()
+        if pot is None:
+            return float("nan"), float("nan")
+        P, Pd = pot(np.ascontiguousarray(e, dtype=float), np.ascontiguousarray(ed, dtype=float), self.packed_gains())
+        return float(P), float(Pd)
+
+    def potential_value(self, e) -> float:
         """integral_0^e eta^T K_p(eta) d eta, eq (38)."""
-        g = self.gains
-        if self.nonlinear:
-            return float(np.sum(g.array("kp") * fal_integral(e, g.array("alpha1"), g.array("delta1"))))
-        return float(0.5 * np.sum(g.array("kp") * e * e))
+        return self.potential_terms(e, np.zeros(3))[0]
 
     def potential_rate(self, e, ed) -> float:
-        """d/dt of :meth:`potential`: e'^T K_p(e) e."""
-        g = self.gains
-        if self.nonlinear:
-            return float(np.sum(g.array("kp") * fal(e, g.array("alpha1"), g.array("delta1")) * ed))
-        return float(np.sum(g.array("kp") * e * ed))
+        """d/dt of :meth:`potential_value`: e'^T K_p(e) e."""
+        return self.potential_terms(e, ed)[1]
 
     def to_dict(self) -> dict:
-        return {"name": self.name, **self.gains.to_dict()}
+        """{"name": key, **gains}."""
+        return {"name": self.key(), **self.gains.to_dict()}
 
 
+#: The registry of controllers, by name.
+CONTROLLERS: dict[str, type[Controller]] = {}
+
+
+def register(cls: type[Controller]) -> type[Controller]:
+    """Add a controller class to :data:`CONTROLLERS` under ``cls.name`` (usable as a decorator).
+
+    Raises
+    ------
+    ConfigError
+        If the class has no name or law, or the name is taken by another class.
+    """
+    if not (isinstance(cls, type) and issubclass(cls, Controller)):
+        raise ConfigError(f"register({cls!r}): expected a subclass of par4.control.Controller")
+    if not cls.name or cls.laws()[0] is None:
+        raise ConfigError(f"register({cls.__qualname__}): a controller needs a name and a law")
+    old = CONTROLLERS.get(cls.name)
+    if old is not None and old is not cls and old.key() != f"{cls.__module__}:{cls.__qualname__}":
+        raise ConfigError(f"controller name {cls.name!r} is already registered for {old.__module__}.{old.__qualname__}")
+    CONTROLLERS[cls.name] = cls
+    return cls
+
+
+@register
 @dataclass(frozen=True)
-class APD(_PD):
+class APD(Controller):
     """Augmented PD, eq (49) with constant gains: F = M X_d'' + C X_d' + K_p e + K_d e'."""
 
     gains: LinearGains = field(default_factory=LinearGains)
     name: ClassVar[str] = "apd"
-    augmented: ClassVar[bool] = True
+    law: ClassVar = laws.apd_law
+    potential: ClassVar = laws.linear_potential
 
 
+@register
 @dataclass(frozen=True)
-class ANPD(_PD):
+class ANPD(Controller):
     """Augmented nonlinear PD, eq (49): F = M X_d'' + C X_d' + K_p(e) e + K_d(e') e'."""
 
     gains: NonlinearGains = field(default_factory=NonlinearGains)
     name: ClassVar[str] = "anpd"
-    augmented: ClassVar[bool] = True
-    nonlinear: ClassVar[bool] = True
+    law: ClassVar = laws.anpd_law
+    potential: ClassVar = laws.fal_potential
 
 
+@register
 @dataclass(frozen=True)
-class NANPD(_PD):
+class NANPD(Controller):
     """Non-augmented nonlinear PD, eq (50): F = K_p(e) e + K_d(e') e'."""
 
     gains: NonlinearGains = field(default_factory=NonlinearGains)
     name: ClassVar[str] = "nanpd"
-    nonlinear: ClassVar[bool] = True
+    law: ClassVar = laws.nanpd_law
+    potential: ClassVar = laws.fal_potential
 
 
+@register
 @dataclass(frozen=True)
-class NAPD(_PD):
+class NAPD(Controller):
     """Plain PD, eq (50) with constant gains: F = K_p e + K_d e' (APD's gains)."""
 
     gains: LinearGains = field(default_factory=LinearGains)
     name: ClassVar[str] = "napd"
+    law: ClassVar = laws.napd_law
+    potential: ClassVar = laws.linear_potential
 
 
+@register
 @dataclass(frozen=True)
-class CTC(_PD):
+class CTC(Controller):
     """Computed torque: F = M (X_d'' + K_d e' + K_p e) + C X'.
 
     With the exact model the error obeys e'' + K_d e' + K_p e = 0 on every axis.
@@ -303,41 +361,75 @@ class CTC(_PD):
 
     gains: LinearGains = field(default_factory=lambda: LinearGains(kp=1e4, kd=200.0))
     name: ClassVar[str] = "ctc"
-
-    def force(self, t, X, V, ref, terms: ModelTerms) -> np.ndarray:
-        e, ed = _errors(X, V, ref)
-        g = self.gains
-        return terms.M @ (ref[2] + g.array("kd") * ed + g.array("kp") * e) + terms.C @ V
+    law: ClassVar = laws.ctc_law
+    potential: ClassVar = laws.linear_potential
 
 
-#: The registry of controllers, by name.
-CONTROLLERS: dict[str, type[_PD]] = {c.name: c for c in (APD, ANPD, NANPD, NAPD, CTC)}
+def resolve_controller(spec, where: str | None = None) -> type[Controller]:
+    """A controller class from a registered name (case-insensitive), ``module:Class``, or a class.
+
+    ``where`` names the input in the error message (a scenario key).
+
+    Raises
+    ------
+    ConfigError
+        Naming the spec and what exists, when it cannot be found or is not a controller.
+    """
+    if isinstance(spec, type):
+        if issubclass(spec, Controller) and spec.laws()[0] is not None:
+            return spec
+        raise ConfigError(f"controller {spec!r}: expected a par4.control.Controller subclass with a law")
+    key = str(spec).strip()
+    if key.lower() in CONTROLLERS:
+        return CONTROLLERS[key.lower()]
+    if ":" not in key:
+        choices = f"choose one of {', '.join(CONTROLLERS)} or give MODULE:CLASS (e.g. mypkg.laws:MyPD) for your own"
+        if where is None:
+            raise ConfigError(f"controller {spec!r}: unknown; {choices}")
+        if where.startswith("controllers."):
+            raise ConfigError(f"{where}: unknown controller; {choices}")
+        raise ConfigError(f"{where}: {spec!r} is unknown; {choices}")
+    mod, _, attr = key.partition(":")
+    if str(Path.cwd()) not in sys.path and "" not in sys.path:
+        sys.path.insert(0, str(Path.cwd()))
+    try:
+        module = importlib.import_module(mod)
+    except Exception as exc:  # an import error in a user's module is their input error
+        raise ConfigError(f"controller {spec!r}: cannot import module {mod!r}: {type(exc).__name__}: {exc}") from None
+    obj: Any = module
+    for part in attr.split("."):
+        obj = getattr(obj, part, None)
+        if obj is None:
+            raise ConfigError(f"controller {spec!r}: module {mod!r} has no attribute {attr!r}")
+    if not (isinstance(obj, type) and issubclass(obj, Controller)) or obj.laws()[0] is None:
+        raise ConfigError(f"controller {spec!r}: {attr} is not a par4.control.Controller subclass with a law")
+    return obj
 
 
-def make_controller(name: str, gains: dict | None = None):
-    """Build a registered controller, optionally overriding some of its gains.
+def make_controller(name, gains: dict | None = None) -> Controller:
+    """Build a controller, optionally overriding some of its gains.
 
     Parameters
     ----------
-    name : str
-        One of :data:`CONTROLLERS` (case-insensitive).
+    name : str or Controller subclass
+        A name in :data:`CONTROLLERS` (case-insensitive), ``module:Class``, or the class.
     gains : dict, optional
         Gain fields to override, e.g. ``{"kp": 3e4}``; a ``"preset"`` key with
         value ``"paper-literal"`` starts a nonlinear controller from Table 2 as
         printed (delta_y = 0).
     """
-    key = str(name).lower()
-    if key not in CONTROLLERS:
-        raise ConfigError(f"controller {name!r}: unknown; choose one of {', '.join(CONTROLLERS)}")
-    cls = CONTROLLERS[key]
+    cls = resolve_controller(name)
+    key = cls.key()
     default = cls()
     if not gains:
         return default
+    if not isinstance(gains, dict):
+        raise ConfigError(f"controllers.{key} = {gains!r}: expected a table of gain overrides")
     gains = dict(gains)
     preset = gains.pop("preset", None)
     base = default.gains
     if preset is not None:
-        if preset != "paper-literal" or not cls.nonlinear:
+        if preset != "paper-literal" or not isinstance(base, NonlinearGains):
             raise ConfigError(
                 f"controllers.{key}.preset = {preset!r}: the only preset is 'paper-literal', "
                 "for the nonlinear controllers (anpd, nanpd)"
@@ -354,28 +446,4 @@ def make_controller(name: str, gains: dict | None = None):
     except ConfigError as exc:
         raise ConfigError(str(exc).replace("gains.", f"controllers.{key}.", 1)) from None
     return cls(gains=new)
-
-
-# ---- saturation -----------------------------------------------------------
-
-#: How commanded torques are limited to tau_max.
-SATURATION_MODES = ("clip", "scale", "none")
-
-
-def saturate(tau: np.ndarray, tau_max: float, mode: str) -> np.ndarray:
-    """Apply the torque limit.
-
-    ``clip``: each motor clipped to [-tau_max, tau_max] (a saturation block per
-    motor; the direction of the plate force may change).  ``scale``: all four
-    scaled by one factor so the largest hits the limit (the force direction is
-    kept).  ``none``: unchanged.
-    """
-    if mode == "clip":
-        return np.clip(tau, -tau_max, tau_max)
-    if mode == "scale":
-        peak = float(np.max(np.abs(tau)))
-        return tau * (tau_max / peak) if peak > tau_max else tau
-    if mode == "none":
-        return tau
-    raise ConfigError(f"saturation {mode!r}: unknown; choose one of {', '.join(SATURATION_MODES)}")
 

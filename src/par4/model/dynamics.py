@@ -18,7 +18,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from par4.model.kinematics import inverse_kinematics, jacobian, jacobian_dot
+from numba import njit
+
+from par4.model import terms
+from par4.model.kinematics import inverse_kinematics
 from par4.model.robot import Robot
 
 __all__ = [
@@ -36,23 +39,57 @@ __all__ = [
 ]
 
 
+@njit(cache=True, error_model="numpy")
+def _state(geo, consts, X, V, q):
+    n = geo.shape[0]
+    J = np.empty((n, 3))
+    Jd = np.empty((n, 3))
+    qd = np.empty(n)
+    M = np.empty((3, 3))
+    C = np.empty((3, 3))
+    for i in range(n):
+        qd[i], _ = terms.arm_terms(geo, i, consts[0], consts[2], X, V, q[i], J, Jd)
+    terms.mass_coriolis(J, Jd, consts[4], consts[5], M, C)
+    return J, Jd, qd, M, C
+
+
+class ModelState(NamedTuple):
+    """Everything the model gives at one plate state (X, X')."""
+
+    q: np.ndarray  # (n,) joint angles [rad]
+    qd: np.ndarray  # (n,) joint rates [rad/s]
+    J: np.ndarray  # (n, 3) J_m
+    Jd: np.ndarray  # (n, 3) J_m'
+    M: np.ndarray  # (3, 3)
+    C: np.ndarray  # (3, 3)
+
+
+def model_state(robot: Robot, X, Xd=None, q=None) -> ModelState:
+    """q, q', J_m, J_m', M and C at (X, X') (:func:`par4.model.terms.mass_coriolis`).
+
+    One inverse-kinematics solve unless q is given; X' = 0 when omitted.
+    """
+    X = np.ascontiguousarray(X, dtype=float)
+    Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
+    q = inverse_kinematics(robot, X) if q is None else np.ascontiguousarray(q, dtype=float)
+    J, Jd, qd, M, C = _state(terms.geometry(robot), terms.constants(robot), X, Xd, q)
+    return ModelState(q, qd, J, Jd, M, C)
+
+
 def mass_matrix(robot: Robot, X, q=None) -> np.ndarray:
     """M(X) = M_tot I + I_tot J_m^T J_m, eq (15), shape (3, 3) [kg]."""
-    J = jacobian(robot, X, q)
-    return robot.M_tot * np.eye(3) + robot.I_tot * (J.T @ J)
+    return model_state(robot, X, None, q).M
 
 
 def coriolis_matrix(robot: Robot, X, Xd, q=None) -> np.ndarray:
     """C(X, X') = I_tot J_m^T J_m', eq (15), shape (3, 3) [kg/s]."""
-    J = jacobian(robot, X, q)
-    return robot.I_tot * (J.T @ jacobian_dot(robot, X, Xd, q))
+    return model_state(robot, X, Xd, q).C
 
 
 def mass_matrix_dot(robot: Robot, X, Xd, q=None) -> np.ndarray:
     """M' = I_tot (J_m'^T J_m + J_m^T J_m') along the motion, shape (3, 3) [kg/s]."""
-    J = jacobian(robot, X, q)
-    Jd = jacobian_dot(robot, X, Xd, q)
-    return robot.I_tot * (Jd.T @ J + J.T @ Jd)
+    ms = model_state(robot, X, Xd, q)
+    return robot.I_tot * (ms.Jd.T @ ms.J + ms.J.T @ ms.Jd)
 
 
 def kinetic_energy(robot: Robot, X, Xd, q=None) -> float:
@@ -63,82 +100,89 @@ def kinetic_energy(robot: Robot, X, Xd, q=None) -> float:
 
 def forward_dynamics(robot: Robot, X, Xd, tau, q=None) -> np.ndarray:
     """Plate acceleration X'' = M^-1 (J_m^T tau - C X'), eq (14), shape (3,) [m/s^2]."""
-    X = np.asarray(X, dtype=float)
-    Xd = np.asarray(Xd, dtype=float)
-    if q is None:
-        q = inverse_kinematics(robot, X)
-    J = jacobian(robot, X, q)
-    Jd = jacobian_dot(robot, X, Xd, q)
-    M = robot.M_tot * np.eye(3) + robot.I_tot * (J.T @ J)
-    C = robot.I_tot * (J.T @ Jd)
-    return np.linalg.solve(M, J.T @ np.asarray(tau, dtype=float) - C @ Xd)
+    ms = model_state(robot, X, Xd, q)
+    tau = np.ascontiguousarray(tau, dtype=float)
+    if tau.shape != (robot.n,):
+        raise ValueError(f"tau has shape {tau.shape}: expected ({robot.n},), one torque per motor [N m]")
+    out = np.empty(3)
+    terms.plate_acceleration(ms.J, ms.M, ms.C, np.ascontiguousarray(Xd, dtype=float), tau, np.empty(3), out)
+    return out
 
 
 def inverse_dynamics(robot: Robot, X, Xd, Xdd, q=None) -> np.ndarray:
     """Plate force F = M X'' + C X', eq (15), shape (3,) [N]."""
-    Xd = np.asarray(Xd, dtype=float)
-    return mass_matrix(robot, X, q) @ np.asarray(Xdd, dtype=float) + coriolis_matrix(
-        robot, X, Xd, q
-    ) @ Xd
+    ms = model_state(robot, X, Xd, q)
+    return ms.M @ np.asarray(Xdd, dtype=float) + ms.C @ np.asarray(Xd, dtype=float)
+
+
+@njit(cache=True, error_model="numpy")
+def _pinv_columns(J):
+    n = J.shape[0]
+    H = np.empty((n, 3))
+    e, G, y, tau = np.zeros(3), np.empty((3, 3)), np.empty(3), np.empty(n)
+    for j in range(3):
+        e[:] = 0.0
+        e[j] = 1.0
+        terms.pinv_torques(J, e, G, y, tau)
+        H[:, j] = tau
+    return H
+
+
+@njit(cache=True, error_model="numpy")
+def _pinv(J, F):
+    tau = np.empty(J.shape[0])
+    terms.pinv_torques(J, F, np.empty((3, 3)), np.empty(3), tau)
+    return tau
+
+
+def _check_J(J) -> np.ndarray:
+    J = np.ascontiguousarray(J, dtype=float)
+    if J.ndim != 2 or J.shape[1] != 3 or J.shape[0] < 3:
+        raise ValueError(f"J has shape {J.shape}: expected (n, 3) with n >= 3 arms, J_m at a pose")
+    return J
 
 
 def torque_distribution(J: np.ndarray) -> np.ndarray:
-    """H^T = J_m (J_m^T J_m)^-1, the pseudo-inverse of J_m^T, shape (4, 3).
+    """H^T = J_m (J_m^T J_m)^-1, the pseudo-inverse of J_m^T, shape (n, 3).
 
-    Eq (17) as printed, (J_m J_m^T)^-1 J_m, cannot be formed (J_m J_m^T is
-    4x4 of rank 3); this is the Moore-Penrose inverse of J_m^T, so
-    J_m^T H^T = I and tau = H^T F is the smallest-norm torque that gives F.
+    Column j is the torque vector of :func:`par4.model.terms.pinv_torques`
+    for a unit force along axis j, so J_m^T H^T = I and tau = H^T F is the
+    smallest-norm torque that gives F (eq 18).  For n = 3, H^T = J_m^-T.
     """
-    return J @ np.linalg.inv(J.T @ J)
+    return _pinv_columns(_check_J(J))
 
 
 def null_space(J: np.ndarray) -> np.ndarray:
-    """Unit vector n (4,) with J_m^T n = 0: internal torques that move nothing.
+    """An orthonormal basis (n, n - 3) of the internal torques J_m^T tau = 0, or the unit vector (n,) for n = 4.
 
-    The sign is fixed so that the largest-magnitude entry is positive.
+    For n = 4 the null space is one-dimensional; its sign is fixed so that
+    the largest-magnitude entry is positive.  For n = 3 it is empty (shape (3, 0)).
     """
+    J = _check_J(J)
     _, _, vt = np.linalg.svd(J.T)
-    n = vt[-1]
-    return n if n[np.argmax(np.abs(n))] > 0 else -n
+    N = vt[3:].T
+    N = N * np.where(N[np.argmax(np.abs(N), axis=0), np.arange(N.shape[1])] > 0, 1.0, -1.0)
+    return N[:, 0] if N.shape[1] == 1 else N
 
 
 def distribute(J: np.ndarray, F, preload: float = 0.0) -> np.ndarray:
-    """Motor torques tau = H^T F + preload * n, eq (18), shape (4,) [N m].
+    """Motor torques tau = H^T F + preload * n, eq (18), shape (n,) [N m].
 
     Parameters
     ----------
-    J : ndarray, shape (4, 3)
+    J : ndarray, shape (n, 3)
         J_m at the current pose.
     F : array_like, shape (3,)
         Plate force [N].
     preload : float
-        Antagonistic torque [N m] along the unit null-space vector of J_m^T;
-        it changes no plate force.
+        Antagonistic torque [N m] along the unit null-space vector of J_m^T
+        (n = 4 only); it changes no plate force.
     """
-    tau = torque_distribution(J) @ np.asarray(F, dtype=float)
+    J = _check_J(J)
+    tau = _pinv(J, np.ascontiguousarray(F, dtype=float))
     if preload:
-        tau = tau + preload * null_space(J)
+        N = null_space(J)
+        if N.ndim != 1:
+            raise ValueError(f"preload needs a one-dimensional null space (n = 4 arms); J_m has n = {J.shape[0]}")
+        tau = tau + preload * N
     return tau
-
-
-class ModelState(NamedTuple):
-    """Everything the model gives at one plate state (X, X')."""
-
-    q: np.ndarray  # (4,) joint angles [rad]
-    qd: np.ndarray  # (4,) joint rates [rad/s]
-    J: np.ndarray  # (4, 3) J_m
-    Jd: np.ndarray  # (4, 3) J_m'
-    M: np.ndarray  # (3, 3)
-    C: np.ndarray  # (3, 3)
-
-
-def model_state(robot: Robot, X, Xd) -> ModelState:
-    """q, q', J_m, J_m', M and C at (X, X') with one inverse-kinematics solve."""
-    X = np.asarray(X, dtype=float)
-    Xd = np.asarray(Xd, dtype=float)
-    q = inverse_kinematics(robot, X)
-    J = jacobian(robot, X, q)
-    Jd = jacobian_dot(robot, X, Xd, q)
-    M = robot.M_tot * np.eye(3) + robot.I_tot * (J.T @ J)
-    C = robot.I_tot * (J.T @ Jd)
-    return ModelState(q, J @ Xd, J, Jd, M, C)

@@ -11,7 +11,9 @@ Conventions
 * Loop closure for arm i: |P_Ci - P_Bi| = l_B.
 
 Every function takes the :class:`~par4.model.robot.Robot` first and is pure.
-Shapes: X is (3,), q is (4,), matrices are (4, 3) with one row per arm.
+Shapes: X is (3,), q is (n,), matrices are (n, 3) with one row per arm (n >= 3 arms).
+The equations themselves are written once, in :mod:`par4.model.terms`;
+this module is their NumPy interface.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from par4.errors import (
     ForwardKinematicsError,
@@ -29,7 +32,9 @@ from par4.errors import (
     SingularPoseError,
     UnreachablePoseError,
 )
+from par4.model import terms
 from par4.model.robot import Robot
+from par4.model.terms import SINGULAR_JQ
 
 __all__ = [
     "SINGULAR_JQ",
@@ -50,40 +55,71 @@ __all__ = [
     "check_trajectory",
 ]
 
-#: Smallest accepted |J_q,ii| / (l_A l_B): the cosine of the angle between the
-#: forearm and the direction the elbow moves.  At 0 the arm is stretched or
-#: folded along the forearm and q_i' is unbounded for a finite X'.
-SINGULAR_JQ = 1e-3
 #: cond(J_m) above which :func:`check_singularity` warns.
 COND_WARN = 100.0
 
 
-def _arm_frame(robot: Robot, X: np.ndarray):
-    """d_i = P_Ci - P_Ai and its components a_i (along u_i) and c_i (along z).
+@njit(cache=True, error_model="numpy")
+def _closure_batch(geo, consts, X):
+    """a, c, K, rho of every arm at every pose: X (P, 3) -> 4 arrays (P, n)."""
+    P, n = X.shape[0], geo.shape[0]
+    out = np.empty((4, P, n))
+    for p in range(P):
+        for i in range(n):
+            a, c, K, rho = terms.closure(geo[i, 0], geo[i, 1], geo[i, 2], consts[0], consts[1], consts[2],
+                                         consts[3], X[p, 0], X[p, 1], X[p, 2])
+            out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, rho
+    return out
 
-    X may have leading batch dimensions: (..., 3) -> d (..., 4, 3).
-    """
-    u = robot.u
-    d = X[..., None, :] + (robot.R_tp - robot.R_b) * u
-    a = np.einsum("...ij,ij->...i", d, u)
-    c = d[..., 2]
-    return d, a, c
+
+@njit(cache=True, error_model="numpy")
+def _angles_batch(a, c, ratio):
+    q = np.empty(a.shape)
+    for p in range(a.shape[0]):
+        for i in range(a.shape[1]):
+            q[p, i] = terms.elbows_out(a[p, i], c[p, i], ratio[p, i])
+    return q
+
+
+@njit(cache=True, error_model="numpy")
+def _rows(geo, consts, X, V, q):
+    """J_m, J_m' (n, 3), q' and D = J_q,ii (n,) at (X, X') for given joint angles."""
+    n = geo.shape[0]
+    J = np.empty((n, 3))
+    Jd = np.empty((n, 3))
+    qd = np.empty(n)
+    D = np.empty(n)
+    for i in range(n):
+        qd[i], D[i] = terms.arm_terms(geo, i, consts[0], consts[2], X, V, q[i], J, Jd)
+    return J, Jd, qd, D
+
+
+@njit(cache=True, error_model="numpy")
+def _elbows(geo, l_A, q):
+    n = geo.shape[0]
+    P = np.empty((n, 3))
+    B = np.empty((n, 3))
+    for i in range(n):
+        ex, ey, ez, bx, by, bz = terms.arm_vectors(geo[i, 0], geo[i, 1], l_A, math.cos(q[i]), math.sin(q[i]))
+        P[i, 0], P[i, 1], P[i, 2] = geo[i, 3] + ex, geo[i, 4] + ey, geo[i, 5] + ez
+        B[i, 0], B[i, 1], B[i, 2] = bx, by, bz
+    return P, B
 
 
 def _closure_terms(robot: Robot, X: np.ndarray):
-    """Loop closure as a_i cos q_i + c_i sin q_i = K_i, with rho_i = |(a_i, c_i)|.
+    """Loop closure a_i cos q_i + c_i sin q_i = K_i with rho_i = |(a_i, c_i)| (:func:`terms.closure`).
 
-    Expanding |d_i - l_A (cos q_i u_i + sin q_i e_z)|^2 = l_B^2 gives
-    K_i = (|d_i|^2 + l_A^2 - l_B^2) / (2 l_A).
+    X may have leading batch dimensions: (..., 3) -> four arrays (..., n).
     """
-    d, a, c = _arm_frame(robot, X)
-    K = (np.einsum("...ij,...ij->...i", d, d) + robot.l_A**2 - robot.l_B**2) / (2 * robot.l_A)
-    rho = np.hypot(a, c)
-    return a, c, K, rho
+    X = np.asarray(X, dtype=float)
+    flat = np.ascontiguousarray(X.reshape(-1, 3))
+    out = _closure_batch(terms.geometry(robot), terms.constants(robot), flat)
+    shape = X.shape[:-1] + (robot.n,)
+    return tuple(o.reshape(shape) for o in out)
 
 
 def reach_margin(robot: Robot, X) -> np.ndarray:
-    """How far inside its reach each arm is: 1 - |K_i| / rho_i, shape (..., 4).
+    """How far inside its reach each arm is: 1 - |K_i| / rho_i, shape (..., n).
 
     Positive: reachable; 0: the arm is stretched or folded along the forearm
     (a singularity); negative: unreachable.
@@ -114,10 +150,8 @@ def _check_pose(X, name: str = "pose") -> np.ndarray:
 def inverse_kinematics(robot: Robot, X) -> np.ndarray:
     """Joint angles q for plate position X on the elbows-outward branch.
 
-    From a_i cos q_i + c_i sin q_i = K_i (see :func:`_closure_terms`):
-    q_i = atan2(c_i, a_i) + acos(K_i / rho_i).  The + sign puts the elbow
-    outside the shoulder (cos q_i > 0 near the nominal pose), the working mode
-    of the paper's figures.
+    From a_i cos q_i + c_i sin q_i = K_i (:func:`par4.model.terms.closure`):
+    q_i = atan2(c_i, a_i) + acos(K_i / rho_i) (:func:`par4.model.terms.elbows_out`).
 
     Parameters
     ----------
@@ -126,7 +160,7 @@ def inverse_kinematics(robot: Robot, X) -> np.ndarray:
 
     Returns
     -------
-    q : ndarray, shape (..., 4)
+    q : ndarray, shape (..., n)
         Arm angles [rad] from the horizontal, positive upwards.
 
     Raises
@@ -149,74 +183,61 @@ def inverse_kinematics(robot: Robot, X) -> np.ndarray:
             pose=pose,
             arm=arm,
         )
-    return np.arctan2(c, a) + np.arccos(ratio)
+    shape = a.shape
+    return _angles_batch(a.reshape(-1, robot.n), c.reshape(-1, robot.n), ratio.reshape(-1, robot.n)).reshape(shape)
+
+
+def _joint_angles(robot: Robot, X: np.ndarray, q) -> np.ndarray:
+    if q is None:
+        return inverse_kinematics(robot, X)
+    q = np.asarray(q, dtype=float)
+    if q.shape != (robot.n,):
+        raise ValueError(f"q has shape {q.shape}: expected ({robot.n},), one angle per arm [rad]")
+    return q
+
+
+def _terms_at(robot: Robot, X, Xd, q):
+    X = np.ascontiguousarray(X, dtype=float)
+    Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
+    q = _joint_angles(robot, X, q)
+    return _rows(terms.geometry(robot), terms.constants(robot), X, Xd, np.ascontiguousarray(q))
 
 
 def elbow_points(robot: Robot, q) -> np.ndarray:
-    """Elbow positions P_Bi, eq (1), shape (4, 3) [m]."""
-    q = np.asarray(q, dtype=float)
-    ez = np.array([0.0, 0.0, 1.0])
-    return robot.P_A + robot.l_A * (np.cos(q)[:, None] * robot.u + np.sin(q)[:, None] * ez)
+    """Elbow positions P_Bi = P_Ai + l_A (cos q_i u_i + sin q_i e_z), eq (1), shape (n, 3) [m]."""
+    q = np.ascontiguousarray(q, dtype=float)
+    return _elbows(terms.geometry(robot), robot.l_A, q)[0]
 
 
 def plate_points(robot: Robot, X) -> np.ndarray:
-    """Forearm attachments on the plate P_Ci, eq (1), shape (4, 3) [m]."""
+    """Forearm attachments on the plate P_Ci = X + R_tp u_i, eq (1), shape (n, 3) [m]."""
     return np.asarray(X, dtype=float) + robot.R_tp * robot.u
 
 
-def _arm_directions(robot: Robot, q: np.ndarray) -> np.ndarray:
-    """dP_Bi/dq_i = l_A (-sin q_i u_i + cos q_i e_z), shape (4, 3)."""
-    ez = np.array([0.0, 0.0, 1.0])
-    return robot.l_A * (-np.sin(q)[:, None] * robot.u + np.cos(q)[:, None] * ez)
-
-
 def joint_jacobians(robot: Robot, X, q=None) -> tuple[np.ndarray, np.ndarray]:
-    """J_x (4, 3) and the diagonal of J_q (4,) of eq (4): J_q q' = J_x X'.
+    """J_x (n, 3) and the diagonal of J_q (n,) of eq (4): J_q q' = J_x X'.
 
     Differentiating |P_Ci - P_Bi|^2 = l_B^2 in time gives
     s_i . X' = (s_i . b_i) q_i' with s_i = P_Ci - P_Bi and b_i = dP_Bi/dq_i:
-    row i of J_x is s_i, and J_q,ii = s_i . b_i.
+    row i of J_x is s_i, and J_q,ii = s_i . b_i (:func:`par4.model.terms.arm_terms`).
     """
-    X = np.asarray(X, dtype=float)
-    if q is None:
-        q = inverse_kinematics(robot, X)
-    s = plate_points(robot, X) - elbow_points(robot, q)
-    b = _arm_directions(robot, q)
-    return s, np.einsum("ij,ij->i", s, b)
+    J, _, _, D = _terms_at(robot, X, None, q)
+    return J * D[:, None], D
 
 
 def jacobian(robot: Robot, X, q=None) -> np.ndarray:
-    """J_m = J_q^-1 J_x, eq (5): q' = J_m X'.  Shape (4, 3) [rad/m]."""
-    Jx, jq = joint_jacobians(robot, X, q)
-    return Jx / jq[:, None]
+    """J_m = J_q^-1 J_x, eq (5): q' = J_m X'.  Shape (n, 3) [rad/m]."""
+    return _terms_at(robot, X, None, q)[0]
 
 
 def joint_velocities(robot: Robot, X, Xd, q=None) -> np.ndarray:
-    """q' = J_m X', eq (5), shape (4,) [rad/s]."""
-    return jacobian(robot, X, q) @ np.asarray(Xd, dtype=float)
+    """q' = J_m X', eq (5), shape (n,) [rad/s]."""
+    return _terms_at(robot, X, Xd, q)[2]
 
 
 def jacobian_dot(robot: Robot, X, Xd, q=None) -> np.ndarray:
-    """Time derivative J_m'(X, X') in closed form, shape (4, 3) [rad/(m s)].
-
-    Row i of J_m is s_i / D_i with D_i = s_i . b_i.  With l_i = P_Bi - P_Ai,
-    s_i' = X' - b_i q_i' and b_i' = -l_i q_i', so
-    D_i' = s_i' . b_i - (s_i . l_i) q_i' and
-    (s_i / D_i)' = s_i' / D_i - s_i D_i' / D_i^2.
-    """
-    X = np.asarray(X, dtype=float)
-    Xd = np.asarray(Xd, dtype=float)
-    if q is None:
-        q = inverse_kinematics(robot, X)
-    PB = elbow_points(robot, q)
-    s = plate_points(robot, X) - PB
-    b = _arm_directions(robot, q)
-    ell = PB - robot.P_A
-    D = np.einsum("ij,ij->i", s, b)
-    qd = s @ Xd / D
-    s_dot = Xd[None, :] - b * qd[:, None]
-    D_dot = np.einsum("ij,ij->i", s_dot, b) - np.einsum("ij,ij->i", s, ell) * qd
-    return s_dot / D[:, None] - s * (D_dot / D**2)[:, None]
+    """Time derivative J_m'(X, X') in closed form (:func:`par4.model.terms.arm_terms`), shape (n, 3)."""
+    return _terms_at(robot, X, Xd, q)[1]
 
 
 def condition_number(J: np.ndarray) -> float:
@@ -238,10 +259,9 @@ def check_singularity(robot: Robot, X, q=None, *, warn: bool = True) -> float:
         If cond(J_m) exceeds :data:`COND_WARN`.
     """
     X = _check_pose(X)
-    Jx, jq = joint_jacobians(robot, X, q)
+    J, _, _, jq = _terms_at(robot, X, None, q)
     norm = np.abs(jq) / (robot.l_A * robot.l_B)
-    J = Jx / jq[:, None] if np.all(jq != 0) else None
-    cond = condition_number(J) if J is not None and np.all(np.isfinite(J)) else math.inf
+    cond = condition_number(J) if np.all(np.isfinite(J)) else math.inf
     i = int(np.argmin(norm))
     if norm[i] < SINGULAR_JQ:
         raise SingularPoseError(
@@ -262,10 +282,10 @@ def check_singularity(robot: Robot, X, q=None, *, warn: bool = True) -> float:
 def forward_kinematics(
     robot: Robot, q, X0=None, *, tol: float = 1e-13, max_iter: int = 50, max_residual: float = 1e-9
 ) -> np.ndarray:
-    """Plate position X for joint angles q (Gauss-Newton on the four closures).
+    """Plate position X for joint angles q (Gauss-Newton on the n closures).
 
     The plate attachment of arm i, shifted by -R_tp u_i, lies on a sphere of
-    radius l_B about c_i = P_Bi - R_tp u_i; X is the common point of the four
+    radius l_B about c_i = P_Bi - R_tp u_i; X is the common point of the n
     spheres below the elbows.  Newton starts below the sphere centres, so it
     converges to the lower (working) intersection.
 
@@ -279,8 +299,8 @@ def forward_kinematics(
         least-squares pose.
     """
     q = np.asarray(q, dtype=float)
-    if q.shape != (4,) or not np.all(np.isfinite(q)):
-        raise ForwardKinematicsError(f"q = {q.tolist()}: expected 4 finite joint angles [rad]")
+    if q.shape != (robot.n,) or not np.all(np.isfinite(q)):
+        raise ForwardKinematicsError(f"q = {q.tolist()}: expected {robot.n} finite joint angles [rad]")
     centres = elbow_points(robot, q) - robot.R_tp * robot.u
     if X0 is None:
         X = centres.mean(axis=0) - np.array([0.0, 0.0, 0.9 * robot.l_B])
@@ -300,7 +320,7 @@ def forward_kinematics(
     res = float(np.max(np.abs(np.sqrt(np.einsum("ij,ij->i", r, r)) - robot.l_B)))
     if not np.all(np.isfinite(X)) or not res <= max_residual:
         raise ForwardKinematicsError(
-            f"q = {_fmt(q)} rad: no plate pose closes all four loops "
+            f"q = {_fmt(q)} rad: no plate pose closes all the loops "
             f"(largest forearm length error {res:.3g} m after {max_iter} Gauss-Newton steps)"
         )
     if np.any(X[2] >= centres[:, 2]):

@@ -17,7 +17,7 @@ import numpy as np
 
 from par4.errors import ConfigError, read_toml
 
-__all__ = ["Robot", "DEFAULT_ROBOT"]
+__all__ = ["Robot", "DEFAULT_ROBOT", "ROBOTS", "load_robot"]
 
 
 def _exact_trig(angle: float) -> tuple[float, float]:
@@ -41,7 +41,7 @@ def _frozen(a) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Robot:
-    """Geometry and inertia of a four-motor Delta/Par4-like robot (Table 1).
+    """Geometry and inertia of a Delta/Par4-like robot with n >= 3 arms (Table 1 by default).
 
     Parameters
     ----------
@@ -64,8 +64,11 @@ class Robot:
         Forearm mass [kg]; half of it is lumped at each end (assumption 3).
     tau_max : float
         Torque limit of each motor [N m].
-    alpha : tuple of 4 floats
-        Motor-axis orientations alpha_i [rad], eq (2): (i-1) pi/2 by default.
+    alpha : tuple of n >= 3 floats
+        Motor-axis orientations alpha_i [rad], eq (2): (i-1) pi/2 by default
+        (the four-arm Par4).  Three angles 2 pi / 3 apart give the classic
+        Delta (:data:`ROBOTS` ``"delta3"``).  Two arms closer than 1 degree
+        are refused (they would share a motor axis).
     """
 
     R_b: float = 0.35
@@ -77,7 +80,7 @@ class Robot:
     I_arm: float = 0.071
     m_f: float = 0.3
     tau_max: float = 90.0
-    alpha: tuple[float, float, float, float] = field(
+    alpha: tuple[float, ...] = field(
         default=(0.0, math.pi / 2, math.pi, 3 * math.pi / 2)
     )
 
@@ -94,12 +97,26 @@ class Robot:
             elif value <= 0:
                 raise ConfigError(f"robot.{name} = {value!r}: expected a value > 0")
             object.__setattr__(self, name, float(value))
-        alpha = tuple(self.alpha)
-        if len(alpha) != 4 or not all(
-            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
+        try:
+            alpha = tuple(self.alpha)
+        except TypeError:
+            alpha = ()
+        if len(alpha) < 3 or not all(
+            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and abs(a) < 1e6
             for a in alpha
         ):
-            raise ConfigError(f"robot.alpha = {self.alpha!r}: expected 4 finite angles in radians")
+            raise ConfigError(
+                f"robot.alpha = {self.alpha!r}: expected 3 or more finite motor-axis angles in radians "
+                "(one per arm, |alpha| < 1e6)"
+            )
+        for i in range(len(alpha)):
+            for j in range(i):
+                gap = abs(math.remainder(float(alpha[i]) - float(alpha[j]), 2 * math.pi))
+                if gap < math.radians(1.0):
+                    raise ConfigError(
+                        f"robot.alpha = {list(self.alpha)!r}: arms {j + 1} and {i + 1} are {math.degrees(gap):.3g} "
+                        "degrees apart; expected distinct motor axes at least 1 degree apart"
+                    )
         object.__setattr__(self, "alpha", tuple(float(a) for a in alpha))
         if self.R_tp >= self.R_b:
             raise ConfigError(
@@ -125,8 +142,8 @@ class Robot:
 
     @property
     def n(self) -> int:
-        """Number of actuators (4)."""
-        return 4
+        """Number of arms and motors (len(alpha); 4 for the Par4, 3 for a Delta)."""
+        return len(self.alpha)
 
     @property
     def I_tot(self) -> float:
@@ -140,17 +157,17 @@ class Robot:
 
     @cached_property
     def u(self) -> np.ndarray:
-        """Radial unit vectors u_i of eq (3), shape (4, 3)."""
+        """Radial unit vectors u_i of eq (3), shape (n, 3)."""
         return _frozen([[c, s, 0.0] for c, s in map(_exact_trig, self.alpha)])
 
     @cached_property
     def v(self) -> np.ndarray:
-        """Motor-axis unit vectors v_i of eq (3), shape (4, 3)."""
+        """Motor-axis unit vectors v_i of eq (3), shape (n, 3)."""
         return _frozen([[-s, c, 0.0] for c, s in map(_exact_trig, self.alpha)])
 
     @cached_property
     def P_A(self) -> np.ndarray:
-        """Motor (shoulder) positions P_Ai, eq (1), shape (4, 3) [m]."""
+        """Motor (shoulder) positions P_Ai, eq (1), shape (n, 3) [m]."""
         return _frozen(self.R_b * self.u)
 
     # ---- I/O ----------------------------------------------------------------
@@ -204,3 +221,31 @@ class Robot:
 
 
 DEFAULT_ROBOT = Robot()
+
+#: Named robots, accepted wherever a robot file is: ``par4`` (Table 1, four
+#: arms 90 degrees apart, the default) and ``delta3`` (the classic three-arm
+#: Delta: the same Table-1 links, arms 120 degrees apart, no redundancy).
+ROBOTS: dict[str, Robot] = {
+    "par4": DEFAULT_ROBOT,
+    "delta3": Robot(alpha=(0.0, 2 * math.pi / 3, 4 * math.pi / 3)),
+}
+
+
+def load_robot(spec: "str | Path | Robot | None") -> Robot:
+    """A robot from a name in :data:`ROBOTS`, a TOML file, or a Robot (returned as is); None is ``par4``.
+
+    Raises
+    ------
+    ConfigError
+        If ``spec`` is neither a known name nor a readable robot file.
+    """
+    if spec is None:
+        return DEFAULT_ROBOT
+    if isinstance(spec, Robot):
+        return spec
+    key = str(spec)
+    if key in ROBOTS:
+        return ROBOTS[key]
+    if not Path(key).exists() and not key.endswith(".toml"):
+        raise ConfigError(f"robot {key!r}: not a file and not a named robot; named robots: {', '.join(ROBOTS)}")
+    return Robot.load(key)

@@ -2,7 +2,7 @@
 
 The mechanism (:func:`build_mjcf`):
 
-* four arms on hinge joints about the motor axes v_i through P_Ai (axis
+* one arm per motor (n >= 3) on a hinge joint about the motor axes v_i through P_Ai (axis
   -v_i in MuJoCo's sense, so that a positive q or torque raises the elbow,
   par4's convention);
 * each forearm a rod on a ball joint at the elbow;
@@ -16,7 +16,7 @@ neglected, half the forearm mass at each end) the masses go where the
 simplified model puts them: m_f / 2 at each elbow (on the arm body, so it adds
 m_f l_A^2 / 2 to the arm's inertia about its axis, eq 8), the motor inertia as
 joint armature, I_arm as the arm body's inertia about the motor axis, and
-m_tp + 4 m_f / 2 on the plate (eq 10).  The forearm bodies carry 1e-6 kg and
+m_tp + n m_f / 2 on the plate (eq 10).  The forearm bodies carry 1e-6 kg and
 1e-9 kg m^2 (MuJoCo needs positive inertia on moving bodies): 1e-6 of the
 model's inertia, far below the constraint softness that limits agreement
 (about 1e-4, ``docs/validation.md``).
@@ -28,7 +28,6 @@ the paper's assumptions.
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -37,8 +36,9 @@ import numpy as np
 from par4.model import kinematics
 from par4.errors import ConfigError, ForwardKinematicsError
 from par4.model.robot import Robot
+from par4.plants.base import PlantType
 
-__all__ = ["MujocoOptions", "build_mjcf", "MujocoPlant", "simulate_mujoco", "MAX_VIOLATION"]
+__all__ = ["MujocoOptions", "build_mjcf", "MujocoPlant", "MujocoRun", "MUJOCO", "MAX_VIOLATION", "options_from_pairs"]
 
 #: Largest loop-closure error [m] accepted along a run (default of
 #: ``MujocoOptions.max_violation``); beyond it the run stops with status
@@ -153,7 +153,7 @@ def build_mjcf(robot: Robot, options: MujocoOptions | None = None, dt: float = 1
         elbow_mass = 1e-6
         plate_mass = r.m_tp + o.payload
     arms, eqs, acts, sites = [], [], [], []
-    for i in range(4):
+    for i in range(r.n):
         u, v, PA = r.u[i], r.v[i], r.P_A[i]
         n = i + 1
         arms.append(f"""
@@ -223,15 +223,15 @@ class MujocoPlant:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self.hinge_q = np.array([m.joint(f"motor{i + 1}").qposadr[0] for i in range(4)])
-        self.hinge_v = np.array([m.joint(f"motor{i + 1}").dofadr[0] for i in range(4)])
-        self.ball_q = [m.joint(f"elbow{i + 1}").qposadr[0] for i in range(4)]
-        self.ball_v = np.array([m.joint(f"elbow{i + 1}").dofadr[0] + j for i in range(4) for j in range(3)])
+        self.hinge_q = np.array([m.joint(f"motor{i + 1}").qposadr[0] for i in range(robot.n)])
+        self.hinge_v = np.array([m.joint(f"motor{i + 1}").dofadr[0] for i in range(robot.n)])
+        self.ball_q = [m.joint(f"elbow{i + 1}").qposadr[0] for i in range(robot.n)]
+        self.ball_v = np.array([m.joint(f"elbow{i + 1}").dofadr[0] + j for i in range(robot.n) for j in range(3)])
         self.plate_q = m.joint("plate_x").qposadr[0]
         self.plate_v = m.joint("plate_x").dofadr[0]
-        self.arm_body = [m.body(f"arm{i + 1}").id for i in range(4)]
-        self.end_site = [m.site(f"forearm_end{i + 1}").id for i in range(4)]
-        self.att_site = [m.site(f"plate_att{i + 1}").id for i in range(4)]
+        self.arm_body = [m.body(f"arm{i + 1}").id for i in range(robot.n)]
+        self.end_site = [m.site(f"forearm_end{i + 1}").id for i in range(robot.n)]
+        self.att_site = [m.site(f"plate_att{i + 1}").id for i in range(robot.n)]
 
     def reset(self, X, V) -> None:
         """Place the plate at X with velocity V, the arms and forearms consistently."""
@@ -323,7 +323,7 @@ def _measure(plant: MujocoPlant, rng, prev):
         return X, V
     qm = q.copy()
     if o.noise_std:
-        qm = qm + rng.normal(scale=o.noise_std, size=4)
+        qm = qm + rng.normal(scale=o.noise_std, size=q.size)
     if o.encoder_counts:
         res = 2 * math.pi / o.encoder_counts
         qm = np.round(qm / res) * res
@@ -332,129 +332,101 @@ def _measure(plant: MujocoPlant, rng, prev):
     return Xm, Vm
 
 
-class _Controller:
-    """The controller side of the loop at measured states: compiled or NumPy."""
+class MujocoRun:
+    """The MuJoCo plant during one run: the model, the measurement state, the loop-closure errors."""
 
-    def __init__(self, scenario):
-        from par4.simulation.loop import _Loop
-
-        self.sc = scenario
-        self.loop = _Loop(scenario)
-        self.compiled = scenario.settings.engine == "compiled"
-        if self.compiled:
-            from par4.simulation import engine
-
-            r, s = scenario.robot, scenario.settings
-            self.eng = engine
-            self.geo = engine.geometry(r)
-            self.consts = np.array([r.R_tp, r.R_b, r.l_A, r.l_B, r.I_tot, r.M_tot, r.tau_max, s.max_speed])
-            self.code = engine.controller_code(scenario.controller)
-            self.gains = engine.pack_gains(scenario.controller)
-            self.sat = engine._SAT_IDS[s.saturation]
-            self.ref = engine.reference_table(scenario.trajectory, s.dt, s.n_steps)
-            self.info = np.zeros(2)
-            self.out = np.zeros(2)
-
-    def reference(self, k, t):
-        if self.compiled:
-            row = self.ref[2 * k]
-            return row[0:3].copy(), row[3:6].copy(), row[6:9].copy()
-        return self.loop.ref(t)
-
-    def command(self, k, t, X, V):
-        if not self.compiled:
-            ms = self.loop.model(t, X, V)
-            return self.loop.command(t, X, V, ms)
-        self._check(t, X, V)
-        tau_cmd, tau = np.zeros(4), np.zeros(4)
-        code = self.eng.control_sample(self.geo, self.consts, self.code, self.gains, self.sat, X, V, self.ref, 2 * k,
-                                       tau_cmd, tau, self.info)
-        if code != 0:
-            self.loop.model(t, X, V)  # raises StopRun with the same words as the model plant
-        return tau_cmd, tau
-
-    def lyapunov(self, k, t, X, V, A):
-        if not self.compiled:
-            from par4.simulation.loop import lyapunov
-
-            return lyapunov(self.sc.robot, self.loop.ctrl, self.loop.model(t, X, V), X, V, A, self.loop.ref(t))
-        code = self.eng.lyapunov_sample(self.geo, self.consts, self.code, self.gains, X, V, A, self.ref, 2 * k,
-                                        self.out)
-        if code != 0:
-            self.loop.model(t, X, V)
-        return float(self.out[0]), float(self.out[1])
-
-    def _check(self, t, X, V):
-        speed = float(np.linalg.norm(V))
-        if not np.all(np.isfinite(V)) or speed > self.sc.settings.max_speed:
-            self.loop.model(t, X, V)
+    def __init__(self, scenario, X0, V0):
+        s = scenario.settings
+        self.options = scenario.mujoco
+        self.plant = MujocoPlant(scenario.robot, self.options, s.dt)
+        self.plant.reset(X0, V0)
+        self.rng = np.random.default_rng(self.options.seed)
+        self.prev = None
+        self.hold_dt = s.hold_steps * s.dt
+        self.violation: list[float] = []
+        self.message = ""
+        self.code_status = "plant_error"
 
 
-def simulate_mujoco(scenario, options: MujocoOptions | None = None):
-    """Run a scenario's controller on the MuJoCo plant (zero-order hold, RK4).
+def mujoco_observe(run, X, V):
+    """The exact plate state of the MuJoCo model."""
+    d, p = run.plant.data, run.plant
+    X[:] = d.qpos[p.plate_q : p.plate_q + 3]
+    V[:] = d.qvel[p.plate_v : p.plate_v + 3]
 
-    The controller is the one of the scenario, evaluated with par4's
-    simplified model terms at the measured state, exactly as on the model
-    plant; only the plant differs.  ``settings.engine`` picks the compiled or
-    the NumPy controller side.  Continuous control and the adaptive methods
-    are refused (MuJoCo steps at a fixed dt with a held control).
-    """
-    from par4.simulation.loop import StopRun, _pack, initial_state
 
+def mujoco_joints(run, k, q, qd, o_q, o_qd):
+    """MuJoCo's own hinge angles and rates (not the inverse kinematics)."""
+    d, p = run.plant.data, run.plant
+    o_q[k] = d.qpos[p.hinge_q]
+    o_qd[k] = d.qvel[p.hinge_v]
+
+
+def mujoco_measure(run, k, t, X, V, Xm, Vm):
+    """-1 with exact measurement; else the pose from noisy, quantised encoders (forward kinematics)."""
+    if not run.options.measured:
+        return -1
+    try:
+        xm, vm = _measure(run.plant, run.rng, run.prev)
+    except ForwardKinematicsError as exc:
+        run.message = f"the measured pose has no solution at t = {t:.6g} s: {exc}"
+        run.code_status = "left_workspace"
+        return 6
+    run.prev = (xm, run.hold_dt)
+    Xm[:] = xm
+    Vm[:] = vm
+    return 0
+
+
+def mujoco_accel(run, J, M, C, V, tau, rhs, acc):
+    """Plate acceleration under tau at the current state (mj_forward)."""
+    acc[:] = run.plant.acceleration(tau)
+
+
+def mujoco_check(run, k, t):
+    """Stop when a loop-closure error exceeds ``max_violation``."""
+    v = run.plant.violation()
+    run.violation.append(v)
+    if v > run.options.max_violation:
+        run.message = (f"loop-closure error {v:.3g} m exceeded max_violation = {run.options.max_violation:g} m "
+                       f"at t = {t:.6g} s (arm {_worst_arm(run.plant) + 1})")
+        run.code_status = "constraint_violated"
+        return 4
+    return 0
+
+
+def mujoco_step(run, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
+    """One MuJoCo RK4 step under the held torque; stop on a MuJoCo warning."""
+    run.plant.step(tau)
+    warns = run.plant.warnings()
+    if warns:
+        run.message = f"MuJoCo warned {', '.join(warns)} during the step from t = {t:.6g} s"
+        run.code_status = "plant_error"
+        return 5
+    return 0
+
+
+def _check_mujoco(scenario) -> None:
     s = scenario.settings
-    o = options if options is not None else getattr(scenario, "mujoco", None) or MujocoOptions()
     if s.hold_steps == 0:
         raise ConfigError("simulation.control_dt = 0: the MuJoCo plant needs sampled control (control_dt >= dt)")
     if s.method != "rk4":
         raise ConfigError(f"simulation.method = {s.method!r}: the MuJoCo plant steps with its own RK4; use rk4")
-    ctl = _Controller(scenario)
-    plant = MujocoPlant(scenario.robot, o, s.dt)
-    X0, V0 = initial_state(scenario)
-    plant.reset(X0, V0)
-    rng = np.random.default_rng(o.seed)
-    hold, n, dt = s.hold_steps, s.n_steps, s.dt
-    queue: deque = deque([np.zeros(4)] * o.delay)
-    rows, viol = [], []
-    status, message = "completed", f"completed {n} MuJoCo RK4 steps of {dt:g} s"
-    tau_cmd = tau = np.zeros(4)
-    prev = None
-    k = 0
-    try:
-        while True:
-            t = k * dt
-            X, V, q, qd = plant.state()
-            if k % hold == 0:
-                try:
-                    Xm, Vm = _measure(plant, rng, prev)
-                except ForwardKinematicsError as exc:
-                    raise StopRun("left_workspace", f"the measured pose has no solution at t = {t:.6g} s: {exc}") from None
-                prev = (Xm, hold * dt)
-                tau_cmd, tau_now = ctl.command(k, t, Xm, Vm)
-                queue.append(tau_now)
-                tau = queue.popleft()
-            A = plant.acceleration(tau)
-            # V(t) from the controller's model at the true plant state
-            lyap, lyap_rate = ctl.lyapunov(k, t, X, V, A)
-            Xr, Vr, Ar = ctl.reference(k, t)
-            rows.append((t, X, V, A, Xr, Vr, Ar, tau_cmd, tau, q, qd, lyap, lyap_rate))
-            viol.append(plant.violation())
-            if viol[-1] > o.max_violation:
-                raise StopRun("constraint_violated", f"loop-closure error {viol[-1]:.3g} m exceeded max_violation = "
-                              f"{o.max_violation:g} m at t = {t:.6g} s (arm {_worst_arm(plant) + 1})")
-            if k == n:
-                break
-            plant.step(tau)
-            warns = plant.warnings()
-            if warns:
-                raise StopRun("plant_error", f"MuJoCo warned {', '.join(warns)} during the step from t = {t:.6g} s")
-            k += 1
-    except StopRun as stop:
-        status, message = stop.status, stop.message + f"; kept {len(rows)} samples"
-    cfg = scenario.to_dict()
-    cfg["mujoco"] = o.to_dict()
-    res = _pack(rows, status, message, cfg)
-    res.constraint_violation = np.array(viol[: len(res.t)])
-    return res
+
+
+MUJOCO = PlantType(
+    name="mujoco",
+    hooks={"observe": mujoco_observe, "joints": mujoco_joints, "measure": mujoco_measure, "accel": mujoco_accel,
+           "check": mujoco_check, "step": mujoco_step},
+    build=MujocoRun,
+    compiled=False,
+    check_scenario=_check_mujoco,
+    delay=lambda scenario: scenario.mujoco.delay,
+    stop_message=lambda run, code: run.message,
+    status=lambda run, code: run.code_status,
+    extras=lambda run, samples: {"constraint_violation": np.array(run.violation[:samples])},
+    completed=lambda scenario: f"completed {scenario.settings.n_steps} MuJoCo RK4 steps of {scenario.settings.dt:g} s",
+)
 
 
 def _worst_arm(plant: MujocoPlant) -> int:

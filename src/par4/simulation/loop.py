@@ -1,280 +1,198 @@
-"""The closed-loop simulator (the NumPy reference engine) and the one entry point, :func:`simulate`.
+"""The closed loop, written once, around any plant.
 
-The loop, at each controller sample t_k (every ``hold_steps`` integration
-steps): read the reference, evaluate the model terms at the measured state,
-ask the controller for the plate force F, distribute it to the motors with
-tau = H^T F (eq 18), saturate, and hold the torque (zero-order hold) while
-classical RK4 integrates the plant M X'' + C X' = J_m^T tau (eq 14).  With
-continuous control (``control_dt = 0``) the controller is evaluated at every
-RK4 stage instead.
+At each controller sample t_k (every ``hold`` integration steps): observe the
+plant, evaluate the model terms at the true state (for the stop rules and
+V(t)), measure, ask the controller's law for the plate force F at the
+measured state, distribute it to the motors with tau = H^T F (eq 18),
+saturate, delay (``delay`` samples), and hold the torque (zero-order hold)
+while the plant advances.  Every sample records the state, the reference,
+the torques, the joints, V(t) of eq (39) and its rate, and accumulates the
+metrics.  With continuous control (``hold = 0``) the controller is evaluated
+at every sample and, inside the model plant's RK4, at every stage.
+
+The functions here are numba-compilable Python.  They call the controller's
+law and the plant through global names (``LAW``, ``POTENTIAL``,
+``PLANT_OBSERVE``, ...) that :mod:`par4.simulation.kernels` binds for each
+controller and plant: compiled together for the simplified-model plant,
+run by the interpreter around the MuJoCo plant (the laws still compiled),
+or run entirely by the interpreter (``engine = "reference"``).
 """
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 
-from par4.model import dynamics
-from par4.control import saturate
-from par4.errors import UnreachablePoseError
-from par4.errors import fmt_vector as _fmt
-from par4.model.kinematics import SINGULAR_JQ, check_trajectory, reach_margin
-from par4.simulation.results import SimulationResult
-from par4.simulation.scenario import Scenario
+from par4.control.saturation import saturate_torques
+from par4.model.terms import checked_model_terms, pinv_torques, plate_acceleration
 
-__all__ = ["simulate", "initial_state", "check_reference", "check_start", "stop_message", "lyapunov", "rk4_step",
-           "StopRun"]
+__all__ = ["command", "lyapunov", "record", "closed_loop", "nan_potential", "N_METRICS", "STOP_CODES",
+           "LOOP_FUNCTIONS"]
 
+#: Length of the metrics vector the loop accumulates: sum e^2 (3), IAE (3),
+#: ISE (3), max |e| (3), saturated samples (1), then per motor peak |tau| (n)
+#: and sum tau^2 (n).
+N_METRICS = 13
+#: Status codes a loop returns (0 is "completed"); codes above 3 carry the plant's own message.
+STOP_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular", 4: "constraint_violated",
+              5: "plant_error", 6: "left_workspace"}
 
-class StopRun(Exception):
-    """Raised inside a run to end it with a status (caught by the loop)."""
-
-    def __init__(self, status: str, message: str):
-        super().__init__(message)
-        self.status = status
-        self.message = message
+# Names bound per controller and plant by par4.simulation.kernels (placeholders here).
+LAW = POTENTIAL = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
 
 
-def initial_state(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """X0, X0': on the reference at t = 0, or at rest at ``settings.start``."""
-    s = scenario.settings
-    if s.start is not None:
-        return np.array(s.start, dtype=float), np.zeros(3)
-    X, V, _ = scenario.trajectory.evaluate(0.0)
-    return np.array(X, dtype=float), np.array(V, dtype=float)
+def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
+    """Controller law at (t, X, V) with the model terms (J, M, C) there, eq (18), saturation."""
+    LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
+    pinv_torques(J, F, G, y, tau_cmd)
+    saturate_torques(sat, consts[6], tau_cmd, tau)
 
 
-def check_reference(scenario: Scenario) -> None:
-    """Refuse a reference or start that the robot cannot reach (before anything runs)."""
-    s = scenario.settings
-    t = np.arange(s.n_steps + 1) * s.dt
-    X, _, _ = scenario.trajectory.evaluate(t)
-    check_trajectory(scenario.robot, t, X)
-    check_start(scenario)
+def lyapunov(I_tot, g, X, V, acc, ref, row, M, J, Jd, e, ed):
+    """V = 1/2 e'^T M e' + P(e) (eq 39) and V' = e'^T M e'' + 1/2 e'^T M' e' + dP/dt.
 
-
-def check_start(scenario: Scenario) -> None:
-    """Refuse a start the robot cannot reach."""
-    X0, _ = initial_state(scenario)
-    if not np.all(reach_margin(scenario.robot, X0) > 0):
-        raise UnreachablePoseError(
-            f"simulation.start = {list(map(float, X0))}: the plate cannot start there (unreachable)",
-            pose=X0,
-        )
-
-
-def stop_message(status: str, t: float, X, *, arm: int = 0, value: float = 0.0, max_speed: float = 0.0) -> str:
-    """The words of a stopped run, shared by every engine and plant.
-
-    ``status`` is ``nonfinite`` (reported as diverged), ``diverged`` (speed
-    ``value``), ``left_workspace`` (``arm``) or ``singular`` (``arm``, the
-    normalised |J_q| ``value``).
+    M' = I_tot (J_m'^T J_m + J_m^T J_m'); P is the controller's potential.
     """
-    if status == "nonfinite":
-        return f"the state became non-finite at t = {t:.6g} s"
-    if status == "diverged":
-        return (f"plate speed {value:.4g} m/s exceeded max_speed = {max_speed:g} m/s "
-                f"at t = {t:.6g} s, pose {_fmt(X)} m")
-    if status == "left_workspace":
-        return f"the plate left the reachable workspace at t = {t:.6g} s, pose {_fmt(X)} m (arm {arm} cannot reach it)"
-    return f"arm {arm} reached a singularity at t = {t:.6g} s, pose {_fmt(X)} m (|J_q|/(l_A l_B) = {value:.3g})"
+    n = J.shape[0]
+    kin = 0.0
+    kin_rate = 0.0
+    for r in range(3):
+        er = ref[row, 3 + r] - V[r]
+        mr = 0.0
+        mdr = 0.0
+        for c in range(3):
+            ec = ref[row, 3 + c] - V[c]
+            mr += M[r, c] * ec
+            s = 0.0
+            for i in range(n):
+                s += Jd[i, r] * J[i, c] + J[i, r] * Jd[i, c]
+            mdr += I_tot * s * ec
+        kin += 0.5 * er * mr
+        kin_rate += (ref[row, 6 + r] - acc[r]) * mr + 0.5 * er * mdr
+        e[r] = ref[row, r] - X[r]
+        ed[r] = er
+    P, Pd = POTENTIAL(e, ed, g)
+    return kin + P, kin_rate + Pd
 
 
-class _Loop:
-    """State shared by the steps of one reference-engine run."""
-
-    def __init__(self, scenario: Scenario):
-        self.sc = scenario
-        self.robot = scenario.robot
-        self.ctrl = scenario.controller
-        self.traj = scenario.trajectory
-        self.s = scenario.settings
-
-    def ref(self, t):
-        X, V, A = self.traj.evaluate(t)
-        return np.asarray(X), np.asarray(V), np.asarray(A)
-
-    def model(self, t, X, V) -> dynamics.ModelState:
-        """Model terms at a state, or StopRun if the state is no longer physical."""
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(V))):
-            raise StopRun("diverged", stop_message("nonfinite", t, X))
-        speed = float(np.linalg.norm(V))
-        if speed > self.s.max_speed:
-            raise StopRun("diverged", stop_message("diverged", t, X, value=speed, max_speed=self.s.max_speed))
-        try:
-            ms = dynamics.model_state(self.robot, X, V)
-        except UnreachablePoseError:
-            arm = int(np.argmin(reach_margin(self.robot, X))) + 1
-            raise StopRun("left_workspace", stop_message("left_workspace", t, X, arm=arm)) from None
-        # row i of J_m is s_i / D_i with |s_i| = l_B, so |D_i| / (l_A l_B) = 1 / (l_A |J_m,i|)
-        norm = 1.0 / (self.robot.l_A * np.linalg.norm(ms.J, axis=1))
-        if norm.min() < SINGULAR_JQ:
-            arm = int(np.argmin(norm)) + 1
-            raise StopRun("singular", stop_message("singular", t, X, arm=arm, value=float(norm.min())))
-        return ms
-
-    def command(self, t, X, V, ms):
-        """Controller, distribution (eq 18), saturation: (tau_cmd, tau)."""
-        ref = self.ref(t)
-        F = self.ctrl.force(t, X, V, ref, ms)
-        tau_cmd = dynamics.torque_distribution(ms.J) @ F
-        return tau_cmd, saturate(tau_cmd, self.robot.tau_max, self.s.saturation)
-
-    def accel(self, ms, V, tau):
-        return np.linalg.solve(ms.M, ms.J.T @ tau - ms.C @ V)
-
-    def deriv(self, t, X, V, tau):
-        """(X', X'') with tau held, or evaluated now when tau is None (continuous control)."""
-        ms = self.model(t, X, V)
-        if tau is None:
-            tau = self.command(t, X, V, ms)[1]
-        return V, self.accel(ms, V, tau)
+def record(k, t, dt, consts, X, V, acc, tau_cmd, tau, ref, row, lyap, lyapd, o_t, o_X, o_V, o_A, o_tc, o_tau,
+           o_lyap, o_lyapd, metrics, prev):
+    """Write sample k and accumulate the metrics (trapezoidal IAE and ISE)."""
+    n = tau.shape[0]
+    o_t[k] = t
+    for i in range(3):
+        o_X[k, i] = X[i]
+        o_V[k, i] = V[i]
+        o_A[k, i] = acc[i]
+    for i in range(n):
+        o_tc[k, i] = tau_cmd[i]
+        o_tau[k, i] = tau[i]
+    for r in range(3):
+        e = ref[row, r] - X[r]
+        ae = abs(e)
+        metrics[r] += e * e
+        if k > 0:
+            metrics[3 + r] += 0.5 * (ae + prev[r]) * dt
+            metrics[6 + r] += 0.5 * (e * e + prev[3 + r]) * dt
+        prev[r] = ae
+        prev[3 + r] = e * e
+        if ae > metrics[9 + r]:
+            metrics[9 + r] = ae
+    o_lyap[k] = lyap
+    o_lyapd[k] = lyapd
+    tau_max = consts[6]
+    satd = False
+    for i in range(n):
+        if abs(tau[i]) > metrics[13 + i]:
+            metrics[13 + i] = abs(tau[i])
+        metrics[13 + n + i] += tau[i] * tau[i]
+        if abs(tau_cmd[i]) > tau_max * (1 + 1e-12):
+            satd = True
+    if satd:
+        metrics[12] += 1.0
 
 
-def lyapunov(robot, ctrl, ms: dynamics.ModelState, X, V, A, ref) -> tuple[float, float]:
-    """V of eq (39) and its time derivative along the motion (X'' = A), from the model terms ms.
+def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd,
+                o_lyap, o_lyapd, metrics, info):
+    """Run the loop for n steps of dt.  Returns (samples recorded, status code).
 
-    V' = e'^T M e'' + 1/2 e'^T M' e' + e'^T K_p(e) e, with M' = I_tot (J_m'^T J_m + J_m^T J_m').
+    consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed); ``g``
+    the packed gains; ``sat`` the saturation code; ``ref`` the reference
+    table (rows 2k at t_k, 2k + 1 at t_k + dt/2); ``delay`` the applied
+    torque's delay in controller samples.  ``info`` on a stop: time, X (3),
+    arm, value.
     """
-    Xr, Vr, Ar = ref
-    e, ed, edd = Xr - X, Vr - V, Ar - A
-    Md = robot.I_tot * (ms.Jd.T @ ms.J + ms.J.T @ ms.Jd)
-    return (0.5 * ed @ ms.M @ ed + ctrl.potential(e),
-            ed @ ms.M @ edd + 0.5 * ed @ Md @ ed + ctrl.potential_rate(e, ed))
+    m = geo.shape[0]
+    q, qd, jqn = np.empty(m), np.empty(m), np.empty(m)
+    J, Jd = np.empty((m, 3)), np.empty((m, 3))
+    M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
+    y, F, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    e, ed, prev = np.empty(3), np.empty(3), np.zeros(6)
+    X, V, Xm, Vm = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
+    Jm, Jdm, Mm, Cm = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
+    qm, qdm, jqnm = np.empty(m), np.empty(m), np.empty(m)
+    tau_cmd, tau, tau_new = np.zeros(m), np.zeros(m), np.zeros(m)
+    queue = np.zeros((delay + 1, m))
+    sinfo = np.zeros(2)
+    for i in range(metrics.size):
+        metrics[i] = 0.0
+    samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
+    k = n * 0
+    while True:
+        t = k * dt
+        row = 2 * k
+        PLANT_OBSERVE(plant, X, V)
+        code = checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
+        if code != 0:
+            info[0] = t
+            info[1], info[2], info[3] = X[0], X[1], X[2]
+            info[4], info[5] = sinfo[0], sinfo[1]
+            return k, code
+        if hold == 0 or k % hold == 0:
+            code = PLANT_MEASURE(plant, k, t, X, V, Xm, Vm)
+            if code > 0:
+                info[0] = t
+                return k, code
+            if code < 0:  # the controller sees the true state: reuse its terms
+                command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau_new)
+            else:
+                code = checked_model_terms(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
+                if code != 0:
+                    info[0] = t
+                    info[1], info[2], info[3] = Xm[0], Xm[1], Xm[2]
+                    info[4], info[5] = sinfo[0], sinfo[1]
+                    return k, code
+                command(consts, g, sat, t, Xm, Vm, ref, row, Jm, Mm, Cm, G, y, F, tau_cmd, tau_new)
+            # delay line: the torque applied now is the one computed `delay` samples ago
+            w = samples % (delay + 1)
+            for i in range(m):
+                queue[w, i] = tau_new[i]
+            r = (samples + 1) % (delay + 1)
+            for i in range(m):
+                tau[i] = queue[r, i]
+            samples += 1
+        PLANT_ACCEL(plant, J, M, C, V, tau, rhs, acc)
+        lyap, lyapd = lyapunov(consts[4], g, X, V, acc, ref, row, M, J, Jd, e, ed)
+        record(k, t, dt, consts, X, V, acc, tau_cmd, tau, ref, row, lyap, lyapd, o_t, o_X, o_V, o_A, o_tc, o_tau,
+               o_lyap, o_lyapd, metrics, prev)
+        PLANT_JOINTS(plant, k, q, qd, o_q, o_qd)
+        code = PLANT_CHECK(plant, k, t)
+        if code != 0:
+            info[0] = t
+            return k + 1, code
+        if k == n:
+            return k + 1, 0
+        code = PLANT_STEP(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info)
+        if code != 0:
+            return k + 1, code
+        k += 1
 
 
-def _record(loop: _Loop, ms, t, X, V, tau_cmd, tau):
-    """One recorded sample: everything the result holds at (t, X, V) under tau; ms is the model there."""
-    A = loop.accel(ms, V, tau)
-    ref = loop.ref(t)
-    lyap, lyap_rate = lyapunov(loop.robot, loop.ctrl, ms, X, V, A, ref)
-    return (t, X, V, A, *ref, tau_cmd, tau, ms.q, ms.qd, lyap, lyap_rate)
+def nan_potential(e, ed, g):
+    """The potential of a controller that declares none: V(t) is then not defined (NaN)."""
+    return math.nan, math.nan
 
 
-def rk4_step(deriv, t, X, V, dt, k1=None):
-    """One classical RK4 step of X' = V, V' = deriv(t, X, V)[1]; k1 may be given (already known)."""
-    k1x, k1v = k1 if k1 is not None else deriv(t, X, V)
-    k2x, k2v = deriv(t + dt / 2, X + dt / 2 * k1x, V + dt / 2 * k1v)
-    k3x, k3v = deriv(t + dt / 2, X + dt / 2 * k2x, V + dt / 2 * k2v)
-    k4x, k4v = deriv(t + dt, X + dt * k3x, V + dt * k3v)
-    return (X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
-            V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v))
-
-
-_SHAPES = [(), (3,), (3,), (3,), (3,), (3,), (3,), (4,), (4,), (4,), (4,), (), ()]
-
-
-def _pack(rows, status, message, config) -> SimulationResult:
-    if rows:
-        arr = [np.array(c, dtype=float) for c in zip(*rows)]
-    else:
-        arr = [np.zeros((0,) + sh) for sh in _SHAPES]
-    names = SimulationResult.SERIES
-    return SimulationResult(**dict(zip(names, arr)), status=status, message=message, config=config)
-
-
-def _run_fixed_step(scenario: Scenario) -> SimulationResult:
-    loop = _Loop(scenario)
-    s = scenario.settings
-    dt, n, hold = s.dt, s.n_steps, s.hold_steps
-    X, V = initial_state(scenario)
-    rows = []
-    status, message = "completed", f"completed {n} RK4 steps of {dt:g} s"
-    tau_cmd = tau = None
-    k = 0
-    try:
-        while True:
-            t = k * dt
-            ms = loop.model(t, X, V)
-            if hold == 0 or k % hold == 0:
-                tau_cmd, tau = loop.command(t, X, V, ms)
-            rows.append(_record(loop, ms, t, X, V, tau_cmd, tau))
-            if k == n:
-                break
-            held = None if hold == 0 else tau
-            # classical RK4, torque held over the step (ZOH) or re-evaluated per stage;
-            # the first stage is the sample just recorded (its X'' under tau)
-            X, V = rk4_step(lambda tt, x, v: loop.deriv(tt, x, v, held), t, X, V, dt, k1=(V, rows[-1][3]))
-            k += 1
-    except StopRun as stop:
-        status, message = stop.status, stop.message + f"; kept {len(rows)} samples up to t = {len(rows) and rows[-1][0]:.6g} s"
-    return _pack(rows, status, message, scenario.to_dict())
-
-
-def _run_adaptive(scenario: Scenario) -> SimulationResult:
-    """scipy's solve_ivp with continuous control; results sampled on the dt grid.
-
-    Integrated in chunks of 100 samples so that a failure keeps what was done.
-    """
-    from scipy.integrate import solve_ivp
-
-    loop = _Loop(scenario)
-    s = scenario.settings
-    grid = np.arange(s.n_steps + 1) * s.dt
-    X, V = initial_state(scenario)
-    y = np.concatenate([X, V])
-
-    def rhs(t, yy):
-        xd, vd = loop.deriv(t, yy[:3], yy[3:], None)
-        return np.concatenate([xd, vd])
-
-    rows = []
-    status, message = "completed", f"completed with {s.method} (rtol {s.rtol:g}, atol {s.atol:g})"
-    try:
-        ms = loop.model(0.0, X, V)
-        rows.append(_record(loop, ms, 0.0, X, V, *loop.command(0.0, X, V, ms)))
-        for i0 in range(0, len(grid) - 1, 100):
-            seg = grid[i0 : i0 + 101]
-            sol = solve_ivp(rhs, (seg[0], seg[-1]), y, method=s.method, t_eval=seg, rtol=s.rtol, atol=s.atol)
-            if not sol.success:
-                raise StopRun("diverged", f"{s.method} failed at t = {sol.t[-1]:.6g} s: {sol.message}")
-            for j in range(1, sol.y.shape[1]):
-                Xj, Vj, tj = sol.y[:3, j], sol.y[3:, j], sol.t[j]
-                msj = loop.model(tj, Xj, Vj)
-                rows.append(_record(loop, msj, tj, Xj, Vj, *loop.command(tj, Xj, Vj, msj)))
-            y = sol.y[:, -1]
-    except StopRun as stop:
-        status, message = stop.status, stop.message
-    return _pack(rows, status, message, scenario.to_dict())
-
-
-def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
-    """Run one closed loop.
-
-    Parameters
-    ----------
-    scenario : Scenario, optional
-        The default is the paper's scenario with ANPD.
-    **changes
-        Shortcuts for ``scenario.replace(...)``: ``controller=``,
-        ``trajectory=``, ``robot=`` or any :class:`~par4.simulation.scenario.Settings`
-        field (``duration=``, ``dt=``, ``engine=``, ...).
-
-    Returns
-    -------
-    SimulationResult
-        Check ``result.status`` (``completed``, ``diverged``,
-        ``left_workspace``, ``singular``, ...): a run that goes bad stops at
-        the first bad step and keeps every sample before it.
-
-    Raises
-    ------
-    UnreachablePoseError
-        If the reference or the start leaves the reachable workspace.
-    ConfigError
-        For bad settings.
-    """
-    scenario = (scenario or Scenario()).replace(**changes) if changes else (scenario or Scenario())
-    s = scenario.settings
-    if s.plant == "model" and s.method == "rk4" and s.engine == "compiled":
-        from par4.simulation.engine import simulate_compiled
-
-        return simulate_compiled(scenario)  # checks the reference itself, compiled
-    check_reference(scenario)
-    if s.plant == "mujoco":
-        from par4.plants.mujoco import simulate_mujoco
-
-        return simulate_mujoco(scenario, scenario.mujoco)
-    if s.method != "rk4":
-        return _run_adaptive(scenario)
-    return _run_fixed_step(scenario)
+#: The functions of the loop, specialised together per controller and plant.
+LOOP_FUNCTIONS = (command, lyapunov, record, closed_loop)

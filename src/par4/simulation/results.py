@@ -28,9 +28,9 @@ class SimulationResult:
     X, V, A : (N, 3) plate position [m], velocity [m/s], acceleration [m/s^2]
     X_ref, V_ref, A_ref : (N, 3) reference
     error, error_rate : (N, 3) e = X_ref - X, e' = V_ref - V
-    tau_cmd : (N, 4) torques the controller asked for (eq 18) [N m]
-    tau : (N, 4) torques applied after saturation, held until the next sample
-    q, qd : (N, 4) joint angles [rad], rates [rad/s]
+    tau_cmd : (N, n) torques the controller asked for (eq 18) [N m], n motors
+    tau : (N, n) torques applied after saturation, held until the next sample
+    q, qd : (N, n) joint angles [rad], rates [rad/s]
     lyapunov, lyapunov_rate : (N,) V(t) of eq (39) and its time derivative
     constraint_violation : (N,) largest loop-closure error [m] (MuJoCo plant),
         or None for the simplified model (closed by construction)
@@ -106,9 +106,10 @@ class SimulationResult:
             a2 = a.reshape(len(a), -1)
             if a2.shape[1] == 1:
                 cols.append(k)
+            elif k in ("tau_cmd", "tau", "q", "qd"):  # one column per motor
+                cols.extend(f"{k}_{i + 1}" for i in range(a2.shape[1]))
             else:
-                suffix = "xyz" if a2.shape[1] == 3 else "1234"
-                cols.extend(f"{k}_{s}" for s in suffix[: a2.shape[1]])
+                cols.extend(f"{k}_{s}" for s in "xyz"[: a2.shape[1]])
             data.append(a2)
         table = np.hstack(data) if data else np.empty((0, 0))
         with open(d / "timeseries.csv", "w", newline="") as fh:
@@ -140,7 +141,7 @@ class Metrics:
     rmse : eq (52), all three axes; rmse_xz: x and z only; rmse_axis (3,);
     iae, ise : (3,) integrals of |e| and e^2 over time (trapezoidal) [m s, m^2 s];
     max_abs_error : (3,); peak_torque : max |tau| over motors and time (applied);
-    peak_torque_motor, rms_torque_motor : (4,); saturated_fraction : fraction of
+    peak_torque_motor, rms_torque_motor : (n,); saturated_fraction : fraction of
     samples where some motor's commanded torque exceeds tau_max.
     """
 

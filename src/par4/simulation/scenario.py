@@ -43,11 +43,12 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from par4.control import ANPD, CONTROLLERS, SATURATION_MODES, make_controller
+from par4.control import ANPD, SATURATION_MODES, make_controller, resolve_controller
 from par4.errors import ConfigError, read_toml
 from par4.errors import check_number as _num
+from par4.model.robot import ROBOTS, Robot, load_robot
+from par4.plants import PLANTS
 from par4.plants.mujoco import MujocoOptions
-from par4.model.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
 
 __all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file"]
@@ -56,8 +57,6 @@ __all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenari
 METHODS = ("rk4", "DOP853", "Radau")
 #: Simulation engines (see :mod:`par4.simulation.engine`).
 ENGINES = ("compiled", "reference")
-#: Plants the closed loop can run on.
-PLANTS = ("model", "mujoco")
 
 
 @dataclass(frozen=True)
@@ -140,7 +139,7 @@ class Settings:
         object.__setattr__(self, "max_speed", _num(f"{w}.max_speed", self.max_speed, positive=True))
         if self.engine not in ENGINES:
             raise ConfigError(f"{w}.engine = {self.engine!r}: choose one of {', '.join(ENGINES)}")
-        if self.plant not in PLANTS:
+        if not isinstance(self.plant, str) or self.plant not in PLANTS:
             raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
 
     @property
@@ -213,7 +212,14 @@ def load_scenario_file(path: str | Path) -> dict:
     for k in data:
         if k not in _TOP:
             raise ConfigError(f"{k}: unknown key in the scenario file; accepted: {', '.join(sorted(_TOP))}")
-    robot = Robot.from_dict(data.get("robot", {}), "robot")
+    rdata = data.get("robot", {})
+    if isinstance(rdata, str):
+        if rdata not in ROBOTS:
+            raise ConfigError(f"robot = {rdata!r}: unknown named robot; choose one of {', '.join(ROBOTS)} "
+                              "or give a [robot] table")
+        robot = load_robot(rdata)
+    else:
+        robot = Robot.from_dict(rdata, "robot")
     traj = dict(data.get("trajectory", {}))
     name = traj.pop("name", "sinusoid")
     trajectory = make_trajectory(name, traj)
@@ -227,18 +233,18 @@ def load_scenario_file(path: str | Path) -> dict:
     if not isinstance(gains, dict):
         raise ConfigError(f"controllers = {gains!r}: expected tables [controllers.NAME]")
     for cname, g in gains.items():
-        if cname not in CONTROLLERS:
-            raise ConfigError(f"controllers.{cname}: unknown controller; choose from {', '.join(CONTROLLERS)}")
-        make_controller(cname, g)  # validate
+        resolve_controller(cname, where=f"controllers.{cname}")
+        make_controller(cname, g)  # validate the overrides
     compare = data.get("compare", {})
     for k in compare:
         if k != "controllers":
             raise ConfigError(f"compare.{k}: unknown key; accepted: controllers")
     names = compare.get("controllers")
     if names is not None:
+        if not isinstance(names, list):
+            raise ConfigError(f"compare.controllers = {names!r}: expected a list of controller names")
         for n in names:
-            if n not in CONTROLLERS:
-                raise ConfigError(f"compare.controllers: {n!r} is unknown; choose from {', '.join(CONTROLLERS)}")
+            resolve_controller(n, where="compare.controllers")
     grid = data.get("grid", {})
     for k, v in grid.items():
         if not isinstance(v, list) or not v:

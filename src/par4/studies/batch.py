@@ -112,14 +112,13 @@ def _run_one(item) -> tuple[dict, Any]:
         s = sc.settings
         if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and not keep:
             # fast path: the kernel's own metrics, no result object
-            from par4.simulation.engine import STATUS_CODES, _stop_message, kernel_metrics, run_arrays
+            from par4.simulation.engine import kernel_metrics, run_arrays
 
-            arrays, samples, code, info, mvec = run_arrays(sc)
-            status = STATUS_CODES[code]
-            message = "completed" if code == 0 else _stop_message(code, info, s.max_speed)
-            row.update(status=status, message=message, samples=samples, **_row_from_metrics(kernel_metrics(mvec, samples)))
+            r = run_arrays(sc)
+            row.update(status=r.status, message=r.message, samples=r.samples,
+                       **_row_from_metrics(kernel_metrics(r.metrics, r.samples)))
             return row, None
-        from par4.simulation.loop import simulate
+        from par4.simulation import simulate
 
         res = simulate(sc)
         row.update(status=res.status, message=res.message, samples=len(res.t), **_row_from_metrics(res.metrics()))
@@ -149,8 +148,7 @@ def _run_chunk(chunk):
 
 
 def _warm():
-    from par4.simulation.engine import run_kernel  # noqa: F401 - loads the cached kernel once per worker
-    from par4.simulation.loop import simulate
+    from par4.simulation import simulate
 
     simulate(Scenario(), duration=2e-4)
 

@@ -18,7 +18,7 @@ from par4 import __version__
 from par4.control import fal, make_controller
 from par4.simulation.results import improvement
 from par4.simulation.scenario import Scenario
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 
 __all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS"]
 

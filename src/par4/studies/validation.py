@@ -19,7 +19,7 @@ from par4.control import CONTROLLERS, make_controller
 from par4.plants.mujoco import MujocoOptions, MujocoPlant
 from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario
-from par4.simulation.loop import rk4_step, simulate
+from par4.simulation import simulate
 
 __all__ = ["random_states", "acceleration_agreement", "open_loop_agreement", "closed_loop_agreement",
            "validate", "REALISM_VARIANTS", "realism_study"]
@@ -52,6 +52,16 @@ def acceleration_agreement(n: int = 200, seed: int = 0, robot: Robot | None = No
     return np.array(rel)
 
 
+def _rk4_step(deriv, t, X, V, dt):
+    """One classical RK4 step of X' = V, V' = deriv(t, X, V)[1] (a plain ODE stepper, independent of the loop)."""
+    k1x, k1v = deriv(t, X, V)
+    k2x, k2v = deriv(t + dt / 2, X + dt / 2 * k1x, V + dt / 2 * k1v)
+    k3x, k3v = deriv(t + dt / 2, X + dt / 2 * k2x, V + dt / 2 * k2v)
+    k4x, k4v = deriv(t + dt, X + dt * k3x, V + dt * k3v)
+    return (X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
+            V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v))
+
+
 def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | None = None) -> dict:
     """Both plants driven open loop by one torque profile (APD's on the paper's scenario).
 
@@ -64,7 +74,7 @@ def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | 
     Xs_model = [X.copy()]
     for tau in taus[:-1]:
         # RK4 of the simplified model with the torque held over the step
-        X, V = rk4_step(lambda t, x, v: (v, dynamics.forward_dynamics(robot, x, v, tau)), 0.0, X, V, dt)
+        X, V = _rk4_step(lambda t, x, v: (v, dynamics.forward_dynamics(robot, x, v, tau)), 0.0, X, V, dt)
         Xs_model.append(X.copy())
     plant = MujocoPlant(robot, dt=dt)
     plant.reset(ref.X[0], ref.V[0])

@@ -1,0 +1,53 @@
+"""Torque saturation, written once: per-motor clipping, direction-preserving scaling, or none."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from par4.errors import ConfigError
+
+__all__ = ["SATURATION_MODES", "saturation_code", "saturate_torques", "saturate"]
+
+#: How commanded torques are limited to tau_max (the kernel's integer code is the index).
+SATURATION_MODES = ("clip", "scale", "none")
+
+
+def saturation_code(mode: str) -> int:
+    """The integer code of a saturation mode (its index in :data:`SATURATION_MODES`)."""
+    if mode not in SATURATION_MODES:
+        raise ConfigError(f"saturation {mode!r}: unknown; choose one of {', '.join(SATURATION_MODES)}")
+    return SATURATION_MODES.index(mode)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def saturate_torques(code, tau_max, tau_cmd, tau):
+    """tau = the limited tau_cmd; returns max |tau_cmd|.
+
+    ``clip`` (0): each motor clipped to [-tau_max, tau_max] (a saturation
+    block per motor; the direction of the plate force may change).
+    ``scale`` (1): all motors scaled by one factor so the largest hits the
+    limit (the force direction is kept).  ``none`` (2): unchanged.
+    """
+    n = tau_cmd.shape[0]
+    peak = 0.0
+    for i in range(n):
+        if abs(tau_cmd[i]) > peak:
+            peak = abs(tau_cmd[i])
+    for i in range(n):
+        if code == 0:
+            tau[i] = min(max(tau_cmd[i], -tau_max), tau_max)
+        elif code == 1 and peak > tau_max:
+            tau[i] = tau_cmd[i] * (tau_max / peak)
+        else:
+            tau[i] = tau_cmd[i]
+    return peak
+
+
+def saturate(tau: np.ndarray, tau_max: float, mode: str) -> np.ndarray:
+    """Apply the torque limit to a torque vector (NumPy interface of :func:`saturate_torques`)."""
+    code = saturation_code(mode)
+    tau = np.ascontiguousarray(tau, dtype=float)
+    out = np.empty_like(tau)
+    saturate_torques(code, float(tau_max), tau, out)
+    return out

@@ -1,0 +1,279 @@
+"""The model's laws, written once: loop closure, joint Jacobians, M and C at a state.
+
+Every model quantity par4 uses comes from the functions here: the NumPy API
+of :mod:`par4.model.kinematics` and :mod:`par4.model.dynamics` calls them
+one pose at a time, and the compiled closed loop composes them.  They are
+numba functions over small preallocated arrays (one row per arm, any number
+of arms n >= 3), so a step allocates nothing; each is also plain Python
+(``f.py_func``), which is how the interpreted engine runs them.
+
+The geometry of a robot is packed once into ``geo`` (n, 6): u_i (3) and
+P_Ai (3) per arm, and ``consts``: R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max,
+max_speed (:func:`constants`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "SINGULAR_JQ",
+    "NONFINITE",
+    "geometry",
+    "constants",
+    "closure",
+    "elbows_out",
+    "arm_vectors",
+    "arm_terms",
+    "mass_coriolis",
+    "model_terms",
+    "checked_model_terms",
+    "solve3",
+    "plate_acceleration",
+    "pinv_torques",
+    "first_unreachable",
+]
+
+#: Smallest accepted |J_q,ii| / (l_A l_B): the cosine of the angle between the
+#: forearm and the direction the elbow moves.  At 0 the arm is stretched or
+#: folded along the forearm and q_i' is unbounded for a finite X'.
+SINGULAR_JQ = 1e-3
+#: The "arm" recorded in ``info`` when the state is not finite (a speed stop records -1).
+NONFINITE = -2
+
+
+def geometry(robot) -> np.ndarray:
+    """(n, 6) per arm: the radial unit vector u_i (3) and the shoulder P_Ai (3), eqs (1)-(3)."""
+    g = np.zeros((robot.n, 6))
+    g[:, :3] = robot.u
+    g[:, 3:] = robot.P_A
+    return g
+
+
+def constants(robot, max_speed: float = math.inf) -> np.ndarray:
+    """(8,): R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed."""
+    return np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot, robot.tau_max,
+                     max_speed])
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z):
+    """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (a, c, K, rho).
+
+    d = P_C - P_A = X + (R_tp - R_b) u; a = d . u, c = d_z; expanding
+    |d - l_A (cos q u + sin q e_z)|^2 = l_B^2 gives K = (|d|^2 + l_A^2 - l_B^2) / (2 l_A);
+    rho = |(a, c)|.  The arm reaches the pose when |K| <= rho.
+    """
+    dx = x + (R_tp - R_b) * ux
+    dy = y + (R_tp - R_b) * uy
+    dz = z + (R_tp - R_b) * uz
+    a = dx * ux + dy * uy + dz * uz
+    K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) / (2.0 * l_A)
+    return a, dz, K, math.hypot(a, dz)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def elbows_out(a, c, ratio):
+    """The joint angle of the elbows-outward branch: q = atan2(c, a) + acos(K / rho).
+
+    The + sign puts the elbow outside the shoulder (cos q > 0 near the
+    nominal pose), the working mode of the paper's figures.
+    """
+    return math.atan2(c, a) + math.acos(ratio)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def arm_vectors(ux, uy, l_A, cq, sq):
+    """ell = P_B - P_A = l_A (cos q u + sin q e_z) (eq 1) and b = dP_B/dq = l_A (-sin q u + cos q e_z)."""
+    return l_A * cq * ux, l_A * cq * uy, l_A * sq, -l_A * sq * ux, -l_A * sq * uy, l_A * cq
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def arm_terms(geo, i, R_tp, l_A, X, V, qi, J, Jd):
+    """Row i of J_m and J_m' (eqs 4-6) at joint angle qi; returns (q_i', D_i).
+
+    With s = P_C - P_B and b = dP_B/dq, differentiating |s|^2 = l_B^2 gives
+    s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b (eq 5).
+    With ell = P_B - P_A, s' = X' - b q' and b' = -ell q', so
+    D' = s' . b - (s . ell) q' and (s / D)' = s' / D - s D' / D^2.
+    """
+    ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
+    ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, math.cos(qi), math.sin(qi))
+    sx = X[0] + R_tp * ux - (geo[i, 3] + ex)
+    sy = X[1] + R_tp * uy - (geo[i, 4] + ey)
+    sz = X[2] + R_tp * uz - (geo[i, 5] + ez)
+    D = sx * bx + sy * by + sz * bz
+    J[i, 0], J[i, 1], J[i, 2] = sx / D, sy / D, sz / D
+    qdi = (sx * V[0] + sy * V[1] + sz * V[2]) / D
+    sdx, sdy, sdz = V[0] - bx * qdi, V[1] - by * qdi, V[2] - bz * qdi
+    Dd = sdx * bx + sdy * by + sdz * bz - (sx * ex + sy * ey + sz * ez) * qdi
+    f = Dd / (D * D)
+    Jd[i, 0], Jd[i, 1], Jd[i, 2] = sdx / D - sx * f, sdy / D - sy * f, sdz / D - sz * f
+    return qdi, D
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info):
+    """q, q', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
+
+    Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho);
+    then M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15).
+    Codes: 1 the state is not finite, 2 an arm cannot reach X, 3 an arm is
+    singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`); ``info`` gets
+    (arm, value) on a stop.
+
+    Inlined at numba's IR level: called as a function, its 17 array arguments
+    cost about 0.1 us a call, a quarter of a step.
+    """
+    n = geo.shape[0]
+    for i in range(3):
+        if not (math.isfinite(X[i]) and math.isfinite(V[i])):
+            info[0] = NONFINITE
+            info[1] = 0.0
+            return 1
+    for i in range(n):
+        a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
+        ratio = K / rho
+        if not (abs(ratio) <= 1.0):
+            info[0] = i + 1
+            info[1] = ratio
+            return 2
+        qi = elbows_out(a, c, ratio)
+        q[i] = qi
+        qdi, D = arm_terms(geo, i, R_tp, l_A, X, V, qi, J, Jd)
+        qd[i] = qdi
+        jqn[i] = abs(D) / (l_A * l_B)
+    worst = 0
+    for i in range(1, n):
+        if jqn[i] < jqn[worst]:
+            worst = i
+    if jqn[worst] < SINGULAR_JQ:
+        info[0] = worst + 1
+        info[1] = jqn[worst]
+        return 3
+    mass_coriolis(J, Jd, I_tot, M_tot, M, C)
+    return 0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
+    """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15)."""
+    n = J.shape[0]
+    for r in range(3):
+        for col in range(3):
+            m = 0.0
+            cc = 0.0
+            for i in range(n):
+                m += J[i, r] * J[i, col]
+                cc += J[i, r] * Jd[i, col]
+            M[r, col] = I_tot * m + (M_tot if r == col else 0.0)
+            C[r, col] = I_tot * cc
+
+
+@njit(cache=True, error_model="numpy")
+def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
+    """:func:`model_terms` plus the speed limit consts[7]: 0 or a status code (info: arm or -1, value)."""
+    code = model_terms(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd,
+                       M, C, jqn, info)
+    if code == 0:
+        sp = math.sqrt(V[0] * V[0] + V[1] * V[1] + V[2] * V[2])
+        if sp > consts[7]:
+            info[0] = -1.0
+            info[1] = sp
+            return 1
+    return code
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def solve3(A, b, out):
+    """out = A^-1 b for a 3x3 matrix by cofactors (A is SPD wherever par4 calls it)."""
+    a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
+    a10, a11, a12 = A[1, 0], A[1, 1], A[1, 2]
+    a20, a21, a22 = A[2, 0], A[2, 1], A[2, 2]
+    c00 = a11 * a22 - a12 * a21
+    c01 = a12 * a20 - a10 * a22
+    c02 = a10 * a21 - a11 * a20
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    c10 = a02 * a21 - a01 * a22
+    c11 = a00 * a22 - a02 * a20
+    c12 = a01 * a20 - a00 * a21
+    c20 = a01 * a12 - a02 * a11
+    c21 = a02 * a10 - a00 * a12
+    c22 = a00 * a11 - a01 * a10
+    b0, b1, b2 = b[0], b[1], b[2]
+    out[0] = (c00 * b0 + c10 * b1 + c20 * b2) / det
+    out[1] = (c01 * b0 + c11 * b1 + c21 * b2) / det
+    out[2] = (c02 * b0 + c12 * b1 + c22 * b2) / det
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def plate_acceleration(J, M, C, V, tau, rhs, out):
+    """X'' = M^-1 (J_m^T tau - C X'), eq (14); rhs is a (3,) work buffer."""
+    n = J.shape[0]
+    for r in range(3):
+        f = 0.0
+        for i in range(n):
+            f += J[i, r] * tau[i]
+        rhs[r] = f - (C[r, 0] * V[0] + C[r, 1] * V[1] + C[r, 2] * V[2])
+    solve3(M, rhs, out)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def pinv_torques(J, F, G, y, tau):
+    """tau = H^T F = J_m (J_m^T J_m)^-1 F, eq (18): the smallest-norm torques with J_m^T tau = F.
+
+    Eq (17) as printed, (J_m J_m^T)^-1 J_m, cannot be formed (J_m J_m^T is
+    n x n of rank 3); this is the Moore-Penrose inverse of J_m^T.  G (3, 3)
+    and y (3,) are work buffers (G = J_m^T J_m, y = G^-1 F on return).
+    """
+    n = J.shape[0]
+    for r in range(3):
+        for c in range(3):
+            g = 0.0
+            for i in range(n):
+                g += J[i, r] * J[i, c]
+            G[r, c] = g
+    solve3(G, F, y)
+    for i in range(n):
+        tau[i] = J[i, 0] * y[0] + J[i, 1] * y[1] + J[i, 2] * y[2]
+
+
+@njit(cache=True, error_model="numpy")
+def first_unreachable(geo, consts, ref, n):
+    """Index of the first grid sample (rows 0, 2, ..., 2n of ``ref``) some arm cannot reach, or -1.
+
+    Also refuses samples where J_m^T J_m is numerically rank-deficient
+    (det / (trace / 3)^3 < 1e-12): a robot whose axes leave a direction
+    without any motor authority.
+    """
+    R_tp, R_b, l_A, l_B = consts[0], consts[1], consts[2], consts[3]
+    m = geo.shape[0]
+    J = np.empty((m, 3))
+    Jd = np.empty((m, 3))
+    zero = np.zeros(3)
+    X = np.empty(3)
+    G = np.empty((3, 3))
+    for k in range(n + 1):
+        X[0], X[1], X[2] = ref[2 * k, 0], ref[2 * k, 1], ref[2 * k, 2]
+        if not (math.isfinite(X[0]) and math.isfinite(X[1]) and math.isfinite(X[2])):
+            return k
+        for i in range(m):
+            a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
+            if not (rho > 0 and abs(K) / rho < 1.0):
+                return k
+            arm_terms(geo, i, R_tp, l_A, X, zero, elbows_out(a, c, K / rho), J, Jd)
+        for r in range(3):
+            for col in range(3):
+                g = 0.0
+                for i in range(m):
+                    g += J[i, r] * J[i, col]
+                G[r, col] = g
+        tr = (G[0, 0] + G[1, 1] + G[2, 2]) / 3.0
+        det = (G[0, 0] * (G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]) - G[0, 1] * (G[1, 0] * G[2, 2] - G[1, 2] * G[2, 0])
+               + G[0, 2] * (G[1, 0] * G[2, 1] - G[1, 1] * G[2, 0]))
+        if not (det > 1e-12 * tr * tr * tr):
+            return k
+    return -1

@@ -1,0 +1,175 @@
+"""Specialising the one loop for a controller and a plant: compiled, or run by the interpreter.
+
+The loop's functions (:data:`par4.simulation.loop.LOOP_FUNCTIONS`) and the
+plant's hooks call the controller's law and the plant through global names.
+:func:`loop_for` makes copies of those functions whose globals bind the
+names, under a name that carries a fingerprint of the law's and the plant's
+source files, and compiles them with ``numba.njit(cache=True)``.  The
+fingerprint is why numba's on-disk cache works for any controller, a user's
+included: a changed law gets a new kernel, an unchanged one loads in
+milliseconds.
+
+Three ways to run the same source (``mode``):
+
+* ``"compiled"``: loop, laws and plant in one numba kernel (plants whose hooks compile);
+* ``"hybrid"``: the loop under the interpreter, every law and helper compiled
+  (the MuJoCo plant, whose hooks call MuJoCo's Python API);
+* ``"interpreted"``: everything, laws included, run by the Python interpreter
+  (``engine = "reference"``): it checks that the compiled code computes what
+  its Python source says, and lets a debugger step through a law.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import types
+from functools import lru_cache
+from pathlib import Path
+
+from numba import njit
+from numba.core.dispatcher import Dispatcher
+
+from par4.simulation import loop as _loop_module
+
+__all__ = ["loop_for", "interpreted", "MODES"]
+
+#: How the loop can run.
+MODES = ("compiled", "hybrid", "interpreted")
+
+_PAR4 = Path(__file__).resolve().parents[1]
+
+
+def _sources_digest() -> str:
+    h = hashlib.sha1()
+    for sub in ("model", "control", "plants", "simulation"):
+        for f in sorted((_PAR4 / sub).glob("*.py")):
+            h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+_PAR4_DIGEST = _sources_digest()
+
+_interp_cache: dict[int, object] = {}
+
+
+def interpreted(obj):
+    """The Python-interpreted version of a numba function, its callees interpreted too.
+
+    Module-level globals that are numba functions, or par4 modules holding
+    them, are replaced recursively; anything else is kept.
+    """
+    if isinstance(obj, Dispatcher):
+        key = id(obj)
+        if key not in _interp_cache:
+            py = obj.py_func
+            _interp_cache[key] = py  # break cycles while the copy is built
+            _interp_cache[key] = _with_globals(py, _interpreted_globals(py.__globals__), py.__name__)
+        return _interp_cache[key]
+    if isinstance(obj, types.FunctionType):
+        return _with_globals(obj, _interpreted_globals(obj.__globals__), obj.__name__)
+    return obj
+
+
+@lru_cache(maxsize=None)
+def _module_proxy(modname: str):
+    import importlib
+
+    mod = importlib.import_module(modname)
+    proxy = types.ModuleType(modname + "[interpreted]")
+    for k, v in vars(mod).items():
+        setattr(proxy, k, v)
+    for k, v in vars(mod).items():
+        if isinstance(v, Dispatcher):
+            setattr(proxy, k, interpreted(v))
+    return proxy
+
+
+def _interpreted_globals(g: dict) -> dict:
+    out = {}
+    for k, v in g.items():
+        if isinstance(v, Dispatcher):
+            out[k] = interpreted(v)
+        elif isinstance(v, types.ModuleType) and v.__name__.startswith("par4."):
+            out[k] = _module_proxy(v.__name__)
+        else:
+            out[k] = v
+    return out
+
+
+def _with_globals(f, g: dict, name: str):
+    code = f.__code__.replace(co_name=name, co_qualname=name)
+    new = types.FunctionType(code, g, name, f.__defaults__, f.__closure__)
+    new.__module__ = f.__module__
+    new.__qualname__ = name
+    new.__doc__ = f.__doc__
+    return new
+
+
+def _fingerprint(*funcs) -> str:
+    h = hashlib.sha1(_PAR4_DIGEST.encode())
+    for f in funcs:
+        py = getattr(f, "py_func", f)
+        h.update(f"{py.__module__}:{py.__qualname__}".encode())
+        try:
+            h.update(Path(inspect.getfile(py)).read_bytes())
+        except (OSError, TypeError):
+            h.update(py.__code__.co_code)
+    return h.hexdigest()[:12]
+
+
+_loops: dict[tuple, object] = {}
+
+
+def loop_for(law, potential, plant, mode: str = "compiled"):
+    """The closed-loop function specialised for a law, a potential and a plant type.
+
+    Parameters
+    ----------
+    law, potential : numba functions
+        The controller's law and potential (``potential`` None records NaN as V).
+    plant : par4.plants.base.PlantType
+    mode : str
+        One of :data:`MODES`.
+
+    Returns
+    -------
+    callable
+        ``closed_loop(plant_state, geo, consts, g, sat, dt, n, hold, delay, ref, *outputs, metrics, info)``.
+    """
+    if potential is None:
+        potential = njit(cache=True)(_loop_module.nan_potential)
+    key = (id(law), id(potential), plant.name, mode)
+    if key in _loops:
+        return _loops[key]
+    hooks = plant.hooks
+    tag = _fingerprint(law, potential, *hooks.values())
+    jit_all = mode == "compiled"
+    jit_helpers = mode in ("compiled", "hybrid")
+    if jit_all and not plant.compiled:
+        raise ValueError(f"plant {plant.name!r} cannot run compiled; use mode 'hybrid'")
+
+    def prepare(f):
+        return f if mode != "interpreted" else interpreted(f)
+
+    g: dict = {}
+    # globals of the hook modules, then the loop's (the loop's names win)
+    for h in hooks.values():
+        g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
+    g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
+    g["LAW"] = prepare(law)
+    g["POTENTIAL"] = prepare(potential)
+    made = {}
+    for fn in _loop_module.LOOP_FUNCTIONS:
+        name = f"{fn.__name__}__{tag}"
+        copy = _with_globals(fn, g, name)
+        jit = jit_all or (jit_helpers and fn.__name__ != "closed_loop")
+        made[fn.__name__] = njit(cache=True, error_model="numpy")(copy) if jit else copy
+    g.update(made)
+    g["COMMAND"] = made["command"]
+    for hname, h in hooks.items():
+        name = f"{h.__name__}__{tag}"
+        copy = _with_globals(h, g, name)
+        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy")(copy) if jit_all else copy
+    _loops[key] = made["closed_loop"]
+    return made["closed_loop"]
