@@ -341,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(func=_reproduce)
 
+    from par4.analysis.cli import add_commands  # workspace, capability, cycle
+
+    add_commands(sub)
     return p
 
 

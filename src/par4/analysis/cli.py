@@ -1,0 +1,145 @@
+"""The analysis subcommands of ``par4``: ``workspace``, ``capability`` and ``cycle``.
+
+:func:`add_commands` adds them to the main parser's subparsers
+(``par4.cli.build_parser`` calls it); each handler prints a table or, with
+``--json``, one JSON object, and returns the exit status.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+
+__all__ = ["add_commands"]
+
+_ROBOT_HELP = "robot TOML file, or a preset: par4 (default), par4-minus-one, delta3"
+
+
+def _vector(text: str, name: str) -> np.ndarray:
+    from par4.errors import ConfigError
+
+    try:
+        v = np.array([float(p) for p in text.split(",")])
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ConfigError(f"{name} {text!r}: expected 3 comma-separated finite numbers")
+    return v
+
+
+def _workspace(args) -> int:
+    from par4.analysis.arms import resolve_robot
+    from par4.analysis.capability import save_workspace, workspace_map
+
+    arms = resolve_robot(args.robot)
+    maps = workspace_map(arms, z=args.z, extent=args.extent, n=args.grid)
+    summ = save_workspace(maps, args.out, title=f"{arms.name} ({arms.n_motors} motors, tau_max {arms.tau_max:g} N m)")
+    summ.update(robot=arms.name, n_motors=arms.n_motors, out=str(args.out))
+    if args.json:
+        print(json.dumps(summ))
+        return 0
+    print(f"{arms.name}: {arms.n_motors} motors, plane z = {args.z:g} m, statistics within r <= 0.3 m")
+    print(f"{'quantity':<24} {'min':>10} {'mean':>10} {'max':>10}")
+    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin"):
+        s = summ[k]
+        if s:
+            print(f"{k:<24} {s['min']:>10.4g} {s['mean']:>10.4g} {s['max']:>10.4g}")
+    print(f"wrote {args.out}/workspace.png, workspace.npz, workspace.json")
+    return 0
+
+
+def _capability(args) -> int:
+    from par4.analysis.arms import resolve_robot
+    from par4.analysis.capability import capability, direction_gain
+
+    arms = resolve_robot(args.robot)
+    X = _vector(args.pose, "--pose")
+    d = _vector(args.direction, "--direction") if args.direction else None
+    out = capability(arms, X, d)
+    out["direction_gain"] = direction_gain(arms.motor_jacobian(X), arms.tau_max, args.directions)
+    out["robot"] = arms.name
+    if args.json:
+        print(json.dumps(out))
+        return 0
+    print(f"{arms.name} at X = {X.tolist()} m ({out['n_motors']} motors, tau_max {out['tau_max']:g} N m)")
+    print(f"isotropic force          {out['isotropic_force']:10.4g} N  (pinv only {out['isotropic_force_pinv']:.4g} N)")
+    if d is not None:
+        print(f"largest force along d    {out['max_force']:10.4g} N  (pinv only {out['max_force_pinv']:.4g} N)")
+    g = out["direction_gain"]
+    print(f"null-space gain over {g['n']} random directions: mean {100 * g['mean']:.1f} %, "
+          f"max {100 * g['max']:.1f} %")
+    print(f"cond(J_m) {out['condition_number']:.4g}, reach margin {out['reach_margin']:.4g}")
+    return 0
+
+
+def _cycle(args) -> int:
+    from par4.analysis.arms import resolve_robot
+    from par4.analysis.cycle import cycle_loads, shortest_period
+    from par4.control.distribution import DISTRIBUTIONS, check_distribution
+    from par4.trajectories import make_trajectory
+
+    arms = resolve_robot(args.robot, payload=args.payload)
+    traj = make_trajectory(args.trajectory)
+    names = list(DISTRIBUTIONS) if args.distribution == "all" else [args.distribution]
+    for nm in names:
+        check_distribution(nm, arms.n_motors, args.setting if nm == "preload" else 0.0, "--distribution")
+    if args.distribution == "all" and arms.n_motors == 3 and args.setting:
+        names.remove("preload")
+    loads = cycle_loads(arms, traj, args.gravity, args.samples)
+    res = {nm: shortest_period(arms, traj, nm, gravity=args.gravity,
+                               setting=args.setting if nm == "preload" else 0.0, loads=loads) for nm in names}
+    for r in res.values():
+        r["trajectory"] = traj.name
+    if args.json:
+        print(json.dumps(res[names[0]] if len(names) == 1 else {"results": res}))
+        return 0
+    print(f"{arms.name} ({arms.n_motors} motors), {traj.name}, payload {args.payload:g} kg, "
+          f"gravity {args.gravity:g} m/s^2, tau_max {arms.tau_max:g} N m")
+    print(f"{'distribution':<17} {'period [s]':>11} {'cycles/min':>11} {'peak acc [g]':>13} {'motor':>6}")
+    for nm, r in res.items():
+        if not r["feasible"]:
+            print(f"{nm:<17} infeasible: {r['reason']}")
+            continue
+        print(f"{nm:<17} {r['period']:>11.4f} {r['cycles_per_minute']:>11.1f} "
+              f"{r['peak_acceleration_g']:>13.2f} {r['limiting_motor']:>6}")
+    return 0
+
+
+def _finite(text):
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(f"{text!r} is not finite")
+    return v
+
+
+def add_commands(sub) -> None:
+    """Add ``workspace``, ``capability`` and ``cycle`` to an argparse subparsers object."""
+    sp = sub.add_parser("workspace", help="maps of force capability, cond(J_m) and reach over a plane")
+    sp.add_argument("--z", type=_finite, default=-0.58, help="plane height [m] (-0.58)")
+    sp.add_argument("--extent", type=_finite, default=0.35, help="half-width of the square grid [m] (0.35)")
+    sp.add_argument("--grid", type=int, default=41, help="points per side (41)")
+    sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
+    sp.add_argument("--out", default="workspace", help="output directory (workspace/)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.set_defaults(func=_workspace)
+
+    sp = sub.add_parser("capability", help="force capability at one pose, with and without the null space")
+    sp.add_argument("--pose", default="0,0,-0.58", help="plate position X,Y,Z [m]")
+    sp.add_argument("--direction", default=None, help="also the largest force along DX,DY,DZ (write --direction=-1,0,0)")
+    sp.add_argument("--directions", type=int, default=500, help="random directions for the gain statistics")
+    sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.set_defaults(func=_capability)
+
+    sp = sub.add_parser("cycle", help="shortest period of a time-scaled trajectory within tau_max")
+    sp.add_argument("--trajectory", default="pick_and_place", help="pick_and_place (25/305/25 mm) | sinusoid | circle | p2p")
+    sp.add_argument("--distribution", default="pinv", help="pinv | minmax | preload | saturation_aware | all")
+    sp.add_argument("--setting", type=_finite, default=0.0, help="preload [N m] for --distribution preload")
+    sp.add_argument("--payload", type=_finite, default=0.0, help="mass added to the plate [kg]")
+    sp.add_argument("--gravity", type=_finite, default=0.0, help="g along -z [m/s^2] (0: the paper's model)")
+    sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
+    sp.add_argument("--samples", type=int, default=2000, help="samples of the cycle (2000)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object")
+    sp.set_defaults(func=_cycle)
