@@ -67,6 +67,11 @@ class TimeScaled:
     trajectory: object
     k: float = 1.0
 
+    @property
+    def period(self) -> float:
+        """k times the base trajectory's cycle [s] (:func:`base_period`)."""
+        return self.k * base_period(self.trajectory)
+
     def evaluate(self, t):
         """(X, V, A) of the scaled trajectory at t [s]: shapes (..., 3)."""
         X, V, A = self.trajectory.evaluate(np.asarray(t, dtype=float) / self.k)
