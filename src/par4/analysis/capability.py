@@ -189,6 +189,8 @@ def direction_gain(J, tau_max: float, n_directions: int = 200, seed: int = 0) ->
     D = rng.normal(size=(n_directions, 3))
     D /= np.linalg.norm(D, axis=1, keepdims=True)
     H = pinv_matrix(J)
+    if J.shape[0] == 3:
+        return {"mean": 0.0, "min": 0.0, "max": 0.0, "n": n_directions}
     # (force with) / (force without) - 1 = (pinv's peak torque) / (minmax's) - 1
     g = np.array([float(np.max(np.abs(H @ d))) / _minmax_peak(J, d) - 1 for d in D])
     return {"mean": float(np.mean(g)), "min": float(np.min(g)), "max": float(np.max(g)), "n": n_directions}
@@ -237,7 +239,8 @@ def capability(arms, X, direction=None) -> dict:
     return out
 
 
-def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41) -> dict:
+def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41, directions: int = 0,
+                  seed: int = 0) -> dict:
     """Maps over the horizontal plane at height z: x, y in [-extent, extent].
 
     Parameters
@@ -250,6 +253,12 @@ def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41) -> 
         Half-width of the square grid [m].
     n : int
         Grid points per side.
+    directions : int
+        If > 0, also ``direction_gain_mean`` and ``direction_gain_max``: the
+        null-space gain of the largest force over this many random unit
+        directions (the same directions at every point) at each point.
+    seed : int
+        Seed of those directions.
 
     Returns
     -------
@@ -264,6 +273,8 @@ def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41) -> 
     xs = np.linspace(-extent, extent, n)
     ys = np.linspace(-extent, extent, n)
     keys = ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin")
+    if directions:
+        keys += ("direction_gain_mean", "direction_gain_max")
     out = {k: np.full((n, n), np.nan) for k in keys}
     tau = arms.tau_max
     for iy, y in enumerate(ys):
@@ -280,6 +291,10 @@ def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41) -> 
             out["gain"][iy, ix] = a / b - 1
             out["condition_number"][iy, ix] = condition_number(J)
             out["reach_margin"][iy, ix] = m
+            if directions:
+                g = direction_gain(J, tau, directions, seed)
+                out["direction_gain_mean"][iy, ix] = g["mean"]
+                out["direction_gain_max"][iy, ix] = g["max"]
     out["x"], out["y"], out["z"] = xs, ys, float(z)
     return out
 
@@ -288,7 +303,10 @@ def _summary(maps, radius: float = 0.3) -> dict:
     xx, yy = np.meshgrid(maps["x"], maps["y"])
     inside = np.hypot(xx, yy) <= radius + 1e-12
     s = {"z": maps["z"], "summary_radius": radius}
-    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin"):
+    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin",
+              "direction_gain_mean", "direction_gain_max"):
+        if k not in maps:
+            continue
         v = maps[k][inside]
         v = v[np.isfinite(v)]
         s[k] = {"min": float(v.min()), "mean": float(v.mean()), "max": float(v.max())} if v.size else None
@@ -320,7 +338,9 @@ def save_workspace(maps: dict, out, title: str = "") -> dict:
         ("condition_number", "cond(J_m)"),
         ("reach_margin", "reach margin (min over arms)"),
     ]
-    fig, axes = plt.subplots(1, 5, figsize=(22, 4.4))
+    if "direction_gain_mean" in maps:
+        panels.insert(3, ("direction_gain_mean", "mean gain along random directions"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 4.4))
     ext = [maps["x"][0], maps["x"][-1], maps["y"][0], maps["y"][-1]]
     for ax, (k, label) in zip(axes, panels):
         im = ax.imshow(maps[k], origin="lower", extent=ext, cmap="viridis")

@@ -1,4 +1,4 @@
-"""The analysis subcommands of ``par4``: ``workspace``, ``capability`` and ``cycle``.
+"""The analysis subcommands of ``par4``: ``workspace``, ``capability``, ``cycle``, ``redundancy``.
 
 :func:`add_commands` adds them to the main parser's subparsers
 (``par4.cli.build_parser`` calls it); each handler prints a table or, with
@@ -34,7 +34,7 @@ def _workspace(args) -> int:
     from par4.analysis.capability import save_workspace, workspace_map
 
     arms = resolve_robot(args.robot)
-    maps = workspace_map(arms, z=args.z, extent=args.extent, n=args.grid)
+    maps = workspace_map(arms, z=args.z, extent=args.extent, n=args.grid, directions=args.directions)
     summ = save_workspace(maps, args.out, title=f"{arms.name} ({arms.n_motors} motors, tau_max {arms.tau_max:g} N m)")
     summ.update(robot=arms.name, n_motors=arms.n_motors, out=str(args.out))
     if args.json:
@@ -42,8 +42,9 @@ def _workspace(args) -> int:
         return 0
     print(f"{arms.name}: {arms.n_motors} motors, plane z = {args.z:g} m, statistics within r <= 0.3 m")
     print(f"{'quantity':<24} {'min':>10} {'mean':>10} {'max':>10}")
-    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin"):
-        s = summ[k]
+    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin",
+              "direction_gain_mean", "direction_gain_max"):
+        s = summ.get(k)
         if s:
             print(f"{k:<24} {s['min']:>10.4g} {s['mean']:>10.4g} {s['max']:>10.4g}")
     print(f"wrote {args.out}/workspace.png, workspace.npz, workspace.json")
@@ -107,6 +108,14 @@ def _cycle(args) -> int:
     return 0
 
 
+def _redundancy(args) -> int:
+    from par4.analysis.study import run_study
+
+    run_study(args.out, n_dirs=args.directions, n_samples=args.samples, verbose=not args.quiet)
+    print(f"wrote {args.out}/study.md and {args.out}/study.json")
+    return 0
+
+
 def _finite(text):
     v = float(text)
     if not math.isfinite(v):
@@ -120,6 +129,8 @@ def add_commands(sub) -> None:
     sp.add_argument("--z", type=_finite, default=-0.58, help="plane height [m] (-0.58)")
     sp.add_argument("--extent", type=_finite, default=0.35, help="half-width of the square grid [m] (0.35)")
     sp.add_argument("--grid", type=int, default=41, help="points per side (41)")
+    sp.add_argument("--directions", type=int, default=0,
+                    help="also the null-space gain along N random directions at each point (0: off)")
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--out", default="workspace", help="output directory (workspace/)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
@@ -143,3 +154,10 @@ def add_commands(sub) -> None:
     sp.add_argument("--samples", type=int, default=2000, help="samples of the cycle (2000)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_cycle)
+
+    sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (about a minute)")
+    sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
+    sp.add_argument("--directions", type=int, default=200, help="random directions per pose (200)")
+    sp.add_argument("--samples", type=int, default=2000, help="samples per cycle (2000)")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(func=_redundancy)

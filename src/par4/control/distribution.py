@@ -106,7 +106,7 @@ __all__ = [
 # ---- small compiled helpers (scalar loops, no allocation) -----------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _gram_inverse(J):
     """Entries of (J^T J)^-1 (symmetric 3x3) as a 6-tuple (00, 01, 02, 11, 12, 22)."""
     n = J.shape[0]
@@ -130,7 +130,7 @@ def _gram_inverse(J):
     return (c00 * r, c01 * r, c02 * r, c11 * r, c12 * r, c22 * r)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _pinv_into(J, F, tau_out):
     """tau_out = J (J^T J)^-1 F with one step of iterative refinement (eq 18)."""
     n = J.shape[0]
@@ -151,7 +151,7 @@ def _pinv_into(J, F, tau_out):
             r2 -= J[i, 2] * tau_out[i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _det3_without(J, skip):
     """Determinant of the 3x3 matrix of the rows of J (4, 3) other than ``skip``."""
     a = 0 if skip != 0 else 1
@@ -164,7 +164,7 @@ def _det3_without(J, skip):
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _null4(J):
     """Unit null vector of J^T for J (4, 3), as a 4-tuple (see the module notes)."""
     n0 = _det3_without(J, 0)
@@ -175,7 +175,7 @@ def _null4(J):
     return (n0 * r, n1 * r, n2 * r, n3 * r)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _minmax_lambda(t, nv):
     """lambda minimising max_i |t_i + lambda n_i| over a 1-D null space, and that minimum.
 
@@ -220,7 +220,7 @@ def _minmax_lambda(t, nv):
 # ---- the strategies --------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def pinv(J, F, tau_max, setting, tau_out):
     """Minimum-norm distribution, eq (18): tau = J_m (J_m^T J_m)^-1 F.
 
@@ -246,7 +246,7 @@ def pinv(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def minmax(J, F, tau_max, setting, tau_out):
     """The plate force F with the largest |tau_i| as small as possible.
 
@@ -273,7 +273,7 @@ def minmax(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def preload(J, F, tau_max, setting, tau_out):
     """tau = H^T F + setting * n: a constant internal (antagonistic) torque.
 
@@ -300,7 +300,7 @@ def preload(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def saturation_aware(J, F, tau_max, setting, tau_out):
     """Within the limits if at all possible, along the commanded direction always.
 
