@@ -101,3 +101,17 @@ def test_workspace_map_and_cli(tmp_path, capsys):
     assert main(["capability", "--pose", "0.1,0,-0.6", "--direction=-1,0,0", "--json", "--directions", "20"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["max_force"] >= out["max_force_pinv"]
+
+
+@pytest.mark.parametrize("modname", ["par4.control.distribution", "par4.analysis.arms", "par4.analysis.capability",
+                                     "par4.analysis.cycle", "par4.analysis.study", "par4.analysis.cli"])
+def test_public_names_have_docstrings(modname):
+    import importlib
+    import inspect
+
+    mod = importlib.import_module(modname)
+    assert mod.__doc__
+    for name in mod.__all__:
+        obj = getattr(mod, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj) or hasattr(obj, "py_func"):
+            assert (getattr(obj, "__doc__", None) or "").strip(), f"{modname}.{name}"

@@ -15,6 +15,9 @@ Presets (``--robot NAME``):
 ``par4-minus-one``
     The same four arms with the motor of arm 4 removed (arm 4 passive):
     three torques for three degrees of freedom, the mass of four arms.
+``par4-minus-1`` ... ``par4-minus-4``
+    The same with the motor of arm k removed (``par4-minus-one`` is
+    ``par4-minus-4``; arms 1 and 3 lie along x, the pick-and-place axis).
 ``delta3``
     A classic three-arm Delta with Table 1's dimensions, arms at 0, 120,
     240 degrees, M_tot = m_tp + 3 m_f / 2.
@@ -150,6 +153,7 @@ PRESETS = {
     "par4": (_deg(0, 90, 180, 270), ()),
     "par4-minus-one": (_deg(0, 90, 180, 270), (3,)),
     "delta3": (_deg(0, 120, 240), ()),
+    **{f"par4-minus-{k}": (_deg(0, 90, 180, 270), (k - 1,)) for k in range(1, 5)},
 }
 
 

@@ -5,13 +5,14 @@ Runs, from the simplified model only:
 1. the null space's force gain over the paper's nominal workspace (the
    cylinder of :class:`par4.model.kinematics.NominalWorkspace`);
 2. three arms against four: the paper's robot, the same robot with one motor
-   removed (``par4-minus-one``) and a 120-degree three-arm Delta
+   removed (``par4-minus-one``: arm 4, across the pick-and-place axis;
+   ``par4-minus-1``: arm 1, along it) and a 120-degree three-arm Delta
    (``delta3``), force capability and cycle time;
 3. the shortest 25/305/25 mm pick-and-place period against payload for each
    distribution, without and with gravity;
 4. the cost of each compiled strategy per call inside a numba loop.
 
-Writes ``study.json`` and ``study.md`` (the tables) to the output directory.
+Writes ``study.json``, ``study.md`` (the tables) and ``cycle_payload.png`` to the output directory.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from par4.trajectories import PickAndPlace
 
 __all__ = ["run_study", "strategy_cost"]
 
-ROBOTS = ("par4", "par4-minus-one", "delta3")
+ROBOTS = ("par4", "par4-minus-one", "par4-minus-1", "delta3")
 PAYLOADS = (0.0, 0.5, 1.0, 2.0, 5.0)
 
 
@@ -146,9 +147,36 @@ def run_study(out="redundancy", n_dirs: int = 200, n_samples: int = 2000, verbos
     # 4. cost per call
     res["cost_ns"] = strategy_cost()
 
+    _plot_cycle(res, out / "cycle_payload.png")
     (out / "study.json").write_text(json.dumps(res, indent=2))
     (out / "study.md").write_text(_markdown(res))
     return res
+
+
+def _plot_cycle(res, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, g in zip(axes, (0.0, 9.81)):
+        for rb, d, style in [("par4", "pinv", "C0-o"), ("par4", "minmax", "C1-s"), ("par4", "preload", "C2:^"),
+                             ("par4-minus-one", "pinv", "C3--x"), ("par4-minus-1", "pinv", "C5--v"),
+                             ("delta3", "pinv", "C4--d")]:
+            rows = [r for r in res["cycle"] if r["robot"] == rb and r["distribution"] == d
+                    and r["gravity"] == g and r["feasible"]]
+            label = f"{rb} {d}" if rb == "par4" else f"{rb} (unique)"
+            label += " 10 N m" if d == "preload" else ""
+            ax.plot([r["payload"] for r in rows], [r["cycles_per_minute"] for r in rows], style, label=label)
+        ax.set_title(f"25/305/25 mm pick and place, g = {g:g} m/s^2", fontsize=9)
+        ax.set_xlabel("payload [kg]")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("cycles per minute (torque-limited, simplified model)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _markdown(res) -> str:
@@ -172,9 +200,9 @@ def _markdown(res) -> str:
             L.append(f"| {name} | {r['min']:.3f} / {r['mean']:.3f} / {r['max']:.3f} | "
                      f"{c['isotropic_force_vs_par4_mean']:.3f} |")
     cols = [("par4", "pinv"), ("par4", "minmax"), ("par4", "saturation_aware"), ("par4", "preload"),
-            ("par4-minus-one", "pinv"), ("delta3", "pinv")]
+            ("par4-minus-one", "pinv"), ("par4-minus-1", "pinv"), ("delta3", "pinv")]
     heads = ["par4 pinv", "par4 minmax", "par4 saturation_aware", "par4 preload 10 N m",
-             "par4-minus-one (any)", "delta3 (any)"]
+             "par4-minus-one (any)", "par4-minus-1 (any)", "delta3 (any)"]
     cell = {(r["robot"], r["distribution"], r["gravity"], r["payload"]): r for r in res["cycle"]}
     L += ["", "## Pick-and-place 25/305/25 mm: shortest period [s] (cycles/min, peak acceleration [g])", "",
           "| g [m/s^2] | payload [kg] | " + " | ".join(heads) + " |", "|---" * (2 + len(heads)) + "|"]
