@@ -183,44 +183,50 @@ def _minmax_lambda(t, nv):
     max_i w_i |lambda - r_i| (plus the constant |t_i| of any n_i = 0).  In one
     dimension the minimum of a maximum of convex V-shapes is attained by a
     pair (Helly): the pair (i, j) with the largest
-    v_ij = w_i w_j |r_i - r_j| / (w_i + w_j), at
-    lambda = (w_i r_i + w_j r_j) / (w_i + w_j).
+    v_ij = w_i w_j |r_i - r_j| / (w_i + w_j) = |t_i n_j - t_j n_i| / (|n_i| + |n_j|),
+    at lambda = (w_i r_i + w_j r_j) / (w_i + w_j)
+    = -(sign(n_i) t_i + sign(n_j) t_j) / (|n_i| + |n_j|).
+    The pairs are compared by cross-multiplication: one division in all.
     """
     n = t.shape[0]
-    best = -1.0
-    lam = 0.0
-    floor = 0.0
-    first = True
+    bnum = -1.0
+    bden = 1.0
+    bi = -1
+    bj = -1
     for i in range(n):
         wi = abs(nv[i])
         if wi < 1e-300:
-            floor = max(floor, abs(t[i]))
             continue
-        ri = -t[i] / nv[i]
-        if first:
-            lam = ri
-            best = 0.0
-            first = False
         for j in range(i + 1, n):
             wj = abs(nv[j])
             if wj < 1e-300:
                 continue
-            rj = -t[j] / nv[j]
-            v = wi * wj * abs(ri - rj) / (wi + wj)
-            if v > best:
-                best = v
-                lam = (wi * ri + wj * rj) / (wi + wj)
+            num = abs(t[i] * nv[j] - t[j] * nv[i])
+            den = wi + wj
+            if num * bden > bnum * den:
+                bnum = num
+                bden = den
+                bi = i
+                bj = j
+    lam = 0.0
+    if bi >= 0:
+        si = 1.0 if nv[bi] > 0 else -1.0
+        sj = 1.0 if nv[bj] > 0 else -1.0
+        lam = -(si * t[bi] + sj * t[bj]) / bden
+    else:  # at most one non-zero n_i: zero that torque
+        for i in range(n):
+            if abs(nv[i]) >= 1e-300:
+                lam = -t[i] / nv[i]
     peak = 0.0
     for i in range(n):
-        a = abs(t[i] + lam * nv[i])
-        peak = max(peak, a)
+        peak = max(peak, abs(t[i] + lam * nv[i]))
     return lam, peak
 
 
 # ---- the strategies --------------------------------------------------------
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def pinv(J, F, tau_max, setting, tau_out):
     """Minimum-norm distribution, eq (18): tau = J_m (J_m^T J_m)^-1 F.
 
@@ -246,7 +252,7 @@ def pinv(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def minmax(J, F, tau_max, setting, tau_out):
     """The plate force F with the largest |tau_i| as small as possible.
 
@@ -273,7 +279,7 @@ def minmax(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def preload(J, F, tau_max, setting, tau_out):
     """tau = H^T F + setting * n: a constant internal (antagonistic) torque.
 
@@ -300,7 +306,7 @@ def preload(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def saturation_aware(J, F, tau_max, setting, tau_out):
     """Within the limits if at all possible, along the commanded direction always.
 
