@@ -90,3 +90,23 @@ def test_cli_cycle(capsys):
     assert "pinv, minmax" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="gravity"):
         cycle_loads(arm_set(), PickAndPlace(), float("nan"))
+
+
+def test_rescaled_equals_time_scaled_and_writes_a_loadable_scenario(tmp_path, capsys):
+    from par4.analysis.cycle import rescaled
+    from par4.simulation.scenario import load_scenario_file
+    from par4.trajectories import make_trajectory
+
+    t = np.linspace(0, 3, 301)
+    for name in ("pick_and_place", "sinusoid", "circle", "p2p"):
+        base = make_trajectory(name)
+        for a, b in zip(rescaled(base, 0.7).evaluate(t), TimeScaled(base, 0.7).evaluate(t)):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    path = tmp_path / "sc.toml"
+    assert main(["cycle", "--distribution", "minmax", "--payload", "0.5", "--samples", "400",
+                 "--write-scenario", str(path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    sc = load_scenario_file(path)
+    assert sc["trajectory"].period == pytest.approx(r["period"], rel=1e-12)
+    assert sc["robot"].m_tp == pytest.approx(0.6 + 0.5)
+    assert main(["cycle", "--robot", "delta3", "--write-scenario", str(path)]) == 2

@@ -93,6 +93,14 @@ def _cycle(args) -> int:
                                setting=args.setting if nm == "preload" else 0.0, loads=loads) for nm in names}
     for r in res.values():
         r["trajectory"] = traj.name
+    if args.write_scenario:
+        import tomli_w
+
+        from par4.analysis.cycle import scenario_at_period
+
+        sc = scenario_at_period(arms, traj, res[names[0]])
+        with open(args.write_scenario, "wb") as fh:
+            tomli_w.dump(sc, fh)
     if args.json:
         print(json.dumps(res[names[0]] if len(names) == 1 else {"results": res}))
         return 0
@@ -152,6 +160,9 @@ def add_commands(sub) -> None:
     sp.add_argument("--gravity", type=_finite, default=0.0, help="g along -z [m/s^2] (0: the paper's model)")
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--samples", type=int, default=2000, help="samples of the cycle (2000)")
+    sp.add_argument("--write-scenario", dest="write_scenario", default=None, metavar="FILE",
+                    help="write a scenario TOML running the trajectory at the (first) distribution's period "
+                         "for par4 compare --config FILE")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_cycle)
 

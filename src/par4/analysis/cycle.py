@@ -46,7 +46,8 @@ from par4.control.distribution import (
 )
 from par4.errors import ConfigError
 
-__all__ = ["G0", "CycleLoads", "TimeScaled", "base_period", "cycle_loads", "peak_torque", "shortest_period"]
+__all__ = ["G0", "CycleLoads", "TimeScaled", "base_period", "cycle_loads", "peak_torque", "rescaled",
+           "scenario_at_period", "shortest_period"]
 
 #: Standard gravity [m/s^2], the unit of ``peak_acceleration_g``.
 G0 = 9.80665
@@ -87,6 +88,54 @@ def base_period(traj) -> float:
     if hasattr(traj, "move_time"):
         return float(getattr(traj, "t0", 0.0)) + float(traj.move_time)
     raise ConfigError(f"trajectory {traj!r}: no period, frequency or move_time to define a cycle")
+
+
+def rescaled(traj, k: float):
+    """The same built-in trajectory with its time axis stretched by k (a new instance).
+
+    ``pick_and_place``: both segment times times k; ``sinusoid`` and
+    ``circle``: frequency / k; ``p2p``: move_time and t0 times k.  Equal to
+    ``TimeScaled(traj, k)`` at every t.
+
+    Raises
+    ------
+    ConfigError
+        For a trajectory without such parameters (use :class:`TimeScaled`).
+    """
+    from dataclasses import replace
+
+    name = getattr(traj, "name", "")
+    if name == "pick_and_place":
+        return replace(traj, vertical_time=traj.vertical_time * k, horizontal_time=traj.horizontal_time * k)
+    if name in ("sinusoid", "circle"):
+        return replace(traj, frequency=traj.frequency / k)
+    if name == "p2p":
+        return replace(traj, move_time=traj.move_time * k, t0=traj.t0 * k)
+    raise ConfigError(f"trajectory {name or traj!r}: no time parameters to rescale; accepted: "
+                      "pick_and_place, sinusoid, circle, p2p")
+
+
+def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> dict:
+    """A scenario table (TOML-ready) that runs ``trajectory`` at the period of ``result``.
+
+    For ``par4 compare --config``: the robot (payload added to m_tp, the
+    simplified model's plate), the rescaled trajectory and ``cycles`` periods
+    of simulation with ``clip`` saturation.  Only for four-arm robots without
+    removed motors, the robots the closed loop simulates.
+
+    Raises
+    ------
+    ConfigError
+        For other arm sets, or an infeasible result.
+    """
+    if arms.n != 4 or arms.passive or tuple(arms.alpha) != tuple(arms.robot.alpha):
+        raise ConfigError(f"robot {arms.name!r}: the closed loop simulates the four-arm Robot only")
+    if not result.get("feasible", False):
+        raise ConfigError("no feasible period to write a scenario for")
+    traj = rescaled(trajectory, result["time_scale"])
+    robot = arms.robot.replace(m_tp=arms.robot.m_tp + arms.payload).to_dict()
+    return {"robot": robot, "trajectory": traj.to_dict(),
+            "simulation": {"duration": float(cycles * result["period"]), "saturation": "clip"}}
 
 
 @dataclass(frozen=True)
