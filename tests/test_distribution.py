@@ -160,3 +160,33 @@ def test_refusals(robot):
     tau, _ = run("pinv", J5, np.ones(3))  # pinv works for any n
     assert np.allclose(J5.T @ tau, 1.0)
     assert np.max(np.abs(minmax_lp(J5, np.ones(3)))) <= np.max(np.abs(tau)) + 1e-9
+
+
+@given(poses(), forces)
+def test_saturation_aware_is_continuous_along_a_ray(robot, X, F):
+    J = J4(robot, X)
+    d = F / np.linalg.norm(F)
+    prev = None
+    steps = []
+    for s in np.linspace(0.0, 3000.0, 1201):  # through the polytope's boundary, 2.5 N steps
+        tau, _ = run("saturation_aware", J, s * d)
+        if prev is not None:
+            steps.append(np.max(np.abs(tau - prev)))
+        prev = tau
+    # piecewise linear with slope of order |H^T| ~ 0.4 N m / N: about 1 N m per step; a jump would be tens
+    assert max(steps) < 5.0
+
+
+def test_callable_from_another_kernel(robot):
+    from numba import njit
+
+    @njit
+    def kernel(f, J, F, out):
+        return f(J, F, 90.0, 0.0, out)
+
+    J = J4(robot, np.array([0.05, 0.1, -0.6]))
+    F = np.array([100.0, -50.0, 300.0])
+    for f in DISTRIBUTIONS.values():
+        a, b = np.empty(4), np.empty(4)
+        assert kernel(f, J, F, a) == f(J, F, 90.0, 0.0, b)
+        np.testing.assert_array_equal(a, b)

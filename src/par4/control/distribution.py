@@ -35,6 +35,14 @@ Each is callable from Python with NumPy arrays (compiled) and as
 call either a registered function directly or :func:`distribute_code` with
 the integer from :data:`DISTRIBUTION_CODES`.
 
+Example, inside a kernel (the strategy passed as a first-class function,
+or dispatched by code)::
+
+    @njit
+    def step(f, J, F, tau_max, setting, tau):
+        s = f(J, F, tau_max, setting, tau)          # f = DISTRIBUTIONS["minmax"]
+        # or: distribute_code(DISTRIBUTION_CODES["minmax"], J, F, tau_max, setting, tau)
+
 Strategies
 ----------
 ``pinv``
