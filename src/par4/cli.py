@@ -98,7 +98,7 @@ def _scenario(args, controller_name=None):
     if args.trajectory:
         traj = make_trajectory(args.trajectory)
     sim = dict(cfg["settings"]) if cfg else {}
-    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method"):
+    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method", "distribution", "preload"):
         if getattr(args, key, None) is not None:
             sim[key] = getattr(args, key)
     if args.start:
@@ -276,6 +276,9 @@ def _add_run_options(sp, *, many=False):
     sp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m] (default: on the reference)")
     sp.add_argument("--saturation", default=None, help="clip | scale | none (clip)")
     sp.add_argument("--gains", default=None, help="gain preset: paper-literal (Table 2 with delta_y = 0)")
+    sp.add_argument("--distribution", default=None,
+                    help="pinv | minmax | preload | saturation_aware: how the motors share the force (pinv)")
+    sp.add_argument("--preload", type=float, default=None, help="internal torque of --distribution preload [N m]")
     sp.add_argument("--engine", default=None, help="compiled | reference (compiled)")
     sp.add_argument("--plant", default=None, help="model | mujoco (model)")
     sp.add_argument("--method", default=None, help="rk4 | DOP853 | Radau (rk4)")

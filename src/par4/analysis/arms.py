@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from par4.errors import ConfigError
-from par4.model.robot import Robot, _exact_trig, _frozen
+from par4.model.robot import ROBOTS, Robot
 
 __all__ = ["PRESETS", "ArmSet", "arm_set", "resolve_robot"]
 
@@ -68,6 +68,7 @@ class ArmSet:
         if len(alpha) < 3 or not all(math.isfinite(a) for a in alpha):
             raise ConfigError(f"arms.alpha = {self.alpha!r}: expected n >= 3 finite angles [rad]")
         object.__setattr__(self, "alpha", alpha)
+        self.robot.replace(alpha=alpha)  # the arrangement checks of Robot (distinct axes)
         passive = tuple(sorted({int(i) for i in self.passive}))
         if any(not 0 <= i < len(alpha) for i in passive) or len(alpha) - len(passive) < 3:
             raise ConfigError(
@@ -115,19 +116,24 @@ class ArmSet:
         return self.robot.m_tp + self.payload + self.n * self.robot.m_f / 2
 
     @cached_property
+    def arms(self) -> Robot:
+        """The robot with this set's n arms (every arm, driven or passive)."""
+        return self.robot.replace(alpha=self.alpha)
+
+    @property
     def u(self) -> np.ndarray:
         """Radial unit vectors u_i of eq (3), shape (n, 3)."""
-        return _frozen([[c, s, 0.0] for c, s in map(_exact_trig, self.alpha)])
+        return self.arms.u
 
-    @cached_property
+    @property
     def v(self) -> np.ndarray:
         """Motor-axis unit vectors v_i of eq (3), shape (n, 3)."""
-        return _frozen([[-s, c, 0.0] for c, s in map(_exact_trig, self.alpha)])
+        return self.arms.v
 
-    @cached_property
+    @property
     def P_A(self) -> np.ndarray:
         """Shoulder positions P_Ai, eq (1), shape (n, 3) [m]."""
-        return _frozen(self.robot.R_b * self.u)
+        return self.arms.P_A
 
     def with_payload(self, payload: float) -> ArmSet:
         """A copy with another payload [kg]."""
@@ -152,7 +158,7 @@ def _deg(*a):
 PRESETS = {
     "par4": (_deg(0, 90, 180, 270), ()),
     "par4-minus-one": (_deg(0, 90, 180, 270), (3,)),
-    "delta3": (_deg(0, 120, 240), ()),
+    "delta3": (ROBOTS["delta3"].alpha, ()),
     **{f"par4-minus-{k}": (_deg(0, 90, 180, 270), (k - 1,)) for k in range(1, 5)},
 }
 

@@ -95,6 +95,7 @@ import numpy as np
 from numba import njit
 
 from par4.errors import ConfigError
+from par4.model.terms import pinv_torques
 
 __all__ = [
     "DISTRIBUTIONS",
@@ -112,51 +113,6 @@ __all__ = [
 
 
 # ---- small compiled helpers (scalar loops, no allocation) -----------------
-
-
-@njit(cache=True, inline="always")
-def _gram_inverse(J):
-    """Entries of (J^T J)^-1 (symmetric 3x3) as a 6-tuple (00, 01, 02, 11, 12, 22)."""
-    n = J.shape[0]
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-    for i in range(n):
-        x, y, z = J[i, 0], J[i, 1], J[i, 2]
-        a00 += x * x
-        a01 += x * y
-        a02 += x * z
-        a11 += y * y
-        a12 += y * z
-        a22 += z * z
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    c11 = a00 * a22 - a02 * a02
-    c12 = a01 * a02 - a00 * a12
-    c22 = a00 * a11 - a01 * a01
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    r = 1.0 / det
-    return (c00 * r, c01 * r, c02 * r, c11 * r, c12 * r, c22 * r)
-
-
-@njit(cache=True, inline="always")
-def _pinv_into(J, F, tau_out):
-    """tau_out = J (J^T J)^-1 F with one step of iterative refinement (eq 18)."""
-    n = J.shape[0]
-    g00, g01, g02, g11, g12, g22 = _gram_inverse(J)
-    r0, r1, r2 = F[0], F[1], F[2]
-    for i in range(n):
-        tau_out[i] = 0.0
-    for _ in range(2):  # solve, then correct the residual F - J^T tau once
-        y0 = g00 * r0 + g01 * r1 + g02 * r2
-        y1 = g01 * r0 + g11 * r1 + g12 * r2
-        y2 = g02 * r0 + g12 * r1 + g22 * r2
-        for i in range(n):
-            tau_out[i] += J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
-        r0, r1, r2 = F[0], F[1], F[2]
-        for i in range(n):
-            r0 -= J[i, 0] * tau_out[i]
-            r1 -= J[i, 1] * tau_out[i]
-            r2 -= J[i, 2] * tau_out[i]
 
 
 @njit(cache=True, inline="always")
@@ -256,7 +212,7 @@ def pinv(J, F, tau_max, setting, tau_out):
     s : float
         1.0 (the force is given exactly).
     """
-    _pinv_into(J, F, tau_out)
+    pinv_torques(J, F, tau_out)
     return 1.0
 
 
@@ -275,7 +231,7 @@ def minmax(J, F, tau_max, setting, tau_out):
         n >= 5 (use :func:`minmax_lp`).
     """
     n = J.shape[0]
-    _pinv_into(J, F, tau_out)
+    pinv_torques(J, F, tau_out)
     if n == 3:
         return 1.0
     if n != 4:
@@ -301,7 +257,7 @@ def preload(J, F, tau_max, setting, tau_out):
         n = 3 with setting != 0 (no null space), or n >= 5.
     """
     n = J.shape[0]
-    _pinv_into(J, F, tau_out)
+    pinv_torques(J, F, tau_out)
     if setting == 0.0:
         return 1.0
     if n == 3:
@@ -334,7 +290,7 @@ def saturation_aware(J, F, tau_max, setting, tau_out):
         n >= 5.
     """
     n = J.shape[0]
-    _pinv_into(J, F, tau_out)
+    pinv_torques(J, F, tau_out)
     peak = 0.0
     for i in range(n):
         a = abs(tau_out[i])

@@ -119,11 +119,11 @@ def inverse_dynamics(robot: Robot, X, Xd, Xdd, q=None) -> np.ndarray:
 def _pinv_columns(J):
     n = J.shape[0]
     H = np.empty((n, 3))
-    e, G, y, tau = np.zeros(3), np.empty((3, 3)), np.empty(3), np.empty(n)
+    e, tau = np.zeros(3), np.empty(n)
     for j in range(3):
         e[:] = 0.0
         e[j] = 1.0
-        terms.pinv_torques(J, e, G, y, tau)
+        terms.pinv_torques(J, e, tau)
         H[:, j] = tau
     return H
 
@@ -131,7 +131,7 @@ def _pinv_columns(J):
 @njit(cache=True, error_model="numpy")
 def _pinv(J, F):
     tau = np.empty(J.shape[0])
-    terms.pinv_torques(J, F, np.empty((3, 3)), np.empty(3), tau)
+    terms.pinv_torques(J, F, tau)
     return tau
 
 

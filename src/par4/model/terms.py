@@ -222,23 +222,39 @@ def plate_acceleration(J, M, C, V, tau, rhs, out):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def pinv_torques(J, F, G, y, tau):
+def pinv_torques(J, F, tau):
     """tau = H^T F = J_m (J_m^T J_m)^-1 F, eq (18): the smallest-norm torques with J_m^T tau = F.
 
     Eq (17) as printed, (J_m J_m^T)^-1 J_m, cannot be formed (J_m J_m^T is
-    n x n of rank 3); this is the Moore-Penrose inverse of J_m^T.  G (3, 3)
-    and y (3,) are work buffers (G = J_m^T J_m, y = G^-1 F on return).
+    n x n of rank 3); this is the Moore-Penrose inverse of J_m^T.  G = J_m^T J_m
+    is solved by cofactors (:func:`solve3`'s arithmetic, on scalars).
     """
     n = J.shape[0]
-    for r in range(3):
-        for c in range(3):
-            g = 0.0
-            for i in range(n):
-                g += J[i, r] * J[i, c]
-            G[r, c] = g
-    solve3(G, F, y)
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
     for i in range(n):
-        tau[i] = J[i, 0] * y[0] + J[i, 1] * y[1] + J[i, 2] * y[2]
+        a00 += J[i, 0] * J[i, 0]
+        a01 += J[i, 0] * J[i, 1]
+        a02 += J[i, 0] * J[i, 2]
+        a11 += J[i, 1] * J[i, 1]
+        a12 += J[i, 1] * J[i, 2]
+        a22 += J[i, 2] * J[i, 2]
+    a10, a20, a21 = a01, a02, a12  # G is symmetric (and a b = b a exactly)
+    c00 = a11 * a22 - a12 * a21
+    c01 = a12 * a20 - a10 * a22
+    c02 = a10 * a21 - a11 * a20
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    c10 = a02 * a21 - a01 * a22
+    c11 = a00 * a22 - a02 * a20
+    c12 = a01 * a20 - a00 * a21
+    c20 = a01 * a12 - a02 * a11
+    c21 = a02 * a10 - a00 * a12
+    c22 = a00 * a11 - a01 * a10
+    b0, b1, b2 = F[0], F[1], F[2]
+    y0 = (c00 * b0 + c10 * b1 + c20 * b2) / det
+    y1 = (c01 * b0 + c11 * b1 + c21 * b2) / det
+    y2 = (c02 * b0 + c12 * b1 + c22 * b2) / det
+    for i in range(n):
+        tau[i] = J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
 
 
 @njit(cache=True, error_model="numpy")

@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from par4.control.distribution import DISTRIBUTION_CODES, check_distribution
 from par4.control.saturation import saturation_code
 from par4.errors import ConfigError, UnreachablePoseError
 from par4.errors import fmt_vector as _fmt
@@ -128,7 +129,8 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     N = n + 1
     m = robot.n
     geo = geometry(robot)
-    consts = constants(robot, s.max_speed)
+    check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
+    consts = np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload])
     ref = reference_table(scenario.trajectory, s.dt, n)
     _check_table(scenario, ref, geo, consts)
     check_start(scenario)

@@ -24,8 +24,9 @@ import math
 
 import numpy as np
 
+from par4.control.distribution import distribute_code
 from par4.control.saturation import saturate_torques
-from par4.model.terms import checked_model_terms, pinv_torques, plate_acceleration
+from par4.model.terms import checked_model_terms
 
 __all__ = ["command", "lyapunov", "record", "closed_loop", "nan_potential", "N_METRICS", "STOP_CODES",
            "LOOP_FUNCTIONS"]
@@ -43,9 +44,13 @@ LAW = POTENTIAL = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = P
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
-    """Controller law at (t, X, V) with the model terms (J, M, C) there, eq (18), saturation."""
+    """Controller law at (t, X, V) with the model terms (J, M, C) there, the distribution, saturation.
+
+    consts[8] is the distribution's code (:data:`par4.control.distribution.DISTRIBUTION_CODES`,
+    0 = eq 18) and consts[9] its setting.
+    """
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
-    pinv_torques(J, F, G, y, tau_cmd)
+    distribute_code(int(consts[8]), J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
 
 
@@ -117,7 +122,8 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
                 o_lyap, o_lyapd, metrics, info):
     """Run the loop for n steps of dt.  Returns (samples recorded, status code).
 
-    consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed); ``g``
+    consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed, distribution code,
+    distribution setting); ``g``
     the packed gains; ``sat`` the saturation code; ``ref`` the reference
     table (rows 2k at t_k, 2k + 1 at t_k + dt/2); ``delay`` the applied
     torque's delay in controller samples.  ``info`` on a stop: time, X (3),

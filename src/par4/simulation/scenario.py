@@ -90,6 +90,12 @@ class Settings:
         ``compiled`` (numba) or ``reference`` (NumPy).
     plant : str
         ``model`` (the simplified model) or ``mujoco``.
+    distribution : str
+        How the motors share the plate force: ``pinv`` (eq 18, default),
+        ``minmax``, ``preload`` or ``saturation_aware``
+        (:mod:`par4.control.distribution`).
+    preload : float
+        The internal torque [N m] of ``distribution = "preload"`` (0 otherwise).
     """
 
     duration: float = 1.0
@@ -103,6 +109,8 @@ class Settings:
     max_speed: float = 100.0
     engine: str = "compiled"
     plant: str = "model"
+    distribution: str = "pinv"
+    preload: float = 0.0
 
     def __post_init__(self):
         w = "simulation"
@@ -139,6 +147,14 @@ class Settings:
         object.__setattr__(self, "max_speed", _num(f"{w}.max_speed", self.max_speed, positive=True))
         if self.engine not in ENGINES:
             raise ConfigError(f"{w}.engine = {self.engine!r}: choose one of {', '.join(ENGINES)}")
+        from par4.control.distribution import check_distribution
+
+        object.__setattr__(self, "preload", _num(f"{w}.preload", self.preload))
+        object.__setattr__(self, "distribution", check_distribution(self.distribution, 4, self.preload,
+                                                                    where=f"{w}.distribution"))
+        if self.preload != 0 and self.distribution != "preload":
+            raise ConfigError(f"{w}.preload = {self.preload!r}: has no effect with distribution = "
+                              f"{self.distribution!r}; set distribution = 'preload' or leave preload at 0")
         if not isinstance(self.plant, str) or self.plant not in PLANTS:
             raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
 
