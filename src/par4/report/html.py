@@ -1,0 +1,242 @@
+"""One self-contained HTML file of a run, a comparison or a study.
+
+Everything the page needs is inside it: plotly's JavaScript bundle (from the
+``plotly`` package, inlined, no CDN), the data, the styles and the animation
+script.  The page makes no network request; it opens from a file, an e-mail
+attachment or a USB stick, offline.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import html
+import json
+import re
+from collections.abc import Mapping
+from pathlib import Path
+
+from par4.report import animation, figures
+
+__all__ = ["build_report", "write_report", "load_source"]
+
+_CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa}
+header{background:#243447;color:#fff;padding:14px 24px}
+header h1{margin:0;font-size:1.4em} header p{margin:4px 0 0;opacity:.8;font-size:.9em}
+nav{padding:6px 24px;background:#e9eef3;font-size:.9em} nav a{margin-right:14px;color:#243447}
+main{padding:8px 24px;max-width:1200px}
+section{background:#fff;border:1px solid #ddd;border-radius:6px;margin:14px 0;padding:10px 16px}
+h2{font-size:1.15em;margin:6px 0 10px}
+table{border-collapse:collapse;font-size:.85em} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+th{background:#f0f0f0} td.l,th.l{text-align:left}
+pre{background:#f6f6f6;padding:8px;overflow:auto;max-height:420px;font-size:.8em}
+.controls{display:flex;gap:14px;align-items:center;flex-wrap:wrap;margin:6px 0}
+.controls input[type=range]{width:420px}
+#par4-anim{width:100%;height:620px}
+.status-completed{color:#1b7d2f}.status-bad{color:#b22222;font-weight:bold}
+"""
+
+
+def _plotly_js() -> str:
+    from plotly.offline import get_plotlyjs
+
+    js = get_plotlyjs()
+    return re.sub(r"//# sourceMappingURL=\S*", "", js)
+
+
+def _esc(x) -> str:
+    return html.escape(str(x))
+
+
+def _script_json(obj) -> str:
+    return json.dumps(obj, separators=(",", ":")).replace("</", "<\\/")
+
+
+def load_source(path: str | Path):
+    """What a saved path holds: ``("runs", {name: SimulationResult})`` or ``("study", rows, base)``.
+
+    Accepted: a run directory (``timeseries.npz``) or that file; a directory of
+    run directories (``par4 compare --out``); a batch directory (``batch.csv``).
+    """
+    from par4.simulation.results import SimulationResult
+
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"report source {str(p)!r}: no such file or directory")
+    if p.is_file() and p.suffix == ".npz":
+        res = SimulationResult.load(p)
+        return "runs", {_name(res, p.parent.name): res}
+    if p.is_dir() and (p / "timeseries.npz").exists():
+        res = SimulationResult.load(p)
+        return "runs", {_name(res, p.name): res}
+    if p.is_dir() and (p / "batch.json").exists():
+        data = json.loads((p / "batch.json").read_text())
+        return "study", data.get("rows", []), data.get("base", {})
+    if p.is_dir():
+        subs = sorted(d for d in p.iterdir() if (d / "timeseries.npz").exists())
+        if subs:
+            return "runs", {d.name: SimulationResult.load(d) for d in subs}
+    raise ValueError(f"report source {str(p)!r}: expected a run directory (timeseries.npz), a directory of runs "
+                     "(par4 compare --out) or a batch directory (batch.json)")
+
+
+def _name(res, fallback: str) -> str:
+    return str(res.config.get("controller", {}).get("name") or fallback or "run")
+
+
+def _robot_of(res):
+    from par4.model.robot import Robot
+
+    d = res.config.get("robot") if res.config else None
+    return Robot.from_dict(d) if d else Robot()
+
+
+def _summary_table(runs: Mapping) -> str:
+    head = ["run", "status", "RMSE [m]", "RMSE_xz [m]", "max|e_x| [m]", "max|e_y| [m]", "max|e_z| [m]",
+            "peak tau [N m]", "saturated [%]", "samples", "t_end [s]"]
+    rows = []
+    for name, r in runs.items():
+        s = r.summary()
+        m = s["metrics"]
+        cls = "status-completed" if r.status == "completed" else "status-bad"
+        cells = [f'<td class="l">{_esc(name)}</td>', f'<td class="l {cls}">{_esc(r.status)}</td>']
+        cells += [f"<td>{v:.4e}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
+        cells += [f"<td>{m['peak_torque']:.2f}</td>", f"<td>{100 * m['saturated_fraction']:.1f}</td>",
+                  f"<td>{s['samples']}</td>", f"<td>{s['final_time']:.4g}</td>"]
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    msgs = "".join(f"<li><b>{_esc(n)}</b>: {_esc(r.message)}</li>" for n, r in runs.items() if r.message)
+    return ("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(rows) + "</table>"
+            + (f"<ul>{msgs}</ul>" if msgs else ""))
+
+
+def _metrics_details(runs: Mapping) -> str:
+    out = []
+    for name, r in runs.items():
+        out.append(f"<details><summary>{_esc(name)}: metrics.json</summary><pre>"
+                   f"{_esc(json.dumps(r.summary(), indent=2))}</pre></details>")
+        out.append(f"<details><summary>{_esc(name)}: config.json</summary><pre>"
+                   f"{_esc(json.dumps(r.config, indent=2))}</pre></details>")
+    return "".join(out)
+
+
+def _figure_div(anchor: str, fig) -> str:
+    import plotly.io as pio
+
+    spec = json.loads(pio.to_json(fig, validate=False))
+    div = f"par4-fig-{anchor}"
+    cfg = {"displaylogo": False, "responsive": True}
+    return (f'<div id="{div}" class="par4-fig"></div><script>Plotly.newPlot("{div}",'
+            f'{_script_json(spec["data"])},{_script_json(spec["layout"])},{_script_json(cfg)});</script>')
+
+
+def _animation_section(runs: Mapping) -> str:
+    first = next(iter(runs.values()))
+    data = animation.animation_data(runs, _robot_of(first))
+    if not data["runs"]:
+        return "<p>No samples to animate.</p>"
+    options = "".join(f'<option value="{i}">{_esc(r["name"])}</option>' for i, r in enumerate(data["runs"]))
+    sel = (f'<label>run <select id="par4-anim-run">{options}</select></label>' if len(data["runs"]) > 1 else "")
+    speeds = "".join(f'<option value="{v}"{" selected" if v == 0.25 else ""}>{v:g}x</option>'
+                     for v in (0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0))
+    return (f'<div class="controls"><button id="par4-anim-play" type="button">Play</button>'
+            f'<input id="par4-anim-slider" type="range" min="0" max="{len(data["runs"][0]["t"]) - 1}" value="0" '
+            f'aria-label="time">'
+            f'<span id="par4-anim-time">t = 0 s</span>'
+            f'<label>speed <select id="par4-anim-speed">{speeds}</select></label>{sel}</div>'
+            f'<div id="par4-anim"></div>{animation.data_script(data)}'
+            f"<p>{data['n']} arms, drawn from the run's own joint angles q and plate positions X "
+            f"({len(data['runs'][0]['t'])} frames; speed in simulated seconds per second). Drag to rotate, "
+            f"scroll to zoom.</p>"
+            f"<script>{animation.ANIMATION_JS}</script>")
+
+
+def _study_table(rows: list[dict], limit: int = 300) -> str:
+    if not rows:
+        return "<p>No rows.</p>"
+    cols = [c for c in rows[0] if c != "message"]
+    def cell(v):
+        return f"{v:.4e}" if isinstance(v, float) else _esc(v)
+    body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
+    more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""
+    return "<table><tr>" + "".join(f"<th>{_esc(c)}</th>" for c in cols) + "</tr>" + body + "</table>" + more
+
+
+def _page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:
+    nav = "".join(f'<a href="#{a}">{_esc(h)}</a>' for a, h, _ in sections)
+    body = "".join(f'<section id="{a}"><h2>{_esc(h)}</h2>{c}</section>' for a, h, c in sections)
+    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+            f'<meta name="viewport" content="width=device-width, initial-scale=1">'
+            f"<title>{_esc(title)}</title><style>{_CSS}</style>"
+            f"<script>{_plotly_js()}</script></head><body>"
+            f"<header><h1>{_esc(title)}</h1><p>{_esc(subtitle)}</p></header><nav>{nav}</nav>"
+            f"<main>{body}</main></body></html>\n")
+
+
+def _as_source(source):
+    from par4.simulation.results import SimulationResult
+
+    if isinstance(source, (str, Path)):
+        return load_source(source)
+    if isinstance(source, SimulationResult):
+        return "runs", {_name(source, "run"): source}
+    if isinstance(source, Mapping):
+        bad = [k for k, v in source.items() if not isinstance(v, SimulationResult)]
+        if bad or not source:
+            raise TypeError(f"report source: expected a mapping of names to SimulationResult; "
+                            f"{'it is empty' if not source else f'{bad[0]!r} is not one'}")
+        return "runs", dict(source)
+    if hasattr(source, "rows") and hasattr(source, "base_config"):  # BatchResult
+        return "study", list(source.rows), dict(source.base_config)
+    raise TypeError(f"report source {type(source).__name__}: expected a SimulationResult, a mapping of them, "
+                    "a BatchResult or a saved path")
+
+
+def build_report(source, *, title: str | None = None, notes: list[tuple[str, str]] | None = None) -> str:
+    """The report's HTML text.
+
+    Parameters
+    ----------
+    source : SimulationResult, mapping of name -> SimulationResult, BatchResult, or path
+        A path is read with :func:`load_source`.
+    title : str, optional
+    notes : list of (heading, text), optional
+        Extra sections shown as preformatted text (e.g. a reproduction's report.md).
+    """
+    from par4 import __version__
+
+    kind, *payload = _as_source(source)
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    sections: list[tuple[str, str, str]] = []
+    if kind == "runs":
+        runs = payload[0]
+        title = title or ("par4 run: " + ", ".join(runs) if len(runs) == 1 else
+                          "par4 comparison: " + ", ".join(runs))
+        sections.append(("summary", "Summary", _summary_table(runs)))
+        sections.append(("animation", "3D animation", _animation_section(runs)))
+        for anchor, heading, fig in figures.run_figures(runs):
+            sections.append((anchor, heading, _figure_div(anchor, fig)))
+        sections.append(("config", "Configuration and metrics", _metrics_details(runs)))
+    else:
+        rows, base = payload
+        title = title or f"par4 study: {len(rows)} runs"
+        for anchor, heading, fig in figures.study_figures(rows):
+            sections.append((anchor, heading, _figure_div(anchor, fig)))
+        sections.append(("rows", "Runs", _study_table(rows)))
+        sections.append(("config", "Base configuration",
+                         f"<pre>{_esc(json.dumps(base, indent=2))}</pre>"))
+    for i, (heading, text) in enumerate(notes or []):
+        sections.append((f"note{i}", heading, f"<pre>{_esc(text)}</pre>"))
+    return _page(title, f"written by par4 {__version__} on {stamp}; self-contained, works offline", sections)
+
+
+def write_report(source, path: str | Path, *, title: str | None = None,
+                 notes: list[tuple[str, str]] | None = None) -> Path:
+    """Write :func:`build_report`'s page to ``path`` (``.html``); returns the path."""
+    p = Path(path)
+    if p.suffix.lower() not in (".html", ".htm"):
+        raise ValueError(f"report file {str(p)!r}: expected a name ending in .html")
+    text = build_report(source, title=title, notes=notes)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text, encoding="utf-8")
+    return p
+
