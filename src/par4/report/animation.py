@@ -161,11 +161,11 @@ ANIMATION_JS = r"""
       line(base, "base", "#777777", 6, {surfaceaxis: 2, surfacecolor: "rgba(150,150,150,0.35)"}),
       {type: "scatter3d", mode: "markers", name: "motors", x: col(D.P_A, 0), y: col(D.P_A, 1), z: col(D.P_A, 2),
        marker: {size: 7, color: "#222222", symbol: "square"}},
-      line([col(R.X_ref, 0), col(R.X_ref, 1), col(R.X_ref, 2)], "reference path", "#999999", 3, {line: {color: "#888888", width: 3, dash: "dash"}}),
+      line([col(R.X_ref, 0), col(R.X_ref, 1), col(R.X_ref, 2)], "reference path", "#444444", 5, {}),
       line(g[0], "arms", "#1f5fbf", 10, {}),
       line(g[1], "forearms", "#d9822b", 5, {}),
       line(g[2], "plate", "#2e8b3a", 8, {surfaceaxis: 2, surfacecolor: "rgba(46,139,58,0.45)"}),
-      line(g[3], "actual trace", "#c0392b", 4, {}),
+      line(g[3], "actual trace", "#e0301e", 7, {}),
       {type: "scatter3d", mode: "markers", name: "plate centre X", x: g[4][0], y: g[4][1], z: g[4][2],
        marker: {size: 4, color: "#c0392b"}}
     ];
@@ -173,7 +173,7 @@ ANIMATION_JS = r"""
   var layout = {
     margin: {l: 0, r: 0, t: 0, b: 0}, showlegend: true, legend: {x: 0, y: 1},
     paper_bgcolor: "#ffffff", uirevision: "keep",
-    scene: {aspectmode: "data", camera: {eye: {x: 1.5, y: -1.5, z: 0.6}},
+    scene: {aspectmode: "data", camera: {eye: {x: 1.2, y: -1.2, z: 0.45}},
             xaxis: {title: {text: "x [m]"}, range: D.range[0], autorange: false},
             yaxis: {title: {text: "y [m]"}, range: D.range[1], autorange: false},
             zaxis: {title: {text: "z [m]"}, range: D.range[2], autorange: false}}

@@ -49,8 +49,9 @@ def _stack(rows: int, titles, height_per: int = 190, **kw):
     for i, title in enumerate(titles):
         fig.update_yaxes(title_text=title, row=i + 1, col=1)
     fig.update_xaxes(title_text="t [s]", row=rows, col=1)
-    fig.update_layout(template=TEMPLATE, height=height_per * rows + 90, margin=dict(l=70, r=20, t=50, b=45),
-                      legend=dict(orientation="h", y=1.02, yanchor="bottom", x=0), hovermode="x unified")
+    fig.update_layout(template=TEMPLATE, height=height_per * rows + 120, margin=dict(l=70, r=20, t=95, b=45),
+                      title=dict(y=0.99, yanchor="top", x=0.01),
+                      legend=dict(orientation="h", y=1.0, yanchor="bottom", x=0), hovermode="x unified")
     return go, fig
 
 
@@ -110,17 +111,20 @@ def fig_torques(runs: dict):
     tmax = _tau_max(next(iter(runs.values())))
     for j, (name, r) in enumerate(runs.items()):
         i = _idx(len(r.t))
+        # where nothing saturates the commanded torque is the applied one: hidden until clicked in the legend
+        same = bool(np.array_equal(r.tau, r.tau_cmd))
         for m in range(r.tau.shape[1]):
             fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.tau[i, m]), name=f"{name} applied",
                                      legendgroup=name, showlegend=m == 0, line=_style(j)), row=m + 1, col=1)
             fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.tau_cmd[i, m]), name=f"{name} commanded",
                                      legendgroup=name + "cmd", showlegend=m == 0, opacity=0.8,
+                                     visible="legendonly" if same else True,
                                      line=dict(color=COLORS[j % len(COLORS)], width=1, dash="dot")),
                           row=m + 1, col=1)
     for m in range(n):
         for s in (1, -1):
             fig.add_hline(y=s * tmax, line=dict(color="#b22222", width=1, dash="longdash"), row=m + 1, col=1)
-    fig.update_layout(title=f"Motor torques: applied and commanded (limits +-{tmax:g} N m, red)")
+    fig.update_layout(title=f"Motor torques: applied, and commanded (dotted) where it differs; limits +-{tmax:g} N m")
     return fig
 
 

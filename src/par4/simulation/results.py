@@ -94,6 +94,18 @@ class SimulationResult:
             "final_time": float(self.t[-1]) if len(self.t) else 0.0,
         }
 
+    def plot(self, kind: str = "overview", ax=None):
+        """A matplotlib figure of the run; see :func:`par4.report.plots.plot_result`."""
+        from par4.report.plots import plot_result
+
+        return plot_result(self, kind, ax=ax)
+
+    def to_pandas(self):
+        """The time series as a pandas DataFrame indexed by t; see :func:`par4.report.plots.to_pandas`."""
+        from par4.report.plots import to_pandas
+
+        return to_pandas(self)
+
     def save(self, directory: str | Path) -> Path:
         """Write ``timeseries.csv``, ``timeseries.npz``, ``metrics.json`` and ``config.json``."""
         d = Path(directory)
