@@ -148,6 +148,7 @@ def _simulate(args) -> int:
             print(f"stopped: {res.message}")
         if args.out:
             print(f"saved to {args.out}/ (timeseries.csv, timeseries.npz, metrics.json, config.json)")
+    _write_report(args, res, quiet=args.json)
     return 0 if res.status == "completed" else 1
 
 
@@ -162,10 +163,10 @@ def _compare(args) -> int:
         names = cfg["controllers"]
     else:
         names = list(CONTROLLERS)
-    out = {}
+    out, runs = {}, {}
     for name in names:
         sc, _ = _scenario(args, name)
-        res = simulate(sc)
+        res = runs[name] = simulate(sc)
         out[name] = res.summary()
         if args.out:
             res.save(f"{args.out}/{name}")
@@ -175,6 +176,7 @@ def _compare(args) -> int:
         print(_HEADER)
         for name, summ in out.items():
             print(_summary_line(name, summ))
+    _write_report(args, runs, quiet=args.json)
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
 
 
@@ -219,6 +221,7 @@ def _batch(args) -> int:
             print(f"{cells} {r['status']:>15} {r.get('rmse', float('nan')):>11.4e} {r.get('peak_torque', float('nan')):>9.2f}")
         if args.out:
             print(f"saved to {args.out}/batch.csv")
+    _write_report(args, res, quiet=args.json)
     return 0
 
 
@@ -245,15 +248,16 @@ def _render(args) -> int:
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
         frames = render_frames(res, f"{args.out}/frames", n_frames=args.frames)
-        print(f"wrote {len(frames)} frames to {args.out}/frames/ (ffmpeg -framerate 25 -i frame_%04d.png motion.mp4)")
+        print(f"wrote {len(frames)} frames to {args.out}/frames/ (or use --video FILE.mp4)")
+    _render_video(args, robot)
     return 0
 
 
 def _reproduce(args) -> int:
     from par4.studies.reproduce import reproduce
 
-    out = reproduce(args.out, engine=args.engine, study=args.study, verbose=not args.quiet)
-    print(f"wrote {out}/report.md")
+    out = reproduce(args.out, engine=args.engine, study=args.study, verbose=not args.quiet, report=args.report)
+    print(f"wrote {out}/report.md" + (f" and {args.report}" if args.report else ""))
     return 0
 
 
@@ -281,6 +285,7 @@ def _add_run_options(sp, *, many=False):
                     help="MuJoCo plant option, e.g. gravity=9.81, payload=0.5, viscous=0.05, coulomb=0.5, "
                          "encoder_counts=65536, noise_std=1e-5, seed=1, delay=2, forearm_inertia=true")
     sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config")
+    sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -331,6 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--frames", type=int, default=0, help="also write N frames of a run")
     sp.add_argument("--controller", default="apd", help="controller of the run the frames show")
     sp.add_argument("--duration", type=float, default=0.34, help="duration of that run [s]")
+    _add_video_options(sp)
     sp.set_defaults(func=_render)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
@@ -339,9 +345,80 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--study", action="store_true",
                     help="also run the assumption study of docs/reproduction.md (about a minute)")
     sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.set_defaults(func=_reproduce)
 
+    _add_report_commands(sub)
     return p
+
+
+# ---- report, plot, render --video ------------------------------------------
+
+
+def _write_report(args, source, quiet=False):
+    if getattr(args, "report", None):
+        from par4.report import write_report
+
+        p = write_report(source, args.report)
+        print(f"wrote {p}", file=sys.stderr if quiet else sys.stdout)
+
+
+def _report(args) -> int:
+    from pathlib import Path
+
+    from par4.report import write_report
+
+    src = Path(args.path)
+    out = args.output or (src / "report.html" if src.is_dir() else src.with_suffix(".html"))
+    print(f"wrote {write_report(src, out, title=args.title)}")
+    return 0
+
+
+def _plot(args) -> int:
+    from par4.report.plots import plot_run_dir
+
+    paths = plot_run_dir(args.run_dir, args.out)
+    print(f"wrote {len(paths)} plots to {paths[0].parent}/ ({', '.join(p.name for p in paths)})")
+    return 0
+
+
+def _render_video(args, robot) -> None:
+    if not args.video:
+        return
+    from par4.viz.video import write_video
+
+    if args.run:
+        from par4.simulation.results import SimulationResult
+
+        res = SimulationResult.load(args.run)
+    else:
+        from par4.control import make_controller
+        from par4.simulation.loop import simulate
+        from par4.simulation.scenario import Scenario
+
+        res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
+    w, h = (parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480))
+    print(f"wrote {write_video(res, args.video, fps=args.fps, speed=args.speed, width=int(w), height=int(h))}")
+
+
+def _add_video_options(sp) -> None:
+    sp.add_argument("--video", default=None, metavar="FILE", help="also write a video of a run: .mp4 or .gif")
+    sp.add_argument("--run", default=None, metavar="DIR", help="film this saved run (par4 simulate --out DIR)")
+    sp.add_argument("--fps", type=int, default=30, help="video frames per second (30)")
+    sp.add_argument("--speed", type=float, default=0.25, help="simulated seconds per video second (0.25)")
+    sp.add_argument("--size", default=None, metavar="W,H", help="video frame size in pixels (640,480)")
+
+
+def _add_report_commands(sub) -> None:
+    sp = sub.add_parser("report", help="a self-contained HTML report of saved runs or a batch")
+    sp.add_argument("path", help="a run directory, a directory of runs (compare --out) or a batch directory")
+    sp.add_argument("-o", "--output", default=None, help="HTML file (default: PATH/report.html)")
+    sp.add_argument("--title", default=None, help="page title")
+    sp.set_defaults(func=_report)
+    sp = sub.add_parser("plot", help="PNG plots of a saved run")
+    sp.add_argument("run_dir", help="a directory written by par4 simulate --out")
+    sp.add_argument("--out", default=None, help="output directory (RUN_DIR/plots)")
+    sp.set_defaults(func=_plot)
 
 
 _VECTOR_OPTIONS = ("--pose", "--velocity", "--start")

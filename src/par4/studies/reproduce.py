@@ -76,35 +76,74 @@ def _fig_reference(res, path: Path):
     plt.close(fig)
 
 
+_DASHES = ("-", "--", ":", "-.")
+_MARKERS = ("o", "s", "^", "D")
+
+
 def _fig_series(runs, names, series, title, path: Path):
-    """Stacked panels, one per column of a series: ``error`` (mm, x y z) or ``tau`` (N m, 4 motors)."""
+    """Stacked panels, one per column of a series: ``error`` (x y z) or ``tau`` (N m, one per motor).
+
+    Runs differ in colour, dash style and marker, so a line lying exactly on
+    another still shows.  Errors get a second column with |e| on a log axis:
+    nanometre errors are invisible on the millimetre axis.
+    """
     plt = _plt()
     errors = series == "error"
-    labels = [f"e_{a} [mm]" for a in "xyz"] if errors else [f"tau_{m} [N m]" for m in range(1, 5)]
+    n = 3 if errors else max(getattr(runs[k], series).shape[1] for k in names)
+    labels = [f"e_{a} [mm]" for a in "xyz"] if errors else [f"tau_{m} [N m]" for m in range(1, n + 1)]
     scale = 1e3 if errors else 1.0
-    fig, axs = plt.subplots(len(labels), 1, figsize=(7, 2.0 * len(labels) + 1), sharex=True)
-    for name in names:
+    cols = 2 if errors else 1
+    fig, axs = plt.subplots(n, cols, figsize=(7 * cols, 2.0 * n + 1), sharex=True, squeeze=False)
+    for j, name in enumerate(names):
         r = runs[name]
         data = getattr(r, series)
-        for i in range(len(labels)):
-            axs[i].plot(r.t, data[:, i] * scale, label=name.upper(), lw=1)
+        style = dict(label=name.upper(), lw=1.1, ls=_DASHES[j % 4], marker=_MARKERS[j % 4], ms=3.5,
+                     markevery=(j * max(1, len(r.t) // 24), max(1, len(r.t) // 12)), color=f"C{j}")
+        for i in range(n):
+            axs[i, 0].plot(r.t, data[:, i] * scale, **style)
+            if errors:
+                e = np.abs(data[:, i]).astype(float)
+                e[~(e > 0)] = np.nan
+                if np.any(np.isfinite(e)):
+                    axs[i, 1].semilogy(r.t, e, **style)
     for i, lab in enumerate(labels):
-        axs[i].set_ylabel(lab)
-        axs[i].grid(alpha=0.3)
-    axs[0].legend()
-    axs[0].set_title(title)
-    axs[-1].set_xlabel("t [s]")
+        if errors and not axs[i, 1].lines:
+            axs[i, 1].text(0.5, 0.5, f"e_{'xyz'[i]} = 0 exactly in every run", ha="center", va="center",
+                           transform=axs[i, 1].transAxes)
+            axs[i, 1].set_yticks([])
+        axs[i, 0].set_ylabel(lab)
+        for c in range(cols):
+            axs[i, c].grid(alpha=0.3, which="both")
+        if errors:
+            axs[i, 1].set_ylabel(f"|e_{'xyz'[i]}| [m], log")
+    axs[0, 0].legend()
+    axs[0, 0].set_title(title)
+    if errors:
+        axs[0, 1].set_title("the same, magnitude on a log axis (gaps: exactly 0)")
+    for c in range(cols):
+        axs[-1, c].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
 def _fig_lyapunov(runs, path: Path):
+    """V(t) on a log axis scaled to the runs after their first 1 % (V(0) ~ 1e-29 on the reference)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4))
-    for name, r in runs.items():
-        ax.semilogy(r.t, np.maximum(r.lyapunov, 1e-30), label=name.upper(), lw=1)
-    ax.set(xlabel="t [s]", ylabel="V(t) [J]", title="Lyapunov function of eq (39) along each run")
+    tail = []
+    for j, (name, r) in enumerate(runs.items()):
+        V = np.asarray(r.lyapunov, dtype=float).copy()
+        V[~(V > 0)] = np.nan
+        ax.semilogy(r.t, V, label=name.upper(), lw=1.1, ls=_DASHES[j % 4], color=f"C{j}")
+        if len(r.t) > 1:
+            tail.append(V[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])])
+    tail = np.concatenate(tail) if tail else np.array([])
+    tail = tail[np.isfinite(tail)]
+    if tail.size:
+        ax.set_ylim(np.percentile(tail, 0.5) / 3, tail.max() * 3)
+    ax.set(xlabel="t [s]", ylabel="V(t) [J]",
+           title="Lyapunov function of eq (39) along each run\n(axis scaled past the start-up value at t = 0)")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
@@ -119,7 +158,7 @@ def _table(rows, header):
 
 
 def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", study: bool = False,
-              verbose: bool = True) -> Path:
+              verbose: bool = True, report: str | Path | None = None) -> Path:
     """Run the reproduction and write its files to ``out``; returns the directory.
 
     Files: ``table3.md``, ``table4.md``, ``results.json`` (every metric and
@@ -127,7 +166,10 @@ def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", stu
     ``fig09_errors_apd_anpd.png``, ``fig10_torques_apd_anpd.png``,
     ``fig11_errors_nanpd_anpd.png``, ``fig12_torques_nanpd_anpd.png``,
     ``lyapunov.png``, ``offset_errors.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``.
+    With ``report`` (a path ending in .html), also the self-contained HTML
+    report of the runs (:func:`par4.report.write_report`).
     """
+    html_report = report
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = _runs(engine)
@@ -224,6 +266,12 @@ Every metric and the full configuration of each run are in `results.json`.
     if study_md:
         report += "\n## Assumption study\n\n" + study_md
     (out / "report.md").write_text(report)
+    if html_report:
+        from par4.report import write_report
+
+        both = {**runs, **{f"{k} (5 mm off)": r for k, r in offset.items()}}
+        write_report(both, html_report, title="par4 reproduction of the paper's simulations",
+                     notes=[("report.md", report)])
     return out
 
 
