@@ -160,8 +160,9 @@ def _log_range(values: list[np.ndarray]):
 def fig_lyapunov(runs: dict):
     """V(t) of eq (39) on a log axis and V'(t).
 
-    The log axis is scaled to the run after its first 1 % (on the reference at
-    rest, V(0) is some 1e-29 and would squash the rest); zoom out to see it.
+    Both axes are scaled to the runs after their first 1 % (on the reference at
+    rest, V(0) is some 1e-29 and would squash the rest, and V' starts with a
+    transient); double-click a plot to see all of it.
     """
     go, fig = _stack(2, ["V(t) [J]", "V'(t) [W]"], height_per=230)
     tail = []
@@ -181,7 +182,14 @@ def fig_lyapunov(runs: dict):
     rng = _log_range(tail)
     if rng:
         fig.update_yaxes(range=rng, row=1, col=1)
-    fig.update_layout(title="Lyapunov function V(t) of eq (39) and its rate (log axis scaled past t = 0)")
+    rates = [np.asarray(r.lyapunov_rate)[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])] for r in runs.values()
+             if len(r.t) > 1]
+    rates = np.concatenate(rates) if rates else np.array([])
+    rates = rates[np.isfinite(rates)]
+    if rates.size and rates.max() > rates.min():
+        pad = 0.08 * (rates.max() - rates.min())
+        fig.update_yaxes(range=[float(rates.min() - pad), float(rates.max() + pad)], row=2, col=1)
+    fig.update_layout(title="Lyapunov function V(t) of eq (39) and its rate (axes scaled past the first 1 %; double-click: all)")
     return fig
 
 
@@ -232,12 +240,13 @@ def _bootstrap_ci(d: np.ndarray, level: float = 0.95, n: int = 2000, seed: int =
 def paired_differences(rows: list[dict], metric: str = "rmse", group: str = "controller"):
     """Per pair of groups, the mean paired difference of a metric with a 95 % bootstrap interval.
 
-    Rows are paired on every column that is neither the group, a metric, nor
-    bookkeeping (status, message, index, samples, final_time).  Returns a list of
-    dicts: a, b, pairs, mean, lo, hi (b - a, in the metric's unit).
+    Rows are paired on the variant columns: those a batch row lists before its
+    ``status`` (the grid's axes), less the group and ``index``.  Returns a list
+    of dicts: a, b, pairs, mean, lo, hi (b - a, in the metric's unit).
     """
-    skip = {group, "status", "message", "index", "samples", "final_time", *METRICS}
-    keys = [k for k in (rows[0] if rows else {}) if k not in skip and not _numeric_metric(k)]
+    first = list(rows[0]) if rows else []
+    axes = first[: first.index("status")] if "status" in first else first
+    keys = [k for k in axes if k not in (group, "index")]
     groups = list(dict.fromkeys(r.get(group) for r in rows))
     table: dict = {}
     for r in rows:
@@ -256,10 +265,6 @@ def paired_differences(rows: list[dict], metric: str = "rmse", group: str = "con
             mean, lo, hi = _bootstrap_ci(d)
             out.append({"a": base, "b": g, "pairs": int(len(d)), "mean": mean, "lo": lo, "hi": hi})
     return out
-
-
-def _numeric_metric(key: str) -> bool:
-    return key.startswith(("rmse_axis", "iae", "ise", "max_abs_error", "peak_torque_motor", "rms_torque_motor"))
 
 
 def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str, str, object]]:

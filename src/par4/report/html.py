@@ -129,9 +129,8 @@ def _figure_div(anchor: str, fig) -> str:
             f'{_script_json(spec["data"])},{_script_json(spec["layout"])},{_script_json(cfg)});</script>')
 
 
-def _animation_section(runs: Mapping) -> str:
-    first = next(iter(runs.values()))
-    data = animation.animation_data(runs, _robot_of(first))
+def _animation_section(runs: Mapping, robot=None) -> str:
+    data = animation.animation_data(runs, robot or _robot_of(next(iter(runs.values()))))
     if not data["runs"]:
         return "<p>No samples to animate.</p>"
     options = "".join(f'<option value="{i}">{_esc(r["name"])}</option>' for i, r in enumerate(data["runs"]))
@@ -191,7 +190,8 @@ def _as_source(source):
                     "a BatchResult or a saved path")
 
 
-def build_report(source, *, title: str | None = None, notes: list[tuple[str, str]] | None = None) -> str:
+def build_report(source, *, title: str | None = None, notes: list[tuple[str, str]] | None = None,
+                 robot=None) -> str:
     """The report's HTML text.
 
     Parameters
@@ -201,6 +201,9 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
     title : str, optional
     notes : list of (heading, text), optional
         Extra sections shown as preformatted text (e.g. a reproduction's report.md).
+    robot : Robot, optional
+        The geometry the animation draws (default: the first run's ``config["robot"]``,
+        else Table 1).  Anything with ``u``, ``P_A`` (n, 3), ``R_b``, ``R_tp`` and ``l_A``.
     """
     from par4 import __version__
 
@@ -212,7 +215,7 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
         title = title or ("par4 run: " + ", ".join(runs) if len(runs) == 1 else
                           "par4 comparison: " + ", ".join(runs))
         sections.append(("summary", "Summary", _summary_table(runs)))
-        sections.append(("animation", "3D animation", _animation_section(runs)))
+        sections.append(("animation", "3D animation", _animation_section(runs, robot)))
         for anchor, heading, fig in figures.run_figures(runs):
             sections.append((anchor, heading, _figure_div(anchor, fig)))
         sections.append(("config", "Configuration and metrics", _metrics_details(runs)))
@@ -230,12 +233,12 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
 
 
 def write_report(source, path: str | Path, *, title: str | None = None,
-                 notes: list[tuple[str, str]] | None = None) -> Path:
+                 notes: list[tuple[str, str]] | None = None, robot=None) -> Path:
     """Write :func:`build_report`'s page to ``path`` (``.html``); returns the path."""
     p = Path(path)
     if p.suffix.lower() not in (".html", ".htm"):
         raise ValueError(f"report file {str(p)!r}: expected a name ending in .html")
-    text = build_report(source, title=title, notes=notes)
+    text = build_report(source, title=title, notes=notes, robot=robot)
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(text, encoding="utf-8")
     return p
