@@ -81,9 +81,9 @@ class Chromium:
                 return msg.get("result", {})
             self.events.append(msg)
 
-    def wait_event(self, method: str, timeout: float = 20.0) -> dict:
-        seen = len(self.events)
-        for e in self.events[:seen]:
+    def wait_event(self, method: str, timeout: float = 20.0, since: int = 0) -> dict:
+        """The first event ``method`` recorded at or after index ``since``, waiting for it if need be."""
+        for e in self.events[since:]:
             if e.get("method") == method:
                 return e
         self.ws.settimeout(timeout)
@@ -107,15 +107,16 @@ class Chromium:
     # ---- page ----------------------------------------------------------------
 
     def open(self, url: str, timeout: float = 30.0) -> None:
+        mark = len(self.events)
         self.call("Page.navigate", url=url)
-        self.wait_event("Page.loadEventFired", timeout)
+        self.wait_event("Page.loadEventFired", timeout, since=mark)
 
     def screenshot(self, path: Path, selector: str | None = None) -> bytes:
         clip = None
         if selector:
             self.evaluate(f"document.querySelector({json.dumps(selector)}).scrollIntoView()")
             r = self.evaluate(f"(() => {{ const b = document.querySelector({json.dumps(selector)})"
-                              ".getBoundingClientRect(); return [b.x, b.y, b.width, b.height]; })()")
+                              ".getBoundingClientRect(); return [b.x + window.scrollX, b.y + window.scrollY, b.width, b.height]; })()")
             clip = {"x": r[0], "y": r[1], "width": r[2], "height": r[3], "scale": 1}
         params = {"format": "png", **({"clip": clip} if clip else {})}
         data = base64.b64decode(self.call("Page.captureScreenshot", **params)["data"])

@@ -173,7 +173,7 @@ ANIMATION_JS = r"""
   var layout = {
     margin: {l: 0, r: 0, t: 0, b: 0}, showlegend: true, legend: {x: 0, y: 1},
     paper_bgcolor: "#ffffff", uirevision: "keep",
-    scene: {aspectmode: "data", camera: {eye: {x: 1.2, y: -1.2, z: 0.45}},
+    scene: {aspectmode: "data", camera: {eye: {x: 1.3, y: -1.3, z: 0.55}},
             xaxis: {title: {text: "x [m]"}, range: D.range[0], autorange: false},
             yaxis: {title: {text: "y [m]"}, range: D.range[1], autorange: false},
             zaxis: {title: {text: "z [m]"}, range: D.range[2], autorange: false}}

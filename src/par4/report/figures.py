@@ -13,7 +13,7 @@ import numpy as np
 
 __all__ = ["run_figures", "study_figures", "MAX_POINTS", "DASHES", "COLORS"]
 
-MAX_POINTS = 2500
+MAX_POINTS = 1500
 DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot")
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 TEMPLATE = "plotly_white"
