@@ -14,7 +14,7 @@ from par4.control import make_controller
 from par4.model import kinematics
 from par4.model.robot import Robot
 from par4.report import build_report, load_source, write_report
-from par4.report.animation import animation_data, mechanism_points
+from par4.report.animation import mechanism_points
 from par4.report.figures import paired_differences
 from par4.simulation.loop import simulate
 from par4.simulation.results import SimulationResult

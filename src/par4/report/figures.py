@@ -287,7 +287,7 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     pairs = {m: p for m, p in pairs.items() if p}
     if pairs:
         fig2 = make_subplots(rows=len(pairs), cols=1, subplot_titles=list(pairs), vertical_spacing=0.12)
-        for c, (m, ps) in enumerate(pairs.items()):
+        for c, ps in enumerate(pairs.values()):
             fig2.add_trace(go.Scatter(
                 x=[p["mean"] for p in ps], y=[f"{p['b']} - {p['a']} ({p['pairs']} pairs)" for p in ps],
                 mode="markers", marker=dict(size=10, color="#1f77b4"), showlegend=False,
