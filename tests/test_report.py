@@ -241,3 +241,18 @@ def test_still_has_a_light_background_and_a_floor(tmp_path):
     img = mpimg.imread(render_still(tmp_path / "still.png", width=320, height=240))[..., :3]
     assert img[:20].mean() > 0.8  # light sky, not black
     assert img[-60:-30].std() > 0.03  # a textured floor in front
+
+
+@pytest.mark.parametrize("modname", ["par4.report", "par4.report.html", "par4.report.figures",
+                                     "par4.report.animation", "par4.report.plots", "par4.viz.render",
+                                     "par4.viz.video"])
+def test_public_names_have_docstrings(modname):
+    import importlib
+    import inspect
+
+    mod = importlib.import_module(modname)
+    assert mod.__doc__, modname
+    for name in mod.__all__:
+        obj = getattr(mod, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            assert obj.__doc__ and obj.__doc__.strip(), f"{modname}.{name} has no docstring"

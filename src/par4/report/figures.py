@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["run_figures", "study_figures", "MAX_POINTS", "DASHES", "COLORS"]
+__all__ = ["run_figures", "study_figures", "paired_differences", "MAX_POINTS", "DASHES", "COLORS"]
 
 MAX_POINTS = 1500
 DASHES = ("solid", "dash", "dot", "dashdot", "longdash", "longdashdot")
