@@ -256,3 +256,13 @@ def test_public_names_have_docstrings(modname):
         obj = getattr(mod, name)
         if inspect.isfunction(obj) or inspect.isclass(obj):
             assert obj.__doc__ and obj.__doc__.strip(), f"{modname}.{name} has no docstring"
+
+
+def test_a_run_that_stopped_early_still_reports(tmp_path):
+    res = simulate(Scenario(controller=make_controller("anpd")).replace(start=(0.0, 0.0, -0.53)), duration=0.2)
+    assert res.status == "left_workspace"
+    res.X[-1, 0] = np.nan  # a non-finite sample is drawn as a gap, never written as NaN into the page's JSON
+    text = build_report(res)
+    data = _anim(text)  # strict JSON: json.loads would accept NaN, so check for it
+    assert "NaN" not in json.dumps(data) and data["runs"][0]["X"][-1][0] is None
+    assert "left_workspace" in text and "status-bad" in text

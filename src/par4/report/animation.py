@@ -65,7 +65,11 @@ def _frames(t: np.ndarray, max_frames: int) -> np.ndarray:
 
 
 def _r(a, digits: int = 5) -> list:
-    return np.round(np.asarray(a, dtype=float), digits).tolist()
+    """Rounded nested lists, with None (JSON null: a gap in the drawing) for a non-finite value."""
+    a = np.round(np.asarray(a, dtype=float), digits)
+    obj = a.astype(object)
+    obj[~np.isfinite(a)] = None
+    return obj.tolist()
 
 
 def animation_data(runs: dict, robot, max_frames: int = MAX_FRAMES) -> dict:
@@ -109,7 +113,7 @@ def animation_data(runs: dict, robot, max_frames: int = MAX_FRAMES) -> dict:
 
 def data_script(data: dict) -> str:
     """The data as a ``<script type="application/json">`` element."""
-    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     return f'<script type="application/json" id="par4-anim-data">{text}</script>'
 
 
