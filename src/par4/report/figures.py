@@ -96,6 +96,11 @@ def fig_errors_log(runs: dict):
             fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(e), name=name, legendgroup=name, connectgaps=False,
                                      showlegend=a == 0, line=_style(j)), row=a + 1, col=1)
     fig.update_yaxes(type="log", exponentformat="power")
+    for a in range(3):
+        if not any(np.any(np.abs(r.error[:, a]) > 0) for r in runs.values()):
+            fig.add_annotation(text=f"e_{'xyz'[a]} = 0 exactly in every run", showarrow=False, x=0.5, y=0.5,
+                               xref="x domain", yref="y domain", row=a + 1, col=1)
+            fig.update_yaxes(showticklabels=False, row=a + 1, col=1)
     fig.update_layout(title="Tracking error magnitude per axis (log, m; gaps where it is exactly zero)")
     return fig
 
