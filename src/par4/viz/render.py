@@ -109,8 +109,11 @@ class Scene:
         self.mj.mj_forward(self.model, self.data)
         self.renderer.update_scene(self.data, camera=self.camera)
         img = self.renderer.render().copy()
-        return _label(img, f"scale bar {SCALE_BAR:g} m (black and white blocks 10 cm); floor squares 10 cm") \
-            if self.label else img
+        if not self.label:
+            return img
+        text = (f"scale bar {SCALE_BAR:g} m (black and white blocks 10 cm); floor squares 10 cm"
+                if self.width >= 560 else f"bar {SCALE_BAR:g} m, squares 10 cm")
+        return _label(img, text)
 
     def close(self) -> None:
         self.renderer.close()

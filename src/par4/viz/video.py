@@ -69,7 +69,9 @@ def write_video(result, path: str | Path, *, fps: int = 30, speed: float = 0.25,
 
 
 def _stamp(img: np.ndarray, t: float, speed: float) -> np.ndarray:
-    return _label(img, f"t = {t:.3f} s ({speed:g}x)   scale bar 0.5 m, blocks and floor squares 10 cm")
+    long = img.shape[1] >= 560
+    return _label(img, f"t = {t:.3f} s ({speed:g}x)   " + ("scale bar 0.5 m, blocks and floor squares 10 cm"
+                                                          if long else "bar 0.5 m, squares 10 cm"))
 
 
 def _mp4(frames, path: Path, fps: int, width: int, height: int) -> None:
