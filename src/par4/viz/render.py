@@ -45,6 +45,8 @@ def dress(xml: str, robot: Robot, width: int = 1280, height: int = 960) -> str:
               '<material name="floor" texture="grid" texrepeat="5 5" texuniform="true" reflectance="0.05"/>'
               '</asset>')
     xml = re.sub(r"<visual>.*?</visual>", visual, xml, count=1, flags=re.S)
+    # the plant's own overhead light: no shadow (its coarse shadow map speckles the base's top)
+    xml = re.sub(r"<light (?![^>]*castshadow)", '<light castshadow="false" ', xml)
     # across the camera's line of sight (azimuth 120 deg), in front of the robot
     d = np.array([np.cos(np.pi / 6), np.sin(np.pi / 6)])
     c0 = 0.55 * (robot.R_b + robot.l_A) * np.array([0.5, -np.sqrt(3) / 2])
