@@ -266,3 +266,20 @@ def test_a_run_that_stopped_early_still_reports(tmp_path):
     data = _anim(text)  # strict JSON: json.loads would accept NaN, so check for it
     assert "NaN" not in json.dumps(data) and data["runs"][0]["X"][-1][0] is None
     assert "left_workspace" in text and "status-bad" in text
+
+
+def test_reproduce_report_wiring(tmp_path, monkeypatch, capsys):
+    import par4.studies.reproduce as rep
+
+    short = lambda sc: simulate(sc, duration=0.02)  # noqa: E731 - the wiring, not the paper's 1 s runs
+    monkeypatch.setattr(rep, "simulate", short)
+    monkeypatch.setattr(rep, "_runs", lambda engine: {n: short(Scenario(controller=make_controller(n)))
+                                                      for n in ("apd", "anpd", "nanpd")})
+    for fig in ("_fig_fal", "_fig_reference", "_fig_series", "_fig_lyapunov"):  # PNGs: test_cli_runs has them
+        monkeypatch.setattr(rep, fig, lambda *a, **k: None)
+    f = tmp_path / "repro.html"
+    assert main(["reproduce", "--out", str(tmp_path / "r"), "--quiet", "--report", str(f)]) == 0
+    text = f.read_text()
+    names = [r["name"] for r in _anim(text)["runs"]]
+    assert names == ["apd", "anpd", "nanpd", "apd (5 mm off)", "anpd (5 mm off)", "nanpd (5 mm off)"]
+    assert "Table 3" in text  # report.md is in the page
