@@ -166,6 +166,8 @@ def test_cli_simulate_report_plot_and_batch(tmp_path, capsys):
     assert main(["report", str(d)]) == 0 and (d / "report.html").exists()
     assert main(["report", str(tmp_path / "missing")]) == 2
     assert "report source" in capsys.readouterr().err
+    assert main(["render", "--out", str(tmp_path / "r"), "--video", "x.avi"]) == 2
+    assert "--video 'x.avi'" in capsys.readouterr().err and not (tmp_path / "r").exists()  # refused up front
     assert main(["plot", str(d), "--out", str(tmp_path / "png")]) == 0
     import matplotlib.image as mpimg
 

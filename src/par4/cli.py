@@ -237,6 +237,8 @@ def _validate(args) -> int:
 def _render(args) -> int:
     from par4.viz.render import render_frames, render_still
 
+    if args.video and not args.video.lower().endswith((".mp4", ".gif")):
+        raise CLIError(f"--video {args.video!r}: expected a file name ending in .mp4 or .gif")
     robot = _load_robot(args.robot)
     X = parse_vector(args.pose, "--pose")
     p = render_still(f"{args.out}/still.png", robot, X)
