@@ -1,0 +1,39 @@
+"""Quick PNG plots of a saved run (``par4 plot RUN_DIR``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from par4.simulation import plots
+from par4.simulation.results import SimulationResult
+
+__all__ = ["plot_run_dir"]
+
+
+def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 120) -> list[Path]:
+    """Write ``overview.png`` and one PNG per kind of a saved run; returns the paths.
+
+    Parameters
+    ----------
+    run_dir : path
+        A directory written by ``SimulationResult.save`` (``par4 simulate --out``).
+    out : path, optional
+        Where the PNGs go (default: ``run_dir/plots``).
+    """
+    d = Path(run_dir)
+    if not (d / "timeseries.npz").exists():
+        raise FileNotFoundError(f"run directory {str(d)!r}: no timeseries.npz (expected a directory written "
+                                "by par4 simulate --out)")
+    res = SimulationResult.load(d)
+    o = Path(out) if out else d / "plots"
+    o.mkdir(parents=True, exist_ok=True)
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for kind in plots.KINDS:
+        fig = plots.plot_result(res, kind)
+        p = o / f"{kind}.png"
+        fig.savefig(p, dpi=dpi)
+        plt.close(fig)
+        paths.append(p)
+    return paths
