@@ -147,11 +147,11 @@ def test_custom_controller_cost_per_step_within_apd_x_1_3(sliding):
     for sc in runs.values():
         simulate(sc)  # compile / load
     best = {k: np.inf for k in runs}
-    for _ in range(7):  # interleaved, best of 7: robust to a busy machine
+    for _ in range(11):  # interleaved, best of 11 in CPU time: robust to other processes on the machine
         for k, sc in runs.items():
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             simulate(sc)
-            best[k] = min(best[k], time.perf_counter() - t0)
+            best[k] = min(best[k], time.process_time() - t0)
     assert best["custom"] <= 1.3 * best["apd"], best
 
 

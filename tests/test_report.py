@@ -16,7 +16,7 @@ from par4.model.robot import Robot
 from par4.report import build_report, load_source, write_report
 from par4.report.animation import mechanism_points
 from par4.report.figures import paired_differences
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 from par4.simulation.results import SimulationResult
 from par4.simulation.scenario import Scenario
 

@@ -20,7 +20,7 @@ from _cdp import Chromium, find_chromium
 
 from par4.control import make_controller
 from par4.report import write_report
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 from par4.simulation.scenario import Scenario
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -403,7 +403,7 @@ def _render_video(args, robot) -> None:
         res = SimulationResult.load(args.run)
     else:
         from par4.control import make_controller
-        from par4.simulation.loop import simulate
+        from par4.simulation import simulate
         from par4.simulation.scenario import Scenario
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)

@@ -19,11 +19,11 @@ import math
 
 import numpy as np
 
-from par4.control.distribution import DISTRIBUTION_CODES, check_distribution
+from par4.control.distribution import DISTRIBUTION_CODES, DISTRIBUTIONS, check_distribution
 from par4.control.saturation import saturation_code
 from par4.errors import ConfigError, UnreachablePoseError
 from par4.errors import fmt_vector as _fmt
-from par4.model.kinematics import check_trajectory, reach_margin
+from par4.model.kinematics import check_trajectory
 from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
 from par4.simulation.kernels import loop_for
@@ -60,7 +60,10 @@ def initial_state(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
 def check_start(scenario: Scenario) -> None:
     """Refuse a start the robot cannot reach."""
     X0, _ = initial_state(scenario)
-    if not np.all(reach_margin(scenario.robot, X0) > 0):
+    table = np.zeros((3, 9))
+    table[0, 0:3] = X0
+    r = scenario.robot
+    if first_unreachable(geometry(r), constants(r), table, 0) >= 0:  # the run's own compiled check
         raise UnreachablePoseError(
             f"simulation.start = {list(map(float, X0))}: the plate cannot start there (unreachable)",
             pose=X0,
@@ -137,7 +140,7 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
     law, potential = type(ctrl).laws()
-    run = loop_for(law, potential, kind, _mode(scenario, kind))
+    run = loop_for(law, potential, kind, _mode(scenario, kind), DISTRIBUTIONS[s.distribution])
     plant = kind.build(scenario, X0, V0)
     out = {
         "t": np.empty(N), "X": np.empty((N, 3)), "V": np.empty((N, 3)), "A": np.empty((N, 3)),

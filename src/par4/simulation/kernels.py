@@ -30,6 +30,7 @@ from pathlib import Path
 from numba import njit
 from numba.core.dispatcher import Dispatcher
 
+from par4.control.distribution import DISTRIBUTIONS
 from par4.simulation import loop as _loop_module
 
 __all__ = ["loop_for", "interpreted", "MODES"]
@@ -121,7 +122,7 @@ def _fingerprint(*funcs) -> str:
 _loops: dict[tuple, object] = {}
 
 
-def loop_for(law, potential, plant, mode: str = "compiled"):
+def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
     Parameters
@@ -129,6 +130,8 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     law, potential : numba functions
         The controller's law and potential (``potential`` None records NaN as V).
     plant : par4.plants.base.PlantType
+    distribution : numba function, optional
+        The distribution strategy (eq 18's ``pinv`` by default).
     mode : str
         One of :data:`MODES`.
 
@@ -139,11 +142,13 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     """
     if potential is None:
         potential = njit(cache=True)(_loop_module.nan_potential)
-    key = (id(law), id(potential), plant.name, mode)
+    if distribution is None:
+        distribution = DISTRIBUTIONS["pinv"]
+    key = (id(law), id(potential), id(distribution), plant.name, mode)
     if key in _loops:
         return _loops[key]
     hooks = plant.hooks
-    tag = _fingerprint(law, potential, *hooks.values())
+    tag = _fingerprint(law, potential, distribution, *hooks.values())
     jit_all = mode == "compiled"
     jit_helpers = mode in ("compiled", "hybrid")
     if jit_all and not plant.compiled:
@@ -159,6 +164,7 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
     g["LAW"] = prepare(law)
     g["POTENTIAL"] = prepare(potential)
+    g["DISTRIBUTE"] = prepare(distribution)
     made = {}
     for fn in _loop_module.LOOP_FUNCTIONS:
         name = f"{fn.__name__}__{tag}"

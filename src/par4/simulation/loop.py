@@ -11,7 +11,7 @@ metrics.  With continuous control (``hold = 0``) the controller is evaluated
 at every sample and, inside the model plant's RK4, at every stage.
 
 The functions here are numba-compilable Python.  They call the controller's
-law and the plant through global names (``LAW``, ``POTENTIAL``,
+law, the distribution and the plant through global names (``LAW``, ``POTENTIAL``, ``DISTRIBUTE``,
 ``PLANT_OBSERVE``, ...) that :mod:`par4.simulation.kernels` binds for each
 controller and plant: compiled together for the simplified-model plant,
 run by the interpreter around the MuJoCo plant (the laws still compiled),
@@ -24,7 +24,6 @@ import math
 
 import numpy as np
 
-from par4.control.distribution import distribute_code
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
 
@@ -40,17 +39,17 @@ STOP_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular",
               5: "plant_error", 6: "left_workspace"}
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
-LAW = POTENTIAL = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
+LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     """Controller law at (t, X, V) with the model terms (J, M, C) there, the distribution, saturation.
 
-    consts[8] is the distribution's code (:data:`par4.control.distribution.DISTRIBUTION_CODES`,
-    0 = eq 18) and consts[9] its setting.
+    ``DISTRIBUTE`` is the distribution strategy (:mod:`par4.control.distribution`,
+    eq 18 by default); consts[9] is its setting.
     """
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
-    distribute_code(int(consts[8]), J, F, consts[6], consts[9], tau_cmd)
+    DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
 
 

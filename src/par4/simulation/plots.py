@@ -1,7 +1,7 @@
 """Quick matplotlib plots of a run, and its time series as a pandas DataFrame.
 
 ``SimulationResult.plot()`` and ``SimulationResult.to_pandas()`` call these;
-``par4 plot RUN_DIR`` writes the PNGs of :func:`plot_run_dir`.  Motors and
+``par4 plot RUN_DIR`` writes the PNGs (:func:`par4.report.quick.plot_run_dir`).  Motors and
 runs are told apart by dash style as well as colour, errors are shown on a
 log-magnitude axis as well (nanometre errors vanish on millimetre axes), and
 V(t) is scaled past its start-up value.
@@ -9,11 +9,9 @@ V(t) is scaled past its start-up value.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-__all__ = ["columns", "to_pandas", "plot_result", "plot_run_dir", "KINDS"]
+__all__ = ["columns", "to_pandas", "plot_result", "KINDS"]
 
 #: What :func:`plot_result` can draw.
 KINDS = ("overview", "path", "errors", "errors_log", "torques", "lyapunov")

@@ -21,7 +21,7 @@ import numpy as np
 
 from par4.model.robot import Robot
 
-__all__ = ["Scene", "render_pose", "render_still", "render_frames", "SCALE_BAR"]
+__all__ = ["Scene", "render_pose", "render_still", "render_frames", "SCALE_BAR", "label_image", "robot_of"]
 
 #: Length of the scale bar on the floor [m] (five alternating 10 cm blocks).
 SCALE_BAR = 0.5
@@ -115,7 +115,7 @@ class Scene:
             return img
         text = (f"scale bar {SCALE_BAR:g} m (black and white blocks 10 cm); floor squares 10 cm"
                 if self.width >= 560 else f"bar {SCALE_BAR:g} m, squares 10 cm")
-        return _label(img, text)
+        return label_image(img, text)
 
     def close(self) -> None:
         self.renderer.close()
@@ -127,7 +127,8 @@ class Scene:
         self.close()
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
+def label_image(img: np.ndarray, text: str) -> np.ndarray:
+    """The image with ``text`` written in its lower-left corner (Pillow)."""
     from PIL import Image, ImageDraw, ImageFont
 
     im = Image.fromarray(img)
@@ -176,7 +177,8 @@ def render_still(path: str | Path, robot: Robot | None = None, X=(-0.15, 0.0, -0
     return path
 
 
-def _robot_of(result) -> Robot:
+def robot_of(result) -> Robot:
+    """The robot a saved result was run with (Table 1 when its configuration has none)."""
     return Robot.from_dict(result.config["robot"]) if result.config.get("robot") else Robot()
 
 
@@ -189,7 +191,7 @@ def render_frames(result, directory: str | Path, n_frames: int = 50, width: int 
     d.mkdir(parents=True, exist_ok=True)
     idx = np.linspace(0, len(result.t) - 1, min(n_frames, len(result.t))).round().astype(int)
     out = []
-    with Scene(_robot_of(result), width, height) as scene:
+    with Scene(robot_of(result), width, height) as scene:
         for j, i in enumerate(idx):
             p = d / f"frame_{j:04d}.png"
             _save_png(scene.render(result.X[i], result.V[i]), p)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.viz.render import Scene, _label, _robot_of
+from par4.viz.render import Scene, label_image, robot_of
 
 __all__ = ["write_video", "FORMATS"]
 
@@ -59,7 +59,7 @@ def write_video(result, path: str | Path, *, fps: int = 30, speed: float = 0.25,
     times = result.t[0] + np.linspace(0.0, span, n)
     idx = np.clip(np.searchsorted(result.t, times, side="right") - 1, 0, len(result.t) - 1)
     p.parent.mkdir(parents=True, exist_ok=True)
-    with Scene(_robot_of(result), width, height, label=False) as scene:
+    with Scene(robot_of(result), width, height, label=False) as scene:
         frames = (_stamp(scene.render(result.X[i], result.V[i]), result.t[i], speed) for i in idx)
         if ext == ".mp4":
             _mp4(frames, p, fps, width, height)
@@ -70,7 +70,7 @@ def write_video(result, path: str | Path, *, fps: int = 30, speed: float = 0.25,
 
 def _stamp(img: np.ndarray, t: float, speed: float) -> np.ndarray:
     long = img.shape[1] >= 560
-    return _label(img, f"t = {t:.3f} s ({speed:g}x)   " + ("scale bar 0.5 m, blocks and floor squares 10 cm"
+    return label_image(img, f"t = {t:.3f} s ({speed:g}x)   " + ("scale bar 0.5 m, blocks and floor squares 10 cm"
                                                           if long else "bar 0.5 m, squares 10 cm"))
 
 
