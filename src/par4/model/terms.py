@@ -259,37 +259,38 @@ def pinv_torques(J, F, tau):
 
 @njit(cache=True, error_model="numpy")
 def first_unreachable(geo, consts, ref, n):
-    """Index of the first grid sample (rows 0, 2, ..., 2n of ``ref``) some arm cannot reach, or -1.
+    """Index of the first grid sample (rows 0, 2, ..., 2n of ``ref``) the robot cannot serve, or -1.
 
-    Also refuses samples where J_m^T J_m is numerically rank-deficient
-    (det / (trace / 3)^3 < 1e-12): a robot whose axes leave a direction
-    without any motor authority.
+    A sample fails when it is not finite, when an arm cannot reach it, or when
+    J_m is numerically rank-deficient there: the forearm directions s_i
+    (rows of J_x, eq 4, each of length l_B) leave a direction without motor
+    authority, det(S^T S) / (trace / 3)^3 < 1e-12.
     """
     R_tp, R_b, l_A, l_B = consts[0], consts[1], consts[2], consts[3]
     m = geo.shape[0]
-    J = np.empty((m, 3))
-    Jd = np.empty((m, 3))
-    zero = np.zeros(3)
-    X = np.empty(3)
-    G = np.empty((3, 3))
     for k in range(n + 1):
-        X[0], X[1], X[2] = ref[2 * k, 0], ref[2 * k, 1], ref[2 * k, 2]
-        if not (math.isfinite(X[0]) and math.isfinite(X[1]) and math.isfinite(X[2])):
+        x, y, z = ref[2 * k, 0], ref[2 * k, 1], ref[2 * k, 2]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             return k
+        g00 = g01 = g02 = g11 = g12 = g22 = 0.0
         for i in range(m):
-            a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
+            ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
+            a, c, K, rho = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z)
             if not (rho > 0 and abs(K) / rho < 1.0):
                 return k
-            arm_terms(geo, i, R_tp, l_A, X, zero, elbows_out(a, c, K / rho), J, Jd)
-        for r in range(3):
-            for col in range(3):
-                g = 0.0
-                for i in range(m):
-                    g += J[i, r] * J[i, col]
-                G[r, col] = g
-        tr = (G[0, 0] + G[1, 1] + G[2, 2]) / 3.0
-        det = (G[0, 0] * (G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]) - G[0, 1] * (G[1, 0] * G[2, 2] - G[1, 2] * G[2, 0])
-               + G[0, 2] * (G[1, 0] * G[2, 1] - G[1, 1] * G[2, 0]))
+            qi = elbows_out(a, c, K / rho)
+            ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, math.cos(qi), math.sin(qi))
+            sx = x + R_tp * ux - (geo[i, 3] + ex)
+            sy = y + R_tp * uy - (geo[i, 4] + ey)
+            sz = z + R_tp * uz - (geo[i, 5] + ez)
+            g00 += sx * sx
+            g01 += sx * sy
+            g02 += sx * sz
+            g11 += sy * sy
+            g12 += sy * sz
+            g22 += sz * sz
+        tr = (g00 + g11 + g22) / 3.0
+        det = g00 * (g11 * g22 - g12 * g12) - g01 * (g01 * g22 - g12 * g02) + g02 * (g01 * g12 - g11 * g02)
         if not (det > 1e-12 * tr * tr * tr):
             return k
     return -1

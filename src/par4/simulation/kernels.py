@@ -170,12 +170,15 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         name = f"{fn.__name__}__{tag}"
         copy = _with_globals(fn, g, name)
         jit = jit_all or (jit_helpers and fn.__name__ != "closed_loop")
-        made[fn.__name__] = njit(cache=True, error_model="numpy")(copy) if jit else copy
+        # compiled: one kernel, the helpers inlined at numba's IR level (one compilation, not eleven)
+        inline = "always" if (jit_all and fn.__name__ != "closed_loop") else "never"
+        made[fn.__name__] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit else copy
     g.update(made)
     g["COMMAND"] = made["command"]
     for hname, h in hooks.items():
         name = f"{h.__name__}__{tag}"
         copy = _with_globals(h, g, name)
-        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy")(copy) if jit_all else copy
+        inline = "always"
+        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit_all else copy
     _loops[key] = made["closed_loop"]
     return made["closed_loop"]
