@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from par4.io import atomic_directory, dumps
+
 __all__ = ["STATUSES", "SimulationResult", "Metrics", "compute_metrics", "improvement"]
 
 #: How a run can end.
@@ -37,6 +39,13 @@ class SimulationResult:
     status : str, one of :data:`STATUSES`
     message : str, what happened, when and where
     config : dict, the full scenario and par4 version
+
+    With ``simulation.record_every = k`` in ``config`` the series is thinned to
+    every k-th sample (and the last) when the result is built, after its
+    metrics were computed on every sample (``k = 0`` keeps no series).  The
+    engines record every sample and the thinning happens here, so it saves
+    the memory of results kept (a batch with ``--series``) and the files, not
+    the peak of the run itself.
     """
 
     t: np.ndarray
@@ -56,8 +65,29 @@ class SimulationResult:
     message: str = ""
     config: dict = field(default_factory=dict)
     constraint_violation: np.ndarray | None = None
+    #: metrics of the full-resolution run, computed before any thinning
+    full_metrics: "Metrics | None" = field(default=None, repr=False)
+    #: samples the run recorded and its last time, before any thinning
+    run_samples: int | None = None
+    run_final_time: float | None = None
 
     SERIES = ("t", "X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
+
+    def __post_init__(self):
+        if self.run_samples is None:
+            self.run_samples = int(len(self.t))
+            self.run_final_time = float(self.t[-1]) if len(self.t) else 0.0
+        k = (self.config.get("simulation") or {}).get("record_every", 1) if isinstance(self.config, dict) else 1
+        if k != 1 and self.full_metrics is None and len(self.t):
+            self.full_metrics = compute_metrics(self, self.config.get("robot", {}).get("tau_max", 90.0))
+            n = len(self.t)
+            idx = np.arange(0, n, k) if k else np.zeros(0, dtype=int)
+            if k and idx[-1] != n - 1:
+                idx = np.append(idx, n - 1)
+            for name in self.SERIES:
+                setattr(self, name, getattr(self, name)[idx])
+            if self.constraint_violation is not None:
+                self.constraint_violation = self.constraint_violation[idx]
 
     @property
     def error(self) -> np.ndarray:
@@ -72,8 +102,11 @@ class SimulationResult:
         return self.status == "completed"
 
     def metrics(self, tau_max: float | None = None) -> "Metrics":
+        default = self.config.get("robot", {}).get("tau_max", 90.0)
         if tau_max is None:
-            tau_max = self.config.get("robot", {}).get("tau_max", 90.0)
+            tau_max = default
+        if self.full_metrics is not None and tau_max == default:
+            return self.full_metrics
         return compute_metrics(self, tau_max)
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -90,20 +123,31 @@ class SimulationResult:
             "status": self.status,
             "message": self.message,
             "metrics": self.metrics().to_dict(),
-            "samples": int(len(self.t)),
-            "final_time": float(self.t[-1]) if len(self.t) else 0.0,
+            "samples": int(self.run_samples),
+            "final_time": float(self.run_final_time),
         }
 
-    def save(self, directory: str | Path) -> Path:
-        """Write ``timeseries.csv``, ``timeseries.npz``, ``metrics.json`` and ``config.json``."""
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
+    def save(self, directory: str | Path, *, overwrite: bool = False) -> Path:
+        """Write ``timeseries.csv``, ``timeseries.npz``, ``metrics.json``, ``config.json`` and ``scenario.toml``.
+
+        The directory is written atomically (:func:`par4.io.atomic_directory`):
+        built beside ``directory`` and renamed into place once complete.  An
+        existing non-empty directory is refused unless ``overwrite``; so is a
+        directory another process is writing.  ``scenario.toml`` re-runs the
+        scenario (``par4 simulate --config DIR/scenario.toml``); it is left out
+        for a trajectory that is not a registered one.
+        """
+        with atomic_directory(directory, overwrite=overwrite) as tmp:
+            self._write(tmp)
+        return Path(directory)
+
+    def _write(self, d: Path) -> None:
         arrays = self.arrays()
         np.savez_compressed(d / "timeseries.npz", **arrays, status=self.status, message=self.message,
-                            config=json.dumps(self.config))
+                            config=dumps(self.config), summary=dumps(self.summary()))
         cols, data = [], []
         for k, a in arrays.items():
-            a2 = a.reshape(len(a), -1)
+            a2 = a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
             if a2.shape[1] == 1:
                 cols.append(k)
             else:
@@ -116,9 +160,13 @@ class SimulationResult:
             w.writerow(cols)
             for row in table:
                 w.writerow([repr(float(v)) for v in row])
-        (d / "metrics.json").write_text(json.dumps(self.summary(), indent=2))
-        (d / "config.json").write_text(json.dumps(self.config, indent=2))
-        return d
+        (d / "metrics.json").write_text(dumps(self.summary(), indent=2))
+        (d / "config.json").write_text(dumps(self.config, indent=2))
+        from par4.simulation.configfile import config_toml
+
+        text = config_toml(self.config)
+        if text is not None:
+            (d / "scenario.toml").write_text(text)
 
     @classmethod
     def load(cls, path: str | Path) -> "SimulationResult":
@@ -129,13 +177,22 @@ class SimulationResult:
         with np.load(p, allow_pickle=False) as z:
             kw = {k: z[k] for k in cls.SERIES}
             cv = z["constraint_violation"] if "constraint_violation" in z.files else None
+            extra = {}
+            if "summary" in z.files:  # the series may be thinned: keep the run's own figures
+                summ = json.loads(str(z["summary"]))
+                m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
+                extra = dict(full_metrics=Metrics(**m), run_samples=summ["samples"],
+                             run_final_time=summ["final_time"])
             return cls(**kw, status=str(z["status"]), message=str(z["message"]),
-                       config=json.loads(str(z["config"])), constraint_violation=cv)
+                       config=json.loads(str(z["config"])), constraint_violation=cv, **extra)
 
 
 @dataclass(frozen=True)
 class Metrics:
     """Tracking and effort figures of one run (errors in m, torques in N m).
+
+    Every figure is None for a run with fewer than two samples (nothing to
+    measure); a non-finite figure is written as ``null`` in JSON files.
 
     rmse : eq (52), all three axes; rmse_xz: x and z only; rmse_axis (3,);
     iae, ise : (3,) integrals of |e| and e^2 over time (trapezoidal) [m s, m^2 s];
@@ -144,16 +201,22 @@ class Metrics:
     samples where some motor's commanded torque exceeds tau_max.
     """
 
-    rmse: float
-    rmse_xz: float
+    rmse: float | None
+    rmse_xz: float | None
     rmse_axis: tuple
     iae: tuple
     ise: tuple
     max_abs_error: tuple
-    peak_torque: float
+    peak_torque: float | None
     peak_torque_motor: tuple
     rms_torque_motor: tuple
-    saturated_fraction: float
+    saturated_fraction: float | None
+
+    @classmethod
+    def empty(cls, n_motors: int = 4) -> "Metrics":
+        """The metrics of a run with fewer than two samples: every figure None."""
+        return cls(None, None, (None,) * 3, (None,) * 3, (None,) * 3, (None,) * 3, None, (None,) * n_motors,
+                   (None,) * n_motors, None)
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
@@ -166,9 +229,22 @@ def _trapz(y, t):
 
 
 def compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
-    """Metrics of a run; a run that stopped early is measured over what it ran."""
+    """Metrics of a run; a run that stopped early is measured over what it ran.
+
+    The one computation of par4's metrics: ``simulate``, ``compare``,
+    ``batch`` (with or without series) and the Python API all call it on the
+    full-resolution series, so one scenario gives bit-identical figures
+    whichever way it runs.  Fewer than two samples give :meth:`Metrics.empty`.
+    """
+    with np.errstate(all="ignore"):  # overflow to inf is reported as null, not a warning
+        return _compute_metrics(result, tau_max)
+
+
+def _compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
     e = result.error
-    n = max(len(e), 1)
+    if len(e) < 2:
+        return Metrics.empty(result.tau.shape[1] if result.tau.ndim == 2 else 4)
+    n = len(e)
     rmse = float(np.sqrt(np.sum(e**2) / n))
     rmse_xz = float(np.sqrt(np.sum(e[:, [0, 2]] ** 2) / n))
     tau = result.tau

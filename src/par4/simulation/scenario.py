@@ -91,6 +91,12 @@ class Settings:
         ``compiled`` (numba) or ``reference`` (NumPy).
     plant : str
         ``model`` (the simplified model) or ``mujoco``.
+    memory_budget : float or None
+        Bytes a run may allocate (see :mod:`par4.simulation.budget`); None: half
+        the memory available when the scenario is built.
+    record_every : int
+        Keep every k-th recorded sample (and the last); 0 keeps no series, only
+        the metrics.  The metrics are computed on every step either way.
     """
 
     duration: float = 1.0
@@ -104,6 +110,8 @@ class Settings:
     max_speed: float = 100.0
     engine: str = "compiled"
     plant: str = "model"
+    memory_budget: float | None = None
+    record_every: int = 1
 
     def __post_init__(self):
         w = "simulation"
@@ -111,6 +119,9 @@ class Settings:
         object.__setattr__(self, "dt", _num(f"{w}.dt", self.dt, positive=True))
         if self.dt > self.duration:
             raise ConfigError(f"{w}.dt = {self.dt!r}: expected a step no longer than duration = {self.duration!r}")
+        if not self.duration / self.dt < 1e15:
+            raise ConfigError(f"{w}.dt = {self.dt!r}: duration / dt = {self.duration / self.dt:.4g} steps; "
+                              "expected fewer than 1e15 (lengthen dt or shorten the duration)")
         if self.control_dt is not None:
             c = _num(f"{w}.control_dt", self.control_dt, nonneg=True)
             if c > 0:
@@ -120,6 +131,9 @@ class Settings:
                         f"{w}.control_dt = {c!r}: expected 0 (continuous) or a whole multiple "
                         f"of dt = {self.dt!r} (got {ratio:.6g} steps)"
                     )
+            if c > self.duration:
+                raise ConfigError(f"{w}.control_dt = {c!r}: the controller period is longer than the run "
+                                  f"(duration = {self.duration!r}); the controller would act once")
             object.__setattr__(self, "control_dt", c)
         if self.saturation not in SATURATION_MODES:
             raise ConfigError(
@@ -142,6 +156,18 @@ class Settings:
             raise ConfigError(f"{w}.engine = {self.engine!r}: choose one of {', '.join(ENGINES)}")
         if self.plant not in PLANTS:
             raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
+        if self.method != "rk4" and self.control_dt:
+            raise ConfigError(f"{w}.control_dt = {self.control_dt!r}: {self.method} always uses continuous "
+                              "control; give control_dt = 0 (or none) or method = rk4")
+        if self.memory_budget is not None:
+            object.__setattr__(self, "memory_budget", _num(f"{w}.memory_budget", self.memory_budget, positive=True))
+        r = self.record_every
+        if isinstance(r, float) and r.is_integer():
+            r = int(r)
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ConfigError(f"{w}.record_every = {self.record_every!r}: expected an integer >= 0 "
+                              "(1 keeps every sample, k every k-th, 0 only the metrics)")
+        object.__setattr__(self, "record_every", r)
 
     @property
     def n_steps(self) -> int:
@@ -161,6 +187,8 @@ class Settings:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["start"] = list(self.start) if self.start is not None else None
         d["control_dt"] = self.dt if self.control_dt is None else self.control_dt
+        if self.method != "rk4":  # what is in effect: continuous control on the NumPy engine
+            d["control_dt"], d["engine"] = 0.0, "reference"
         return d
 
 
@@ -173,6 +201,21 @@ class Scenario:
     controller: Any = field(default_factory=ANPD)
     settings: Settings = field(default_factory=Settings)
     mujoco: MujocoOptions = field(default_factory=MujocoOptions)
+
+    def __post_init__(self):
+        s = self.settings
+        if isinstance(s, Settings) and s.plant == "mujoco" and isinstance(self.mujoco, MujocoOptions) \
+                and self.mujoco.delay:
+            period = s.dt if s.control_dt is None else s.control_dt
+            if self.mujoco.delay * period >= s.duration:
+                raise ConfigError(
+                    f"mujoco.delay = {self.mujoco.delay!r}: a delay of {self.mujoco.delay * period:.6g} s is not "
+                    f"shorter than the run (duration = {s.duration!r}); no computed torque would be applied"
+                )
+        if isinstance(s, Settings):
+            from par4.simulation.budget import check_budget
+
+            check_budget(s, self.mujoco if s.plant == "mujoco" else None)
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some parts replaced; ``settings`` keys may be given directly."""
@@ -196,7 +239,7 @@ class Scenario:
         return d
 
 
-_TOP = {"robot", "trajectory", "simulation", "controllers", "compare", "grid", "mujoco"}
+_TOP = {"robot", "trajectory", "simulation", "controller", "controllers", "compare", "grid", "mujoco"}
 
 
 def load_scenario_file(path: str | Path) -> dict:
@@ -207,7 +250,8 @@ def load_scenario_file(path: str | Path) -> dict:
     dict with keys ``robot`` (Robot), ``trajectory`` (object), ``settings``
     (dict of Settings fields), ``gains`` (dict name -> overrides),
     ``controllers`` (list of names for ``par4 compare``, or None), ``grid``
-    (dict for ``par4 batch``) and ``mujoco`` (MujocoOptions).
+    (dict for ``par4 batch``), ``mujoco`` (MujocoOptions) and ``controller``
+    (the name of ``[controller] name``, for ``par4 simulate``, or None).
     """
     data = read_toml(path, "scenario")
     for k in data:
@@ -244,5 +288,14 @@ def load_scenario_file(path: str | Path) -> dict:
         if not isinstance(v, list) or not v:
             raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
     mujoco = MujocoOptions.from_dict(data.get("mujoco", {}))
+    ctrl = data.get("controller", {})
+    if not isinstance(ctrl, dict) or set(ctrl) - {"name"} or not isinstance(ctrl.get("name", ""), str):
+        raise ConfigError(f"controller = {ctrl!r}: expected a table with one key, name (gains go in "
+                          "[controllers.NAME])")
+    if "name" in ctrl:
+        make_controller(ctrl["name"])  # validate
+    if sim.get("method", "rk4") != "rk4" and sim.get("engine") == "compiled":
+        raise ConfigError(f"simulation.engine = 'compiled': method = {sim['method']!r} always runs on the "
+                          "reference (NumPy) engine; remove engine or use method = rk4")
     return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names,
-            "grid": grid, "mujoco": mujoco}
+            "grid": grid, "mujoco": mujoco, "controller": ctrl.get("name")}

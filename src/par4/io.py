@@ -1,0 +1,189 @@
+"""Output files that are complete or absent: atomic directories, a writer's lock, strict JSON.
+
+Every output directory par4 writes is built in a temporary sibling
+(``.NAME.tmp-XXXX``) and renamed into place when it is complete, so an
+interrupted or failed write leaves nothing behind, and a reader never sees a
+half-written directory.  While a command writes ``NAME`` it holds a lock
+(``.NAME.lock``, an ``flock`` the kernel releases if the process dies): a
+second writer is refused at once rather than mixing its files with the first
+one's.  An existing non-empty directory is refused unless ``overwrite``.
+
+>>> import tempfile, pathlib
+>>> d = pathlib.Path(tempfile.mkdtemp()) / "run"
+>>> with atomic_directory(d) as tmp:
+...     _ = (tmp / "a.json").write_text(dumps({"x": float("nan")}))
+>>> (d / "a.json").read_text()
+'{"x": null}'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from par4.errors import ConfigError
+
+__all__ = ["OutputError", "atomic_directory", "write_atomic", "output_lock", "check_output_dir", "dumps",
+           "sanitize", "append_line"]
+
+
+class OutputError(ConfigError):
+    """An output directory that cannot be written: not empty, a file, or being written by another process."""
+
+
+def sanitize(obj: Any) -> Any:
+    """A JSON-ready copy: NaN and infinities become None, numpy scalars and arrays plain Python."""
+    if isinstance(obj, dict):
+        return {str(k): sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [sanitize(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return sanitize(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    return obj
+
+
+def dumps(obj: Any, **kw) -> str:
+    """Strict JSON (RFC 8259): non-finite numbers are written as ``null``, never ``NaN``/``Infinity``."""
+    return json.dumps(sanitize(obj), allow_nan=False, **kw)
+
+
+def write_atomic(path: str | Path, text: str | bytes) -> Path:
+    """Write a file through a temporary sibling and ``os.replace``: readers see the old or the new file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(text.encode() if isinstance(text, str) else text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def append_line(path: str | Path, line: str) -> None:
+    """Append one line with a single ``write`` and ``fsync``: a reader keeps only lines that end in a newline."""
+    data = (line.rstrip("\n") + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, data)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
+    """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it."""
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = path.parent / f".{path.name}.lock"
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                raise OutputError(
+                    f"{what} {str(path)!r}: another par4 process is writing this directory; "
+                    "wait for it or choose another directory"
+                ) from None
+            raise
+        # the lock file may have been removed by the previous holder between open and flock
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+        os.close(fd)
+
+
+def check_output_dir(path: str | Path, *, overwrite: bool = False, what: str = "--out") -> None:
+    """Refuse a path that is a file, or a non-empty directory unless ``overwrite``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{what} {str(path)!r}: exists and is not a directory")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise OutputError(
+            f"{what} {str(path)!r}: the directory exists and is not empty; "
+            "give --overwrite to replace it (or choose another directory)"
+        )
+
+
+def install_directory(tmp: Path, path: Path) -> None:
+    """Rename the complete directory ``tmp`` to ``path``, replacing what is there."""
+    old = None
+    if path.is_dir():
+        try:
+            path.rmdir()  # empty: simply replaced
+        except OSError:
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old-", dir=path.parent))
+            os.rename(path, old / "d")
+    os.rename(tmp, path)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def atomic_directory(path: str | Path, *, overwrite: bool = False, what: str = "--out",
+                     lock: bool = True) -> Iterator[Path]:
+    """Build output directory ``path`` in a temporary sibling; rename it into place on success.
+
+    Parameters
+    ----------
+    path : str or Path
+        The directory to write.
+    overwrite : bool
+        Replace an existing non-empty directory (refused otherwise).
+    what : str
+        How the path was given, for messages (``--out``).
+    lock : bool
+        Hold the writer's lock (:func:`output_lock`) while writing.
+
+    Yields
+    ------
+    Path
+        The temporary directory to write into.  If the block raises (an
+        error, Ctrl-C), the temporary directory is removed and ``path`` is
+        left as it was.
+    """
+    path = Path(path)
+    ctx = output_lock(path, what) if lock else contextlib.nullcontext()
+    with ctx:
+        check_output_dir(path, overwrite=overwrite, what=what)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        try:
+            yield tmp
+            install_directory(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
