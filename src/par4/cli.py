@@ -65,7 +65,9 @@ def _inspect(args) -> int:
         "in_nominal_workspace": bool(kinematics.NominalWorkspace().contains(X)),
     }
     if args.json:
-        print(json.dumps(out))
+        from par4.io import dumps
+
+        print(dumps(out))  # strict JSON: a non-finite number is null
         return 0
     np.set_printoptions(precision=6, suppress=False, linewidth=100)
     print(f"pose X = {X.tolist()} m, velocity X' = {Xd.tolist()} m/s")
@@ -98,16 +100,18 @@ def _scenario(args, controller_name=None):
     if args.trajectory:
         traj = make_trajectory(args.trajectory)
     sim = dict(cfg["settings"]) if cfg else {}
-    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method"):
+    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method", "record_every",
+                "memory_budget"):
         if getattr(args, key, None) is not None:
             sim[key] = getattr(args, key)
     if args.start:
         sim["start"] = tuple(parse_vector(args.start, "--start"))
+    _refuse_no_ops(args, sim, cfg)
     settings = Settings(**sim)
     gains = (cfg["gains"] if cfg else {}).get(controller_name, {}) if controller_name else {}
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
-    ctrl = make_controller(controller_name or "anpd", gains)
+    ctrl = make_controller(controller_name or (cfg and cfg.get("controller")) or "anpd", gains)
     from par4.plants.mujoco import MujocoOptions, options_from_pairs
 
     mj = cfg["mujoco"] if cfg else MujocoOptions()
@@ -118,8 +122,25 @@ def _scenario(args, controller_name=None):
     return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings, mujoco=mj), cfg
 
 
+def _refuse_no_ops(args, sim, cfg):
+    """Options that would have no effect in this configuration are refused, with the reason."""
+    method = sim.get("method", "rk4")
+    if method != "rk4":
+        for opt, key in (("--control-dt", "control_dt"), ("--engine", "engine")):
+            if getattr(args, key, None) is not None and not (key == "control_dt" and args.control_dt == 0):
+                raise CLIError(f"{opt} {getattr(args, key)!r}: has no effect with --method {method} (an adaptive "
+                               "method always uses continuous control on the NumPy engine); remove it or use rk4")
+    if sim.get("plant", "model") != "mujoco":
+        if getattr(args, "mujoco", None):
+            raise CLIError(f"--mujoco {args.mujoco[0]!r}: has no effect without --plant mujoco")
+        if cfg and cfg["mujoco"] != type(cfg["mujoco"])():
+            raise CLIError("[mujoco] options in the scenario file have no effect without plant = \"mujoco\" "
+                           "(--plant mujoco or simulation.plant)")
+
+
 def _summary_line(name, summ):
-    m = summ["metrics"]
+    m = {k: (v if v is not None else float("nan")) for k, v in summ["metrics"].items()}
+    m["max_abs_error"] = [float("nan") if v is None else v for v in summ["metrics"]["max_abs_error"]]
     return (f"{name:<7} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
             f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
             f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}")
@@ -132,22 +153,24 @@ _HEADER = (f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e
 def _simulate(args) -> int:
     from par4.simulation.loop import simulate
 
-    sc, _ = _scenario(args, args.controller.lower())
+    sc, _ = _scenario(args, args.controller.lower() if args.controller else None)
     res = simulate(sc)
     summ = res.summary()
     if args.out:
-        res.save(args.out)
+        res.save(args.out, overwrite=args.overwrite)
         summ["out"] = str(args.out)
     if args.json:
+        from par4.io import dumps
+
         summ["config"] = res.config
-        print(json.dumps(summ))
+        print(dumps(summ))
     else:
         print(_HEADER)
         print(_summary_line(sc.controller.name, summ))
         if res.status != "completed":
             print(f"stopped: {res.message}")
         if args.out:
-            print(f"saved to {args.out}/ (timeseries.csv, timeseries.npz, metrics.json, config.json)")
+            print(f"saved to {args.out}/ (timeseries.csv, timeseries.npz, metrics.json, config.json, scenario.toml)")
     return 0 if res.status == "completed" else 1
 
 
@@ -162,20 +185,30 @@ def _compare(args) -> int:
         names = cfg["controllers"]
     else:
         names = list(CONTROLLERS)
+    import contextlib
+
+    from par4.io import atomic_directory, dumps
+
     out = {}
-    for name in names:
-        sc, _ = _scenario(args, name)
-        res = simulate(sc)
-        out[name] = res.summary()
-        if args.out:
-            res.save(f"{args.out}/{name}")
+    with (atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext()) as tmp:
+        for name in names:
+            sc, _ = _scenario(args, name)
+            res = simulate(sc)
+            out[name] = res.summary()
+            if tmp is not None:
+                res._write(_mkdir(tmp / name))
     if args.json:
-        print(json.dumps(out))
+        print(dumps(out))
     else:
         print(_HEADER)
         for name, summ in out.items():
             print(_summary_line(name, summ))
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
+
+
+def _mkdir(path):
+    path.mkdir()
+    return path
 
 
 def _parse_grid_value(text: str):
@@ -187,7 +220,11 @@ def _parse_grid_value(text: str):
             return v
 
     if ";" in text:  # vectors: a,b,c;d,e,f
-        return [tuple(float(x) for x in part.split(",")) for part in text.split(";")]
+        try:
+            return [tuple(float(x) for x in part.split(",")) for part in text.split(";")]
+        except ValueError:
+            raise CLIError(f"--grid value {text!r}: vectors are numbers, comma-separated, one vector per ';' "
+                           "(x,y,z;x,y,z)") from None
     return [one(v) for v in text.split(",")]
 
 
@@ -206,19 +243,42 @@ def _batch(args) -> int:
     if "controller" not in axes and args.controller_name:
         base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
     items = grid(base, axes)
-    res = run_batch(items, workers=args.workers, keep_series=args.series, base=base)
-    if args.out:
-        res.save(args.out)
+    if args.resume and not args.out:
+        raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
+    if args.workers is not None and args.workers < 1:
+        raise CLIError(f"--workers {args.workers}: expected an integer >= 1")
+    res = run_batch(items, workers=args.workers, keep_series=args.series, base=base, out=args.out,
+                    overwrite=args.overwrite, resume=args.resume, axes=axes)
+    counts = res.statuses()
+    summary = "runs: " + ", ".join(f"{n} {st}" for st, n in sorted(counts.items(), key=lambda kv: -kv[1]))
     if args.json:
-        print(json.dumps({"rows": res.rows}))
+        from par4.io import dumps
+
+        print(dumps({"rows": res.rows, "statuses": counts}))
     else:
         keys = list(axes)
         print(" ".join(f"{k:>16}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
         for r in res.rows:
             cells = " ".join(f"{str(r.get(k))[:16]:>16}" for k in keys)
-            print(f"{cells} {r['status']:>15} {r.get('rmse', float('nan')):>11.4e} {r.get('peak_torque', float('nan')):>9.2f}")
+            rmse = r.get("rmse") if r.get("rmse") is not None else float("nan")
+            peak = r.get("peak_torque") if r.get("peak_torque") is not None else float("nan")
+            print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>9.2f}")
         if args.out:
             print(f"saved to {args.out}/batch.csv")
+    print(summary, file=sys.stderr if args.json else sys.stdout)
+    if counts.get("refused") or counts.get("error"):
+        return 2
+    return 0 if set(counts) <= {"completed"} else 1
+
+
+def _config_show(args) -> int:
+    from par4.simulation.configfile import scenario_toml
+
+    sc, cfg = _scenario(args, args.controller.lower() if args.controller else None)
+    text = scenario_toml(sc, grid=cfg["grid"] if cfg else None, controllers=cfg["controllers"] if cfg else None)
+    if text is None:
+        raise CLIError("the scenario's trajectory is not a registered one; it has no file form")
+    print(text, end="")
     return 0
 
 
@@ -263,7 +323,8 @@ def _add_run_options(sp, *, many=False):
     elif many:
         sp.add_argument("--controllers", default=None, help="comma-separated names (default: all)")
     else:
-        sp.add_argument("--controller", required=True, help="apd | anpd | nanpd | napd | ctc")
+        sp.add_argument("--controller", default=None,
+                        help="apd | anpd | nanpd | napd | ctc (default: [controller] name of --config, else anpd)")
     sp.add_argument("--config", default=None, help="scenario TOML file")
     sp.add_argument("--robot", default=None, help="robot TOML file")
     sp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
@@ -277,10 +338,17 @@ def _add_run_options(sp, *, many=False):
     sp.add_argument("--engine", default=None, help="compiled | reference (compiled)")
     sp.add_argument("--plant", default=None, help="model | mujoco (model)")
     sp.add_argument("--method", default=None, help="rk4 | DOP853 | Radau (rk4)")
+    sp.add_argument("--record-every", dest="record_every", type=int, default=None,
+                    help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
+                         "which are computed on every step either way")
+    sp.add_argument("--memory-budget", dest="memory_budget", type=float, default=None,
+                    help="bytes a run may allocate (default: half the available memory)")
     sp.add_argument("--mujoco", action="append", metavar="KEY=VALUE",
                     help="MuJoCo plant option, e.g. gravity=9.81, payload=0.5, viscous=0.05, coulomb=0.5, "
                          "encoder_counts=65536, noise_std=1e-5, seed=1, delay=2, forearm_inertia=true")
-    sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config")
+    sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config "
+                                                "(written whole or not at all; refused if not empty)")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
 
 
@@ -309,14 +377,37 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(sp, many=True)
     sp.set_defaults(func=_compare)
 
-    sp = sub.add_parser("batch", help="run a grid of scenario variants on all cores")
+    sp = sub.add_parser(
+        "batch", help="run a grid of scenario variants on all cores",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="grid values:\n"
+               "  --grid controller=apd,anpd                 scalars: comma-separated\n"
+               "  --grid controller.kp=1e4,2e4               a gain, the same on every axis\n"
+               "  --grid 'simulation.start=-0.15,0,-0.53;-0.1,0,-0.53'\n"
+               "                                             vectors: x,y,z separated by ';' (quote it)\n"
+               "\nexit status: 0 every run completed; 1 some run stopped early (diverged,\n"
+               "left_workspace, ...); 2 some run was refused or failed, or the command was;\n"
+               "130 interrupted (the finished rows are kept in --out; rerun with --resume).")
     _add_run_options(sp, many=None)
     sp.add_argument("--grid", action="append", metavar="KEY=V1,V2",
                     help="an axis of the grid: controller, controller.<gain>, robot.<field>, "
-                         "trajectory.<field>, simulation.<setting> (repeatable)")
+                         "trajectory.<field>, simulation.<setting> (repeatable); vectors: "
+                         "KEY=x,y,z;x,y,z")
+    sp.add_argument("--resume", action="store_true",
+                    help="finish the interrupted batch in --out: run only the rows it lacks")
     sp.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sp.add_argument("--series", action="store_true", help="also save every run's time series")
     sp.set_defaults(func=_batch)
+
+    sp = sub.add_parser("config", help="print the effective scenario, every default filled in (TOML)")
+    csub = sp.add_subparsers(dest="config_command", required=True)
+    cp = csub.add_parser("show", help="print the scenario --config and the options describe")
+    cp.add_argument("--config", default=None, help="scenario TOML file")
+    cp.add_argument("--robot", default=None, help="robot TOML file")
+    cp.add_argument("--controller", default=None, help="the controller (default: the file's, else anpd)")
+    cp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
+    cp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m]")
+    cp.set_defaults(func=_config_show, command="config show")
 
     sp = sub.add_parser("validate", help="check the simplified model against the MuJoCo plant")
     sp.add_argument("--out", default="validation", help="output directory (validation/)")
@@ -363,13 +454,25 @@ def _join_negative_values(argv: list[str]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+    """Run one command; exit status 0 (success), 1 (a run stopped early), 2 (refused), 130 (Ctrl-C)."""
+    import signal
+
+    args = None
     try:
+        parser = build_parser()
+        args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
         return int(args.func(args) or 0)
-    except (CLIError, ValueError, RuntimeError, OSError) as exc:
-        msg = " ".join(str(exc).split())
-        print(f"par4 {args.command}: error: {msg}", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback
+        print(f"interrupted: {exc}" if str(exc) else "interrupted", file=sys.stderr)
+        sys.stderr.flush()
+        return 130
+    except (CLIError, ValueError, RuntimeError, OSError, ArithmeticError, MemoryError) as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        if isinstance(exc, MemoryError):
+            msg = "out of memory; shorten the run, lengthen dt or lower --memory-budget"
+        cmd = getattr(args, "command", None) or "par4"
+        print(f"par4 {cmd}: error: {msg}", file=sys.stderr)
         return 2
 
 

@@ -14,11 +14,15 @@ workspace), is a row with its status and message: a batch never loses rows.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import itertools
 import json
 import multiprocessing as mp
 import os
+import signal
+import tempfile
 import traceback
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields, replace
@@ -29,10 +33,12 @@ import numpy as np
 
 from par4.control import make_controller
 from par4.errors import ConfigError
+from par4.io import (OutputError, append_line, atomic_directory, check_output_dir, dumps, install_directory,
+                     output_lock, write_atomic)
 from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario, Settings
 
-__all__ = ["grid", "apply_change", "run_batch", "BatchResult", "METRIC_COLUMNS"]
+__all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS"]
 
 #: Metric columns of a batch row (vectors are split per axis / motor).
 METRIC_COLUMNS = ("rmse", "rmse_xz", "rmse_x", "rmse_y", "rmse_z", "iae_x", "iae_y", "iae_z", "ise_x", "ise_y",
@@ -103,34 +109,45 @@ def _row_from_metrics(m) -> dict:
 
 
 def _run_one(item) -> tuple[dict, Any]:
-    index, changes, sc, keep = item
+    """One row (JSON-exact: what is written is what is kept) and, with ``keep``, the result.
+
+    Every path computes the metrics with :func:`~par4.simulation.results.compute_metrics`
+    on the full-resolution series, as ``par4 simulate`` does, so a row equals the
+    single run bit for bit with or without series.  With ``series_dir`` the
+    result is saved there by the worker and not sent back.
+    """
+    index, changes, sc, keep, series_dir = item
     row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
+    res = None
     if isinstance(sc, Exception):
         row.update(status="refused", message=f"{type(sc).__name__}: {sc}")
-        return row, None
+        return _exact(row), None
     try:
-        s = sc.settings
-        if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and not keep:
-            # fast path: the kernel's own metrics, no result object
-            from par4.simulation.engine import STATUS_CODES, _stop_message, kernel_metrics, run_arrays
-
-            arrays, samples, code, info, mvec = run_arrays(sc)
-            status = STATUS_CODES[code]
-            message = "completed" if code == 0 else _stop_message(code, info, s.max_speed)
-            row.update(status=status, message=message, samples=samples, **_row_from_metrics(kernel_metrics(mvec, samples)))
-            return row, None
         from par4.simulation.loop import simulate
 
         res = simulate(sc)
-        row.update(status=res.status, message=res.message, samples=len(res.t), **_row_from_metrics(res.metrics()))
-        return row, (res if keep else None)
+        row.update(status=res.status, message=res.message, samples=res.summary()["samples"],
+                   **_row_from_metrics(res.metrics()))
+        if keep and series_dir is not None:
+            res.save(Path(series_dir) / f"run_{index:05d}", overwrite=True)
+            res = None
     except (ValueError, RuntimeError, ArithmeticError) as exc:
         row.update(status="refused" if isinstance(exc, ValueError) else "error",
                    message=f"{type(exc).__name__}: {exc}")
-        return row, None
+        res = None
+    except MemoryError:
+        row.update(status="error", message="MemoryError: the run did not fit in memory; lower "
+                                           "simulation.memory_budget or shorten the run")
+        res = None
     except Exception as exc:  # noqa: BLE001 - a batch never loses a row
         row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})")
-        return row, None
+        res = None
+    return _exact(row), (res if keep else None)
+
+
+def _exact(row: dict) -> dict:
+    """The row as it reads back from its JSON line (NaN and inf become None)."""
+    return json.loads(dumps(row))
 
 
 def _cell(v):
@@ -146,6 +163,11 @@ def _chunk(items, size):
 
 def _run_chunk(chunk):
     return [_run_one(it) for it in chunk]
+
+
+def _worker_init():
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
+    _warm()
 
 
 def _warm():
@@ -179,28 +201,169 @@ class BatchResult:
     def column(self, name: str) -> np.ndarray:
         return np.array([r.get(name, np.nan) for r in self.rows], dtype=object if name in ("status", "message") else float)
 
-    def to_csv(self, path: str | Path) -> None:
-        cols = self.columns
-        with open(path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            for r in self.rows:
-                w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+    def csv_text(self) -> str:
+        """The table as CSV text (floats with ``repr``: they read back exactly; None is empty)."""
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
+        w.writeheader()
+        for r in self.rows:
+            w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
+        return buf.getvalue()
 
-    def save(self, directory: str | Path) -> Path:
-        """``batch.csv``, ``batch.json`` (rows and base configuration), and ``series/run_<i>.npz``."""
-        d = Path(directory)
-        d.mkdir(parents=True, exist_ok=True)
-        self.to_csv(d / "batch.csv")
+    def to_csv(self, path: str | Path) -> None:
+        write_atomic(path, self.csv_text())
+
+    def json_text(self, complete: bool = True, total: int | None = None) -> str:
         from par4 import __version__
 
-        (d / "batch.json").write_text(json.dumps({"par4_version": __version__, "base": self.base_config,
-                                                  "rows": self.rows}, indent=1))
-        if self.results:
-            for r, res in zip(self.rows, self.results):
-                if res is not None:
-                    res.save(d / "series" / f"run_{r['index']:05d}")
-        return d
+        return dumps({"par4_version": __version__, "complete": complete,
+                      "runs": len(self.rows) if total is None else total, "base": self.base_config,
+                      "rows": self.rows}, indent=1)
+
+    def statuses(self) -> dict[str, int]:
+        """How many rows ended with each status."""
+        out: dict[str, int] = {}
+        for r in self.rows:
+            out[r["status"]] = out.get(r["status"], 0) + 1
+        return out
+
+    def save(self, directory: str | Path, *, overwrite: bool = False) -> Path:
+        """``batch.csv``, ``batch.json`` (rows and base configuration), and ``series/run_<i>/``.
+
+        Written atomically (:func:`par4.io.atomic_directory`); a non-empty
+        directory is refused unless ``overwrite``.
+        """
+        with atomic_directory(directory, overwrite=overwrite) as d:
+            (d / "batch.csv").write_text(self.csv_text())
+            (d / "batch.json").write_text(self.json_text())
+            if self.results:
+                for r, res in zip(self.rows, self.results):
+                    if res is not None:
+                        res.save(d / "series" / f"run_{r['index']:05d}")
+        return Path(directory)
+
+
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a batch: the rows that finished are kept (saved when the batch has a directory)."""
+
+    def __init__(self, done: int, total: int, out: str | Path | None):
+        self.done, self.total, self.out = done, total, out
+        where = f"saved to {out} (finish with --resume)" if out is not None else "done (none saved: no --out)"
+        super().__init__(f"{done} of {total} runs {where}")
+
+
+_ROWS = "rows.jsonl"
+
+
+def _fingerprint(items, base_config) -> str:
+    """What identifies a batch: its base configuration and every run's changes."""
+    return dumps({"base": base_config, "runs": [[i, {k: _cell(v) for k, v in ch.items()}] for i, ch, *_ in items]})
+
+
+def _read_rows(path: Path) -> dict[int, dict]:
+    """The complete rows of a rows file (a last line without its newline was cut off: dropped)."""
+    rows: dict[int, dict] = {}
+    if not path.exists():
+        return rows
+    text = path.read_text()
+    for line in text.split("\n")[:-1]:
+        try:
+            r = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        rows[int(r["index"])] = r
+    return rows
+
+
+class _BatchDir:
+    """The output directory of a batch as it runs: rows appended as they finish, the table at the end."""
+
+    def __init__(self, out, items, base_config, *, overwrite, resume, axes=None):
+        self.axes = axes
+        self.out = Path(out)
+        self.items, self.base_config = items, base_config
+        self.overwrite, self.resume = overwrite, resume
+        self.fp = _fingerprint(items, base_config)
+
+    def open(self) -> dict[int, dict]:
+        """Create the directory (atomically) or, resuming, read the rows already there."""
+        out = self.out
+        if self.resume and out.is_dir() and any(out.iterdir()):
+            fp = out / "fingerprint.json"
+            if not fp.exists():
+                raise OutputError(f"--out {str(out)!r}: not a par4 batch directory (no fingerprint.json); "
+                                  "cannot --resume it")
+            if fp.read_text() != self.fp:
+                raise OutputError(f"--out {str(out)!r}: the batch saved there has another base scenario or grid; "
+                                  "--resume needs the same command (or use --overwrite to start again)")
+            return _read_rows(out / _ROWS)
+        check_output_dir(out, overwrite=self.overwrite)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        (tmp / "fingerprint.json").write_text(self.fp)
+        (tmp / _ROWS).write_text("")
+        from par4.simulation.configfile import config_toml
+
+        text = config_toml(self.base_config, grid=self.axes)
+        if text is not None:
+            (tmp / "scenario.toml").write_text(text.replace("par4 simulate", "par4 batch"))
+        (tmp / "batch.json").write_text(BatchResult([], base_config=self.base_config).json_text(False, len(self.items)))
+        install_directory(tmp, out)
+        return {}
+
+    def append(self, row: dict) -> None:
+        append_line(self.out / _ROWS, dumps(row))
+
+    def finish(self, result: "BatchResult", complete: bool) -> None:
+        write_atomic(self.out / "batch.csv", result.csv_text())
+        write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
+
+
+def _run_pool(todo, workers, size, on_done):
+    """Run ``todo`` on ``workers`` processes, calling ``on_done(row, result)`` as runs finish.
+
+    Workers ignore SIGINT; on Ctrl-C (or any error) the parent kills them and
+    ignores further Ctrl-C until they are gone, so no worker outlives it.
+    """
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    _warm()  # compile or load once, before forking, so that workers inherit it
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # forked workers inherit "ignore"
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    try:
+        pending = {ex.submit(_run_chunk, c): c for c in _chunk(todo, size)}
+    finally:
+        signal.signal(signal.SIGINT, old)
+    try:
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                chunk = pending.pop(f)
+                try:
+                    out = f.result()
+                except BrokenProcessPool:
+                    out = [(_exact({"index": it[0], **{k: _cell(v) for k, v in it[1].items()}, "status": "error",
+                                    "message": "a worker process died (killed, perhaps for memory)"}), None)
+                           for it in chunk]
+                for row, res in out:
+                    on_done(row, res)
+        ex.shutdown(wait=True)
+    except BaseException:
+        prev = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            procs = list(getattr(ex, "_processes", {}).values())
+            for p in procs:
+                p.terminate()
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.join(timeout=2)
+                if p.is_alive():
+                    p.kill()
+                    p.join(timeout=1)
+        finally:
+            signal.signal(signal.SIGINT, prev)
+        raise
 
 
 def run_batch(
@@ -210,6 +373,10 @@ def run_batch(
     keep_series: bool = False,
     chunk_size: int | None = None,
     base: Scenario | None = None,
+    out: str | Path | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    axes: dict | None = None,
 ) -> BatchResult:
     """Run many scenarios, on ``workers`` processes (default: all cores).
 
@@ -219,27 +386,77 @@ def run_batch(
     workers : int, optional
         Number of processes; 1 runs in this process.
     keep_series : bool
-        Keep every run's time series (memory: about 3 MB per 10,000-step run).
+        Keep every run's time series (memory: about 3 MB per 10,000-step run;
+        with ``out`` they are saved in ``out/series/`` by the workers instead).
     chunk_size : int, optional
-        Runs sent to a worker at a time (default: enough for about 4 chunks per worker).
+        Runs sent to a worker at a time (default: small, so that rows are saved often).
+    out : str or Path, optional
+        Directory of the batch.  Each row is appended to ``rows.jsonl`` as its
+        run finishes (a complete line or none); ``batch.csv`` and
+        ``batch.json`` are written at the end, or when interrupted.
+    overwrite : bool
+        Replace a non-empty ``out`` (refused otherwise).
+    resume : bool
+        ``out`` holds the same batch, interrupted: run only the rows it lacks.
+        The final table is bit for bit the one of an uninterrupted batch.
+    axes : dict, optional
+        The grid, written with ``base`` as ``out/scenario.toml`` (``par4 batch --config`` re-runs it).
+
+    Raises
+    ------
+    BatchInterrupted
+        On Ctrl-C (a ``KeyboardInterrupt``), once the workers are gone and the
+        finished rows saved.
     """
     items = []
+    series_dir = str(Path(out) / "series") if (out is not None and keep_series) else None
     for i, s in enumerate(scenarios):
         changes, sc = s if isinstance(s, tuple) else ({}, s)
-        items.append((i, changes, sc, keep_series))
+        items.append((i, changes, sc, keep_series, series_dir))
     if workers is None:
         workers = os.cpu_count() or 1
-    if workers < 1:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"workers = {workers!r}: expected an integer >= 1")
-    workers = min(workers, max(len(items), 1))
-    if workers == 1:
-        out = [_run_one(it) for it in items]
-    else:
-        _warm()  # compile or load once, before forking, so that workers inherit it
-        size = chunk_size or max(1, len(items) // (4 * workers))
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm) as ex:
-            out = [r for chunk in ex.map(_run_chunk, _chunk(items, size)) for r in chunk]
-    rows = [r for r, _ in out]
-    results = [res for _, res in out] if keep_series else None
-    return BatchResult(rows=rows, results=results, base_config=(base or Scenario()).to_dict())
+    base_config = (base or Scenario()).to_dict()
+    done: dict[int, dict] = {}
+    kept: dict[int, Any] = {}
+    ctx = output_lock(out) if out is not None else contextlib.nullcontext()
+    with ctx:
+        bdir = None
+        if out is not None:
+            bdir = _BatchDir(out, items, base_config, overwrite=overwrite, resume=resume, axes=axes)
+            done = bdir.open()
+
+        def on_done(row, res):
+            if bdir is not None:
+                bdir.append(row)
+            done[row["index"]] = row
+            kept[row["index"]] = res
+
+        def result() -> BatchResult:
+            order = sorted(done)
+            return BatchResult(rows=[done[i] for i in order],
+                               results=[kept.get(i) for i in order] if keep_series and out is None else None,
+                               base_config=base_config)
+
+        todo = [it for it in items if it[0] not in done]
+        try:
+            n_workers = min(workers, max(len(todo), 1))
+            if n_workers == 1:
+                for it in todo:
+                    on_done(*_run_one(it))
+            else:
+                size = chunk_size or max(1, min(8, len(todo) // (8 * n_workers)))
+                _run_pool(todo, n_workers, size, on_done)
+        except KeyboardInterrupt:
+            prev = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            try:
+                if bdir is not None:
+                    bdir.finish(result(), complete=False)
+            finally:
+                signal.signal(signal.SIGINT, prev)
+            raise BatchInterrupted(len(done), len(items), out) from None
+        res = result()
+        if bdir is not None:
+            bdir.finish(res, complete=True)
+    return res
