@@ -108,10 +108,11 @@ def _scenario(args, controller_name=None):
         sim["start"] = tuple(parse_vector(args.start, "--start"))
     _refuse_no_ops(args, sim, cfg)
     settings = Settings(**sim)
+    controller_name = controller_name or (cfg and cfg.get("controller")) or None
     gains = (cfg["gains"] if cfg else {}).get(controller_name, {}) if controller_name else {}
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
-    ctrl = make_controller(controller_name or (cfg and cfg.get("controller")) or "anpd", gains)
+    ctrl = make_controller(controller_name or "anpd", gains)
     from par4.plants.mujoco import MujocoOptions, options_from_pairs
 
     mj = cfg["mujoco"] if cfg else MujocoOptions()
