@@ -94,7 +94,7 @@ class Robot:
             elif value <= 0:
                 raise ConfigError(f"robot.{name} = {value!r}: expected a value > 0")
             object.__setattr__(self, name, float(value))
-        alpha = tuple(self.alpha)
+        alpha = tuple(self.alpha) if isinstance(self.alpha, (list, tuple)) else ()
         if len(alpha) != 4 or not all(
             isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a)
             for a in alpha
@@ -106,6 +106,14 @@ class Robot:
                 f"robot.R_tp = {self.R_tp!r}: expected a value < R_b = {self.R_b!r} "
                 "(the plate must be smaller than the base)"
             )
+        try:
+            finite = all(math.isfinite(v) for v in (self.I_tot, self.M_tot, self.l_A**2 + self.l_B**2 + self.R_b**2))
+        except OverflowError:
+            finite = False
+        if not finite:
+            name = max(("R_b", "R_tp", "l_A", "l_B", "m_tp", "I_act", "I_arm", "m_f"), key=lambda k: getattr(self, k))
+            raise ConfigError(f"robot.{name} = {getattr(self, name)!r}: too large; the inertia I_tot = I_act + I_arm "
+                              "+ m_f l_A^2 / 2, the mass M_tot or the squared lengths overflow a float")
         if self.m_tp + 2 * self.m_f <= 0:
             raise ConfigError("robot: the plate and forearm masses must not all be zero")
         if self.I_act + self.I_arm + self.m_f * self.l_A**2 / 2 <= 0:

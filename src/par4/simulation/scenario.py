@@ -50,7 +50,7 @@ from par4.plants.mujoco import MujocoOptions
 from par4.model.robot import Robot
 from par4.trajectories import Sinusoid, make_trajectory
 
-__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file"]
+__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file", "parse_scenario"]
 
 #: Integration methods: fixed-step RK4, or scipy's adaptive solvers.
 METHODS = ("rk4", "DOP853", "Radau")
@@ -253,10 +253,30 @@ def load_scenario_file(path: str | Path) -> dict:
     (dict for ``par4 batch``), ``mujoco`` (MujocoOptions) and ``controller``
     (the name of ``[controller] name``, for ``par4 simulate``, or None).
     """
-    data = read_toml(path, "scenario")
+    return parse_scenario(read_toml(path, "scenario"))
+
+
+def _check_gain_values(where: str, gains) -> None:
+    """Gains are numbers or lists of numbers (a ConfigError, not a TypeError, for anything else)."""
+    if not isinstance(gains, dict):
+        raise ConfigError(f"{where} = {gains!r}: expected a table of gains")
+    for k, v in gains.items():
+        if k == "preset":
+            continue
+        vals = v if isinstance(v, (list, tuple)) else [v]
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in vals):
+            raise ConfigError(f"{where}.{k} = {v!r}: expected a number or 3 numbers (x, y, z)")
+
+
+def parse_scenario(data: dict) -> dict:
+    """Check a scenario mapping (a parsed scenario file); returns what :func:`load_scenario_file` does."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"scenario = {data!r}: expected a table")
     for k in data:
         if k not in _TOP:
             raise ConfigError(f"{k}: unknown key in the scenario file; accepted: {', '.join(sorted(_TOP))}")
+        if k != "grid" and not isinstance(data[k], dict):
+            raise ConfigError(f"{k} = {data[k]!r}: expected a table [{k}]")
     robot = Robot.from_dict(data.get("robot", {}), "robot")
     traj = dict(data.get("trajectory", {}))
     name = traj.pop("name", "sinusoid")
@@ -273,6 +293,7 @@ def load_scenario_file(path: str | Path) -> dict:
     for cname, g in gains.items():
         if cname not in CONTROLLERS:
             raise ConfigError(f"controllers.{cname}: unknown controller; choose from {', '.join(CONTROLLERS)}")
+        _check_gain_values(f"controllers.{cname}", g)
         make_controller(cname, g)  # validate
     compare = data.get("compare", {})
     for k in compare:
@@ -280,10 +301,14 @@ def load_scenario_file(path: str | Path) -> dict:
             raise ConfigError(f"compare.{k}: unknown key; accepted: controllers")
     names = compare.get("controllers")
     if names is not None:
+        if not isinstance(names, list):
+            raise ConfigError(f"compare.controllers = {names!r}: expected a list of controller names")
         for n in names:
             if n not in CONTROLLERS:
                 raise ConfigError(f"compare.controllers: {n!r} is unknown; choose from {', '.join(CONTROLLERS)}")
     grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError(f"grid = {grid!r}: expected a table of KEY = [values]")
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
