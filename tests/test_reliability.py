@@ -1,0 +1,256 @@
+"""Nothing lost, nothing silent: atomic outputs, the memory budget, options with no effect, batch honesty,
+one computation of the metrics, configurations that re-run, and the examples."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from par4.cli import main
+from par4.errors import ConfigError
+from par4.io import OutputError, atomic_directory, dumps, output_lock
+from par4.plants.mujoco import MujocoOptions
+from par4.simulation.budget import check_budget, estimate_bytes
+from par4.simulation.loop import simulate
+from par4.simulation.results import Metrics, SimulationResult, compute_metrics
+from par4.simulation.scenario import Scenario, Settings, load_scenario_file
+from par4.studies.batch import grid, run_batch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _par4(*args):
+    return [sys.executable, "-c", "import sys; from par4.cli import main; sys.exit(main())", *args]
+
+
+def _strict(text):
+    def bad(c):
+        raise AssertionError(f"not strict JSON: {c}")
+
+    return json.loads(text, parse_constant=bad)
+
+
+# ---- atomic outputs ---------------------------------------------------------
+
+
+def test_concurrent_writers_one_wins_and_nothing_is_mixed(tmp_path):
+    out = tmp_path / "same"
+    procs = [subprocess.Popen(_par4("simulate", "--controller", c, "--duration", "0.3", "--out", str(out)),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for c in ("apd", "anpd", "nanpd", "ctc")]
+    results = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
+    ok = [i for i, (rc, _) in enumerate(results) if rc == 0]
+    assert len(ok) == 1, results
+    for rc, err in results:
+        if rc != 0:
+            assert rc == 2 and ("another par4 process" in err or "not empty" in err) and "Traceback" not in err
+    name = ("apd", "anpd", "nanpd", "ctc")[ok[0]]
+    metrics = _strict((out / "metrics.json").read_text())
+    config = _strict((out / "config.json").read_text())
+    res = SimulationResult.load(out)
+    assert metrics["controller"] == config["controller"]["name"] == res.config["controller"]["name"] == name
+    assert len((out / "timeseries.csv").read_text().splitlines()) == 3002  # header + every sample: not truncated
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["same"]  # no temporary sibling or lock left
+
+
+def test_a_held_lock_refuses_a_second_writer(tmp_path):
+    out = tmp_path / "run"
+    with output_lock(out):
+        r = subprocess.run(_par4("simulate", "--controller", "apd", "--duration", "0.01", "--out", str(out),
+                                 "--overwrite"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "another par4 process is writing" in r.stderr
+    assert not out.exists()
+
+
+def test_failed_write_leaves_nothing_and_overwrite_replaces(tmp_path):
+    out = tmp_path / "d"
+    with pytest.raises(RuntimeError):
+        with atomic_directory(out) as tmp:
+            (tmp / "half.csv").write_text("1,2")
+            raise RuntimeError("disk full")
+    assert list(tmp_path.iterdir()) == []
+    res = simulate(duration=0.01)
+    res.save(out)
+    with pytest.raises(OutputError, match="not empty.*--overwrite"):
+        res.save(out)
+    (out / "stale.txt").write_text("old")
+    res.save(out, overwrite=True)
+    assert not (out / "stale.txt").exists() and (out / "scenario.toml").exists()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputError, match="not a directory"):
+        res.save(tmp_path / "file", overwrite=True)
+
+
+def test_strict_json_everywhere(capsys):
+    assert dumps({"a": [math.nan, math.inf, -math.inf, np.float64(1.5)]}) == '{"a": [null, null, null, 1.5]}'
+    assert main(["inspect", "--pose", "0,0,-0.9", "--json"]) in (0, 2)
+    out = capsys.readouterr().out
+    if out:
+        _strict(out)
+
+
+def test_fewer_than_two_samples_give_null_metrics(tmp_path):
+    z3, z4 = np.zeros((1, 3)), np.zeros((1, 4))
+    one = SimulationResult(t=np.zeros(1), X=z3, V=z3, A=z3, X_ref=z3 + 1, V_ref=z3, A_ref=z3, tau_cmd=z4,
+                           tau=z4, q=z4, qd=z4, lyapunov=np.zeros(1), lyapunov_rate=np.zeros(1), status="diverged")
+    m = compute_metrics(one, 90.0)
+    assert m == Metrics.empty() and m.rmse is None and m.iae == (None, None, None)
+    one.save(tmp_path / "one")
+    assert _strict((tmp_path / "one" / "metrics.json").read_text())["metrics"]["rmse"] is None
+
+
+# ---- memory budget ------------------------------------------------------------
+
+
+def test_runs_that_cannot_fit_are_refused_before_they_start():
+    with pytest.raises(ConfigError, match=r"would allocate about .*shorten the duration, lengthen dt"):
+        Scenario().replace(duration=1e5)  # 1e9 steps
+    with pytest.raises(ConfigError, match="simulation.memory_budget = 1000000.0"):
+        Scenario().replace(duration=10.0, memory_budget=1e6)
+    with pytest.raises(ConfigError, match="expected fewer than 1e15"):
+        Settings(duration=1e300, dt=1e-300)
+    s = Settings(duration=1.0, plant="mujoco", memory_budget=1e12)
+    assert estimate_bytes(s, MujocoOptions(delay=10**9))["delay"] > 1e11
+    with pytest.raises(ConfigError, match="reduce mujoco.delay"):
+        check_budget(Settings(duration=1.0, plant="mujoco", memory_budget=1e9), MujocoOptions(delay=10**8))
+    r = subprocess.run(_par4("simulate", "--controller", "apd", "--duration", "1e5"), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "would allocate" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_record_every_keeps_the_metrics_of_every_step(tmp_path):
+    full = simulate(duration=0.05)
+    thin = simulate(duration=0.05, record_every=7)
+    none = simulate(duration=0.05, record_every=0)
+    assert len(full.t) == 501 and len(thin.t) == 73 and thin.t[-1] == full.t[-1] and len(none.t) == 0
+    assert thin.metrics() == full.metrics() == none.metrics()
+    assert thin.summary() == full.summary() == none.summary()
+    thin.save(tmp_path / "thin")
+    back = SimulationResult.load(tmp_path / "thin")
+    assert len(back.t) == 73 and back.metrics() == full.metrics()
+
+
+# ---- options with no effect ----------------------------------------------------
+
+
+@pytest.mark.parametrize("argv,pattern", [
+    (["--mujoco", "gravity=9.81"], "has no effect without --plant mujoco"),
+    (["--method", "DOP853", "--control-dt", "1e-3"], "has no effect with --method DOP853"),
+    (["--method", "Radau", "--engine", "compiled"], "has no effect with --method Radau"),
+    (["--control-dt", "2", "--duration", "1"], "longer than the run"),
+    (["--plant", "mujoco", "--mujoco", "delay=100", "--control-dt", "1e-3", "--duration", "0.05"],
+     "not shorter than the run"),
+])
+def test_options_with_no_effect_are_refused(capsys, argv, pattern):
+    assert main(["simulate", "--controller", "apd", *argv]) == 2
+    assert pattern in capsys.readouterr().err
+
+
+def test_mujoco_table_without_the_mujoco_plant_is_refused(tmp_path, capsys):
+    p = tmp_path / "s.toml"
+    p.write_text("[mujoco]\ngravity = 9.81\n")
+    assert main(["simulate", "--config", str(p), "--duration", "0.01"]) == 2
+    assert "no effect without plant" in capsys.readouterr().err
+
+
+def test_a_saved_adaptive_configuration_records_what_was_in_effect():
+    cfg = simulate(duration=0.002, method="DOP853", dt=1e-3).config["simulation"]
+    assert cfg["control_dt"] == 0.0 and cfg["engine"] == "reference"
+
+
+# ---- batch honesty -------------------------------------------------------------
+
+
+def test_batch_exit_status_and_summary(tmp_path):
+    base = ["batch", "--duration", "0.01", "--workers", "1"]
+    r = subprocess.run(_par4(*base, "--grid", "controller=apd,anpd"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "runs: 2 completed" in r.stdout
+    r = subprocess.run(_par4(*base, "--grid", "robot.nonsense=1,2"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "runs: 2 refused" in r.stdout
+    r = subprocess.run(_par4(*base, "--grid", "controller.kp=1e4,-1"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "1 completed" in r.stdout and "1 refused" in r.stdout
+    h = subprocess.run(_par4("batch", "--help"), capture_output=True, text=True, timeout=60).stdout
+    assert "x,y,z;x,y,z" in h and "exit status" in h and "--resume" in h
+
+
+def test_one_scenario_one_number_through_every_path(capsys, tmp_path):
+    opts = ["--duration", "0.05", "--control-dt", "1e-3", "--saturation", "none"]
+    assert main(["simulate", "--controller", "anpd", *opts, "--json"]) == 0
+    sim = json.loads(capsys.readouterr().out)["metrics"]
+    assert main(["compare", "--controllers", "anpd", *opts, "--json"]) == 0
+    cmp_ = json.loads(capsys.readouterr().out)["anpd"]["metrics"]
+    rows = []
+    for extra in ([], ["--series", "--out", str(tmp_path / "b")]):
+        assert main(["batch", *opts, "--grid", "controller=anpd", "--workers", "1", "--json", *extra]) == 0
+        rows.append(json.loads(capsys.readouterr().out)["rows"][0])
+    api = simulate(Scenario().replace(duration=0.05, control_dt=1e-3, saturation="none")).metrics().to_dict()
+    assert sim == cmp_ == api
+    for row in rows:
+        assert row["rmse"] == sim["rmse"] and row["iae_x"] == sim["iae"][0]
+        assert row["rms_torque_3"] == sim["rms_torque_motor"][2] and row["peak_torque"] == sim["peak_torque"]
+    keep = run_batch(grid(Scenario().replace(duration=0.05, control_dt=1e-3, saturation="none"),
+                          {"controller": ["anpd"]}), workers=1, keep_series=True)
+    assert keep.rows[0]["rmse"] == sim["rmse"]
+
+
+# ---- configurations that re-run ----------------------------------------------------
+
+
+CASES = [
+    ["--controller", "apd"],
+    ["--controller", "anpd", "--gains", "paper-literal", "--saturation", "scale"],
+    ["--controller", "nanpd", "--trajectory", "circle", "--control-dt", "0"],
+    ["--controller", "napd", "--trajectory", "p2p", "--engine", "reference"],
+    ["--controller", "ctc", "--trajectory", "pick_and_place", "--start", "-0.15,0,-0.58", "--record-every", "3"],
+    ["--controller", "anpd", "--method", "DOP853", "--dt", "1e-3"],
+    ["--controller", "apd", "--plant", "mujoco", "--control-dt", "2e-4", "--mujoco", "gravity=9.81",
+     "--mujoco", "payload=0.2", "--mujoco", "viscous=0.05", "--mujoco", "coulomb=0.1",
+     "--mujoco", "encoder_counts=65536", "--mujoco", "noise_std=1e-6", "--mujoco", "seed=3",
+     "--mujoco", "delay=1", "--mujoco", "forearm_inertia=true"],
+]
+
+
+@pytest.mark.parametrize("argv", CASES, ids=lambda a: "-".join(x.strip("-") for x in a[1:4]))
+def test_saved_scenario_reproduces_the_run_bit_for_bit(tmp_path, capsys, argv):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["simulate", *argv, "--duration", "0.01", "--out", str(a)]) in (0, 1)
+    assert main(["simulate", "--config", str(a / "scenario.toml"), "--out", str(b)]) in (0, 1)
+    capsys.readouterr()
+    ra, rb = SimulationResult.load(a), SimulationResult.load(b)
+    assert ra.config == rb.config
+    for k, v in ra.arrays().items():
+        np.testing.assert_array_equal(v, rb.arrays()[k], err_msg=k)
+    assert (a / "metrics.json").read_bytes() == (b / "metrics.json").read_bytes()
+    assert (a / "timeseries.csv").read_bytes() == (b / "timeseries.csv").read_bytes()
+
+
+def test_config_show_prints_every_default(capsys):
+    assert main(["config", "show"]) == 0
+    text = capsys.readouterr().out
+    import tomllib
+
+    d = tomllib.loads(text)
+    assert {"robot", "trajectory", "simulation", "controller", "controllers"} <= set(d)
+    assert set(Settings().to_dict()) - {"start", "memory_budget"} <= set(d["simulation"])
+    assert d["robot"]["tau_max"] == 90.0 and d["controller"]["name"] == "anpd"
+
+
+def test_examples_load_and_run(capsys, tmp_path):
+    scenario, robot = ROOT / "examples" / "scenario.toml", ROOT / "examples" / "robot.toml"
+    cfg = load_scenario_file(scenario)
+    assert cfg["controller"] == "anpd" and cfg["grid"] and cfg["controllers"]
+    assert main(["simulate", "--config", str(scenario), "--robot", str(robot), "--duration", "0.02"]) == 0
+    assert main(["batch", "--config", str(scenario), "--duration", "0.02", "--workers", "1",
+                 "--out", str(tmp_path / "g")]) == 0
+    assert "runs: 8 completed" in capsys.readouterr().out
+    assert main(["config", "show", "--config", str(scenario), "--robot", str(robot)]) == 0
+    assert "l_B = 0.85" in capsys.readouterr().out
+
+
+def test_readme_and_docs_need_nothing_outside_the_repository():
+    for p in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
+        assert "../shared" not in p.read_text(), p
