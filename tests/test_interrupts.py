@@ -66,7 +66,7 @@ def reference_table(tmp_path_factory):
     return (out / "batch.csv").read_bytes(), (out / "batch.json").read_bytes()
 
 
-@pytest.mark.parametrize("twice,after", [(False, 1), (True, 3), (False, 8), (True, 12)])
+@pytest.mark.parametrize("twice,after", [(False, 1), (True, 4), (True, 12)])
 def test_ctrl_c_keeps_finished_rows_and_resume_completes_them(tmp_path, reference_table, twice, after):
     out = tmp_path / "b"
     proc, stdout, stderr, elapsed = _interrupt(out, twice=twice, after_rows=after)

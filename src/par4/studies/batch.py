@@ -318,6 +318,19 @@ class _BatchDir:
         write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
 
 
+@contextlib.contextmanager
+def _sigint_held():
+    """Defer SIGINT (delivered, as KeyboardInterrupt, when the block ends)."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _run_pool(todo, workers, size, on_done):
     """Run ``todo`` on ``workers`` processes, calling ``on_done(row, result)`` as runs finish.
 
@@ -428,10 +441,12 @@ def run_batch(
             done = bdir.open()
 
         def on_done(row, res):
-            if bdir is not None:
-                bdir.append(row)
-            done[row["index"]] = row
-            kept[row["index"]] = res
+            # Ctrl-C is held off while a row is saved and counted: both happen or neither
+            with _sigint_held():
+                if bdir is not None:
+                    bdir.append(row)
+                done[row["index"]] = row
+                kept[row["index"]] = res
 
         def result() -> BatchResult:
             order = sorted(done)
@@ -452,6 +467,8 @@ def run_batch(
             prev = signal.signal(signal.SIGINT, signal.SIG_IGN)
             try:
                 if bdir is not None:
+                    # the file is what was saved: a row appended just before Ctrl-C counts too
+                    done.update(_read_rows(bdir.out / _ROWS))
                     bdir.finish(result(), complete=False)
             finally:
                 signal.signal(signal.SIGINT, prev)
