@@ -286,7 +286,10 @@ def _config_show(args) -> int:
 def _validate(args) -> int:
     from par4.studies.validation import validate
 
-    validate(args.out, n_states=args.states, realism=args.realism, verbose=True)
+    from par4.io import atomic_directory
+
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+        validate(tmp, n_states=args.states, realism=args.realism, verbose=True)
     print(f"wrote {args.out}/validation.json and {args.out}/agreement.png"
           + (f" and {args.out}/realism.md" if args.realism else ""))
     return 0
@@ -295,26 +298,34 @@ def _validate(args) -> int:
 def _render(args) -> int:
     from par4.viz.render import render_frames, render_still
 
+    from par4.io import atomic_directory
+
     robot = _load_robot(args.robot)
     X = parse_vector(args.pose, "--pose")
-    p = render_still(f"{args.out}/still.png", robot, X)
-    print(f"wrote {p}")
-    if args.frames:
-        from par4.control import make_controller
-        from par4.simulation.scenario import Scenario
-        from par4.simulation.loop import simulate
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+        render_still(f"{tmp}/still.png", robot, X)
+        n = 0
+        if args.frames:
+            from par4.control import make_controller
+            from par4.simulation.scenario import Scenario
+            from par4.simulation.loop import simulate
 
-        res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
-        frames = render_frames(res, f"{args.out}/frames", n_frames=args.frames)
-        print(f"wrote {len(frames)} frames to {args.out}/frames/ (ffmpeg -framerate 25 -i frame_%04d.png motion.mp4)")
+            res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
+            n = len(render_frames(res, f"{tmp}/frames", n_frames=args.frames))
+    print(f"wrote {args.out}/still.png")
+    if n:
+        print(f"wrote {n} frames to {args.out}/frames/ (ffmpeg -framerate 25 -i frame_%04d.png motion.mp4)")
     return 0
 
 
 def _reproduce(args) -> int:
     from par4.studies.reproduce import reproduce
 
-    out = reproduce(args.out, engine=args.engine, study=args.study, verbose=not args.quiet)
-    print(f"wrote {out}/report.md")
+    from par4.io import atomic_directory
+
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+        reproduce(tmp, engine=args.engine, study=args.study, verbose=not args.quiet)
+    print(f"wrote {args.out}/report.md")
     return 0
 
 
@@ -414,6 +425,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", default="validation", help="output directory (validation/)")
     sp.add_argument("--states", type=int, default=200, help="random states for the acceleration check")
     sp.add_argument("--realism", action="store_true", help="also run the realism study (about a minute)")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_validate)
 
     sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
@@ -423,6 +435,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--frames", type=int, default=0, help="also write N frames of a run")
     sp.add_argument("--controller", default="apd", help="controller of the run the frames show")
     sp.add_argument("--duration", type=float, default=0.34, help="duration of that run [s]")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_render)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
@@ -431,6 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--study", action="store_true",
                     help="also run the assumption study of docs/reproduction.md (about a minute)")
     sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_reproduce)
 
     return p

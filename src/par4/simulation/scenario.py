@@ -17,6 +17,11 @@ A scenario file looks like::
     start = [-0.1, 0.0, -0.53]   # at rest there; omitted = on the reference
     method = "rk4"          # rk4 | DOP853 | Radau
     engine = "compiled"     # compiled | reference
+    record_every = 1        # keep every k-th sample (0: metrics only)
+    memory_budget = 1e9     # bytes a run may allocate (default: half the available memory)
+
+    [controller]            # the controller of par4 simulate (--controller overrides it)
+    name = "anpd"
 
     [controllers.anpd]      # gain overrides per controller
     preset = "paper-literal"
@@ -34,6 +39,9 @@ A scenario file looks like::
     "simulation.start" = [[-0.15, 0.0, -0.53], [-0.145, 0.0, -0.53]]
 
 Unknown keys and bad values are refused with the key's path in the message.
+``par4 simulate --out DIR`` writes ``DIR/scenario.toml`` in this form, every
+default filled in (:mod:`par4.simulation.configfile`); ``examples/scenario.toml``
+is a commented one.
 """
 
 from __future__ import annotations
