@@ -131,7 +131,8 @@ def _refuse_no_ops(args, sim, cfg):
             if getattr(args, key, None) is not None and not (key == "control_dt" and args.control_dt == 0):
                 raise CLIError(f"{opt} {getattr(args, key)!r}: has no effect with --method {method} (an adaptive "
                                "method always uses continuous control on the NumPy engine); remove it or use rk4")
-    if sim.get("plant", "model") != "mujoco":
+    axes = [g.partition("=")[0].strip() for g in getattr(args, "grid", None) or []] + list((cfg or {}).get("grid", {}))
+    if sim.get("plant", "model") != "mujoco" and not {"plant", "simulation.plant"} & set(axes):
         if getattr(args, "mujoco", None):
             raise CLIError(f"--mujoco {args.mujoco[0]!r}: has no effect without --plant mujoco")
         if cfg and cfg["mujoco"] != type(cfg["mujoco"])():
