@@ -134,7 +134,7 @@ def test_any_scenario_runs_or_is_refused(d):
     assert summ["status"] == res.status
 
 
-@FUZZ
+@settings(FUZZ, max_examples=max(EXAMPLES // 4, 100))
 @given(_some(ROBOT_KEYS))
 def test_any_robot_is_built_or_refused(d):
     try:

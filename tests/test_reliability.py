@@ -165,15 +165,24 @@ def test_a_saved_adaptive_configuration_records_what_was_in_effect():
 # ---- batch honesty -------------------------------------------------------------
 
 
-def test_batch_exit_status_and_summary(tmp_path):
+def test_batch_exit_status_and_summary(capsys, tmp_path):
     base = ["batch", "--duration", "0.01", "--workers", "1"]
-    r = subprocess.run(_par4(*base, "--grid", "controller=apd,anpd"), capture_output=True, text=True, timeout=60)
-    assert r.returncode == 0 and "runs: 2 completed" in r.stdout
-    r = subprocess.run(_par4(*base, "--grid", "robot.nonsense=1,2"), capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "runs: 2 refused" in r.stdout
-    r = subprocess.run(_par4(*base, "--grid", "controller.kp=1e4,-1"), capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "1 completed" in r.stdout and "1 refused" in r.stdout
-    h = subprocess.run(_par4("batch", "--help"), capture_output=True, text=True, timeout=60).stdout
+    assert main([*base, "--grid", "controller=apd,anpd"]) == 0
+    assert "runs: 2 completed" in capsys.readouterr().out
+    assert main([*base, "--grid", "robot.nonsense=1,2"]) == 2
+    assert "runs: 2 refused" in capsys.readouterr().out
+    assert main([*base, "--grid", "controller.kp=1e4,-1"]) == 2
+    out = capsys.readouterr().out
+    assert "1 completed" in out and "1 refused" in out
+    cfg = tmp_path / "s.toml"
+    cfg.write_text("[simulation]\nmax_speed = 20.0\ncontrol_dt = 1e-3\nsaturation = 'none'\n")
+    assert main(["batch", "--config", str(cfg), "--duration", "0.05", "--workers", "1", "--grid",
+                 "controller=apd", "--grid", "controller.kd=150,3e4"]) == 1  # one run diverges
+    out = capsys.readouterr().out
+    assert "1 completed" in out and "1 diverged" in out
+    with pytest.raises(SystemExit):
+        main(["batch", "--help"])
+    h = capsys.readouterr().out
     assert "x,y,z;x,y,z" in h and "exit status" in h and "--resume" in h
 
 
