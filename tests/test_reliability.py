@@ -263,3 +263,14 @@ def test_examples_load_and_run(capsys, tmp_path):
 def test_readme_and_docs_need_nothing_outside_the_repository():
     for p in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
         assert "../shared" not in p.read_text(), p
+
+
+def test_compare_out_is_one_atomic_directory(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    argv = ["compare", "--controllers", "apd,anpd", "--duration", "0.01", "--out", str(out)]
+    assert main(argv) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["anpd", "apd"]
+    assert (out / "apd" / "scenario.toml").exists() and (out / "anpd" / "metrics.json").exists()
+    assert main(argv) == 2 and "not empty" in capsys.readouterr().err
+    assert main([*argv, "--overwrite"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
