@@ -21,6 +21,7 @@ import itertools
 import json
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import tempfile
 import traceback
@@ -298,16 +299,21 @@ class _BatchDir:
                                   "--resume needs the same command (or use --overwrite to start again)")
             return _read_rows(out / _ROWS)
         check_output_dir(out, overwrite=self.overwrite)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-        (tmp / "fingerprint.json").write_text(self.fp)
-        (tmp / _ROWS).write_text("")
         from par4.simulation.configfile import config_toml
 
-        text = config_toml(self.base_config, grid=self.axes)
-        if text is not None:
-            (tmp / "scenario.toml").write_text(text.replace("par4 simulate", "par4 batch"))
-        (tmp / "batch.json").write_text(BatchResult([], base_config=self.base_config).json_text(False, len(self.items)))
-        install_directory(tmp, out)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        try:
+            (tmp / "fingerprint.json").write_text(self.fp)
+            (tmp / _ROWS).write_text("")
+            text = config_toml(self.base_config, grid=self.axes)
+            if text is not None:
+                (tmp / "scenario.toml").write_text(text.replace("par4 simulate", "par4 batch"))
+            empty = BatchResult([], base_config=self.base_config)
+            (tmp / "batch.json").write_text(empty.json_text(False, len(self.items)))
+            install_directory(tmp, out)
+        except BaseException:  # Ctrl-C or an error here leaves nothing behind
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         return {}
 
     def append(self, row: dict) -> None:
