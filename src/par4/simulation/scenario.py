@@ -17,6 +17,11 @@ A scenario file looks like::
     start = [-0.1, 0.0, -0.53]   # at rest there; omitted = on the reference
     method = "rk4"          # rk4 | DOP853 | Radau
     engine = "compiled"     # compiled | reference
+    record_every = 1        # keep every k-th sample (0: metrics only)
+    memory_budget = 1e9     # bytes a run may allocate (default: half the available memory)
+
+    [controller]            # the controller of par4 simulate (--controller overrides it)
+    name = "anpd"
 
     [controllers.anpd]      # gain overrides per controller
     preset = "paper-literal"
@@ -34,6 +39,9 @@ A scenario file looks like::
     "simulation.start" = [[-0.15, 0.0, -0.53], [-0.145, 0.0, -0.53]]
 
 Unknown keys and bad values are refused with the key's path in the message.
+``par4 simulate --out DIR`` writes ``DIR/scenario.toml`` in this form, every
+default filled in (:mod:`par4.simulation.configfile`); ``examples/scenario.toml``
+is a commented one.
 """
 
 from __future__ import annotations
@@ -51,7 +59,7 @@ from par4.plants import PLANTS
 from par4.plants.mujoco import MujocoOptions
 from par4.trajectories import Sinusoid, make_trajectory
 
-__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file"]
+__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file", "parse_scenario"]
 
 #: Integration methods: fixed-step RK4, or scipy's adaptive solvers.
 METHODS = ("rk4", "DOP853", "Radau")
@@ -96,6 +104,12 @@ class Settings:
         (:mod:`par4.control.distribution`).
     preload : float
         The internal torque [N m] of ``distribution = "preload"`` (0 otherwise).
+    memory_budget : float or None
+        Bytes a run may allocate (see :mod:`par4.simulation.budget`); None: half
+        the memory available when the scenario is built.
+    record_every : int
+        Keep every k-th recorded sample (and the last); 0 keeps no series, only
+        the metrics.  The metrics are computed on every step either way.
     """
 
     duration: float = 1.0
@@ -111,6 +125,8 @@ class Settings:
     plant: str = "model"
     distribution: str = "pinv"
     preload: float = 0.0
+    memory_budget: float | None = None
+    record_every: int = 1
 
     def __post_init__(self):
         w = "simulation"
@@ -118,6 +134,9 @@ class Settings:
         object.__setattr__(self, "dt", _num(f"{w}.dt", self.dt, positive=True))
         if self.dt > self.duration:
             raise ConfigError(f"{w}.dt = {self.dt!r}: expected a step no longer than duration = {self.duration!r}")
+        if not self.duration / self.dt < 1e15:
+            raise ConfigError(f"{w}.dt = {self.dt!r}: duration / dt = {self.duration / self.dt:.4g} steps; "
+                              "expected fewer than 1e15 (lengthen dt or shorten the duration)")
         if self.control_dt is not None:
             c = _num(f"{w}.control_dt", self.control_dt, nonneg=True)
             if c > 0:
@@ -127,6 +146,9 @@ class Settings:
                         f"{w}.control_dt = {c!r}: expected 0 (continuous) or a whole multiple "
                         f"of dt = {self.dt!r} (got {ratio:.6g} steps)"
                     )
+            if c > self.duration:
+                raise ConfigError(f"{w}.control_dt = {c!r}: the controller period is longer than the run "
+                                  f"(duration = {self.duration!r}); the controller would act once")
             object.__setattr__(self, "control_dt", c)
         if self.saturation not in SATURATION_MODES:
             raise ConfigError(
@@ -157,6 +179,18 @@ class Settings:
                               f"{self.distribution!r}; set distribution = 'preload' or leave preload at 0")
         if not isinstance(self.plant, str) or self.plant not in PLANTS:
             raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
+        if self.method != "rk4" and self.control_dt:
+            raise ConfigError(f"{w}.control_dt = {self.control_dt!r}: {self.method} always uses continuous "
+                              "control; give control_dt = 0 (or none) or method = rk4")
+        if self.memory_budget is not None:
+            object.__setattr__(self, "memory_budget", _num(f"{w}.memory_budget", self.memory_budget, positive=True))
+        r = self.record_every
+        if isinstance(r, float) and r.is_integer():
+            r = int(r)
+        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+            raise ConfigError(f"{w}.record_every = {self.record_every!r}: expected an integer >= 0 "
+                              "(1 keeps every sample, k every k-th, 0 only the metrics)")
+        object.__setattr__(self, "record_every", r)
 
     @property
     def n_steps(self) -> int:
@@ -176,6 +210,8 @@ class Settings:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["start"] = list(self.start) if self.start is not None else None
         d["control_dt"] = self.dt if self.control_dt is None else self.control_dt
+        if self.method != "rk4":  # what is in effect: continuous control on the NumPy engine
+            d["control_dt"], d["engine"] = 0.0, "reference"
         return d
 
 
@@ -188,6 +224,21 @@ class Scenario:
     controller: Any = field(default_factory=ANPD)
     settings: Settings = field(default_factory=Settings)
     mujoco: MujocoOptions = field(default_factory=MujocoOptions)
+
+    def __post_init__(self):
+        s = self.settings
+        if isinstance(s, Settings) and s.plant == "mujoco" and isinstance(self.mujoco, MujocoOptions) \
+                and self.mujoco.delay:
+            period = s.dt if s.control_dt is None else s.control_dt
+            if self.mujoco.delay * period >= s.duration:
+                raise ConfigError(
+                    f"mujoco.delay = {self.mujoco.delay!r}: a delay of {self.mujoco.delay * period:.6g} s is not "
+                    f"shorter than the run (duration = {s.duration!r}); no computed torque would be applied"
+                )
+        if isinstance(s, Settings):
+            from par4.simulation.budget import check_budget
+
+            check_budget(s, self.mujoco if s.plant == "mujoco" else None)
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some parts replaced; ``settings`` keys may be given directly."""
@@ -211,7 +262,7 @@ class Scenario:
         return d
 
 
-_TOP = {"robot", "trajectory", "simulation", "controllers", "compare", "grid", "mujoco"}
+_TOP = {"robot", "trajectory", "simulation", "controller", "controllers", "compare", "grid", "mujoco"}
 
 
 def load_scenario_file(path: str | Path) -> dict:
@@ -222,12 +273,33 @@ def load_scenario_file(path: str | Path) -> dict:
     dict with keys ``robot`` (Robot), ``trajectory`` (object), ``settings``
     (dict of Settings fields), ``gains`` (dict name -> overrides),
     ``controllers`` (list of names for ``par4 compare``, or None), ``grid``
-    (dict for ``par4 batch``) and ``mujoco`` (MujocoOptions).
+    (dict for ``par4 batch``), ``mujoco`` (MujocoOptions) and ``controller``
+    (the name of ``[controller] name``, for ``par4 simulate``, or None).
     """
-    data = read_toml(path, "scenario")
+    return parse_scenario(read_toml(path, "scenario"))
+
+
+def _check_gain_values(where: str, gains) -> None:
+    """Gains are numbers or lists of numbers (a ConfigError, not a TypeError, for anything else)."""
+    if not isinstance(gains, dict):
+        raise ConfigError(f"{where} = {gains!r}: expected a table of gains")
+    for k, v in gains.items():
+        if k == "preset":
+            continue
+        vals = v if isinstance(v, (list, tuple)) else [v]
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in vals):
+            raise ConfigError(f"{where}.{k} = {v!r}: expected a number or 3 numbers (x, y, z)")
+
+
+def parse_scenario(data: dict) -> dict:
+    """Check a scenario mapping (a parsed scenario file); returns what :func:`load_scenario_file` does."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"scenario = {data!r}: expected a table")
     for k in data:
         if k not in _TOP:
             raise ConfigError(f"{k}: unknown key in the scenario file; accepted: {', '.join(sorted(_TOP))}")
+        if k not in ("grid", "robot") and not isinstance(data[k], dict):
+            raise ConfigError(f"{k} = {data[k]!r}: expected a table [{k}]")
     rdata = data.get("robot", {})
     if isinstance(rdata, str):
         if rdata not in ROBOTS:
@@ -250,6 +322,7 @@ def load_scenario_file(path: str | Path) -> dict:
         raise ConfigError(f"controllers = {gains!r}: expected tables [controllers.NAME]")
     for cname, g in gains.items():
         resolve_controller(cname, where=f"controllers.{cname}")
+        _check_gain_values(f"controllers.{cname}", g)
         make_controller(cname, g)  # validate the overrides
     compare = data.get("compare", {})
     for k in compare:
@@ -262,9 +335,20 @@ def load_scenario_file(path: str | Path) -> dict:
         for n in names:
             resolve_controller(n, where="compare.controllers")
     grid = data.get("grid", {})
+    if not isinstance(grid, dict):
+        raise ConfigError(f"grid = {grid!r}: expected a table of KEY = [values]")
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
     mujoco = MujocoOptions.from_dict(data.get("mujoco", {}))
+    ctrl = data.get("controller", {})
+    if not isinstance(ctrl, dict) or set(ctrl) - {"name"} or not isinstance(ctrl.get("name", ""), str):
+        raise ConfigError(f"controller = {ctrl!r}: expected a table with one key, name (gains go in "
+                          "[controllers.NAME])")
+    if "name" in ctrl:
+        make_controller(ctrl["name"])  # validate
+    if sim.get("method", "rk4") != "rk4" and sim.get("engine") == "compiled":
+        raise ConfigError(f"simulation.engine = 'compiled': method = {sim['method']!r} always runs on the "
+                          "reference (NumPy) engine; remove engine or use method = rk4")
     return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names,
-            "grid": grid, "mujoco": mujoco}
+            "grid": grid, "mujoco": mujoco, "controller": ctrl.get("name")}
