@@ -22,7 +22,7 @@ from par4.control import make_controller
 from par4.errors import ConfigError, ForwardKinematicsError, SingularPoseError, UnreachablePoseError
 from par4.io import dumps
 from par4.model.robot import Robot
-from par4.simulation.loop import simulate
+from par4.simulation import simulate
 from par4.simulation.results import STATUSES
 from par4.simulation.scenario import Scenario, Settings, parse_scenario
 
