@@ -32,6 +32,7 @@ __all__ = [
     "nonlinear_gain",
     "fal_scalar",
     "fal_integral_scalar",
+    "nonlinear_gain_scalar",
     "apd_law",
     "napd_law",
     "anpd_law",
@@ -42,8 +43,10 @@ __all__ = [
 ]
 
 
-def _fal(x, alpha, delta):
-    # |x|^alpha sign(x) outside the linear region, x delta^(alpha-1) inside, eq (20)
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_scalar(x, alpha, delta):
+    """Han's fal of one number, eq (20) (the law the compiled code calls; :func:`fal` is its ufunc)."""
+    # |x|^alpha sign(x) outside the linear region, x delta^(alpha-1) inside
     ax = abs(x)
     if ax > delta:
         return ax**alpha * (1.0 if x > 0 else -1.0)
@@ -52,8 +55,9 @@ def _fal(x, alpha, delta):
     return 0.0
 
 
-def _fal_integral(x, alpha, delta):
-    # integral_0^x fal(s) ds, the potential of eq (38)
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_integral_scalar(x, alpha, delta):
+    """integral_0^x fal(s) ds of one number, the potential of eq (38)."""
     ax = abs(x)
     if ax > delta:
         d1 = delta ** (alpha + 1.0) if delta > 0 else 0.0
@@ -63,8 +67,9 @@ def _fal_integral(x, alpha, delta):
     return 0.0
 
 
-def _nonlinear_gain(x, k, alpha, delta):
-    # K(x) of eqs (26)-(27): K(x) x = k fal(x); 0 at x = 0 when delta = 0 (it only multiplies 0 there)
+@njit(cache=True, inline="always", error_model="numpy")
+def nonlinear_gain_scalar(x, k, alpha, delta):
+    """K(x) of eqs (26)-(27) of one number: K(x) x = k fal(x); 0 at x = 0 when delta = 0."""
     ax = abs(x)
     if ax > delta:
         return k * ax ** (alpha - 1.0)
@@ -73,43 +78,50 @@ def _nonlinear_gain(x, k, alpha, delta):
     return 0.0
 
 
-#: Scalar fal for compiled code: ``fal_scalar(x, alpha, delta)``.
-fal_scalar = njit(cache=True, inline="always", error_model="numpy")(_fal)
-#: Scalar potential of fal for compiled code.
-fal_integral_scalar = njit(cache=True, inline="always", error_model="numpy")(_fal_integral)
+# The ufuncs wrap the scalar laws (distinct functions: numba caches a function
+# by its name, and a ufunc and an njit function of one name would collide).
 
-fal = vectorize(cache=True)(_fal)
-fal.__doc__ = """Han's nonlinear function, eq (20), elementwise with NumPy broadcasting.
 
-fal(x) = |x|^alpha sign(x)       for |x| >  delta
-         x delta^(alpha - 1)     for |x| <= delta
+@vectorize(cache=True)
+def fal(x, alpha, delta):
+    """Han's nonlinear function, eq (20), elementwise with NumPy broadcasting.
 
-The two branches meet at |x| = delta (both give delta^alpha sign x).  With
-delta = 0 the linear region shrinks to the point x = 0, where fal = 0: the
-pure power law, finite everywhere but, for alpha < 1, not Lipschitz at 0.
+    fal(x) = |x|^alpha sign(x)       for |x| >  delta
+             x delta^(alpha - 1)     for |x| <= delta
 
-Parameters
-----------
-x : array_like
-    Error or error rate.
-alpha, delta : array_like
-    Broadcast against x; alpha > 0, delta >= 0.
-"""
+    The two branches meet at |x| = delta (both give delta^alpha sign x).  With
+    delta = 0 the linear region shrinks to the point x = 0, where fal = 0: the
+    pure power law, finite everywhere but, for alpha < 1, not Lipschitz at 0.
 
-fal_integral = vectorize(cache=True)(_fal_integral)
-fal_integral.__doc__ = """Phi(x) = integral_0^x fal(s) ds, the potential of eq (38), >= 0, elementwise.
+    Parameters
+    ----------
+    x : array_like
+        Error or error rate.
+    alpha, delta : array_like
+        Broadcast against x; alpha > 0, delta >= 0.
+    """
+    return fal_scalar(x, alpha, delta)
 
-Inside delta: x^2 delta^(alpha-1) / 2; outside:
-delta^(alpha+1)/2 + (|x|^(alpha+1) - delta^(alpha+1)) / (alpha+1).
-"""
 
-nonlinear_gain = vectorize(cache=True)(_nonlinear_gain)
-nonlinear_gain.__doc__ = """The gain K(x) of eqs (26)-(27), elementwise: k |x|^(alpha-1) outside delta, k delta^(alpha-1) inside.
+@vectorize(cache=True)
+def fal_integral(x, alpha, delta):
+    """Phi(x) = integral_0^x fal(s) ds, the potential of eq (38), >= 0, elementwise.
 
-K(x) x = k fal(x, alpha, delta).  With delta = 0 the gain at x = 0 is
-unbounded for alpha < 1; it only ever multiplies x = 0 there, so par4
-returns 0 at that point (the force is 0 either way and stays finite).
-"""
+    Inside delta: x^2 delta^(alpha-1) / 2; outside:
+    delta^(alpha+1)/2 + (|x|^(alpha+1) - delta^(alpha+1)) / (alpha+1).
+    """
+    return fal_integral_scalar(x, alpha, delta)
+
+
+@vectorize(cache=True)
+def nonlinear_gain(x, k, alpha, delta):
+    """The gain K(x) of eqs (26)-(27), elementwise: k |x|^(alpha-1) outside delta, k delta^(alpha-1) inside.
+
+    K(x) x = k fal(x, alpha, delta).  With delta = 0 the gain at x = 0 is
+    unbounded for alpha < 1; it only ever multiplies x = 0 there, so par4
+    returns 0 at that point (the force is 0 either way and stays finite).
+    """
+    return nonlinear_gain_scalar(x, k, alpha, delta)
 
 
 # ---- controller laws: gains rows are the fields of the gains dataclass -----
