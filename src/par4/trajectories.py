@@ -50,8 +50,8 @@ class _Trajectory:
     name: ClassVar[str] = ""
 
     def to_dict(self) -> dict:
-        d = {"name": self.name}
-        for f in fields(self):
+        d: dict[str, Any] = {"name": self.name}
+        for f in fields(self):  # type: ignore[arg-type]
             v = getattr(self, f.name)
             d[f.name] = list(v) if isinstance(v, tuple) else v
         return d

@@ -143,7 +143,7 @@ class ArmSet:
         """J_m of all n arms, eq (5), shape (n, 3) [rad/m]."""
         from par4.model.kinematics import jacobian
 
-        return jacobian(self, np.asarray(X, dtype=float))
+        return jacobian(self, np.asarray(X, dtype=float))  # type: ignore[arg-type]  # duck-typed robot
 
     def motor_jacobian(self, X) -> np.ndarray:
         """The rows of J_m of the driven arms, shape (n_motors, 3) [rad/m]."""

@@ -24,7 +24,7 @@ from __future__ import annotations
 import itertools
 import math
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -272,10 +272,10 @@ def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41, dir
 
     xs = np.linspace(-extent, extent, n)
     ys = np.linspace(-extent, extent, n)
-    keys = ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin")
+    keys: tuple[str, ...] = ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin")
     if directions:
         keys += ("direction_gain_mean", "direction_gain_max")
-    out = {k: np.full((n, n), np.nan) for k in keys}
+    out: dict[str, Any] = {k: np.full((n, n), np.nan) for k in keys}
     tau = arms.tau_max
     for iy, y in enumerate(ys):
         for ix, x in enumerate(xs):
@@ -328,7 +328,7 @@ def save_workspace(maps: dict, out, title: str = "") -> dict:
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "workspace.npz", **{k: np.asarray(v) for k, v in maps.items()})
+    np.savez(out / "workspace.npz", **{k: np.asarray(v) for k, v in maps.items()})  # type: ignore[arg-type]
     summ = _summary(maps)
     (out / "workspace.json").write_text(json.dumps(summ, indent=2))
     panels = [

@@ -187,9 +187,9 @@ def fig_lyapunov(runs: dict):
     rng = _log_range(tail)
     if rng:
         fig.update_yaxes(range=rng, row=1, col=1)
-    rates = [np.asarray(r.lyapunov_rate)[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])] for r in runs.values()
+    rate_list = [np.asarray(r.lyapunov_rate)[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])] for r in runs.values()
              if len(r.t) > 1]
-    rates = np.concatenate(rates) if rates else np.array([])
+    rates = np.concatenate(rate_list) if rate_list else np.array([])
     rates = rates[np.isfinite(rates)]
     if rates.size and rates.max() > rates.min():
         pad = 0.08 * (rates.max() - rates.min())
@@ -257,7 +257,7 @@ def paired_differences(rows: list[dict], metric: str = "rmse", group: str = "con
     for r in rows:
         key = tuple(str(r.get(k)) for k in keys)
         try:
-            table.setdefault(r.get(group), {})[key] = float(r.get(metric))
+            table.setdefault(r.get(group), {})[key] = float(r.get(metric))  # type: ignore[arg-type]
         except (TypeError, ValueError):
             continue
     out = []

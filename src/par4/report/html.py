@@ -130,7 +130,7 @@ def _figure_div(anchor: str, fig) -> str:
 
 
 def _animation_section(runs: Mapping, robot=None) -> str:
-    data = animation.animation_data(runs, robot or _robot_of(next(iter(runs.values()))))
+    data = animation.animation_data(dict(runs), robot or _robot_of(next(iter(runs.values()))))
     if not data["runs"]:
         return "<p>No samples to animate.</p>"
     options = "".join(f'<option value="{i}">{_esc(r["name"])}</option>' for i, r in enumerate(data["runs"]))

@@ -91,10 +91,10 @@ def _draw(ax, kind: str, r) -> None:
         tmax = float(r.config.get("robot", {}).get("tau_max", 90.0)) if r.config else 90.0
         for m in range(r.tau.shape[1]):
             ax.plot(t, r.tau[:, m], color=f"C{m % 10}", ls=DASHES[m % len(DASHES)],
-                    marker=MARKERS[m % len(MARKERS)], markevery=(m * me // max(r.tau.shape[1], 1), me), ms=3,
+                    marker=MARKERS[m % len(MARKERS)], markevery=(m * int(me) // max(r.tau.shape[1], 1), int(me)), ms=3,
                     lw=1.1, label=f"tau_{m + 1}")
-        for s in (1, -1):
-            ax.axhline(s * tmax, color="firebrick", ls="--", lw=0.8)
+        for sign in (1, -1):
+            ax.axhline(sign * tmax, color="firebrick", ls="--", lw=0.8)
         ax.set_ylabel("tau [N m]")
     elif kind == "lyapunov":
         V = np.asarray(r.lyapunov, dtype=float).copy()

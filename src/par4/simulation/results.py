@@ -123,8 +123,8 @@ class SimulationResult:
             "status": self.status,
             "message": self.message,
             "metrics": self.metrics().to_dict(),
-            "samples": int(self.run_samples),
-            "final_time": float(self.run_final_time),
+            "samples": int(self.run_samples),  # type: ignore[arg-type]  # set in __post_init__
+            "final_time": float(self.run_final_time),  # type: ignore[arg-type]
         }
 
     def plot(self, kind: str = "overview", ax=None):
@@ -156,7 +156,7 @@ class SimulationResult:
     def write_files(self, d: Path) -> None:
         """Write the files of :meth:`save` into an existing directory ``d`` (not atomically)."""
         arrays = self.arrays()
-        np.savez_compressed(d / "timeseries.npz", **arrays, status=self.status, message=self.message,
+        np.savez_compressed(d / "timeseries.npz", **arrays, status=self.status, message=self.message,  # type: ignore[arg-type]
                             config=dumps(self.config), summary=dumps(self.summary()))
         cols, data = [], []
         for k, a in arrays.items():
@@ -195,8 +195,8 @@ class SimulationResult:
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
                 m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
-                extra = dict(full_metrics=Metrics(**m), run_samples=summ["samples"],
-                             run_final_time=summ["final_time"])
+                extra = dict(full_metrics=Metrics(**m),  # type: ignore[arg-type]
+                             run_samples=summ["samples"], run_final_time=summ["final_time"])
             return cls(**kw, status=str(z["status"]), message=str(z["message"]),
                        config=json.loads(str(z["config"])), constraint_violation=cv, **extra)
 
