@@ -14,6 +14,8 @@ M' - 2C is skew-symmetric (the property used in eq 46).
 
 from __future__ import annotations
 
+import math
+
 from typing import NamedTuple
 
 import numpy as np
@@ -48,7 +50,7 @@ def _state(geo, consts, X, V, q):
     M = np.empty((3, 3))
     C = np.empty((3, 3))
     for i in range(n):
-        qd[i], _ = terms.arm_terms(geo, i, consts[0], consts[2], X, V, q[i], J, Jd)
+        qd[i], _ = terms.arm_terms(geo, i, consts[0], consts[2], X, V, math.cos(q[i]), math.sin(q[i]), J, Jd)
     terms.mass_coriolis(J, Jd, consts[4], consts[5], M, C)
     return J, Jd, qd, M, C
 

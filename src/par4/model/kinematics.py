@@ -90,7 +90,7 @@ def _rows(geo, consts, X, V, q):
     qd = np.empty(n)
     D = np.empty(n)
     for i in range(n):
-        qd[i], D[i] = terms.arm_terms(geo, i, consts[0], consts[2], X, V, q[i], J, Jd)
+        qd[i], D[i] = terms.arm_terms(geo, i, consts[0], consts[2], X, V, math.cos(q[i]), math.sin(q[i]), J, Jd)
     return J, Jd, qd, D
 
 

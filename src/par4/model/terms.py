@@ -26,6 +26,8 @@ __all__ = [
     "constants",
     "closure",
     "elbows_out",
+    "elbows_out_cs",
+    "joint_angle",
     "arm_vectors",
     "arm_terms",
     "mass_coriolis",
@@ -65,14 +67,15 @@ def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z):
 
     d = P_C - P_A = X + (R_tp - R_b) u; a = d . u, c = d_z; expanding
     |d - l_A (cos q u + sin q e_z)|^2 = l_B^2 gives K = (|d|^2 + l_A^2 - l_B^2) / (2 l_A);
-    rho = |(a, c)|.  The arm reaches the pose when |K| <= rho.
+    rho = |(a, c)| (a square root: hypot's overflow guard is a libm call and
+    |d| is of the order of the links).  The arm reaches the pose when |K| <= rho.
     """
     dx = x + (R_tp - R_b) * ux
     dy = y + (R_tp - R_b) * uy
     dz = z + (R_tp - R_b) * uz
     a = dx * ux + dy * uy + dz * uz
     K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) / (2.0 * l_A)
-    return a, dz, K, math.hypot(a, dz)
+    return a, dz, K, math.sqrt(a * a + dz * dz)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -86,40 +89,63 @@ def elbows_out(a, c, ratio):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def elbows_out_cs(a, c, r, inv_rho):
+    """cos q and sin q of the elbows-outward branch without trigonometric functions.
+
+    With q = phi + beta, phi = atan2(c, a), cos beta = r = K / rho and
+    sin beta = s = sqrt(1 - r^2) >= 0 (the + branch of :func:`elbows_out`):
+    cos q = (a r - c s) / rho and sin q = (c r + a s) / rho.  One square root
+    replaces atan2, acos, cos and sin; ``inv_rho`` = 1 / rho.
+    """
+    s = math.sqrt(1.0 - r * r)
+    return (a * r - c * s) * inv_rho, (c * r + a * s) * inv_rho
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def joint_angle(cq, sq):
+    """q from its cosine and sine: atan2(sin q, cos q), in (-pi, pi] (only where q is recorded)."""
+    return math.atan2(sq, cq)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def arm_vectors(ux, uy, l_A, cq, sq):
     """ell = P_B - P_A = l_A (cos q u + sin q e_z) (eq 1) and b = dP_B/dq = l_A (-sin q u + cos q e_z)."""
     return l_A * cq * ux, l_A * cq * uy, l_A * sq, -l_A * sq * ux, -l_A * sq * uy, l_A * cq
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def arm_terms(geo, i, R_tp, l_A, X, V, qi, J, Jd):
-    """Row i of J_m and J_m' (eqs 4-6) at joint angle qi; returns (q_i', D_i).
+def arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd):
+    """Row i of J_m and J_m' (eqs 4-6) at the joint angle with cosine cq and sine sq; returns (q_i', D_i).
 
     With s = P_C - P_B and b = dP_B/dq, differentiating |s|^2 = l_B^2 gives
     s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b (eq 5).
     With ell = P_B - P_A, s' = X' - b q' and b' = -ell q', so
-    D' = s' . b - (s . ell) q' and (s / D)' = s' / D - s D' / D^2.
+    D' = s' . b - (s . ell) q' and (s / D)' = s' / D - s D' / D^2.  One
+    division, 1 / D, serves every quotient.
     """
     ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
-    ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, math.cos(qi), math.sin(qi))
+    ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, cq, sq)
     sx = X[0] + R_tp * ux - (geo[i, 3] + ex)
     sy = X[1] + R_tp * uy - (geo[i, 4] + ey)
     sz = X[2] + R_tp * uz - (geo[i, 5] + ez)
     D = sx * bx + sy * by + sz * bz
-    J[i, 0], J[i, 1], J[i, 2] = sx / D, sy / D, sz / D
-    qdi = (sx * V[0] + sy * V[1] + sz * V[2]) / D
+    iD = 1.0 / D
+    J[i, 0], J[i, 1], J[i, 2] = sx * iD, sy * iD, sz * iD
+    qdi = (sx * V[0] + sy * V[1] + sz * V[2]) * iD
     sdx, sdy, sdz = V[0] - bx * qdi, V[1] - by * qdi, V[2] - bz * qdi
     Dd = sdx * bx + sdy * by + sdz * bz - (sx * ex + sy * ey + sz * ez) * qdi
-    f = Dd / (D * D)
-    Jd[i, 0], Jd[i, 1], Jd[i, 2] = sdx / D - sx * f, sdy / D - sy * f, sdz / D - sz * f
+    f = Dd * iD * iD
+    Jd[i, 0], Jd[i, 1], Jd[i, 2] = sdx * iD - sx * f, sdy * iD - sy * f, sdz * iD - sz * f
     return qdi, D
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info):
-    """q, q', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
+    """cos q, sin q, q', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
 
-    Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho);
+    Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho),
+    solved trig-free (:func:`elbows_out_cs`): ``q`` (2, n) receives cos q (row 0)
+    and sin q (row 1); :func:`joint_angle` gives q where it is recorded;
     then M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15).
     Codes: 1 the state is not finite, 2 an arm cannot reach X, 3 an arm is
     singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`); ``info`` gets
@@ -129,6 +155,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
     cost about 0.1 us a call, a quarter of a step.
     """
     n = geo.shape[0]
+    inv_lab = 1.0 / (l_A * l_B)
     for i in range(3):
         if not (math.isfinite(X[i]) and math.isfinite(V[i])):
             info[0] = NONFINITE
@@ -136,16 +163,18 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
             return 1
     for i in range(n):
         a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
-        ratio = K / rho
+        inv_rho = 1.0 / rho
+        ratio = K * inv_rho
         if not (abs(ratio) <= 1.0):
             info[0] = i + 1
             info[1] = ratio
             return 2
-        qi = elbows_out(a, c, ratio)
-        q[i] = qi
-        qdi, D = arm_terms(geo, i, R_tp, l_A, X, V, qi, J, Jd)
+        cq, sq = elbows_out_cs(a, c, ratio, inv_rho)
+        q[0, i] = cq
+        q[1, i] = sq
+        qdi, D = arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd)
         qd[i] = qdi
-        jqn[i] = abs(D) / (l_A * l_B)
+        jqn[i] = abs(D) * inv_lab
     worst = 0
     for i in range(1, n):
         if jqn[i] < jqn[worst]:
@@ -189,7 +218,7 @@ def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def solve3(A, b, out):
-    """out = A^-1 b for a 3x3 matrix by cofactors (A is SPD wherever par4 calls it)."""
+    """out = A^-1 b for a 3x3 matrix by cofactors (A is SPD wherever par4 calls it); one division, 1 / det."""
     a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
     a10, a11, a12 = A[1, 0], A[1, 1], A[1, 2]
     a20, a21, a22 = A[2, 0], A[2, 1], A[2, 2]
@@ -204,9 +233,10 @@ def solve3(A, b, out):
     c21 = a02 * a10 - a00 * a12
     c22 = a00 * a11 - a01 * a10
     b0, b1, b2 = b[0], b[1], b[2]
-    out[0] = (c00 * b0 + c10 * b1 + c20 * b2) / det
-    out[1] = (c01 * b0 + c11 * b1 + c21 * b2) / det
-    out[2] = (c02 * b0 + c12 * b1 + c22 * b2) / det
+    idet = 1.0 / det
+    out[0] = (c00 * b0 + c10 * b1 + c20 * b2) * idet
+    out[1] = (c01 * b0 + c11 * b1 + c21 * b2) * idet
+    out[2] = (c02 * b0 + c12 * b1 + c22 * b2) * idet
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -250,9 +280,10 @@ def pinv_torques(J, F, tau):
     c21 = a02 * a10 - a00 * a12
     c22 = a00 * a11 - a01 * a10
     b0, b1, b2 = F[0], F[1], F[2]
-    y0 = (c00 * b0 + c10 * b1 + c20 * b2) / det
-    y1 = (c01 * b0 + c11 * b1 + c21 * b2) / det
-    y2 = (c02 * b0 + c12 * b1 + c22 * b2) / det
+    idet = 1.0 / det
+    y0 = (c00 * b0 + c10 * b1 + c20 * b2) * idet
+    y1 = (c01 * b0 + c11 * b1 + c21 * b2) * idet
+    y2 = (c02 * b0 + c12 * b1 + c22 * b2) * idet
     for i in range(n):
         tau[i] = J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
 
@@ -280,7 +311,8 @@ def first_unreachable(geo, consts, ref, n):
             a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
             if not (rho > 0 and abs(K) / rho < 1.0):
                 return k
-            arm_terms(geo, i, R_tp, l_A, X, zero, elbows_out(a, c, K / rho), J, Jd)
+            cq, sq = elbows_out_cs(a, c, K / rho, 1.0 / rho)
+            arm_terms(geo, i, R_tp, l_A, X, zero, cq, sq, J, Jd)
         for r in range(3):
             for col in range(3):
                 g = 0.0

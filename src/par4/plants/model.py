@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from par4.model.terms import checked_model_terms, plate_acceleration
+from par4.model.terms import checked_model_terms, joint_angle, plate_acceleration
 from par4.plants.base import PlantType
 
 __all__ = ["MODEL", "ADAPTIVE", "build_model_plant", "AdaptiveModel"]
@@ -30,7 +30,7 @@ def build_model_plant(scenario, X0, V0):
     n = scenario.robot.n
     P = np.empty((2, 3))
     P[0], P[1] = X0, V0
-    return (P, np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.empty(n), np.empty(n),
+    return (P, np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.empty((2, n)), np.empty(n),
             np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(n), np.empty((3, 3)),
             np.empty(3), np.empty(3), np.empty(3), np.zeros(2))
 
@@ -44,9 +44,9 @@ def model_observe(plant, X, V):
 
 
 def model_joints(plant, k, q, qd, o_q, o_qd):
-    """Joint angles and rates from the inverse kinematics at the sample."""
-    for i in range(q.shape[0]):
-        o_q[k, i] = q[i]
+    """Joint angles and rates from the inverse kinematics at the sample (q holds cos q, sin q)."""
+    for i in range(qd.shape[0]):
+        o_q[k, i] = joint_angle(q[0, i], q[1, i])
         o_qd[k, i] = qd[i]
 
 
@@ -142,7 +142,7 @@ class AdaptiveModel:
         self.start = 0
         self.message = ""
         n = scenario.robot.n
-        self.buf = (np.empty(n), np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)),
+        self.buf = (np.empty((2, n)), np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)),
                     np.empty((3, 3)), np.empty(n), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(n),
                     np.empty(n), np.empty(3), np.zeros(2), np.empty(3))
 

@@ -130,14 +130,14 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
     arm, value.
     """
     m = geo.shape[0]
-    q, qd, jqn = np.empty(m), np.empty(m), np.empty(m)
+    q, qd, jqn = np.empty((2, m)), np.empty(m), np.empty(m)  # q: cos q, sin q (terms.model_terms)
     J, Jd = np.empty((m, 3)), np.empty((m, 3))
     M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     y, F, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     e, ed, prev = np.empty(3), np.empty(3), np.zeros(6)
     X, V, Xm, Vm = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
     Jm, Jdm, Mm, Cm = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
-    qm, qdm, jqnm = np.empty(m), np.empty(m), np.empty(m)
+    qm, qdm, jqnm = np.empty((2, m)), np.empty(m), np.empty(m)
     tau_cmd, tau, tau_new = np.zeros(m), np.zeros(m), np.zeros(m)
     queue = np.zeros((delay + 1, m))
     sinfo = np.zeros(2)
