@@ -62,6 +62,10 @@ class PlantType:
         ``extras(plant, samples) -> dict`` of extra result fields (e.g. ``constraint_violation``).
     completed : callable
         ``completed(scenario) -> str``: the message of a run that completed.
+    new : numba function or None
+        ``new(X0, V0, n) -> plant``: the plant's state built inside compiled
+        code; a plant that has one runs in the ensemble kernel
+        (:mod:`par4.simulation.ensemble`).
     """
 
     name: str
@@ -74,6 +78,7 @@ class PlantType:
     status: Callable = field(default=lambda plant, code: "plant_error")
     extras: Callable = field(default=lambda plant, samples: {})
     completed: Callable = field(default=lambda scenario: "completed")
+    new: Any = None
 
     def __post_init__(self) -> None:
         missing = [h for h in HOOKS if h not in self.hooks]

@@ -16,6 +16,7 @@ interpreter.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from par4.model.terms import checked_model_terms, joint_angle, plate_acceleration
 from par4.plants.base import PlantType
@@ -27,9 +28,17 @@ COMMAND = None  # bound to the loop's command function by par4.simulation.kernel
 
 def build_model_plant(scenario, X0, V0):
     """(P, work buffers) at (X0, V0)."""
-    n = scenario.robot.n
+    return new_model_state(np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(V0, dtype=float),
+                           scenario.robot.n)
+
+
+@njit(cache=True, error_model="numpy")
+def new_model_state(X0, V0, n):
+    """The plant's state at (X0, V0) for an n-armed robot: P (2, 3) and the RK4 step's buffers."""
     P = np.empty((2, 3))
-    P[0], P[1] = X0, V0
+    for i in range(3):
+        P[0, i] = X0[i]
+        P[1, i] = V0[i]
     return (P, np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.empty((2, n)), np.empty(n),
             np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(n), np.empty((3, 3)),
             np.empty(3), np.empty(3), np.empty(3), np.zeros(2))
@@ -111,6 +120,7 @@ MODEL = PlantType(
     build=build_model_plant,
     compiled=True,
     completed=_completed,
+    new=new_model_state,
 )
 
 

@@ -32,7 +32,7 @@ from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
 
 __all__ = ["simulate", "run_arrays", "kernel_metrics", "reference_table", "initial_state", "check_reference",
-           "check_start", "stop_message", "STATUS_CODES", "RunOutput"]
+           "check_start", "stop_message", "STATUS_CODES", "RunOutput", "Prepared", "prepare", "finish", "new_outputs"]
 
 #: Status names of the loop's stop codes.
 STATUS_CODES = STOP_CODES
@@ -119,15 +119,22 @@ def _mode(scenario: Scenario, kind) -> str:
     return "compiled" if kind.compiled else "hybrid"
 
 
-def run_arrays(scenario: Scenario) -> RunOutput:
-    """Run a scenario's loop into fresh buffers (no SimulationResult built)."""
+class Prepared:
+    """A scenario checked and packed for the loop: what :func:`run_arrays` and the ensemble pass to a kernel."""
+
+    def __init__(self, scenario, kind, geo, consts, ref, X0, V0, law, potential, gains, sat, hold, delay):
+        self.scenario, self.kind, self.geo, self.consts, self.ref = scenario, kind, geo, consts, ref
+        self.X0, self.V0, self.law, self.potential, self.gains = X0, V0, law, potential, gains
+        self.sat, self.hold, self.delay = sat, hold, delay
+
+
+def prepare(scenario: Scenario) -> Prepared:
+    """Check a scenario (reachable reference and start, distribution, plant) and pack it for the loop."""
     s = scenario.settings
     robot = scenario.robot
     kind = plant_for(scenario)
     kind.check_scenario(scenario)
     n = s.n_steps
-    N = n + 1
-    m = robot.n
     geo = geometry(robot)
     check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
     consts = np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload])
@@ -137,25 +144,28 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
     law, potential = type(ctrl).laws()
-    run = loop_for(law, potential, kind, _mode(scenario, kind))
-    plant = kind.build(scenario, X0, V0)
-    out = {
+    return Prepared(scenario, kind, geo, consts, ref, X0, V0, law, potential, ctrl.packed_gains(),
+                    saturation_code(s.saturation), s.hold_steps, int(kind.delay(scenario)))
+
+
+def new_outputs(N: int, m: int) -> dict:
+    """The loop's output buffers for N samples of an m-armed robot."""
+    return {
         "t": np.empty(N), "X": np.empty((N, 3)), "V": np.empty((N, 3)), "A": np.empty((N, 3)),
         "tau_cmd": np.empty((N, m)), "tau": np.empty((N, m)), "q": np.empty((N, m)),
         "qd": np.empty((N, m)), "lyapunov": np.empty(N), "lyapunov_rate": np.empty(N),
     }
-    metrics = np.zeros(N_METRICS + 2 * m)
-    info = np.zeros(6)
-    samples, code = run(
-        plant, geo, consts, ctrl.packed_gains(), saturation_code(s.saturation), s.dt, n, s.hold_steps,
-        int(kind.delay(scenario)), ref, out["t"], out["X"], out["V"], out["A"], out["tau_cmd"], out["tau"],
-        out["q"], out["qd"], out["lyapunov"], out["lyapunov_rate"], metrics, info,
-    )
+
+
+def finish(p: Prepared, plant, out: dict | None, samples: int, code: int, metrics, info) -> RunOutput:
+    """The status, the words of a stop and the trimmed series of a run the loop returned."""
+    scenario, kind, ref, s = p.scenario, p.kind, p.ref, p.scenario.settings
     samples, code = int(samples), int(code)
-    out = {k: v[:samples] for k, v in out.items()}
-    out["X_ref"] = ref[0 : 2 * samples : 2, 0:3].copy()
-    out["V_ref"] = ref[0 : 2 * samples : 2, 3:6].copy()
-    out["A_ref"] = ref[0 : 2 * samples : 2, 6:9].copy()
+    if out is not None:
+        out = {k: v[:samples] for k, v in out.items()}
+        out["X_ref"] = ref[0 : 2 * samples : 2, 0:3].copy()
+        out["V_ref"] = ref[0 : 2 * samples : 2, 3:6].copy()
+        out["A_ref"] = ref[0 : 2 * samples : 2, 6:9].copy()
     if code == 0:
         status, message = "completed", kind.completed(scenario)
     else:
@@ -166,9 +176,30 @@ def run_arrays(scenario: Scenario) -> RunOutput:
             t, X, arm, val = info[0], info[1:4], int(info[4]), info[5]
             words = "nonfinite" if (code == 1 and arm == NONFINITE) else status
             message = stop_message(words, t, X, arm=arm, value=val, max_speed=s.max_speed)
-        last = out["t"][-1] if samples else 0.0
+        last = (samples - 1) * s.dt if samples else 0.0
+        if out is not None:
+            last = out["t"][-1] if samples else 0.0
         message += f"; kept {samples} samples up to t = {last:.6g} s"
     return RunOutput(out, samples, status, message, metrics, kind.extras(plant, samples))
+
+
+def run_arrays(scenario: Scenario) -> RunOutput:
+    """Run a scenario's loop into fresh buffers (no SimulationResult built)."""
+    p = prepare(scenario)
+    s, kind = scenario.settings, p.kind
+    N = s.n_steps + 1
+    m = scenario.robot.n
+    run = loop_for(p.law, p.potential, kind, _mode(scenario, kind))
+    plant = kind.build(scenario, p.X0, p.V0)
+    out = new_outputs(N, m)
+    metrics = np.zeros(N_METRICS + 2 * m)
+    info = np.zeros(6)
+    samples, code = run(
+        plant, p.geo, p.consts, p.gains, p.sat, s.dt, s.n_steps, p.hold, p.delay, p.ref, out["t"], out["X"],
+        out["V"], out["A"], out["tau_cmd"], out["tau"], out["q"], out["qd"], out["lyapunov"], out["lyapunov_rate"],
+        metrics, info,
+    )
+    return finish(p, plant, out, samples, code, metrics, info)
 
 
 def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:

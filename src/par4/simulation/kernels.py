@@ -32,7 +32,7 @@ from numba.core.dispatcher import Dispatcher
 
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "interpreted", "MODES"]
+__all__ = ["loop_for", "ensemble_for", "interpreted", "MODES"]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -121,6 +121,14 @@ def _fingerprint(*funcs) -> str:
 _loops: dict[tuple, object] = {}
 
 
+@lru_cache(maxsize=None)
+def _nan_potential():
+    # one dispatcher, so that the kernels of laws without a potential are found again in _loops
+    return njit(cache=True)(_loop_module.nan_potential)
+
+_globals: dict[tuple, dict] = {}
+
+
 def loop_for(law, potential, plant, mode: str = "compiled"):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
@@ -138,7 +146,7 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
         ``closed_loop(plant_state, geo, consts, g, sat, dt, n, hold, delay, ref, *outputs, metrics, info)``.
     """
     if potential is None:
-        potential = njit(cache=True)(_loop_module.nan_potential)
+        potential = _nan_potential()
     key = (id(law), id(potential), plant.name, mode)
     if key in _loops:
         return _loops[key]
@@ -172,4 +180,32 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
         copy = _with_globals(h, g, name)
         g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy")(copy) if jit_all else copy
     _loops[key] = made["closed_loop"]
+    _globals[key] = g
     return made["closed_loop"]
+
+
+_ensembles: dict[tuple, object] = {}
+
+
+def ensemble_for(law, potential, plant):
+    """The ensemble kernel (:func:`par4.simulation.loop.ensemble_loop`) for a law, a potential and a plant.
+
+    The same specialisation as :func:`loop_for` in mode ``compiled`` (the same
+    bound globals, so the same compiled law and loop), plus the plant's
+    compiled constructor ``PLANT_NEW``, compiled with ``parallel=True``.
+    """
+    if plant.new is None or not plant.compiled:
+        raise ValueError(f"plant {plant.name!r} has no compiled constructor: it cannot run in the ensemble kernel")
+    loop_for(law, potential, plant, "compiled")
+    if potential is None:
+        potential = _nan_potential()
+    key = (id(law), id(potential), plant.name, "compiled")
+    if key in _ensembles:
+        return _ensembles[key]
+    g = _globals[key]
+    g["PLANT_NEW"] = plant.new
+    tag = _fingerprint(law, potential, *plant.hooks.values(), plant.new)
+    fn = _loop_module.ensemble_loop
+    copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
+    _ensembles[key] = njit(cache=True, error_model="numpy", parallel=True)(copy)
+    return _ensembles[key]

@@ -23,13 +23,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import prange
 
 from par4.control.distribution import distribute_code
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
 
-__all__ = ["command", "lyapunov", "record", "closed_loop", "nan_potential", "N_METRICS", "STOP_CODES",
-           "LOOP_FUNCTIONS"]
+__all__ = ["command", "lyapunov", "record", "closed_loop", "ensemble_loop", "nan_potential", "N_METRICS",
+           "STOP_CODES", "LOOP_FUNCTIONS"]
 
 #: Length of the metrics vector the loop accumulates: sum e^2 (3), IAE (3),
 #: ISE (3), max |e| (3), saturated samples (1), then per motor peak |tau| (n)
@@ -41,6 +42,7 @@ STOP_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular",
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
 LAW = POTENTIAL = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
+PLANT_NEW = None
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -193,6 +195,42 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
         if code != 0:
             return k + 1, code
         k += 1
+
+
+def ensemble_loop(geo, consts, g, sat, dt, n, hold, delay, refs, ref_index, X0, V0, chunk, keep, s_t, s_X, s_V,
+                  s_A, s_tc, s_tau, s_q, s_qd, s_lyap, s_lyapd, metrics, info, samples, codes):
+    """:func:`closed_loop` for B samples of one law, dt and horizon, threads over chunks of samples.
+
+    Sample b has its own robot (geo[b] (m, 6), consts[b]), gains g[b],
+    saturation sat[b], hold[b], delay[b], reference refs[ref_index[b]] and
+    start (X0[b], V0[b]); it writes metrics[b], info[b], samples[b] and its
+    status codes[b], and stops on its own (the others go on).  The series
+    s_* (B, n + 1, ...) are written only with ``keep``; otherwise each chunk
+    records into its own scratch rows, reused sample after sample.  Chunks of
+    ``chunk`` samples run in parallel (``prange``); a sample's arithmetic is
+    that of :func:`closed_loop` alone, so results do not depend on the batch
+    size, the chunking or the number of threads.
+    """
+    B = X0.shape[0]
+    m = geo.shape[1]
+    N = n + 1
+    nchunks = (B + chunk - 1) // chunk
+    for c in prange(nchunks):
+        o_t, o_X, o_V, o_A = np.empty(N), np.empty((N, 3)), np.empty((N, 3)), np.empty((N, 3))
+        o_tc, o_tau, o_q, o_qd = np.empty((N, m)), np.empty((N, m)), np.empty((N, m)), np.empty((N, m))
+        o_lyap, o_lyapd = np.empty(N), np.empty(N)
+        for b in range(c * chunk, min(B, (c + 1) * chunk)):
+            plant = PLANT_NEW(X0[b], V0[b], m)
+            if keep:
+                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
+                                      refs[ref_index[b]], s_t[b], s_X[b], s_V[b], s_A[b], s_tc[b], s_tau[b],
+                                      s_q[b], s_qd[b], s_lyap[b], s_lyapd[b], metrics[b], info[b])
+            else:
+                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
+                                      refs[ref_index[b]], o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd, o_lyap,
+                                      o_lyapd, metrics[b], info[b])
+            samples[b] = k
+            codes[b] = code
 
 
 def nan_potential(e, ed, g):

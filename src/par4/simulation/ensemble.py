@@ -1,0 +1,170 @@
+"""The ensemble: many samples of one study advanced by one compiled, threaded kernel.
+
+:func:`run_ensemble` takes a list of scenarios.  Those that share a
+controller law, dt, horizon, number of arms and the compiled RK4 model plant
+form a group; each group runs in one call of the ensemble kernel
+(:func:`par4.simulation.loop.ensemble_loop`, specialised by
+:func:`par4.simulation.kernels.ensemble_for`), threads over chunks of
+samples; every other scenario runs alone (:func:`~par4.simulation.engine.run_arrays`).
+
+Per sample: the robot, the gains, the start, the reference (tabulated per
+sample; identical trajectories share one table), the saturation, the
+distribution, the zero-order hold and the speed limit.  Each sample keeps
+its own status (a sample that diverges, leaves the workspace or reaches a
+singularity stops; the others go on) and its metrics vector (the layout of
+:data:`par4.simulation.loop.N_METRICS` + 2n); its series only with
+``keep_series``.
+
+The kernel runs each sample through the very loop a single run uses (the
+law, the model terms and the recording are the same compiled functions), so
+a sample's numbers equal those of :func:`~par4.simulation.engine.simulate`
+on the same scenario bit for bit, whatever the batch size, the chunking or
+the number of threads.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from par4.simulation.engine import RunOutput, finish, prepare, run_arrays
+from par4.simulation.kernels import ensemble_for
+from par4.simulation.loop import N_METRICS
+from par4.simulation.scenario import Scenario
+
+__all__ = ["run_ensemble", "ensemble_key", "run_group"]
+
+_SERIES = ("t", "X", "V", "A", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
+
+
+def ensemble_key(scenario: Scenario):
+    """The group a scenario runs in, or None when it must run alone.
+
+    Samples of a group share the law (the controller class), dt, the number
+    of steps and of arms; the plant is the compiled RK4 model.
+    """
+    s = scenario.settings
+    if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
+        return None
+    law, potential = type(scenario.controller).laws()
+    return (id(law), id(potential), float(s.dt), int(s.n_steps), int(scenario.robot.n),
+            scenario.controller.packed_gains().shape)
+
+
+def _ref_key(sc: Scenario):
+    try:
+        return hash(sc.trajectory), sc.trajectory
+    except TypeError:
+        return None
+
+
+def run_group(prepared: list, *, keep_series: bool = False, threads: int | None = None,
+              chunk: int | None = None) -> list[RunOutput]:
+    """One ensemble kernel call for prepared samples of one group (:func:`ensemble_key`).
+
+    Parameters
+    ----------
+    prepared : list of par4.simulation.engine.Prepared
+        The samples, all of one group.
+    keep_series : bool
+        Record and return every sample's series (memory: B (n + 1) (13 + 4 m) floats).
+    threads : int, optional
+        numba threads (default: numba's, all cores).
+    chunk : int, optional
+        Samples per parallel task (default: about 4 tasks per thread).
+
+    Returns
+    -------
+    list of RunOutput
+        In input order; ``arrays`` is None without ``keep_series``.
+    """
+    B = len(prepared)
+    p0 = prepared[0]
+    s0 = p0.scenario.settings
+    n, dt, m = s0.n_steps, s0.dt, p0.geo.shape[0]
+    N = n + 1
+    refs, ref_index, seen = [], np.empty(B, dtype=np.int64), {}
+    for b, p in enumerate(prepared):
+        key = _ref_key(p.scenario)
+        if key is not None and key in seen:
+            ref_index[b] = seen[key]
+            continue
+        if key is not None:
+            seen[key] = len(refs)
+        ref_index[b] = len(refs)
+        refs.append(p.ref)
+    geo = np.ascontiguousarray(np.stack([p.geo for p in prepared]))
+    consts = np.ascontiguousarray(np.stack([p.consts for p in prepared]))
+    g = np.ascontiguousarray(np.stack([np.asarray(p.gains, dtype=float) for p in prepared]))
+    sat = np.array([p.sat for p in prepared], dtype=np.int64)
+    hold = np.array([p.hold for p in prepared], dtype=np.int64)
+    delay = np.array([p.delay for p in prepared], dtype=np.int64)
+    X0 = np.ascontiguousarray(np.stack([p.X0 for p in prepared]), dtype=float)
+    V0 = np.ascontiguousarray(np.stack([p.V0 for p in prepared]), dtype=float)
+    nt = threads or numba.get_num_threads()
+    chunk = int(chunk or max(1, -(-B // (4 * nt))))
+    rows = B if keep_series else 0
+    ser = {k: (np.empty((rows, N)) if k in ("t", "lyapunov", "lyapunov_rate") else
+               np.empty((rows, N, 3 if k in ("X", "V", "A") else m))) for k in _SERIES}
+    metrics = np.zeros((B, N_METRICS + 2 * m))
+    info = np.zeros((B, 6))
+    samples = np.zeros(B, dtype=np.int64)
+    codes = np.zeros(B, dtype=np.int64)
+    kernel = ensemble_for(p0.law, p0.potential, p0.kind)
+    before = numba.get_num_threads()
+    numba.set_num_threads(nt)
+    try:
+        kernel(geo, consts, g, sat, dt, n, hold, delay, np.ascontiguousarray(np.stack(refs)), ref_index, X0, V0,
+               chunk, keep_series, ser["t"], ser["X"], ser["V"], ser["A"], ser["tau_cmd"], ser["tau"], ser["q"],
+               ser["qd"], ser["lyapunov"], ser["lyapunov_rate"], metrics, info, samples, codes)
+    finally:
+        numba.set_num_threads(before)
+    out = []
+    for b, p in enumerate(prepared):
+        arrays = {k: v[b] for k, v in ser.items()} if keep_series else None
+        out.append(finish(p, None, arrays, samples[b], codes[b], metrics[b], info[b]))
+    return out
+
+
+def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, threads: int | None = None,
+                 chunk: int | None = None) -> list:
+    """Run many scenarios: the ensemble kernel for each group that shares a law, dt and horizon.
+
+    Parameters
+    ----------
+    scenarios : list of Scenario
+    keep_series : bool
+        Also return each sample's series.
+    threads, chunk : int, optional
+        See :func:`run_group`.
+
+    Returns
+    -------
+    list
+        In input order, one RunOutput per scenario (``status``, ``message``,
+        ``metrics`` (N_METRICS + 2n,), ``samples``, ``arrays`` with
+        ``keep_series``), or the exception that refused the scenario at set-up.
+    """
+    out: list = [None] * len(scenarios)
+    groups: dict = {}
+    for i, sc in enumerate(scenarios):
+        key = ensemble_key(sc)
+        if key is None:
+            try:
+                r = run_arrays(sc)
+                out[i] = r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
+            except (ValueError, RuntimeError, ArithmeticError) as exc:
+                out[i] = exc
+            continue
+        try:
+            p = prepare(sc)
+        except (ValueError, RuntimeError, ArithmeticError) as exc:
+            out[i] = exc
+            continue
+        groups.setdefault(key, []).append((i, p))
+    for members in groups.values():
+        results = run_group([p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk)
+        for (i, _), r in zip(members, results):
+            out[i] = r
+    return out
+
