@@ -31,11 +31,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 @njit(cache=True)
 def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
-    """The same closed loop with nothing recorded and the reference computed inline."""
+    """The same closed loop with nothing recorded and the reference computed inline.
+
+    The same algorithm as the engine: trig-free inverse kinematics
+    (``terms.model_terms``), eq (18) by ``terms.pinv_torques``, clipping, RK4
+    whose first stage reuses the sample's model terms.
+    """
     R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], \
         consts[6]
     m = geo.shape[0]
-    q, qd, jqn = np.empty(m), np.empty(m), np.empty(m)
+    q, qd, jqn = np.empty((2, m)), np.empty(m), np.empty(m)
     J, Jd = np.empty((m, 3)), np.empty((m, 3))
     M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
     F, y, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
@@ -56,7 +61,7 @@ def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
             apd_law(t, X, V, Xr, Vr, Ar, M, C, gains, F)
         else:
             anpd_law(t, X, V, Xr, Vr, Ar, M, C, gains, F)
-        pinv_torques(J, F, G, y, tau_cmd)
+        pinv_torques(J, F, tau_cmd)
         for i in range(m):
             tau[i] = min(max(tau_cmd[i], -tau_max), tau_max)
         plate_acceleration(J, M, C, V, tau, rhs, acc)

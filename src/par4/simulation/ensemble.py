@@ -153,12 +153,12 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
             try:
                 r = run_arrays(sc)
                 out[i] = r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
-            except (ValueError, RuntimeError, ArithmeticError) as exc:
+            except Exception as exc:  # noqa: BLE001
                 out[i] = exc
             continue
         try:
             p = prepare(sc)
-        except (ValueError, RuntimeError, ArithmeticError) as exc:
+        except Exception as exc:  # noqa: BLE001 - a refused sample is an entry, never a lost one
             out[i] = exc
             continue
         groups.setdefault(key, []).append((i, p))

@@ -230,14 +230,33 @@ def run_batch(
     if workers < 1:
         raise ConfigError(f"workers = {workers!r}: expected an integer >= 1")
     workers = min(workers, max(len(items), 1))
-    if workers == 1:
-        out = [_run_one(it) for it in items]
+    done: dict[int, tuple] = {}
+    if not keep_series:
+        # samples that share a law, dt and horizon on the compiled model: the ensemble kernel, `workers` threads
+        from par4.simulation.engine import kernel_metrics
+        from par4.simulation.ensemble import ensemble_key, run_ensemble
+
+        eligible = [it for it in items if isinstance(it[2], Scenario) and ensemble_key(it[2]) is not None]
+        for (index, changes, _, _), r in zip(eligible, run_ensemble([it[2] for it in eligible], threads=workers)):
+            row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
+            if isinstance(r, Exception):
+                row.update(status="refused" if isinstance(r, ValueError) else "error",
+                           message=f"{type(r).__name__}: {r}")
+            else:
+                row.update(status=r.status, message=r.message, samples=r.samples,
+                           **_row_from_metrics(kernel_metrics(r.metrics, r.samples)))
+            done[index] = (row, None)
+    rest = [it for it in items if it[0] not in done]
+    workers = min(workers, max(len(rest), 1))
+    if workers == 1 or not rest:
+        out = [_run_one(it) for it in rest]
     else:
         _warm()  # compile or load once, before forking, so that workers inherit it
-        size = chunk_size or max(1, len(items) // (4 * workers))
+        size = chunk_size or max(1, len(rest) // (4 * workers))
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_warm) as ex:
-            out = [r for chunk in ex.map(_run_chunk, _chunk(items, size)) for r in chunk]
+            out = [r for chunk in ex.map(_run_chunk, _chunk(rest, size)) for r in chunk]
+    out = sorted([*done.values(), *out], key=lambda r: r[0]["index"])
     rows = [r for r, _ in out]
     results = [res for _, res in out] if keep_series else None
     return BatchResult(rows=rows, results=results, base_config=(base or Scenario()).to_dict())
