@@ -190,7 +190,7 @@ def _minmax_lambda(t, nv):
 # ---- the strategies --------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def pinv(J, F, tau_max, setting, tau_out):
     """Minimum-norm distribution, eq (18): tau = J_m (J_m^T J_m)^-1 F.
 
@@ -216,7 +216,7 @@ def pinv(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def minmax(J, F, tau_max, setting, tau_out):
     """The plate force F with the largest |tau_i| as small as possible.
 
@@ -243,7 +243,7 @@ def minmax(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def preload(J, F, tau_max, setting, tau_out):
     """tau = H^T F + setting * n: a constant internal (antagonistic) torque.
 
@@ -270,7 +270,7 @@ def preload(J, F, tau_max, setting, tau_out):
     return 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def saturation_aware(J, F, tau_max, setting, tau_out):
     """Within the limits if at all possible, along the commanded direction always.
 
@@ -335,7 +335,7 @@ DISTRIBUTIONS = {"pinv": pinv, "minmax": minmax, "preload": preload, "saturation
 DISTRIBUTION_CODES = {name: k for k, name in enumerate(DISTRIBUTIONS)}
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def distribute_code(code, J, F, tau_max, setting, tau_out):
     """Dispatch on an integer code (:data:`DISTRIBUTION_CODES`) inside a kernel.
 

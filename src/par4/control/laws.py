@@ -116,11 +116,25 @@ returns 0 at that point (the force is 0 either way and stays finite).
 # LinearGains: kp, kd.  NonlinearGains: kp, kd, alpha1, alpha2, delta1, delta2.
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _pd(X, V, Xr, Vr, g, F):
+    # F = K_p e + K_d e', eq (50) with constant gains (inlined into the laws that use it)
+    for i in range(3):
+        F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _nonlinear_pd(X, V, Xr, Vr, g, F):
+    # F = k_p fal(e, alpha1, delta1) + k_d fal(e', alpha2, delta2), eq (50)
+    for i in range(3):
+        F[i] = g[0, i] * fal_scalar(Xr[i] - X[i], g[2, i], g[4, i]) + g[1, i] * fal_scalar(
+            Vr[i] - V[i], g[3, i], g[5, i])
+
+
 @njit(cache=True, error_model="numpy")
 def napd_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     """Plain PD, eq (50) with constant gains: F = K_p e + K_d e'."""
-    for i in range(3):
-        F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+    _pd(X, V, Xr, Vr, g, F)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -136,22 +150,20 @@ def _feedforward(Vr, Ar, M, C, F):
 @njit(cache=True, error_model="numpy")
 def apd_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     """Augmented PD, eq (49) with constant gains: F = M X_d'' + C X_d' + K_p e + K_d e'."""
-    napd_law(t, X, V, Xr, Vr, Ar, M, C, g, F)
+    _pd(X, V, Xr, Vr, g, F)
     _feedforward(Vr, Ar, M, C, F)
 
 
 @njit(cache=True, error_model="numpy")
 def nanpd_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     """Non-augmented nonlinear PD, eq (50): F = k_p fal(e, alpha1, delta1) + k_d fal(e', alpha2, delta2)."""
-    for i in range(3):
-        F[i] = g[0, i] * fal_scalar(Xr[i] - X[i], g[2, i], g[4, i]) + g[1, i] * fal_scalar(
-            Vr[i] - V[i], g[3, i], g[5, i])
+    _nonlinear_pd(X, V, Xr, Vr, g, F)
 
 
 @njit(cache=True, error_model="numpy")
 def anpd_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     """Augmented nonlinear PD, eq (49): F = M X_d'' + C X_d' + K_p(e) e + K_d(e') e' (eqs 23-27)."""
-    nanpd_law(t, X, V, Xr, Vr, Ar, M, C, g, F)
+    _nonlinear_pd(X, V, Xr, Vr, g, F)
     _feedforward(Vr, Ar, M, C, F)
 
 

@@ -202,7 +202,7 @@ def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
             C[r, col] = I_tot * cc
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy")
 def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
     """:func:`model_terms` plus the speed limit consts[7]: 0 or a status code (info: arm or -1, value)."""
     code = model_terms(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd,

@@ -121,6 +121,13 @@ def _fingerprint(*funcs) -> str:
 _loops: dict[tuple, object] = {}
 
 
+def _inlined(f, tag: str):
+    """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept)."""
+    py = getattr(f, "py_func", f)
+    return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, py.__globals__,
+                                                                              f"{py.__name__}__{tag}"))
+
+
 @lru_cache(maxsize=None)
 def _nan_potential():
     # one dispatcher, so that the kernels of laws without a potential are found again in _loops
@@ -165,20 +172,24 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     for h in hooks.values():
         g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
     g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
-    g["LAW"] = prepare(law)
-    g["POTENTIAL"] = prepare(potential)
+    g["LAW"] = _inlined(law, tag) if jit_all else prepare(law)
+    g["POTENTIAL"] = _inlined(potential, tag) if jit_all else prepare(potential)
     made = {}
     for fn in _loop_module.LOOP_FUNCTIONS:
         name = f"{fn.__name__}__{tag}"
         copy = _with_globals(fn, g, name)
         jit = jit_all or (jit_helpers and fn.__name__ != "closed_loop")
-        made[fn.__name__] = njit(cache=True, error_model="numpy")(copy) if jit else copy
+        # compiled as one kernel, every callee of closed_loop is inlined at numba's IR level: a call
+        # passes each array as a 7-word struct and increments and decrements its reference count
+        inline = "always" if jit_all and fn.__name__ != "closed_loop" else "never"
+        made[fn.__name__] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit else copy
     g.update(made)
     g["COMMAND"] = made["command"]
     for hname, h in hooks.items():
         name = f"{h.__name__}__{tag}"
         copy = _with_globals(h, g, name)
-        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy")(copy) if jit_all else copy
+        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all \
+            else copy
     _loops[key] = made["closed_loop"]
     _globals[key] = g
     return made["closed_loop"]

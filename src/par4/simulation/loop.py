@@ -27,7 +27,7 @@ from numba import prange
 
 from par4.control.distribution import distribute_code
 from par4.control.saturation import saturate_torques
-from par4.model.terms import checked_model_terms
+from par4.model.terms import checked_model_terms, pinv_torques
 
 __all__ = ["command", "lyapunov", "record", "closed_loop", "ensemble_loop", "nan_potential", "N_METRICS",
            "STOP_CODES", "LOOP_FUNCTIONS"]
@@ -52,7 +52,11 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     0 = eq 18) and consts[9] its setting.
     """
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
-    distribute_code(int(consts[8]), J, F, consts[6], consts[9], tau_cmd)
+    code = int(consts[8])
+    if code == 0:  # eq (18), the default: inlined here rather than called through the dispatch
+        pinv_torques(J, F, tau_cmd)
+    else:
+        distribute_code(code, J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
 
 
