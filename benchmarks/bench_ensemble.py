@@ -3,7 +3,9 @@
 * single run: par4's compiled loop with full recording (``run_arrays``), and
   the floor kernel of ``bench_step.py`` (same algorithm, nothing recorded,
   reference computed inline);
-* ensemble: ``run_ensemble`` (metrics only, no series) for B samples (starts
+* ensemble: ``run_group`` on prepared samples (the kernel and its packing;
+  metrics only, no series; the per-sample set-up, ``engine.prepare``, is
+  timed apart) for B samples (starts
   spread over 1 mm) against B = 1, 8, 64, 256, 1024 and 1 or 2 numba
   threads, beside a floor written here: the bench_step floor kernel for each
   sample under the same ``prange`` over chunks;
@@ -36,7 +38,8 @@ from bench_step import floor_kernel  # noqa: E402
 from par4.control import make_controller  # noqa: E402
 from par4.model.terms import constants, geometry  # noqa: E402
 from par4.simulation.engine import run_arrays  # noqa: E402
-from par4.simulation.ensemble import run_ensemble  # noqa: E402
+from par4.simulation.engine import prepare  # noqa: E402
+from par4.simulation.ensemble import run_ensemble, run_group  # noqa: E402
 from par4.simulation.scenario import Scenario  # noqa: E402
 
 BATCHES = (1, 8, 64, 256, 1024)
@@ -53,12 +56,13 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
 
 
 def best_of(f, repeat):
-    best = math.inf
+    """(best wall time, best CPU time of the process, all threads) over ``repeat`` calls [s]."""
+    wall = cpu = math.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         f()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        wall, cpu = min(wall, time.perf_counter() - t0), min(cpu, time.process_time() - c0)
+    return wall, cpu
 
 
 def starts(B):
@@ -79,36 +83,46 @@ def main():
         sc1 = base  # the paper's scenario, 1 s
         run_arrays(sc1.replace(duration=1e-3))
         n1 = sc1.settings.n_steps
-        t_single = best_of(lambda: run_arrays(sc1), a.repeat) / n1
+        t_single, c_single = (v / n1 for v in best_of(lambda: run_arrays(sc1), a.repeat))
         r, s, tr = sc1.robot, sc1.settings, sc1.trajectory
         fargs = (geometry(r), constants(r), 0 if name == "apd" else 1, sc1.controller.packed_gains(), s.dt)
         tail = (tr.amplitude, 2 * math.pi * tr.frequency, tr.phase, tr.centre[2])
         x0 = np.array([-0.15, 0.0, -0.53])
         floor_kernel(*fargs, 10, x0, np.zeros(3), *tail)
-        t_floor1 = best_of(lambda: floor_kernel(*fargs, n1, x0, np.zeros(3), *tail), a.repeat) / n1
-        print(f"{name}: single run, 1 s at 1e-4 s")
-        print(f"  compiled engine, full recording   {t_single * 1e6:8.3f} us/step")
-        print(f"  floor kernel, nothing recorded    {t_floor1 * 1e6:8.3f} us/step   engine / floor = "
-              f"{t_single / t_floor1:.2f}")
+        t_floor1, c_floor1 = (v / n1 for v in best_of(lambda: floor_kernel(*fargs, n1, x0, np.zeros(3), *tail),
+                                                       a.repeat))
+        print(f"{name}: single run, 1 s at 1e-4 s (us/step: wall, CPU)")
+        print(f"  compiled engine, full recording   {t_single * 1e6:8.3f} {c_single * 1e6:8.3f}")
+        print(f"  floor kernel, nothing recorded    {t_floor1 * 1e6:8.3f} {c_floor1 * 1e6:8.3f}   engine / floor = "
+              f"{t_single / t_floor1:.2f} (wall), {c_single / c_floor1:.2f} (CPU)")
         sc = base.replace(duration=a.duration)
         n = sc.settings.n_steps
         run_ensemble([sc.replace(duration=1e-3)], threads=1)
-        print(f"  ensemble, {a.duration:g} s per sample ({n} steps), metrics only, us per sample-step:")
-        print(f"  {'B':>6} {'threads':>7} {'ensemble':>9} {'floor':>9} {'ens/floor':>9} {'single/ens':>10}")
+        print(f"  ensemble, {a.duration:g} s per sample ({n} steps), metrics only, us per sample-step "
+              "(wall; CPU = all threads' CPU time per sample-step):")
+        print(f"  {'B':>6} {'threads':>7} {'ensemble':>9} {'floor':>9} {'ens/floor':>9} {'ens CPU':>9} "
+              f"{'floor CPU':>9} {'single/ens':>10}")
         for B in BATCHES:
             scs = [sc.replace(start=st) for st in starts(B)]
+            t0 = time.perf_counter()
+            prepared = [prepare(x) for x in scs]
+            t_prep = (time.perf_counter() - t0) / B
             X0 = np.array(starts(B))
             V0 = np.zeros((B, 3))
             out = np.zeros(B, dtype=np.int64)
             for threads in (1, 2):
                 chunk = max(1, -(-B // (4 * threads)))
-                t_e = best_of(lambda: run_ensemble(scs, threads=threads), a.repeat) / (B * n)
+                t_e, c_e = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads),
+                                                         a.repeat))
                 numba.set_num_threads(threads)
                 floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out)
-                t_f = best_of(lambda: floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out), a.repeat) / (B * n)
+                t_f, c_f = (v / (B * n) for v in best_of(lambda: floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out),
+                                                         a.repeat))
                 numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+                if threads == 1:
+                    print(f"  {B:>6} set-up per sample (prepare: reference table, reach checks): {t_prep * 1e3:.2f} ms")
                 print(f"  {B:>6} {threads:>7} {t_e * 1e6:>9.3f} {t_f * 1e6:>9.3f} {t_e / t_f:>9.2f} "
-                      f"{t_single / t_e:>10.2f}")
+                      f"{c_e * 1e6:>9.3f} {c_f * 1e6:>9.3f} {t_single / t_e:>10.2f}")
         print()
     if a.compile:
         code = ("import time; t0 = time.perf_counter(); from par4.simulation.ensemble import run_ensemble; "

@@ -103,6 +103,7 @@ def run_group(prepared: list, *, keep_series: bool = False, threads: int | None 
     V0 = np.ascontiguousarray(np.stack([p.V0 for p in prepared]), dtype=float)
     nt = threads or numba.get_num_threads()
     chunk = int(chunk or max(1, -(-B // (4 * nt))))
+    nt = max(1, min(nt, -(-B // chunk)))  # no more threads than chunks: idle ones would only wait
     rows = B if keep_series else 0
     ser = {k: (np.empty((rows, N)) if k in ("t", "lyapunov", "lyapunov_rate") else
                np.empty((rows, N, 3 if k in ("X", "V", "A") else m))) for k in _SERIES}
