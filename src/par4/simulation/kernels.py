@@ -178,11 +178,15 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     for fn in _loop_module.LOOP_FUNCTIONS:
         name = f"{fn.__name__}__{tag}"
         copy = _with_globals(fn, g, name)
-        jit = jit_all or (jit_helpers and fn.__name__ != "closed_loop")
-        # compiled as one kernel, every callee of closed_loop is inlined at numba's IR level: a call
-        # passes each array as a 7-word struct and increments and decrements its reference count
-        inline = "always" if jit_all and fn.__name__ != "closed_loop" else "never"
-        made[fn.__name__] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit else copy
+        outer = fn.__name__ in ("closed_loop", "loop_body")
+        jit = jit_all or (jit_helpers and not outer)
+        # compiled as one kernel, every callee of loop_body is inlined at numba's IR level (a call
+        # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
+        # reference counting (_nrt=False): the atomic reference-count updates were most of a step
+        opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
+        if fn.__name__ == "loop_body":
+            opts["_nrt"] = False
+        made[fn.__name__] = njit(**opts)(copy) if jit else copy
     g.update(made)
     g["COMMAND"] = made["command"]
     for hname, h in hooks.items():

@@ -29,7 +29,7 @@ from par4.control.distribution import distribute_code
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms, pinv_torques
 
-__all__ = ["command", "lyapunov", "record", "closed_loop", "ensemble_loop", "nan_potential", "N_METRICS",
+__all__ = ["command", "lyapunov", "record", "closed_loop", "loop_body", "ensemble_loop", "nan_potential", "N_METRICS",
            "STOP_CODES", "LOOP_FUNCTIONS"]
 
 #: Length of the metrics vector the loop accumulates: sum e^2 (3), IAE (3),
@@ -134,21 +134,32 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
     table (rows 2k at t_k, 2k + 1 at t_k + dt/2); ``delay`` the applied
     torque's delay in controller samples.  ``info`` on a stop: time, X (3),
     arm, value.
+
+    Allocates the loop's work buffers and runs :func:`loop_body` on them.
     """
     m = geo.shape[0]
-    q, qd, jqn = np.empty((2, m)), np.empty(m), np.empty(m)  # q: cos q, sin q (terms.model_terms)
-    J, Jd = np.empty((m, 3)), np.empty((m, 3))
-    M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    y, F, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    e, ed, prev = np.empty(3), np.empty(3), np.zeros(6)
-    X, V, Xm, Vm = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    Jm, Jdm, Mm, Cm = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
-    qm, qdm, jqnm = np.empty((2, m)), np.empty(m), np.empty(m)
-    tau_cmd, tau, tau_new = np.zeros(m), np.zeros(m), np.zeros(m)
-    queue = np.zeros((delay + 1, m))
-    sinfo = np.zeros(2)
-    for i in range(metrics.size):
-        metrics[i] = 0.0
+    work = (np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
+            np.empty(3), np.zeros(6), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty((m, 3)),
+            np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((2, m)), np.empty(m), np.empty(m),
+            np.zeros(m), np.zeros(m), np.zeros(m), np.zeros((delay + 1, m)), np.zeros(2))
+    return loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau,
+                     o_q, o_qd, o_lyap, o_lyapd, metrics, info)
+
+
+def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd,
+              o_lyap, o_lyapd, metrics, info):
+    """:func:`closed_loop` on preallocated work buffers; it allocates nothing.
+
+    Compiled without numba's reference counting (``_nrt=False``,
+    :func:`par4.simulation.kernels.loop_for`): every array it touches is
+    owned by its caller, and the atomic increments and decrements of
+    reference counts on the arrays passed between the inlined laws, model
+    terms and hooks were most of a step's cost.
+    """
+    (q, qd, jqn, J, Jd, M, C, G, y, F, rhs, acc, e, ed, prev, X, V, Xm, Vm, Jm, Jdm, Mm, Cm, qm, qdm, jqnm,
+     tau_cmd, tau, tau_new, queue, sinfo) = work  # q, qm: cos q, sin q (terms.model_terms)
+    m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
     while True:
@@ -243,4 +254,4 @@ def nan_potential(e, ed, g):
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, record, closed_loop)
+LOOP_FUNCTIONS = (command, lyapunov, record, loop_body, closed_loop)
