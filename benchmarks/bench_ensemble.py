@@ -114,7 +114,7 @@ def main():
                 chunk = max(1, -(-B // (4 * threads)))
                 t_e, c_e = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads),
                                                          a.repeat))
-                numba.set_num_threads(threads)
+                numba.set_num_threads(max(1, min(threads, -(-B // chunk))))  # as the ensemble does
                 floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out)
                 t_f, c_f = (v / (B * n) for v in best_of(lambda: floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out),
                                                          a.repeat))

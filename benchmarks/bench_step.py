@@ -35,19 +35,24 @@ def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
 
     The same algorithm as the engine: trig-free inverse kinematics
     (``terms.model_terms``), eq (18) by ``terms.pinv_torques``, clipping, RK4
-    whose first stage reuses the sample's model terms.
+    whose first stage reuses the sample's model terms; like the engine, the
+    stepping runs without reference counting on buffers allocated here.
     """
+    m = geo.shape[0]
+    work = (np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.zeros(m), np.zeros(m), X0.copy(), V0.copy(),
+            np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.zeros(2), np.zeros(3), np.zeros(3),
+            np.zeros(3))
+    return floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz)
+
+
+@njit(cache=True, _nrt=False)
+def floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz):
+    """The floor's steps on preallocated buffers (no allocation, no reference counting)."""
     R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], \
         consts[6]
     m = geo.shape[0]
-    q, qd, jqn = np.empty((2, m)), np.empty(m), np.empty(m)
-    J, Jd = np.empty((m, 3)), np.empty((m, 3))
-    M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    F, y, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    tau_cmd, tau = np.zeros(m), np.zeros(m)
-    X, V = X0.copy(), V0.copy()
-    Xs, Vs, kx, kv, info = np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.zeros(2)
-    Xr, Vr, Ar = np.zeros(3), np.zeros(3), np.zeros(3)
+    q, qd, jqn, J, Jd, M, C, F, rhs, acc, tau_cmd, tau, X, V, Xs, Vs, kx, kv, info, Xr, Vr, Ar = work
     for k in range(n):
         t = k * dt
         th = w * t + ph
