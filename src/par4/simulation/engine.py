@@ -128,8 +128,14 @@ class Prepared:
         self.sat, self.hold, self.delay = sat, hold, delay
 
 
-def prepare(scenario: Scenario) -> Prepared:
-    """Check a scenario (reachable reference and start, distribution, plant) and pack it for the loop."""
+def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
+    """Check a scenario (reachable reference and start, distribution, plant) and pack it for the loop.
+
+    ``tables``, when given, memoises the reference table and its
+    reachability check by (robot, trajectory, dt, steps), for many samples
+    that share them (:func:`par4.simulation.ensemble.run_ensemble`); the
+    table is then shared, read-only.
+    """
     s = scenario.settings
     robot = scenario.robot
     kind = plant_for(scenario)
@@ -138,8 +144,17 @@ def prepare(scenario: Scenario) -> Prepared:
     geo = geometry(robot)
     check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
     consts = np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload])
-    ref = reference_table(scenario.trajectory, s.dt, n)
-    _check_table(scenario, ref, geo, consts)
+    try:
+        key = None if tables is None else hash((robot, scenario.trajectory, s.dt, n))
+    except TypeError:
+        key = None
+    if key is not None and key in tables and tables[key][0] == (robot, scenario.trajectory, s.dt, n):
+        ref = tables[key][1]
+    else:
+        ref = reference_table(scenario.trajectory, s.dt, n)
+        _check_table(scenario, ref, geo, consts)
+        if key is not None:
+            tables[key] = ((robot, scenario.trajectory, s.dt, n), ref)
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller

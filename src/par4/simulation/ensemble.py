@@ -7,8 +7,9 @@ form a group; each group runs in one call of the ensemble kernel
 :func:`par4.simulation.kernels.ensemble_for`), threads over chunks of
 samples; every other scenario runs alone (:func:`~par4.simulation.engine.run_arrays`).
 
-Per sample: the robot, the gains, the start, the reference (tabulated per
-sample; identical trajectories share one table), the saturation, the
+Per sample: the robot, the gains, the start, the reference (samples with
+equal robot, trajectory, dt and horizon share one table, tabulated and
+checked for reachability once), the saturation, the
 distribution, the zero-order hold and the speed limit.  Each sample keeps
 its own status (a sample that diverges, leaves the workspace or reaches a
 singularity stops; the others go on) and its metrics vector (the layout of
@@ -51,13 +52,6 @@ def ensemble_key(scenario: Scenario):
             scenario.controller.packed_gains().shape)
 
 
-def _ref_key(sc: Scenario):
-    try:
-        return hash(sc.trajectory), sc.trajectory
-    except TypeError:
-        return None
-
-
 def run_group(prepared: list, *, keep_series: bool = False, threads: int | None = None,
               chunk: int | None = None) -> list[RunOutput]:
     """One ensemble kernel call for prepared samples of one group (:func:`ensemble_key`).
@@ -85,12 +79,11 @@ def run_group(prepared: list, *, keep_series: bool = False, threads: int | None 
     N = n + 1
     refs, ref_index, seen = [], np.empty(B, dtype=np.int64), {}
     for b, p in enumerate(prepared):
-        key = _ref_key(p.scenario)
-        if key is not None and key in seen:
+        key = id(p.ref)  # samples prepared with shared tables share the very array
+        if key in seen:
             ref_index[b] = seen[key]
             continue
-        if key is not None:
-            seen[key] = len(refs)
+        seen[key] = len(refs)
         ref_index[b] = len(refs)
         refs.append(p.ref)
     geo = np.ascontiguousarray(np.stack([p.geo for p in prepared]))
@@ -148,6 +141,7 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
     """
     out: list = [None] * len(scenarios)
     groups: dict = {}
+    tables: dict = {}  # reference tables checked once per (robot, trajectory, dt, steps)
     for i, sc in enumerate(scenarios):
         key = ensemble_key(sc)
         if key is None:
@@ -158,7 +152,7 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
                 out[i] = exc
             continue
         try:
-            p = prepare(sc)
+            p = prepare(sc, tables)
         except Exception as exc:  # noqa: BLE001 - a refused sample is an entry, never a lost one
             out[i] = exc
             continue
