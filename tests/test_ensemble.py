@@ -82,3 +82,36 @@ def test_groups_fallbacks_and_refusals():
     for i in (0, 1, 3, 4):
         _same(ens[i], run_arrays(scs[i]))
     assert ens[0].arrays is None
+
+
+def alloc_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    """A user's law that allocates: the loop falls back to numba's reference counting."""
+    e = np.zeros(3)
+    for i in range(3):
+        e[i] = Xr[i] - X[i]
+        F[i] = g[0, i] * e[i] + g[1, i] * (Vr[i] - V[i])
+
+
+def test_a_law_that_allocates_runs_single_and_in_the_ensemble():
+    from dataclasses import dataclass, field
+    from typing import Any, ClassVar
+
+    from par4.control import Controller, Gains
+
+    @dataclass(frozen=True)
+    class AllocGains(Gains):
+        kp: Any = 2e4
+        kd: Any = 150.0
+
+    @dataclass(frozen=True)
+    class AllocPD(Controller):
+        gains: AllocGains = field(default_factory=AllocGains)
+        name: ClassVar[str] = "alloc_pd_test"
+        law: ClassVar = alloc_law
+
+    sc = BASE.replace(controller=AllocPD(), duration=0.005)
+    single = run_arrays(sc)
+    assert single.status == "completed"
+    ens = run_ensemble([sc, sc.replace(start=(-0.148, 0.0, -0.53))])
+    _same(ens[0], single)
+    assert ens[1].status == "completed"

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from numba.core.errors import TypingError
 
 from par4.simulation.engine import RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import ensemble_for
@@ -146,8 +147,7 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
         key = ensemble_key(sc)
         if key is None:
             try:
-                r = run_arrays(sc)
-                out[i] = r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
+                out[i] = _single(sc, keep_series)
             except Exception as exc:  # noqa: BLE001
                 out[i] = exc
             continue
@@ -158,8 +158,16 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
             continue
         groups.setdefault(key, []).append((i, p))
     for members in groups.values():
-        results = run_group([p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk)
+        try:
+            results = run_group([p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk)
+        except TypingError:  # a law or hook that allocates arrays cannot run without reference counting
+            results = [_single(p.scenario, keep_series) for _, p in members]
         for (i, _), r in zip(members, results):
             out[i] = r
     return out
+
+
+def _single(sc: Scenario, keep_series: bool) -> RunOutput:
+    r = run_arrays(sc)
+    return r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
 

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from numba import njit
 from numba.core.dispatcher import Dispatcher
+from numba.core.errors import TypingError
 
 from par4.simulation import loop as _loop_module
 
@@ -167,36 +168,67 @@ def loop_for(law, potential, plant, mode: str = "compiled"):
     def prepare(f):
         return f if mode != "interpreted" else interpreted(f)
 
-    g: dict = {}
-    # globals of the hook modules, then the loop's (the loop's names win)
-    for h in hooks.values():
-        g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
-    g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
-    g["LAW"] = _inlined(law, tag) if jit_all else prepare(law)
-    g["POTENTIAL"] = _inlined(potential, tag) if jit_all else prepare(potential)
-    made = {}
-    for fn in _loop_module.LOOP_FUNCTIONS:
-        name = f"{fn.__name__}__{tag}"
-        copy = _with_globals(fn, g, name)
-        outer = fn.__name__ in ("closed_loop", "loop_body")
-        jit = jit_all or (jit_helpers and not outer)
-        # compiled as one kernel, every callee of loop_body is inlined at numba's IR level (a call
-        # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
-        # reference counting (_nrt=False): the atomic reference-count updates were most of a step
-        opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
-        if fn.__name__ == "loop_body":
-            opts["_nrt"] = False
-        made[fn.__name__] = njit(**opts)(copy) if jit else copy
-    g.update(made)
-    g["COMMAND"] = made["command"]
-    for hname, h in hooks.items():
-        name = f"{h.__name__}__{tag}"
-        copy = _with_globals(h, g, name)
-        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all \
-            else copy
-    _loops[key] = made["closed_loop"]
+    def make(nrt: bool, suffix: str):
+        g: dict = {}
+        # globals of the hook modules, then the loop's (the loop's names win)
+        for h in hooks.values():
+            g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
+        g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
+        g["LAW"] = _inlined(law, tag + suffix) if jit_all else prepare(law)
+        g["POTENTIAL"] = _inlined(potential, tag + suffix) if jit_all else prepare(potential)
+        made = {}
+        for fn in _loop_module.LOOP_FUNCTIONS:
+            name = f"{fn.__name__}__{tag}{suffix}"
+            copy = _with_globals(fn, g, name)
+            outer = fn.__name__ in ("closed_loop", "loop_body")
+            jit = jit_all or (jit_helpers and not outer)
+            # compiled as one kernel, every callee of loop_body is inlined at numba's IR level (a call
+            # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
+            # reference counting (_nrt=False): the atomic reference-count updates were most of a step
+            opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
+            if fn.__name__ == "loop_body" and not nrt:
+                opts["_nrt"] = False
+            made[fn.__name__] = njit(**opts)(copy) if jit else copy
+        g.update(made)
+        g["COMMAND"] = made["command"]
+        for hname, h in hooks.items():
+            name = f"{h.__name__}__{tag}{suffix}"
+            copy = _with_globals(h, g, name)
+            g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all \
+                else copy
+        return made["closed_loop"], g
+
+    run, g = make(False, "")
+    if jit_all:
+        run = _WithFallback(run, lambda: make(True, "_nrt")[0])
+    _loops[key] = run
     _globals[key] = g
-    return made["closed_loop"]
+    return run
+
+
+class _WithFallback:
+    """The loop without reference counting, or, for a law or hook that allocates arrays, with it.
+
+    ``loop_body`` compiles with ``_nrt=False``; a law that calls ``np.zeros``
+    (say) fails to type there, and the loop is then compiled again with
+    numba's reference counting, as fast as before that optimisation.
+    """
+
+    def __init__(self, fast, make_slow):
+        self.fast, self.make_slow, self.slow = fast, make_slow, None
+
+    def __call__(self, *args):
+        if self.slow is None:
+            try:
+                return self.fast(*args)
+            except TypingError:
+                self.slow = self.make_slow()
+        return self.slow(*args)
+
+    @property
+    def uses_nrt(self) -> bool:
+        """Whether the loop fell back to reference counting."""
+        return self.slow is not None
 
 
 _ensembles: dict[tuple, object] = {}
