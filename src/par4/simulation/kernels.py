@@ -225,6 +225,13 @@ class _WithFallback:
                 self.slow = self.make_slow()
         return self.slow(*args)
 
+    def __getattr__(self, name):
+        # the numba dispatcher's attributes (stats, signatures, ...) of the variant in use
+        d = self.__dict__
+        if "fast" not in d:
+            raise AttributeError(name)
+        return getattr(d["slow"] if d.get("slow") is not None else d["fast"], name)
+
     @property
     def uses_nrt(self) -> bool:
         """Whether the loop fell back to reference counting."""
