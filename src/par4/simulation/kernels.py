@@ -29,11 +29,12 @@ from pathlib import Path
 
 from numba import njit
 from numba.core.dispatcher import Dispatcher
+from numba.core.errors import TypingError
 
 from par4.control.distribution import DISTRIBUTIONS
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "interpreted", "MODES"]
+__all__ = ["loop_for", "ensemble_for", "interpreted", "MODES"]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -122,6 +123,21 @@ def _fingerprint(*funcs) -> str:
 _loops: dict[tuple, object] = {}
 
 
+def _inlined(f, tag: str):
+    """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept)."""
+    py = getattr(f, "py_func", f)
+    return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, py.__globals__,
+                                                                              f"{py.__name__}__{tag}"))
+
+
+@lru_cache(maxsize=None)
+def _nan_potential():
+    # one dispatcher, so that the kernels of laws without a potential are found again in _loops
+    return njit(cache=True)(_loop_module.nan_potential)
+
+_globals: dict[tuple, dict] = {}
+
+
 def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
@@ -141,7 +157,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         ``closed_loop(plant_state, geo, consts, g, sat, dt, n, hold, delay, ref, *outputs, metrics, info)``.
     """
     if potential is None:
-        potential = njit(cache=True)(_loop_module.nan_potential)
+        potential = _nan_potential()
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
     key = (id(law), id(potential), id(distribution), plant.name, mode)
@@ -157,28 +173,101 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
     def prepare(f):
         return f if mode != "interpreted" else interpreted(f)
 
-    g: dict = {}
-    # globals of the hook modules, then the loop's (the loop's names win)
-    for h in hooks.values():
-        g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
-    g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
-    g["LAW"] = prepare(law)
-    g["POTENTIAL"] = prepare(potential)
-    g["DISTRIBUTE"] = prepare(distribution)
-    made = {}
-    for fn in _loop_module.LOOP_FUNCTIONS:
-        name = f"{fn.__name__}__{tag}"
-        copy = _with_globals(fn, g, name)
-        jit = jit_all or (jit_helpers and fn.__name__ != "closed_loop")
-        # compiled: one kernel, the helpers inlined at numba's IR level (one compilation, not eleven)
-        inline = "always" if (jit_all and fn.__name__ != "closed_loop") else "never"
-        made[fn.__name__] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit else copy
-    g.update(made)
-    g["COMMAND"] = made["command"]
-    for hname, h in hooks.items():
-        name = f"{h.__name__}__{tag}"
-        copy = _with_globals(h, g, name)
-        inline = "always"
-        g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline=inline)(copy) if jit_all else copy
-    _loops[key] = made["closed_loop"]
-    return made["closed_loop"]
+    def make(nrt: bool, suffix: str):
+        g: dict = {}
+        # globals of the hook modules, then the loop's (the loop's names win)
+        for h in hooks.values():
+            g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
+        g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
+        g["LAW"] = _inlined(law, tag + suffix) if jit_all else prepare(law)
+        g["POTENTIAL"] = _inlined(potential, tag + suffix) if jit_all else prepare(potential)
+        g["DISTRIBUTE"] = _inlined(distribution, tag + suffix) if jit_all else prepare(distribution)
+        made = {}
+        for fn in _loop_module.LOOP_FUNCTIONS:
+            name = f"{fn.__name__}__{tag}{suffix}"
+            copy = _with_globals(fn, g, name)
+            outer = fn.__name__ in ("closed_loop", "loop_body")
+            jit = jit_all or (jit_helpers and not outer)
+            # compiled as one kernel, every callee of loop_body is inlined at numba's IR level (a call
+            # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
+            # reference counting (_nrt=False): the atomic reference-count updates were most of a step
+            opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
+            if fn.__name__ == "loop_body" and not nrt:
+                opts["_nrt"] = False
+            made[fn.__name__] = njit(**opts)(copy) if jit else copy
+        g.update(made)
+        g["COMMAND"] = made["command"]
+        for hname, h in hooks.items():
+            name = f"{h.__name__}__{tag}{suffix}"
+            copy = _with_globals(h, g, name)
+            g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all \
+                else copy
+        return made["closed_loop"], g
+
+    run, g = make(False, "")
+    if jit_all:
+        run = _WithFallback(run, lambda: make(True, "_nrt")[0])
+    _loops[key] = run
+    _globals[key] = g
+    return run
+
+
+class _WithFallback:
+    """The loop without reference counting, or, for a law or hook that allocates arrays, with it.
+
+    ``loop_body`` compiles with ``_nrt=False``; a law that calls ``np.zeros``
+    (say) fails to type there, and the loop is then compiled again with
+    numba's reference counting, as fast as before that optimisation.
+    """
+
+    def __init__(self, fast, make_slow):
+        self.fast, self.make_slow, self.slow = fast, make_slow, None
+
+    def __call__(self, *args):
+        if self.slow is None:
+            try:
+                return self.fast(*args)
+            except TypingError:
+                self.slow = self.make_slow()
+        return self.slow(*args)
+
+    def __getattr__(self, name):
+        # the numba dispatcher's attributes (stats, signatures, ...) of the variant in use
+        d = self.__dict__
+        if "fast" not in d:
+            raise AttributeError(name)
+        return getattr(d["slow"] if d.get("slow") is not None else d["fast"], name)
+
+    @property
+    def uses_nrt(self) -> bool:
+        """Whether the loop fell back to reference counting."""
+        return self.slow is not None
+
+
+_ensembles: dict[tuple, object] = {}
+
+
+def ensemble_for(law, potential, plant, distribution=None):
+    """The ensemble kernel (:func:`par4.simulation.loop.ensemble_loop`) for a law, a potential and a plant.
+
+    The same specialisation as :func:`loop_for` in mode ``compiled`` (the same
+    bound globals, so the same compiled law and loop), plus the plant's
+    compiled constructor ``PLANT_NEW``, compiled with ``parallel=True``.
+    """
+    if plant.new is None or not plant.compiled:
+        raise ValueError(f"plant {plant.name!r} has no compiled constructor: it cannot run in the ensemble kernel")
+    if distribution is None:
+        distribution = DISTRIBUTIONS["pinv"]
+    loop_for(law, potential, plant, "compiled", distribution)
+    if potential is None:
+        potential = _nan_potential()
+    key = (id(law), id(potential), id(distribution), plant.name, "compiled")
+    if key in _ensembles:
+        return _ensembles[key]
+    g = _globals[key]
+    g["PLANT_NEW"] = plant.new
+    tag = _fingerprint(law, potential, distribution, *plant.hooks.values(), plant.new)
+    fn = _loop_module.ensemble_loop
+    copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
+    _ensembles[key] = njit(cache=True, error_model="numpy", parallel=True)(copy)
+    return _ensembles[key]

@@ -23,12 +23,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import prange
 
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
 
-__all__ = ["command", "lyapunov", "record", "closed_loop", "nan_potential", "N_METRICS", "STOP_CODES",
-           "LOOP_FUNCTIONS"]
+__all__ = ["command", "lyapunov", "record", "closed_loop", "loop_body", "ensemble_loop", "nan_potential", "N_METRICS",
+           "STOP_CODES", "LOOP_FUNCTIONS"]
 
 #: Length of the metrics vector the loop accumulates: sum e^2 (3), IAE (3),
 #: ISE (3), max |e| (3), saturated samples (1), then per motor peak |tau| (n)
@@ -40,6 +41,7 @@ STOP_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular",
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
 LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
+PLANT_NEW = None
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -127,21 +129,32 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
     table (rows 2k at t_k, 2k + 1 at t_k + dt/2); ``delay`` the applied
     torque's delay in controller samples.  ``info`` on a stop: time, X (3),
     arm, value.
+
+    Allocates the loop's work buffers and runs :func:`loop_body` on them.
     """
     m = geo.shape[0]
-    q, qd, jqn = np.empty(m), np.empty(m), np.empty(m)
-    J, Jd = np.empty((m, 3)), np.empty((m, 3))
-    M, C, G = np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
-    y, F, rhs, acc = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    e, ed, prev = np.empty(3), np.empty(3), np.zeros(6)
-    X, V, Xm, Vm = np.empty(3), np.empty(3), np.empty(3), np.empty(3)
-    Jm, Jdm, Mm, Cm = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
-    qm, qdm, jqnm = np.empty(m), np.empty(m), np.empty(m)
-    tau_cmd, tau, tau_new = np.zeros(m), np.zeros(m), np.zeros(m)
-    queue = np.zeros((delay + 1, m))
-    sinfo = np.zeros(2)
-    for i in range(metrics.size):
-        metrics[i] = 0.0
+    work = (np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
+            np.empty(3), np.zeros(6), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty((m, 3)),
+            np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((2, m)), np.empty(m), np.empty(m),
+            np.zeros(m), np.zeros(m), np.zeros(m), np.zeros((delay + 1, m)), np.zeros(2))
+    return loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau,
+                     o_q, o_qd, o_lyap, o_lyapd, metrics, info)
+
+
+def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd,
+              o_lyap, o_lyapd, metrics, info):
+    """:func:`closed_loop` on preallocated work buffers; it allocates nothing.
+
+    Compiled without numba's reference counting (``_nrt=False``,
+    :func:`par4.simulation.kernels.loop_for`): every array it touches is
+    owned by its caller, and the atomic increments and decrements of
+    reference counts on the arrays passed between the inlined laws, model
+    terms and hooks were most of a step's cost.
+    """
+    (q, qd, jqn, J, Jd, M, C, G, y, F, rhs, acc, e, ed, prev, X, V, Xm, Vm, Jm, Jdm, Mm, Cm, qm, qdm, jqnm,
+     tau_cmd, tau, tau_new, queue, sinfo) = work  # q, qm: cos q, sin q (terms.model_terms)
+    m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
     while True:
@@ -194,10 +207,46 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
         k += 1
 
 
+def ensemble_loop(geo, consts, g, sat, dt, n, hold, delay, refs, ref_index, X0, V0, chunk, keep, s_t, s_X, s_V,
+                  s_A, s_tc, s_tau, s_q, s_qd, s_lyap, s_lyapd, metrics, info, samples, codes):
+    """:func:`closed_loop` for B samples of one law, dt and horizon, threads over chunks of samples.
+
+    Sample b has its own robot (geo[b] (m, 6), consts[b]), gains g[b],
+    saturation sat[b], hold[b], delay[b], reference refs[ref_index[b]] and
+    start (X0[b], V0[b]); it writes metrics[b], info[b], samples[b] and its
+    status codes[b], and stops on its own (the others go on).  The series
+    s_* (B, n + 1, ...) are written only with ``keep``; otherwise each chunk
+    records into its own scratch rows, reused sample after sample.  Chunks of
+    ``chunk`` samples run in parallel (``prange``); a sample's arithmetic is
+    that of :func:`closed_loop` alone, so results do not depend on the batch
+    size, the chunking or the number of threads.
+    """
+    B = X0.shape[0]
+    m = geo.shape[1]
+    N = n + 1
+    nchunks = (B + chunk - 1) // chunk
+    for c in prange(nchunks):
+        o_t, o_X, o_V, o_A = np.empty(N), np.empty((N, 3)), np.empty((N, 3)), np.empty((N, 3))
+        o_tc, o_tau, o_q, o_qd = np.empty((N, m)), np.empty((N, m)), np.empty((N, m)), np.empty((N, m))
+        o_lyap, o_lyapd = np.empty(N), np.empty(N)
+        for b in range(c * chunk, min(B, (c + 1) * chunk)):
+            plant = PLANT_NEW(X0[b], V0[b], m)
+            if keep:
+                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
+                                      refs[ref_index[b]], s_t[b], s_X[b], s_V[b], s_A[b], s_tc[b], s_tau[b],
+                                      s_q[b], s_qd[b], s_lyap[b], s_lyapd[b], metrics[b], info[b])
+            else:
+                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
+                                      refs[ref_index[b]], o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd, o_lyap,
+                                      o_lyapd, metrics[b], info[b])
+            samples[b] = k
+            codes[b] = code
+
+
 def nan_potential(e, ed, g):
     """The potential of a controller that declares none: V(t) is then not defined (NaN)."""
     return math.nan, math.nan
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, record, closed_loop)
+LOOP_FUNCTIONS = (command, lyapunov, record, loop_body, closed_loop)
