@@ -1,0 +1,373 @@
+"""Run a study on ``dask.distributed``: a local cluster on all cores, or an existing one.
+
+>>> from par4.studies import load, run_study
+>>> run_study("examples/studies/ensemble.toml", "out/", samples=20)   # doctest: +SKIP
+>>> load("out/").groupby("controller").rmse.median()                 # doctest: +SKIP
+
+The study is cut into chunks of samples, fixed by the spec alone (not by the
+number of workers); each chunk's runs go to a worker as one task, and its
+rows are written to the Parquet dataset as soon as it finishes.  Every run is
+a pure function of the spec and its sample id (its draws come from
+``SeedSequence(seed, spawn_key=(stream, sample_id))``), so the rows are
+bit-identical whatever the cluster's shape, the order the chunks finish in,
+or how many times the study was interrupted and resumed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from par4.errors import ConfigError
+from par4.studies.distributions import sample_rng
+from par4.studies.spec import METRICS, StudySpec, get_value, load_study, parse_study, set_value
+from par4.studies.storage import StudyStore
+
+__all__ = ["run_study", "StudyInterrupted", "evaluate_units", "plan_chunks", "make_executor", "EXECUTORS"]
+
+#: Ways to run the chunks: ``dask`` (default), ``processes`` (a plain process pool, for comparison), ``inline``.
+EXECUTORS = ("dask", "processes", "inline")
+
+
+class StudyInterrupted(KeyboardInterrupt):
+    """A study stopped by Ctrl-C; every finished chunk is stored.
+
+    Attributes
+    ----------
+    done, total : int
+        Runs stored, runs of the whole study.
+    directory : Path
+    """
+
+    def __init__(self, done: int, total: int, directory: Path):
+        super().__init__(f"interrupted: {done} of {total} runs stored in {directory}; "
+                         "run the same command with --resume to continue")
+        self.done, self.total, self.directory = done, total, directory
+
+
+# ---- one run ---------------------------------------------------------------
+
+
+def _metric_columns(m) -> dict:
+    d = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque,
+         "saturated_fraction": m.saturated_fraction}
+    for name, vec in (("rmse", m.rmse_axis), ("iae", m.iae), ("ise", m.ise), ("max_abs_error", m.max_abs_error)):
+        for ax, v in zip("xyz", vec):
+            d[f"{name}_{ax}"] = float(v)
+    for i, v in enumerate(m.rms_torque_motor):
+        d[f"rms_torque_{i + 1}"] = float(v)
+    return {k: float(d[k]) for k in METRICS}
+
+
+def _cell(v):
+    """A value as a Parquet cell: numbers and strings as they are, vectors as JSON."""
+    if isinstance(v, (tuple, list)):
+        return json.dumps([float(a) for a in v])
+    if hasattr(v, "tolist"):
+        return _cell(v.tolist())
+    return v
+
+
+def _simulate(sc) -> dict:
+    """status, message, samples and metrics of one run (the compiled kernel's own metrics where it can)."""
+    s = sc.settings
+    if s.engine == "compiled" and s.method == "rk4" and s.plant == "model":
+        try:
+            from par4.simulation.engine import STATUS_CODES, kernel_metrics, run_arrays
+            from par4.simulation.engine import _stop_message
+        except ImportError:  # the engine's fast path moved: fall back to simulate()
+            pass
+        else:
+            _, samples, code, info, mvec = run_arrays(sc)
+            msg = "completed" if code == 0 else _stop_message(code, info, s.max_speed)
+            return {"status": STATUS_CODES[code], "message": msg, "samples": int(samples),
+                    **_metric_columns(kernel_metrics(mvec, samples))}
+    from par4.simulation.loop import simulate
+
+    res = simulate(sc)
+    return {"status": res.status, "message": res.message, "samples": int(len(res.t)),
+            **_metric_columns(res.metrics())}
+
+
+def run_unit(spec: StudySpec, unit: tuple) -> dict:
+    """One run of a study, as its row.
+
+    Parameters
+    ----------
+    spec : StudySpec
+    unit : tuple
+        ``(phase, cell, sample_id, label, trial, gains)``: the grid cell's
+        index, the sample id, the controller label, the tuning trial (-1 if
+        none) and gain overrides (a dict, or None).
+    """
+    phase, ci, sid, label, trial, gains = unit
+    row: dict[str, Any] = {"phase": phase, "cell": int(ci), "sample_id": int(sid), "controller": label,
+                           "trial": int(trial)}
+    try:
+        sc = spec.base_scenario(label)
+        cell = spec.grid_cells()[ci]
+        for k, v in cell.items():
+            v = tuple(v) if isinstance(v, list) else v
+            sc = set_value(sc, k, v, label)
+            row[k] = _cell(v)
+        for k, v in (gains or {}).items():
+            sc = set_value(sc, k, v, label)
+            row[k] = _cell(v)
+        if spec.distributions:
+            stream = {"tune": "tune", "evaluate": "evaluate"}.get(phase, "ensemble")
+            rng = sample_rng(spec.seed, sid, stream)
+            for d in spec.distributions:
+                draw = d.draw(rng)  # drawn for every controller, so the samples stay paired
+                applies = not d.key.startswith("controllers.") or d.key.split(".")[1] == label
+                value = d.value(draw, get_value(sc, d.key, label)) if applies else None
+                if applies:
+                    sc = set_value(sc, d.key, value, label)
+                row[d.key] = _cell(value)
+        row.update(_simulate(sc))
+    except (ValueError, TypeError) as exc:  # an unreachable start, a bad value: a refused row
+        row.update(status="refused", message=f"{type(exc).__name__}: {exc}", samples=0)
+    except Exception as exc:  # noqa: BLE001 - a study never loses a row
+        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})",
+                   samples=0)
+    for m in METRICS:
+        row.setdefault(m, math.nan)
+    return row
+
+
+def evaluate_units(spec_json: str, units: list) -> list[dict]:
+    """Run a chunk of units on a worker; returns their rows in order (the task every executor runs)."""
+    spec = _spec_from_json(spec_json)
+    return [run_unit(spec, u) for u in units]
+
+
+_SPECS: dict = {}
+
+
+def _spec_from_json(spec_json: str) -> StudySpec:
+    if spec_json not in _SPECS:
+        _SPECS.clear()
+        _SPECS[spec_json] = parse_study(json.loads(spec_json))
+    return _SPECS[spec_json]
+
+
+# ---- chunks ----------------------------------------------------------------
+
+
+def default_chunk(spec: StudySpec, n_items: int) -> int:
+    """Samples per task: the spec's ``chunk_size``, else about 64 tasks of at most 100 samples."""
+    if spec.chunk_size:
+        return spec.chunk_size
+    return max(1, min(100, math.ceil(n_items / 64)))
+
+
+def plan_chunks(spec: StudySpec) -> list[tuple[str, list]]:
+    """The chunks of a grid or ensemble study: (key, units), fixed by the spec alone."""
+    phase = "grid" if spec.kind == "grid" else "ensemble"
+    pairs = [(ci, sid) for ci in range(len(spec.grid_cells())) for sid in range(spec.samples)]
+    size = default_chunk(spec, len(pairs))
+    out = []
+    for k in range(0, len(pairs), size):
+        units = [(phase, ci, sid, label, -1, None) for ci, sid in pairs[k : k + size] for label in spec.controllers]
+        out.append((f"{k // size:06d}", units))
+    return out
+
+
+# ---- executors -------------------------------------------------------------
+
+
+class _Inline:
+    """Runs each task when its result is asked for, in this process."""
+
+    name = "inline"
+
+    def map_unordered(self, fn, args_list):
+        for i, args in enumerate(args_list):
+            yield i, fn(*args)
+
+    def close(self):
+        pass
+
+
+class _Pool:
+    """A plain process pool (concurrent.futures), for comparison with Dask."""
+
+    name = "processes"
+
+    def __init__(self, workers):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        self.futures = []
+
+    def map_unordered(self, fn, args_list):
+        from concurrent.futures import as_completed
+
+        futs = {self.ex.submit(fn, *a): i for i, a in enumerate(args_list)}
+        self.futures = list(futs)
+        for f in as_completed(futs):
+            yield futs[f], f.result()
+
+    def close(self):
+        for f in self.futures:
+            f.cancel()
+        self.ex.shutdown(wait=True, cancel_futures=True)
+
+
+class _Dask:
+    """A dask.distributed client: on a local cluster par4 starts and stops, or on ``scheduler``."""
+
+    name = "dask"
+
+    def __init__(self, workers=None, scheduler=None):
+        from dask.distributed import Client, LocalCluster
+
+        self.cluster = None
+        if scheduler:
+            try:
+                self.client = Client(scheduler, timeout=30)
+            except OSError as exc:
+                raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
+        else:
+            n = workers or os.cpu_count() or 1
+            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                                        silence_logs=logging.ERROR)
+            self.client = Client(self.cluster)
+        self.futures = []
+
+    def map_unordered(self, fn, args_list):
+        from dask.distributed import as_completed
+
+        futs = [self.client.submit(fn, *a, pure=False) for a in args_list]
+        index = {f.key: i for i, f in enumerate(futs)}
+        self.futures = futs
+        for f in as_completed(futs):
+            res = f.result()
+            yield index[f.key], res
+            f.release()
+
+    def close(self):
+        try:
+            if self.futures:
+                self.client.cancel(self.futures)
+        except Exception:  # noqa: BLE001 - closing anyway
+            pass
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None):
+    """An executor: ``dask`` (local cluster of ``workers`` processes, or ``scheduler``), ``processes``, ``inline``."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers = {workers!r}: expected an integer >= 1")
+    if kind == "dask":
+        return _Dask(workers, scheduler)
+    if scheduler:
+        raise ConfigError(f"scheduler = {scheduler!r}: only the dask executor takes a scheduler")
+    if kind == "processes":
+        return _Pool(workers or os.cpu_count() or 1)
+    if kind == "inline":
+        return _Inline()
+    raise ConfigError(f"executor = {kind!r}: choose one of {', '.join(EXECUTORS)}")
+
+
+def run_chunks(executor, store: StudyStore, spec: StudySpec, phase: str, chunks: list, progress=None,
+               on_chunk: Callable | None = None) -> dict:
+    """Run the chunks not yet stored, writing each as it finishes; returns {key: rows} of those run."""
+    done = store.done(phase)
+    todo = [(k, u) for k, u in chunks if k not in done]
+    out = {}
+    if not todo:
+        return out
+    sj = spec.to_json()
+    for i, rows in executor.map_unordered(evaluate_units, [(sj, u) for _, u in todo]):
+        key = todo[i][0]
+        store.write_chunk(phase, key, rows)
+        out[key] = rows
+        if progress is not None:
+            progress.update(r["status"] for r in rows)
+        if on_chunk is not None:
+            on_chunk(phase, key, rows)
+    return out
+
+
+# ---- the study -------------------------------------------------------------
+
+
+def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: int | None = None,
+              workers: int | None = None, scheduler: str | None = None, resume: bool = False, quiet: bool = True,
+              executor: str = "dask", on_chunk: Callable | None = None, progress_stream=None) -> Path:
+    """Run a study and store its rows under ``out``; returns the directory.
+
+    Parameters
+    ----------
+    spec : StudySpec, path of a spec TOML file, or a dict of its tables
+    out : str or Path
+        Output directory (see :mod:`par4.studies.storage`).
+    samples : int, optional
+        Override the size: the ensemble size, or a tuning study's trials per controller.
+    workers : int, optional
+        Processes of the local cluster (default: all cores).
+    scheduler : str, optional
+        Address of an existing Dask scheduler (``tcp://host:port``), instead of a local cluster.
+    resume : bool
+        Continue the study already in ``out``: finished chunks are kept, the others run.
+    quiet : bool
+        No progress output.
+    executor : str
+        ``dask`` (default), ``processes`` (a plain process pool) or ``inline`` (this process).
+    on_chunk : callable, optional
+        Called as ``on_chunk(phase, key, rows)`` after each chunk is stored.
+    progress_stream : file, optional
+        Where progress goes (stderr).
+
+    Raises
+    ------
+    StudyInterrupted
+        On Ctrl-C, after the finished chunks are stored and the cluster stopped.
+    ConfigError
+        For a bad spec, or an output directory that holds another study.
+    """
+    from par4.studies.progress import Progress
+
+    if isinstance(spec, (str, Path)):
+        spec = load_study(spec)
+    elif isinstance(spec, dict):
+        spec = parse_study(spec)
+    spec = spec.with_samples(samples)
+    store = StudyStore(out)
+    store.open(spec, resume=resume)
+    if spec.kind == "tune":
+        from par4.studies.tune import run_tune
+
+        return run_tune(spec, store, workers=workers, scheduler=scheduler, quiet=quiet, executor=executor,
+                        on_chunk=on_chunk, progress_stream=progress_stream)
+    chunks = plan_chunks(spec)
+    done = store.done(chunks[0][1][0][0])
+    total = sum(len(u) for _, u in chunks)
+    already = sum(len(u) for k, u in chunks if k in done)
+    progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
+    ex = None
+    try:
+        if already < total:
+            ex = make_executor(executor, workers=workers, scheduler=scheduler)
+            run_chunks(ex, store, spec, chunks[0][1][0][0], chunks, progress, on_chunk)
+    except KeyboardInterrupt:
+        progress.close()
+        if ex is not None:
+            ex.close()
+            ex = None
+        stored = sum(len(u) for k, u in chunks if k in store.done(chunks[0][1][0][0]))
+        raise StudyInterrupted(stored, total, store.dir) from None
+    finally:
+        if ex is not None:
+            ex.close()
+    progress.close()
+    return store.dir

@@ -1,0 +1,403 @@
+"""Study specs: a grid, an ensemble (Monte Carlo) or a tuning campaign, as a TOML file or a dict.
+
+A study is a pure function of its spec and seed.  A spec file looks like::
+
+    [study]
+    kind = "ensemble"                 # grid | ensemble | tune
+    name = "nudged starts"
+    seed = 1
+    samples = 100                     # ensemble size (par4 study run --samples overrides)
+    controllers = ["apd", "anpd", "nanpd"]   # every controller runs on the same samples (paired)
+    metrics = ["rmse", "rmse_xz", "peak_torque", "saturated_fraction"]   # what the report shows
+    chunk_size = 20                   # samples per task (default: about 64 tasks, at most 100 samples)
+
+    [scenario]                        # the base scenario: the tables of a scenario file
+    file = "base.toml"                # optional, relative to the spec; the tables below override it
+    [scenario.simulation]
+    start = [-0.145, 0.0, -0.53]
+    [scenario.controllers.anpd-literal]   # a labelled variant: its type and gain overrides
+    controller = "anpd"
+    preset = "paper-literal"
+
+    [distributions."simulation.start[0]"]   # see par4.studies.distributions
+    dist = "uniform"
+    low = -1e-9
+    high = 1e-9
+    mode = "offset"
+
+    [grid]                            # kind = "grid": the Cartesian product (x samples, if any)
+    "controller.kp" = [1e4, 2e4]
+
+    [tune]                            # kind = "tune": see par4.studies.tune
+    sampler = "cmaes"
+
+Scenario keys (grid axes, distributions, tuned gains) are those of
+:func:`par4.studies.batch.apply_change` (``controller.<gain>``,
+``robot.<field>``, ``trajectory.<field>``, ``simulation.<setting>``), plus
+``mujoco.<option>``, ``controllers.<label>.<gain>`` (one controller of the
+study only) and ``KEY[i]`` for one element of a vector (``simulation.start[1]``).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import re
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from par4.errors import ConfigError, read_toml
+from par4.studies.distributions import Distribution, parse_distribution
+
+__all__ = ["StudySpec", "KINDS", "METRICS", "load_study", "parse_study", "get_value", "set_value"]
+
+#: Kinds of study.
+KINDS = ("grid", "ensemble", "tune")
+#: Metric columns of a study row (vectors split per axis / motor).
+METRICS = ("rmse", "rmse_xz", "rmse_x", "rmse_y", "rmse_z", "iae_x", "iae_y", "iae_z", "ise_x", "ise_y", "ise_z",
+           "max_abs_error_x", "max_abs_error_y", "max_abs_error_z", "peak_torque", "rms_torque_1", "rms_torque_2",
+           "rms_torque_3", "rms_torque_4", "saturated_fraction")
+DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
+
+_STUDY_KEYS = {"kind", "name", "seed", "samples", "controllers", "metrics", "chunk_size", "bootstrap"}
+_TOP = {"study", "scenario", "distributions", "grid", "tune"}
+_SCENARIO_KEYS = {"file", "robot", "trajectory", "simulation", "controllers", "mujoco"}
+_INDEX = re.compile(r"^(.*)\[(\d+)\]$")
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """A checked study spec.
+
+    Parameters
+    ----------
+    kind : str
+        ``grid``, ``ensemble`` or ``tune``.
+    name : str
+        A label for reports.
+    seed : int
+        The study seed; every sample's draws come from it and the sample id.
+    samples : int
+        Ensemble size (per grid cell for a grid; the size of the final
+        comparison ensemble for a tuning study).
+    controllers : tuple of str
+        Controller labels, each run on every sample (paired).
+    metrics : tuple of str
+        Metrics the report shows.
+    chunk_size : int or None
+        Samples per task; None picks one from the study size.
+    bootstrap : int
+        Bootstrap resamples of the report's intervals.
+    scenario : dict
+        The base scenario's tables (a scenario file's ``file`` already merged in).
+    distributions : tuple of Distribution
+    grid : dict
+        Axis key -> list of values.
+    tune : dict
+        The ``[tune]`` table (see :mod:`par4.studies.tune`).
+    """
+
+    kind: str = "ensemble"
+    name: str = "study"
+    seed: int = 0
+    samples: int = 1
+    controllers: tuple = ("anpd",)
+    metrics: tuple = DEFAULT_METRICS
+    chunk_size: int | None = None
+    bootstrap: int = 2000
+    scenario: dict = field(default_factory=dict)
+    distributions: tuple = ()
+    grid: dict = field(default_factory=dict)
+    tune: dict = field(default_factory=dict)
+
+    # ---- identity ------------------------------------------------------
+
+    def to_dict(self) -> dict:
+        """The spec as plain data (what ``study.json`` stores, and what workers rebuild it from)."""
+        study = {"kind": self.kind, "name": self.name, "seed": self.seed, "samples": self.samples,
+                 "controllers": list(self.controllers), "metrics": list(self.metrics), "bootstrap": self.bootstrap}
+        if self.chunk_size is not None:
+            study["chunk_size"] = self.chunk_size
+        d: dict[str, Any] = {"study": study, "scenario": copy.deepcopy(self.scenario)}
+        if self.distributions:
+            d["distributions"] = {x.key: {"dist": x.dist, "mode": x.mode, **x.params} for x in self.distributions}
+        if self.grid:
+            d["grid"] = copy.deepcopy(self.grid)
+        if self.tune:
+            d["tune"] = copy.deepcopy(self.tune)
+        return d
+
+    def to_json(self) -> str:
+        """Canonical JSON of :meth:`to_dict` (sorted keys)."""
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    def digest(self) -> str:
+        """SHA-256 of the canonical JSON: two specs with the same digest give the same study."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()
+
+    def with_samples(self, n: int | None) -> "StudySpec":
+        """The spec with another size (``--samples``): ensemble size, or trials per controller for tune."""
+        if n is None:
+            return self
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"samples = {n!r}: expected an integer >= 1")
+        if self.kind == "tune":
+            return replace(self, tune={**self.tune, "trials": n})
+        return replace(self, samples=n)
+
+    # ---- scenarios -----------------------------------------------------
+
+    def controller_def(self, label: str) -> tuple[str, dict]:
+        """(registered name, gain overrides) of a controller label."""
+        table = dict(self.scenario.get("controllers", {}).get(label, {}))
+        name = table.pop("controller", label)
+        return name, table
+
+    def base_scenario(self, label: str):
+        """The base scenario with the controller of ``label``."""
+        return _base_scenario(self.to_json(), label)
+
+    def grid_cells(self) -> list[dict]:
+        """The grid's cells (one empty cell when there is no grid), axes in file order."""
+        if not self.grid:
+            return [{}]
+        import itertools
+
+        keys = list(self.grid)
+        return [dict(zip(keys, vals)) for vals in itertools.product(*(self.grid[k] for k in keys))]
+
+
+_CACHE: dict = {}
+
+
+def _base_scenario(spec_json: str, label: str):
+    key = (spec_json, label)
+    if key not in _CACHE:
+        if len(_CACHE) > 64:
+            _CACHE.clear()
+        spec = parse_study(json.loads(spec_json))
+        _CACHE[key] = _build_scenario(spec.scenario, label)
+    return _CACHE[key]
+
+
+def _build_scenario(tables: dict, label: str):
+    from par4.control import make_controller
+    from par4.model.robot import Robot
+    from par4.plants.mujoco import MujocoOptions
+    from par4.simulation.scenario import Scenario, Settings
+    from par4.trajectories import make_trajectory
+
+    robot = Robot.from_dict(tables.get("robot", {}), "scenario.robot")
+    traj = dict(tables.get("trajectory", {}))
+    trajectory = make_trajectory(traj.pop("name", "sinusoid"), traj)
+    sim = dict(tables.get("simulation", {}))
+    known = {f.name for f in fields(Settings)}
+    for k in sim:
+        if k not in known:
+            raise ConfigError(f"scenario.simulation.{k}: unknown key; accepted: {', '.join(sorted(known))}")
+    if sim.get("start") is not None:
+        sim["start"] = tuple(sim["start"])
+    settings = Settings(**sim)
+    ctable = dict(tables.get("controllers", {}).get(label, {}))
+    name = ctable.pop("controller", label)
+    controller = make_controller(name, ctable)
+    mujoco = MujocoOptions.from_dict(tables.get("mujoco", {}), "scenario.mujoco")
+    return Scenario(robot=robot, trajectory=trajectory, controller=controller, settings=settings, mujoco=mujoco)
+
+
+# ---- keys ------------------------------------------------------------------
+
+
+def _split(key: str):
+    m = _INDEX.match(key)
+    return (m.group(1), int(m.group(2))) if m else (key, None)
+
+
+def get_value(sc, key: str, label: str | None = None):
+    """The value of a scenario key (``KEY[i]`` gives one element); None where it has none."""
+    base, idx = _split(key)
+    head, _, tail = base.partition(".")
+    if head == "controllers":
+        _, _, gain = tail.partition(".")
+        base, head, tail = f"controller.{gain}", "controller", gain
+    if head == "controller" and tail:
+        v = getattr(sc.controller.gains, tail, None)
+    elif head == "controller":
+        v = sc.controller.name
+    elif head == "robot":
+        v = getattr(sc.robot, tail, None)
+    elif head == "trajectory":
+        v = getattr(sc.trajectory, tail, None)
+    elif head == "mujoco":
+        v = getattr(sc.mujoco, tail, None)
+    else:
+        v = getattr(sc.settings, tail if head == "simulation" else base, None)
+    if idx is not None and v is not None:
+        v = v[idx]
+    return v
+
+
+def set_value(sc, key: str, value, label: str | None = None):
+    """The scenario with a key set; ``controllers.<label>.<gain>`` applies to that label only."""
+    from par4.studies.batch import apply_change
+
+    base, idx = _split(key)
+    head, _, tail = base.partition(".")
+    if head == "controllers":
+        lab, _, gain = tail.partition(".")
+        if lab != label:
+            return sc
+        base, head, tail = f"controller.{gain}", "controller", gain
+    if idx is not None:
+        cur = get_value(sc, base)
+        if cur is None:
+            raise ConfigError(f"{key}: {base} has no value to take element {idx} of")
+        cur = list(np.broadcast_to(np.asarray(cur, dtype=float), (max(3, idx + 1),)) if np.ndim(cur) == 0 else cur)
+        if idx >= len(cur):
+            raise ConfigError(f"{key}: {base} has {len(cur)} elements")
+        cur[idx] = value
+        value = tuple(float(v) for v in cur)
+    if head == "mujoco":
+        known = {f.name for f in fields(sc.mujoco)}
+        if tail not in known:
+            raise ConfigError(f"{key}: unknown MuJoCo option; accepted: {', '.join(sorted(known))}")
+        return replace(sc, mujoco=replace(sc.mujoco, **{tail: value}))
+    return apply_change(sc, base, value)
+
+
+# ---- parsing ---------------------------------------------------------------
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = copy.deepcopy(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def _int(where, v, lo=0):
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ConfigError(f"{where} = {v!r}: expected an integer >= {lo}")
+    return v
+
+
+def parse_study(data: dict, where: Path | None = None) -> StudySpec:
+    """Check a spec given as a dict (a parsed TOML file) and build its :class:`StudySpec`.
+
+    Parameters
+    ----------
+    data : dict
+        The spec's tables.
+    where : Path, optional
+        The spec file's folder, against which ``scenario.file`` is resolved.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(f"study spec = {data!r}: expected tables [study], [scenario], ...")
+    for k in data:
+        if k not in _TOP:
+            raise ConfigError(f"{k}: unknown table of the study spec; accepted: {', '.join(sorted(_TOP))}")
+    st = dict(data.get("study", {}))
+    for k in st:
+        if k not in _STUDY_KEYS:
+            raise ConfigError(f"study.{k}: unknown key; accepted: {', '.join(sorted(_STUDY_KEYS))}")
+    kind = st.get("kind", "ensemble")
+    if kind not in KINDS:
+        raise ConfigError(f"study.kind = {kind!r}: choose one of {', '.join(KINDS)}")
+    seed = _int("study.seed", st.get("seed", 0))
+    samples = _int("study.samples", st.get("samples", 1 if kind == "grid" else 100), 1)
+    chunk = st.get("chunk_size")
+    if chunk is not None:
+        chunk = _int("study.chunk_size", chunk, 1)
+    boot = _int("study.bootstrap", st.get("bootstrap", 2000), 100)
+    metrics = st.get("metrics", list(DEFAULT_METRICS))
+    if not isinstance(metrics, list) or not metrics:
+        raise ConfigError(f"study.metrics = {metrics!r}: expected a non-empty list; accepted: {', '.join(METRICS)}")
+    for m in metrics:
+        if m not in METRICS:
+            raise ConfigError(f"study.metrics: {m!r} is unknown; accepted: {', '.join(METRICS)}")
+
+    sc = dict(data.get("scenario", {}))
+    for k in sc:
+        if k not in _SCENARIO_KEYS:
+            raise ConfigError(f"scenario.{k}: unknown key; accepted: {', '.join(sorted(_SCENARIO_KEYS))}")
+    if "file" in sc:
+        p = Path(sc.pop("file"))
+        if not p.is_absolute() and where is not None:
+            p = where / p
+        raw = read_toml(p, "scenario")
+        raw = {k: v for k, v in raw.items() if k in _SCENARIO_KEYS}
+        sc = _merge(raw, sc)
+    ctables = sc.get("controllers", {})
+    if not isinstance(ctables, dict) or not all(isinstance(v, dict) for v in ctables.values()):
+        raise ConfigError(f"scenario.controllers = {ctables!r}: expected tables [scenario.controllers.LABEL]")
+
+    default_ctrl = ["apd", "anpd", "nanpd"] if kind != "grid" else ["anpd"]
+    controllers = st.get("controllers", default_ctrl)
+    if isinstance(controllers, str):
+        controllers = [controllers]
+    if not isinstance(controllers, list) or not controllers or not all(isinstance(c, str) for c in controllers):
+        raise ConfigError(f"study.controllers = {controllers!r}: expected a non-empty list of controller names")
+    if len(set(controllers)) != len(controllers):
+        raise ConfigError(f"study.controllers = {controllers!r}: a label appears twice")
+
+    dists = data.get("distributions", {})
+    if not isinstance(dists, dict):
+        raise ConfigError(f"distributions = {dists!r}: expected tables [distributions.\"KEY\"]")
+    dist_objs = tuple(parse_distribution(k, v) for k, v in dists.items())
+
+    grid = data.get("grid", {})
+    if grid and kind != "grid":
+        raise ConfigError(f"grid: only a study of kind 'grid' has one (study.kind = {kind!r})")
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
+        if k == "controller":
+            raise ConfigError("grid.controller: list the controllers in study.controllers instead")
+    tune = data.get("tune", {})
+    if tune and kind != "tune":
+        raise ConfigError(f"tune: only a study of kind 'tune' has one (study.kind = {kind!r})")
+    spec = StudySpec(kind=kind, name=str(st.get("name", "study")), seed=seed, samples=samples,
+                     controllers=tuple(controllers), metrics=tuple(metrics), chunk_size=chunk, bootstrap=boot,
+                     scenario=sc, distributions=dist_objs, grid=dict(grid), tune=dict(tune))
+    if kind == "tune":
+        from par4.studies.tune import check_tune
+
+        spec = replace(spec, tune=check_tune(spec))
+    _check_keys(spec)
+    return spec
+
+
+def _check_keys(spec: StudySpec) -> None:
+    """Build every controller's base scenario and apply each key once, so that bad keys fail before any run."""
+    for label in spec.controllers:
+        sc = _build_scenario(spec.scenario, label)
+        for d in spec.distributions:
+            base = get_value(sc, d.key, label)
+            try:
+                set_value(sc, d.key, d.value(d.draw(np.random.default_rng(0)), base), label)
+            except ConfigError as exc:
+                raise ConfigError(f"distributions.{d.key}: {exc}") from None
+            except (TypeError, ValueError) as exc:
+                raise ConfigError(f"distributions.{d.key}: {type(exc).__name__}: {exc}") from None
+        for k, vals in spec.grid.items():
+            try:
+                set_value(sc, k, tuple(vals[0]) if isinstance(vals[0], list) else vals[0], label)
+            except ConfigError as exc:
+                raise ConfigError(f"grid.{k}: {exc}") from None
+
+
+def load_study(path: str | Path) -> StudySpec:
+    """Read and check a study spec TOML file."""
+    p = Path(path)
+    return parse_study(read_toml(p, "study spec"), p.parent)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

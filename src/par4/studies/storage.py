@@ -1,0 +1,155 @@
+"""A study's output directory: its spec, a Parquet dataset of rows appended per finished chunk, optuna's storage.
+
+Layout::
+
+    DIR/study.json              the spec (as plain data), its digest, the par4 version
+    DIR/rows/<phase>-<k>.parquet one file per finished chunk of runs, written atomically
+    DIR/optuna.journal          tuning state (kind = "tune"), optuna's JournalFileStorage
+    DIR/best/<controller>.toml  tuned gains as scenario files (kind = "tune")
+
+A chunk's file appears (by an atomic rename) only once every run of the chunk
+has finished, so an interrupted study keeps every chunk it finished and
+``--resume`` redoes only the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from par4.errors import ConfigError
+
+__all__ = ["StudyStore", "load", "PHASES"]
+
+#: Phases of a study's rows, in the order :func:`load` sorts them.
+PHASES = ("ensemble", "grid", "tune", "evaluate")
+
+
+class StudyStore:
+    """The files of one study.
+
+    Parameters
+    ----------
+    directory : str or Path
+        The output directory.
+    """
+
+    def __init__(self, directory: str | Path):
+        self.dir = Path(directory)
+        self.rows_dir = self.dir / "rows"
+
+    @property
+    def spec_path(self) -> Path:
+        return self.dir / "study.json"
+
+    def exists(self) -> bool:
+        """Whether the directory already holds a study."""
+        return self.spec_path.exists()
+
+    def read_spec(self) -> dict:
+        """The stored ``study.json``."""
+        return json.loads(self.spec_path.read_text())
+
+    def open(self, spec, *, resume: bool) -> None:
+        """Create the study's files, or check that a resumed study has the same spec.
+
+        Raises
+        ------
+        ConfigError
+            If the directory holds a study and ``resume`` is False, or holds
+            another study (a different spec digest) and ``resume`` is True.
+        """
+        from par4 import __version__
+
+        if self.exists():
+            stored = self.read_spec()
+            if not resume:
+                raise ConfigError(f"--out {str(self.dir)!r}: the directory already holds a study "
+                                  f"({stored.get('spec', {}).get('study', {}).get('name')!r}); "
+                                  "pass --resume to continue it, or choose another directory")
+            if stored.get("digest") != spec.digest():
+                raise ConfigError(f"--resume {str(self.dir)!r}: the directory holds another study (spec digest "
+                                  f"{stored.get('digest', '?')[:12]}, this spec {spec.digest()[:12]}); "
+                                  "resume with the same spec and --samples")
+        else:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            _atomic_write(self.spec_path, json.dumps({"par4_version": __version__, "digest": spec.digest(),
+                                                      "spec": spec.to_dict()}, indent=1).encode())
+        self.rows_dir.mkdir(exist_ok=True)
+
+    def chunk_path(self, phase: str, key: str) -> Path:
+        return self.rows_dir / f"{phase}-{key}.parquet"
+
+    def done(self, phase: str) -> set[str]:
+        """Keys of the finished chunks of a phase."""
+        if not self.rows_dir.exists():
+            return set()
+        n = len(phase) + 1
+        return {p.stem[n:] for p in self.rows_dir.glob(f"{phase}-*.parquet")}
+
+    def write_chunk(self, phase: str, key: str, rows: list[dict]) -> Path:
+        """Write one finished chunk's rows (atomically: a temporary file, then a rename)."""
+        import pandas as pd
+
+        path = self.chunk_path(phase, key)
+        df = pd.DataFrame(rows)
+        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        df.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+        return path
+
+    def read_phase(self, phase: str):
+        """The rows of one phase as a DataFrame (empty if none)."""
+        import pandas as pd
+
+        files = sorted(self.rows_dir.glob(f"{phase}-*.parquet")) if self.rows_dir.exists() else []
+        frames = [pd.read_parquet(f) for f in files]
+        frames = [f for f in frames if len(f)]
+        if not frames:
+            return pd.DataFrame()
+        return pd.concat(frames, ignore_index=True)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def load(directory: str | Path):
+    """A study's rows as a pandas DataFrame, in a fixed order whatever the order the runs finished in.
+
+    Parameters
+    ----------
+    directory : str or Path
+        A study's output directory (``par4 study run ... --out DIR``).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per run: ``phase`` (ensemble, grid, tune or evaluate),
+        ``cell`` (grid cell), ``sample_id``, ``controller``, ``trial``
+        (tuning), the inputs (one column per grid axis, distribution key and
+        tuned gain), ``status``, ``message``, ``samples`` and the metrics.
+        Sorted by phase, trial, cell, sample id and the spec's controller order.
+    """
+    import pandas as pd
+
+    store = StudyStore(directory)
+    if not store.exists():
+        raise ConfigError(f"study directory {str(directory)!r}: no study.json there (not a study's --out)")
+    spec = store.read_spec()["spec"]
+    order = {c: i for i, c in enumerate(spec["study"]["controllers"])}
+    frames = [store.read_phase(p) for p in PHASES]
+    frames = [f for f in frames if len(f)]
+    if not frames:
+        return pd.DataFrame(columns=["phase", "cell", "sample_id", "controller", "status", "message"])
+    df = pd.concat(frames, ignore_index=True)
+    df["_p"] = df["phase"].map({p: i for i, p in enumerate(PHASES)})
+    df["_c"] = df["controller"].map(order).fillna(len(order))
+    if "trial" not in df:
+        df["trial"] = -1
+    df["trial"] = df["trial"].fillna(-1).astype("int64")
+    df = df.sort_values(["_p", "trial", "cell", "sample_id", "_c"], kind="stable").drop(columns=["_p", "_c"])
+    return df.reset_index(drop=True)
