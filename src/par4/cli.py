@@ -341,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(func=_reproduce)
 
+    from par4.studies.cli import add_commands as _add_study_commands
+
+    _add_study_commands(sub)  # par4 study run | report
     return p
 
 

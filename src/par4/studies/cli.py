@@ -1,0 +1,61 @@
+"""``par4 study``: run a study spec on Dask, and report its statistics.
+
+::
+
+    par4 study run SPEC.toml --out DIR [--samples N] [--workers N | --scheduler ADDRESS] [--resume] [--quiet]
+    par4 study report DIR [--json]
+
+Registered by :func:`add_commands` on the ``par4`` parser.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+__all__ = ["add_commands", "study_run", "study_report"]
+
+
+def study_run(args) -> int:
+    """``par4 study run``: 0 when done, 130 when interrupted (every finished chunk kept)."""
+    from par4.studies.runner import StudyInterrupted, run_study
+
+    if args.workers is not None and args.scheduler:
+        raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
+    try:
+        out = run_study(args.spec, args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler,
+                        resume=args.resume, quiet=args.quiet)
+    except StudyInterrupted as exc:
+        print(f"par4 study run: {exc}", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print(f"wrote {out}/ (study.json, rows/*.parquet); par4 study report {out}", file=sys.stderr)
+    return 0
+
+
+def study_report(args) -> int:
+    """``par4 study report``: the statistics of a study's rows, as text or JSON."""
+    from par4.studies.report import report
+
+    data, text = report(args.dir)
+    print(json.dumps(data, allow_nan=True) if args.json else text)
+    return 0
+
+
+def add_commands(subparsers) -> None:
+    """Add ``study run`` and ``study report`` to the ``par4`` sub-command parsers."""
+    sp = subparsers.add_parser("study", help="grids, ensembles and tuning campaigns on Dask, with statistics")
+    sub = sp.add_subparsers(dest="study_command", required=True)
+    r = sub.add_parser("run", help="run a study spec (TOML); rows stream to DIR/rows/*.parquet")
+    r.add_argument("spec", help="study spec TOML file (see par4.studies.spec)")
+    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--samples", type=int, default=None, help="ensemble size (tune: trials per controller)")
+    r.add_argument("--workers", type=int, default=None, help="processes of the local Dask cluster (all cores)")
+    r.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT")
+    r.add_argument("--resume", action="store_true", help="continue the study in --out, keeping finished runs")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=study_run)
+    p = sub.add_parser("report", help="statistics of a study: intervals, paired win rates, verdicts")
+    p.add_argument("dir", help="a study's output directory")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=study_report)

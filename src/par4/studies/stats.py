@@ -1,0 +1,273 @@
+"""Statistics that decide comparisons: summaries with bootstrap intervals, paired win rates, verdicts.
+
+For a metric of one controller over an ensemble: the mean, median and
+standard deviation, and percentile-bootstrap 95 % intervals of the mean and
+the median.  For two controllers run on the same samples (paired), lower
+being better:
+
+- the win rate of A over B, the fraction of samples where A's metric is below
+  B's (a tie counts one half; a completed run beats one that stopped early,
+  two stopped runs tie), with its Wilson score interval;
+- the median paired improvement, median(B - A) over the samples where both
+  completed, in the metric's unit and in percent of B (100 (B - A) / B, the
+  papers' improvement), each with a bootstrap interval;
+- a verdict: "A better" when the win rate's interval lies above 1/2 and the
+  improvement's interval above 0, "B better" when both lie on the other side,
+  and "not distinguishable" otherwise: when an interval contains no difference.
+
+Every bootstrap is seeded, so a report is a pure function of its rows.
+"""
+
+from __future__ import annotations
+
+import math
+from statistics import NormalDist
+
+import numpy as np
+
+__all__ = ["bootstrap_ci", "summarize", "wilson_interval", "paired_comparison", "study_statistics",
+           "format_statistics", "VERDICTS"]
+
+#: Verdicts of a paired comparison.
+VERDICTS = ("A better", "B better", "not distinguishable")
+
+_BLOCK = 4_000_000  # resampled values per block of the bootstrap
+
+
+def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float = 0.95,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile-bootstrap interval of a sample's mean or median.
+
+    Parameters
+    ----------
+    x : array_like
+        The sample (NaNs are dropped).
+    stat : str
+        ``mean`` or ``median``.
+    n_boot : int
+        Resamples.
+    confidence : float
+        Coverage of the interval (0.95).
+    seed : int
+        Seed of the resampling.
+
+    Returns
+    -------
+    (low, high); (nan, nan) for an empty sample, (x, x) for one value.
+    """
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return (math.nan, math.nan)
+    if n == 1 or np.all(x == x[0]):
+        return (float(x[0]), float(x[0]))
+    fn = {"mean": np.mean, "median": np.median}[stat]
+    rng = np.random.default_rng(seed)
+    per = max(1, _BLOCK // n)
+    vals = []
+    left = n_boot
+    while left > 0:
+        b = min(per, left)
+        idx = rng.integers(0, n, size=(b, n))
+        vals.append(fn(x[idx], axis=1))
+        left -= b
+    v = np.concatenate(vals)
+    a = (1.0 - confidence) / 2
+    lo, hi = np.quantile(v, [a, 1 - a])
+    return (float(lo), float(hi))
+
+
+def summarize(x, *, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
+    """n, mean, median, std (ddof = 1), and bootstrap intervals of the mean and the median."""
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        nan = math.nan
+        return {"n": 0, "mean": nan, "median": nan, "std": nan, "mean_ci": [nan, nan], "median_ci": [nan, nan]}
+    return {
+        "n": int(n),
+        "mean": float(np.mean(x)),
+        "median": float(np.median(x)),
+        "std": float(np.std(x, ddof=1)) if n > 1 else 0.0,
+        "mean_ci": list(bootstrap_ci(x, "mean", n_boot=n_boot, confidence=confidence, seed=seed)),
+        "median_ci": list(bootstrap_ci(x, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1)),
+    }
+
+
+def wilson_interval(wins: float, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a proportion wins / n (wins may count ties as halves)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = wins / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def paired_comparison(a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confidence: float = 0.95,
+                      seed: int = 0) -> dict:
+    """Compare A and B on the same samples, lower being better (see the module's notes).
+
+    Parameters
+    ----------
+    a, b : array_like
+        The metric of A and of B, sample by sample.
+    ok_a, ok_b : array_like of bool, optional
+        Whether each run completed (default: all did).
+
+    Returns
+    -------
+    dict
+        ``n``, ``n_both_completed``, ``win_rate``, ``win_rate_ci``,
+        ``median_improvement``, ``median_improvement_ci`` (B - A),
+        ``median_improvement_pct``, ``median_improvement_pct_ci``, ``verdict``.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        raise ValueError(f"paired samples of different sizes: {a.shape} and {b.shape}")
+    ok_a = np.isfinite(a) if ok_a is None else np.asarray(ok_a, dtype=bool) & np.isfinite(a)
+    ok_b = np.isfinite(b) if ok_b is None else np.asarray(ok_b, dtype=bool) & np.isfinite(b)
+    n = len(a)
+    both = ok_a & ok_b
+    wins = np.where(both, np.where(a < b, 1.0, np.where(a == b, 0.5, 0.0)), 0.0)
+    wins = wins + np.where(ok_a & ~ok_b, 1.0, 0.0) + np.where(~ok_a & ~ok_b, 0.5, 0.0)
+    w = float(wins.sum())
+    rate = w / n if n else math.nan
+    rate_ci = wilson_interval(w, n, confidence)
+    d = (b - a)[both]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pct = (100.0 * (b - a) / b)[both]
+    pct = pct[np.isfinite(pct)]
+    med = float(np.median(d)) if len(d) else math.nan
+    med_ci = bootstrap_ci(d, "median", n_boot=n_boot, confidence=confidence, seed=seed)
+    medp = float(np.median(pct)) if len(pct) else math.nan
+    medp_ci = bootstrap_ci(pct, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1)
+    if rate_ci[0] > 0.5 and med_ci[0] > 0:
+        verdict = "A better"
+    elif rate_ci[1] < 0.5 and med_ci[1] < 0:
+        verdict = "B better"
+    else:
+        verdict = "not distinguishable"
+    return {"n": int(n), "n_both_completed": int(both.sum()), "win_rate": rate, "win_rate_ci": list(rate_ci),
+            "median_improvement": med, "median_improvement_ci": list(med_ci),
+            "median_improvement_pct": medp, "median_improvement_pct_ci": list(medp_ci), "verdict": verdict}
+
+
+# ---- a study's statistics --------------------------------------------------
+
+
+def _group_stats(df, controllers, metrics, n_boot, seed) -> dict:
+    out: dict = {"controllers": {}, "pairs": []}
+    for label in controllers:
+        sub = df[df["controller"] == label]
+        done = sub[sub["status"] == "completed"]
+        out["controllers"][label] = {
+            "runs": int(len(sub)),
+            "status": {str(k): int(v) for k, v in sub["status"].value_counts().sort_index().items()},
+            "metrics": {m: summarize(done[m].to_numpy(float), n_boot=n_boot, seed=seed) for m in metrics},
+        }
+    present = [c for c in controllers if (df["controller"] == c).any()]
+    for i, ca in enumerate(present):
+        for cb in present[i + 1 :]:
+            A = df[df["controller"] == ca].set_index("sample_id")
+            B = df[df["controller"] == cb].set_index("sample_id")
+            ids = A.index.intersection(B.index).sort_values()
+            A, B = A.loc[ids], B.loc[ids]
+            pair = {"a": ca, "b": cb, "metrics": {}}
+            for m in metrics:
+                pair["metrics"][m] = paired_comparison(
+                    A[m].to_numpy(float), B[m].to_numpy(float), (A["status"] == "completed").to_numpy(),
+                    (B["status"] == "completed").to_numpy(), n_boot=n_boot, seed=seed)
+            out["pairs"].append(pair)
+    return out
+
+
+def study_statistics(df, spec: dict, *, phase: str | None = None) -> dict:
+    """The statistics of a study's rows (from :func:`par4.studies.load`), as JSON-ready data.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The study's rows.
+    spec : dict
+        The stored spec (``study.json``'s ``spec``).
+    phase : str, optional
+        Only these rows (default: ``ensemble``/``grid``, or ``evaluate`` for a tuning study).
+
+    Returns
+    -------
+    dict
+        ``name``, ``kind``, ``runs``, ``metrics`` and ``groups``: one per grid
+        cell (one for an ensemble), each with its ``inputs``, per-controller
+        ``status`` counts and metric summaries, and the paired comparisons.
+    """
+    st = spec["study"]
+    kind = st["kind"]
+    if phase is None:
+        phase = {"grid": "grid", "ensemble": "ensemble", "tune": "evaluate"}[kind]
+    rows = df[df["phase"] == phase] if len(df) else df
+    controllers = [c for c in st["controllers"]]
+    metrics = list(st["metrics"])
+    n_boot = int(st.get("bootstrap", 2000))
+    seed = int(st.get("seed", 0))
+    out = {"name": st.get("name"), "kind": kind, "phase": phase, "runs": int(len(rows)), "metrics": metrics,
+           "groups": []}
+    if not len(rows):
+        return out
+    grid_keys = list(spec.get("grid", {}))
+    for ci, g in rows.groupby("cell", sort=True):
+        inputs = {k: _plain(g[k].iloc[0]) for k in grid_keys if k in g}
+        out["groups"].append({"cell": int(ci), "inputs": inputs,
+                              **_group_stats(g, controllers, metrics, n_boot, seed)})
+    return out
+
+
+def _plain(v):
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    return v
+
+
+def _g(x) -> str:
+    return "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
+
+
+def format_statistics(stats: dict) -> str:
+    """The statistics as text, one table per metric and one line per pair."""
+    lines = [f"study {stats['name']!r} ({stats['kind']}, {stats['phase']} rows): {stats['runs']} runs"]
+    for grp in stats["groups"]:
+        if grp["inputs"]:
+            lines.append("")
+            lines.append("cell " + str(grp["cell"]) + ": " + ", ".join(f"{k} = {v}" for k, v in grp["inputs"].items()))
+        lines.append("")
+        lines.append("status: " + "; ".join(
+            f"{c} " + ", ".join(f"{k} {v}" for k, v in d["status"].items()) for c, d in grp["controllers"].items()))
+        for m in stats["metrics"]:
+            lines.append("")
+            lines.append(f"{m} (completed runs)")
+            lines.append(f"  {'controller':<14} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
+                         f"{'95% CI of mean':>25} {'95% CI of median':>25}")
+            for c, d in grp["controllers"].items():
+                s = d["metrics"][m]
+                ci = f"[{_g(s['mean_ci'][0])}, {_g(s['mean_ci'][1])}]"
+                cm = f"[{_g(s['median_ci'][0])}, {_g(s['median_ci'][1])}]"
+                lines.append(f"  {c:<14} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
+                             f"{ci:>25} {cm:>25}")
+        if grp["pairs"]:
+            lines.append("")
+            lines.append("paired comparisons (A vs B on the same samples; lower is better)")
+            for p in grp["pairs"]:
+                for m, r in p["metrics"].items():
+                    v = r["verdict"].replace("A better", f"{p['a']} better").replace("B better", f"{p['b']} better")
+                    lines.append(
+                        f"  {p['a']} vs {p['b']}, {m}: {p['a']} lower in {100 * r['win_rate']:.1f} % "
+                        f"[{100 * r['win_rate_ci'][0]:.1f}, {100 * r['win_rate_ci'][1]:.1f}] of {r['n']}; "
+                        f"median improvement {_g(r['median_improvement'])} "
+                        f"[{_g(r['median_improvement_ci'][0])}, {_g(r['median_improvement_ci'][1])}], "
+                        f"{_g(r['median_improvement_pct'])} % [{_g(r['median_improvement_pct_ci'][0])}, "
+                        f"{_g(r['median_improvement_pct_ci'][1])}] -> {v}")
+    return "\n".join(lines)
