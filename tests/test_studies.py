@@ -1,0 +1,338 @@
+"""Studies: specs, distributions, statistics, storage with resume, Dask (local and a real scheduler), tuning."""
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from io import StringIO
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from par4.errors import ConfigError
+from par4.studies import load, run_study
+from par4.studies.distributions import sample_rng
+from par4.studies.progress import Progress
+from par4.studies.runner import StudyInterrupted, plan_chunks
+from par4.studies.spec import load_study, parse_study
+from par4.studies.stats import bootstrap_ci, paired_comparison, summarize, wilson_interval
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = ROOT / "examples" / "studies"
+
+
+def small_ensemble(samples=4, duration=0.1, **study):
+    """The shipped ensemble, shorter (the first 0.1 s already has the saturated transient)."""
+    return {
+        "study": {"kind": "ensemble", "name": "small", "seed": 3, "samples": samples,
+                  "controllers": ["apd", "anpd", "nanpd"], "chunk_size": 1, "bootstrap": 200, **study},
+        "scenario": {"simulation": {"duration": duration, "start": [-0.145, 0.0, -0.53]}},
+        "distributions": {
+            "simulation.start[0]": {"dist": "uniform", "low": -1e-9, "high": 1e-9, "mode": "offset"},
+            "simulation.start[1]": {"dist": "normal", "mean": 0.0, "std": 1e-9, "mode": "offset"},
+            "controller.kp": {"dist": "uniform", "low": -0.01, "high": 0.01, "mode": "relative"},
+        },
+    }
+
+
+def frames_equal(a, b):
+    pd.testing.assert_frame_equal(a.reset_index(drop=True), b.reset_index(drop=True), check_exact=True)
+
+
+# ---- statistics -------------------------------------------------------------
+
+
+def test_bootstrap_interval_covers_the_mean_of_a_known_sample():
+    rng = np.random.default_rng(0)
+    hits = 0
+    for i in range(200):
+        x = rng.normal(2.0, 1.0, size=40)
+        lo, hi = bootstrap_ci(x, n_boot=400, seed=i)
+        hits += lo <= 2.0 <= hi
+    assert 0.88 <= hits / 200 <= 0.99  # nominal 95 % (percentile bootstrap is a little narrow at n = 40)
+    x = rng.normal(0.0, 1.0, size=400)
+    lo, hi = bootstrap_ci(x, n_boot=2000, seed=1)
+    half = 1.96 * x.std(ddof=1) / math.sqrt(len(x))  # the normal-theory interval
+    assert lo < x.mean() < hi
+    assert abs((hi - lo) / 2 - half) < 0.1 * half
+
+
+def test_summary_of_a_known_sample():
+    s = summarize([1.0, 2.0, 3.0, 4.0, np.nan], n_boot=200)
+    assert s["n"] == 4 and s["mean"] == 2.5 and s["median"] == 2.5
+    assert s["std"] == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
+    assert 1.0 <= s["mean_ci"][0] <= 2.5 <= s["mean_ci"][1] <= 4.0
+    assert summarize([5.0])["mean_ci"] == [5.0, 5.0]
+
+
+def test_wilson_interval_closed_form():
+    z = 1.959963984540054
+    assert wilson_interval(0, 10)[1] == pytest.approx(z * z / (10 + z * z))  # k = 0: upper = z^2 / (n + z^2)
+    lo, hi = wilson_interval(50, 100)
+    assert lo + hi == pytest.approx(1.0) and lo == pytest.approx(0.4038, abs=1e-4)
+
+
+def test_paired_comparison_of_identical_inputs_is_not_distinguishable():
+    a = np.random.default_rng(1).lognormal(size=50)
+    r = paired_comparison(a, a.copy(), n_boot=300)
+    assert r["win_rate"] == 0.5 and r["win_rate_ci"][0] < 0.5 < r["win_rate_ci"][1]
+    assert r["median_improvement"] == 0 and r["median_improvement_ci"] == [0.0, 0.0]
+    assert r["verdict"] == "not distinguishable"
+
+
+def test_paired_comparison_decides_a_clear_difference_and_counts_failures():
+    a = np.random.default_rng(2).lognormal(size=60)
+    r = paired_comparison(a, a + 1.0, n_boot=300)
+    assert r["win_rate"] == 1.0 and r["verdict"] == "A better"
+    assert r["median_improvement"] == pytest.approx(1.0) and r["median_improvement_ci"] == pytest.approx([1, 1])
+    assert paired_comparison(a + 1.0, a, n_boot=300)["verdict"] == "B better"
+    # B stops early on every sample: A wins all, but no pair completed on both sides, so no improvement
+    r = paired_comparison(a, a, np.ones(60, bool), np.zeros(60, bool), n_boot=300)
+    assert r["win_rate"] == 1.0 and r["n_both_completed"] == 0 and r["verdict"] == "not distinguishable"
+
+
+# ---- specs ------------------------------------------------------------------
+
+
+def test_spec_errors_name_the_key_the_value_and_what_is_accepted():
+    base = small_ensemble()
+    cases = [
+        ({**base, "bogus": {}}, "bogus: unknown table"),
+        ({**base, "study": {**base["study"], "kind": "sweep"}}, "study.kind = 'sweep': choose one of grid"),
+        ({**base, "distributions": {"simulation.start[0]": {"dist": "gauss"}}}, "distributions.simulation.start[0].dist"),
+        ({**base, "distributions": {"simulation.start[0]": {"dist": "uniform", "low": 1, "high": 0}}}, "high = 0"),
+        ({**base, "distributions": {"robot.nope": {"dist": "normal", "mean": 0, "std": 1}}}, "robot.nope"),
+        ({**base, "study": {**base["study"], "metrics": ["rsme"]}}, "'rsme' is unknown; accepted: rmse"),
+        ({**base, "scenario": {"simulation": {"durration": 1}}}, "scenario.simulation.durration: unknown key"),
+    ]
+    for data, words in cases:
+        with pytest.raises(ConfigError, match=None) as info:
+            parse_study(data)
+        assert words in str(info.value), (words, str(info.value))
+
+
+def test_samples_are_paired_and_independent_of_the_chunking(tmp_path):
+    a = sample_rng(5, 17).uniform(size=3)
+    assert np.array_equal(a, sample_rng(5, 17).uniform(size=3))
+    assert not np.array_equal(a, sample_rng(5, 18).uniform(size=3))
+    assert not np.array_equal(a, sample_rng(5, 17, "tune").uniform(size=3))
+    one = run_study(small_ensemble(samples=3, duration=0.02), tmp_path / "a", executor="inline")
+    spec = small_ensemble(samples=3, duration=0.02, chunk_size=2)
+    two = run_study(spec, tmp_path / "b", executor="inline")
+    assert len(plan_chunks(parse_study(spec))) == 2
+    df = load(one)
+    frames_equal(df, load(two))
+    # every controller of a sample saw the same draws (paired); the relative kp nudge is per controller
+    for _, g in df.groupby("sample_id"):
+        assert g["simulation.start[0]"].nunique() == 1 and g["simulation.start[1]"].nunique() == 1
+    assert df["simulation.start[0]"].nunique() == 3
+    assert set(df.columns) >= {"phase", "sample_id", "controller", "status", "message", "rmse", "peak_torque"}
+
+
+def test_grid_with_samples_per_cell(tmp_path):
+    spec = {"study": {"kind": "grid", "samples": 2, "controllers": ["apd"], "seed": 1},
+            "scenario": {"simulation": {"duration": 0.02}},
+            "grid": {"controller.kp": [1e4, 2e4], "simulation.start": [[-0.145, 0.0, -0.53], [-0.15, 0.0, -0.53]]},
+            "distributions": {"robot.m_tp": {"dist": "uniform", "low": -0.1, "high": 0.1, "mode": "relative"}}}
+    df = load(run_study(spec, tmp_path / "g", executor="inline"))
+    assert len(df) == 8 and (df.phase == "grid").all() and sorted(df.cell.unique()) == [0, 1, 2, 3]
+    assert (df.groupby("sample_id")["robot.m_tp"].nunique() == 1).all()  # the same draws in every cell
+    assert df["controller.kp"].tolist()[:4] == [1e4, 1e4, 1e4, 1e4]
+
+
+# ---- storage, interrupts and resume -------------------------------------------
+
+
+def test_resume_after_an_interrupt_equals_an_uninterrupted_study(tmp_path):
+    spec = small_ensemble(samples=4, duration=0.05)
+    full = load(run_study(spec, tmp_path / "full", executor="inline"))
+
+    def stop_after_two(phase, key, rows, seen=[]):
+        seen.append(key)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(StudyInterrupted) as info:
+        run_study(spec, tmp_path / "cut", executor="inline", on_chunk=stop_after_two)
+    assert info.value.done == 6 and info.value.total == 12
+    assert len(load(tmp_path / "cut")) == 6  # the finished chunks are kept
+    with pytest.raises(ConfigError, match="already holds a study"):
+        run_study(spec, tmp_path / "cut", executor="inline")
+    with pytest.raises(ConfigError, match="holds another study"):
+        run_study(spec, tmp_path / "cut", executor="inline", resume=True, samples=5)
+    done = []
+    run_study(spec, tmp_path / "cut", executor="inline", resume=True, on_chunk=lambda p, k, r: done.append(k))
+    assert len(done) == 2  # only the two chunks that were missing
+    frames_equal(load(tmp_path / "cut"), full)
+
+
+def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp_path):
+    spec = tmp_path / "spec.toml"
+    import tomli_w
+
+    spec.write_text(tomli_w.dumps(small_ensemble(samples=12, duration=0.3)))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "par4.cli", "study", "run", str(spec), "--out", str(out), "--workers", "1"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not list((out / "rows").glob("*.parquet")) and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "--resume" in err
+    kept = len(load(out))
+    assert 0 < kept < 36
+    r = subprocess.run(cmd + ["--resume", "--quiet"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and r.stderr == ""
+    df = load(out)
+    assert len(df) == 36 and df[["sample_id", "controller"]].drop_duplicates().shape[0] == 36
+    ref = load(run_study(small_ensemble(samples=12, duration=0.3), tmp_path / "ref", executor="inline"))
+    frames_equal(df, ref)
+
+
+# ---- Dask -------------------------------------------------------------------------
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def dask_cluster(tmp_path):
+    """A real ``dask scheduler`` and ``dask worker`` on 127.0.0.1, as subprocesses."""
+    port = _free_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
+                               str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env=env, cwd=tmp_path)]
+    try:
+        procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", addr, "--nworkers", "2", "--nthreads",
+                                       "1", "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL, env=env, cwd=tmp_path))
+        from dask.distributed import Client
+
+        with Client(addr, timeout=60) as c:
+            c.wait_for_workers(2, timeout=60)
+        yield addr
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_results_identical_on_a_local_cluster_a_real_scheduler_and_inline(tmp_path, dask_cluster):
+    spec = small_ensemble(samples=4, duration=0.1)
+    local = load(run_study(spec, tmp_path / "local", workers=2))
+    remote = load(run_study(spec, tmp_path / "remote", scheduler=dask_cluster))
+    inline = load(run_study(spec, tmp_path / "inline", executor="inline"))
+    frames_equal(local, remote)
+    frames_equal(local, inline)
+    assert (local.status == "completed").all() and local.rmse.gt(0).all()
+
+
+# ---- the shipped examples, the CLI, progress ------------------------------------------
+
+
+def test_shipped_ensemble_runs_and_reports(tmp_path):
+    from par4.cli import main
+
+    out = tmp_path / "ens"
+    assert main(["study", "run", str(EXAMPLES / "ensemble.toml"), "--out", str(out), "--samples", "3",
+                 "--workers", "2", "--quiet"]) == 0
+    df = load(out)
+    assert len(df) == 9 and set(df.controller) == {"apd", "anpd", "nanpd"}
+    from par4.studies.report import report
+
+    data, text = report(out)
+    assert data["complete"] and "paired comparisons" in text
+    pairs = {(p["a"], p["b"]): p for p in data["groups"][0]["pairs"]}
+    assert set(pairs) == {("apd", "anpd"), ("apd", "nanpd"), ("anpd", "nanpd")}
+    assert pairs[("anpd", "nanpd")]["metrics"]["rmse"]["verdict"] in ("A better", "B better", "not distinguishable")
+    assert main(["study", "run", str(EXAMPLES / "ensemble.toml"), "--out", str(out), "--quiet"]) == 2
+
+
+def test_report_json(tmp_path, capsys):
+    from par4.cli import main
+
+    out = run_study(small_ensemble(samples=3, duration=0.02), tmp_path / "s", executor="inline")
+    assert main(["study", "report", str(out), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["runs"] == 9 and data["groups"][0]["controllers"]["apd"]["metrics"]["rmse"]["n"] == 3
+
+
+def test_shipped_tune_gives_each_controller_the_same_budget_and_writes_runnable_best_gains(tmp_path):
+    spec = load_study(EXAMPLES / "tune.toml")
+    assert spec.tune["sampler"] in ("cmaes", "tpe") and set(spec.controllers) == {"apd", "anpd", "nanpd", "ctc"}
+    small = replace(spec, scenario={**spec.scenario, "simulation": {**spec.scenario["simulation"], "duration": 0.1}},
+                    tune={**spec.tune, "ensemble": 2, "evaluate": 3, "batch": 2})
+    out = run_study(small, tmp_path / "t", samples=3, workers=2)
+    df = load(out)
+    tune = df[df.phase == "tune"]
+    assert tune.groupby("controller").trial.nunique().to_dict() == {"apd": 3, "anpd": 3, "nanpd": 3, "ctc": 3}
+    assert (tune.groupby(["controller", "trial"]).size() == 2).all()
+    assert len(df[df.phase == "evaluate"]) == 12
+    from par4.cli import main
+    from par4.simulation.scenario import load_scenario_file
+
+    best = json.loads((out / "best" / "best.json").read_text())
+    for label in ("apd", "anpd", "nanpd", "ctc"):
+        cfg = load_scenario_file(out / "best" / f"{label}.toml")
+        assert cfg["gains"][label]["kp"][0] == pytest.approx(best[label]["params"]["kp"])
+    assert main(["simulate", "--config", str(out / "best" / "ctc.toml"), "--controller", "ctc",
+                 "--duration", "0.01"]) == 0
+
+
+def test_tune_resume_after_an_interrupt_equals_an_uninterrupted_campaign(tmp_path):
+    spec = load_study(EXAMPLES / "tune.toml")
+    spec = replace(spec, controllers=("apd", "nanpd"),
+                   scenario={**spec.scenario, "simulation": {**spec.scenario["simulation"], "duration": 0.03}},
+                   tune={**spec.tune, "trials": 5, "ensemble": 2, "evaluate": 2, "batch": 2, "sampler": "tpe",
+                         "space": {k: spec.tune["space"][k] for k in ("apd", "nanpd")}})
+    full = load(run_study(spec, tmp_path / "full", executor="inline"))
+
+    def stop(phase, key, rows, seen=[]):
+        seen.append(key)
+        if len(seen) in (3, 8):
+            raise KeyboardInterrupt
+
+    with pytest.raises(StudyInterrupted):
+        run_study(spec, tmp_path / "cut", executor="inline", on_chunk=stop)
+    with pytest.raises(StudyInterrupted):
+        run_study(spec, tmp_path / "cut", executor="inline", on_chunk=stop, resume=True)
+    run_study(spec, tmp_path / "cut", executor="inline", resume=True)
+    frames_equal(load(tmp_path / "cut"), full)
+    assert (json.loads((tmp_path / "cut" / "best" / "best.json").read_text())
+            == json.loads((tmp_path / "full" / "best" / "best.json").read_text()))
+
+
+def test_progress_plain_lines_and_quiet():
+    s = StringIO()
+    p = Progress(10, label="x", stream=s, interval=0.0)
+    p.update(["completed"] * 4)
+    p.update(["completed", "diverged"] * 3)
+    p.close()
+    lines = s.getvalue().splitlines()
+    assert lines[0].startswith("x: 0/10 runs") and lines[-1].startswith("x: 10/10 runs (100 %)")
+    assert "completed 7, diverged 3" in lines[-1] and "ETA" in lines[-1]
+    q = StringIO()
+    p = Progress(10, quiet=True, stream=q)
+    p.update(["completed"] * 10)
+    p.close()
+    assert q.getvalue() == ""
