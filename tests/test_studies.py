@@ -213,7 +213,7 @@ def dask_cluster(tmp_path):
     """A real ``dask scheduler`` and ``dask worker`` on 127.0.0.1, as subprocesses."""
     port = _free_port()
     addr = f"tcp://127.0.0.1:{port}"
-    env = {**os.environ, "DASK_DISTRIBUTED__WORKER__DAEMON": "False"}
+    env = dict(os.environ)
     procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port",
                                str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               env=env, cwd=tmp_path)]
@@ -227,11 +227,10 @@ def dask_cluster(tmp_path):
             c.wait_for_workers(2, timeout=60)
         yield addr
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in reversed(procs):
+        for p in reversed(procs):  # the worker first, while its scheduler still answers
+            p.send_signal(signal.SIGINT)
             try:
-                p.wait(timeout=20)
+                p.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()

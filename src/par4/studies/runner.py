@@ -180,6 +180,22 @@ def plan_chunks(spec: StudySpec) -> list[tuple[str, list]]:
 # ---- executors -------------------------------------------------------------
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), else ``os.cpu_count()``."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _warm() -> None:
+    """Load the compiled kernel in this process (a 2-step run)."""
+    from par4.simulation.loop import simulate
+    from par4.simulation.scenario import Scenario
+
+    simulate(Scenario(), duration=2e-4)
+
+
 class _Inline:
     """Runs each task when its result is asked for, in this process."""
 
@@ -203,6 +219,8 @@ class _Pool:
         from concurrent.futures import ProcessPoolExecutor
 
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
+        if ctx is not None:
+            _warm()
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
         self.futures = []
 
@@ -235,9 +253,16 @@ class _Dask:
             except OSError as exc:
                 raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
         else:
-            n = workers or os.cpu_count() or 1
-            self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                                        silence_logs=logging.ERROR)
+            import dask
+            import multiprocessing as mp
+
+            n = workers or available_cores()
+            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            if method == "fork":
+                _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
+            with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         self.futures = []
 
@@ -272,7 +297,7 @@ def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: 
     if scheduler:
         raise ConfigError(f"scheduler = {scheduler!r}: only the dask executor takes a scheduler")
     if kind == "processes":
-        return _Pool(workers or os.cpu_count() or 1)
+        return _Pool(workers or available_cores())
     if kind == "inline":
         return _Inline()
     raise ConfigError(f"executor = {kind!r}: choose one of {', '.join(EXECUTORS)}")

@@ -1,0 +1,113 @@
+"""A study end to end: a 10,000-sample ensemble of one-second runs through ``par4 study run`` on the local Dask
+cluster, and the overhead of Dask against a plain process pool at 1,000 runs, each measured in one run.
+
+Usage: python benchmarks/bench_study.py [--samples 10000] [--overhead-runs 1000] [--skip-big]
+
+Every run: ANPD on the paper's sinusoid, 10,000 RK4 steps of 1e-4 s, started at
+rest 5 mm off the reference with its start nudged by up to 1 nm (saturated:
+the slowest case of the kernel's stop checks).  The floor printed beside
+each figure is the compiled kernel alone, timed in this run on one core:
+runs x (s/run) / cores.
+"""
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import tomli_w
+
+
+def spec(samples: int) -> dict:
+    return {
+        "study": {"kind": "ensemble", "name": "bench", "seed": 1, "samples": samples, "controllers": ["anpd"],
+                  "metrics": ["rmse", "rmse_xz", "peak_torque", "saturated_fraction"]},
+        "scenario": {"simulation": {"duration": 1.0, "dt": 1e-4, "start": [-0.145, 0.0, -0.53]}},
+        "distributions": {
+            "simulation.start[0]": {"dist": "uniform", "low": -1e-9, "high": 1e-9, "mode": "offset"},
+            "simulation.start[1]": {"dist": "uniform", "low": -1e-9, "high": 1e-9, "mode": "offset"},
+        },
+    }
+
+
+def kernel_seconds_per_run(n: int = 20) -> float:
+    from par4.studies.runner import run_unit
+    from par4.studies.spec import parse_study
+
+    sp = parse_study(spec(n))
+    run_unit(sp, ("ensemble", 0, 0, "anpd", -1, None))  # load the cached kernel
+    t0 = time.perf_counter()
+    for i in range(n):
+        run_unit(sp, ("ensemble", 0, i, "anpd", -1, None))
+    return (time.perf_counter() - t0) / n
+
+
+def end_to_end(samples: int, tmp: Path) -> tuple[float, float]:
+    f = tmp / "big.toml"
+    f.write_text(tomli_w.dumps(spec(samples)))
+    out = tmp / "big"
+    par4 = [sys.executable, "-m", "par4.cli"]
+    t0 = time.perf_counter()
+    subprocess.run(par4 + ["study", "run", str(f), "--out", str(out), "--quiet"], check=True)
+    t_run = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run(par4 + ["study", "report", str(out)], check=True, stdout=subprocess.DEVNULL)
+    t_rep = time.perf_counter() - t0
+    return t_run, t_rep
+
+
+def overhead(runs: int, tmp: Path, reps: int = 2) -> dict:
+    from par4.studies import load, run_study
+
+    best = {}
+    frames = {}
+    for r in range(reps):
+        for ex in ("processes", "dask"):
+            out = tmp / f"{ex}-{r}"
+            t0 = time.perf_counter()
+            run_study(spec(runs), out, executor=ex)
+            t = time.perf_counter() - t0
+            best[ex] = min(best.get(ex, t), t)
+            frames[ex] = load(out)
+            shutil.rmtree(out)
+    assert frames["dask"].equals(frames["processes"]), "rows must be bit-identical whatever the executor"
+    return best
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--samples", type=int, default=10_000)
+    ap.add_argument("--overhead-runs", type=int, default=1000)
+    ap.add_argument("--skip-big", action="store_true", help="only the overhead comparison")
+    a = ap.parse_args()
+    from par4.studies.runner import available_cores
+
+    cores = available_cores()
+    per = kernel_seconds_per_run()
+    print(f"{cores} cores; compiled kernel alone: {per * 1e3:.1f} ms per one-second run "
+          f"({per / 1e4 * 1e6:.2f} us/step), on one core\n")
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        n = a.overhead_runs
+        b = overhead(n, tmp)
+        floor = n * per / cores
+        print(f"{n} runs, best of 2, cluster or pool start included:")
+        print(f"  plain process pool  {b['processes']:8.2f} s")
+        print(f"  Dask local cluster  {b['dask']:8.2f} s   overhead {100 * (b['dask'] / b['processes'] - 1):+.1f} % "
+              f"(target <= 10 %)")
+        print(f"  kernel floor        {floor:8.2f} s\n")
+        if not a.skip_big:
+            t_run, t_rep = end_to_end(a.samples, tmp)
+            floor = a.samples * per / cores
+            print(f"{a.samples} samples end to end (par4 study run, local Dask cluster on {cores} cores):")
+            print(f"  par4 study run      {t_run:8.1f} s   ({a.samples / t_run:.0f} runs/s; kernel floor {floor:.1f} s, "
+                  f"study overhead {100 * (t_run / floor - 1):+.1f} %)")
+            print(f"  par4 study report   {t_rep:8.1f} s")
+
+
+if __name__ == "__main__":
+    main()
