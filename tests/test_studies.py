@@ -93,9 +93,12 @@ def test_paired_comparison_decides_a_clear_difference_and_counts_failures():
     assert r["win_rate"] == 1.0 and r["verdict"] == "A better"
     assert r["median_improvement"] == pytest.approx(1.0) and r["median_improvement_ci"] == pytest.approx([1, 1])
     assert paired_comparison(a + 1.0, a, n_boot=300)["verdict"] == "B better"
-    # B stops early on every sample: A wins all, but no pair completed on both sides, so no improvement
+    # B stops early on every sample: A wins all, no pair completed on both sides, completing decides
     r = paired_comparison(a, a, np.ones(60, bool), np.zeros(60, bool), n_boot=300)
-    assert r["win_rate"] == 1.0 and r["n_both_completed"] == 0 and r["verdict"] == "not distinguishable"
+    assert r["win_rate"] == 1.0 and r["n_both_completed"] == 0 and r["verdict"] == "A better"
+    assert math.isnan(r["median_improvement"])
+    r = paired_comparison(a[:4], a[:4], np.zeros(4, bool), np.zeros(4, bool), n_boot=300)
+    assert r["win_rate"] == 0.5 and r["verdict"] == "not distinguishable"
 
 
 # ---- specs ------------------------------------------------------------------
@@ -335,3 +338,19 @@ def test_progress_plain_lines_and_quiet():
     p.update(["completed"] * 10)
     p.close()
     assert q.getvalue() == ""
+
+
+@pytest.mark.parametrize("modname", ["par4.studies", "par4.studies.spec", "par4.studies.distributions",
+                                     "par4.studies.runner", "par4.studies.storage", "par4.studies.stats",
+                                     "par4.studies.progress", "par4.studies.tune", "par4.studies.report",
+                                     "par4.studies.cli"])
+def test_study_modules_document_their_public_names(modname):
+    import importlib
+    import inspect
+
+    mod = importlib.import_module(modname)
+    assert mod.__doc__, modname
+    for name in mod.__all__:
+        obj = getattr(mod, name)
+        if inspect.isfunction(obj) or inspect.isclass(obj):
+            assert obj.__doc__ and obj.__doc__.strip(), f"{modname}.{name} has no docstring"

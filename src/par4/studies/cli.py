@@ -4,6 +4,7 @@
 
     par4 study run SPEC.toml --out DIR [--samples N] [--workers N | --scheduler ADDRESS] [--resume] [--quiet]
     par4 study report DIR [--json]
+    par4 study reproduce [--out DIR] [--samples N]
 
 Registered by :func:`add_commands` on the ``par4`` parser.
 """
@@ -13,7 +14,7 @@ from __future__ import annotations
 import json
 import sys
 
-__all__ = ["add_commands", "study_run", "study_report"]
+__all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 
 
 def study_run(args) -> int:
@@ -59,3 +60,22 @@ def add_commands(subparsers) -> None:
     p.add_argument("dir", help="a study's output directory")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=study_report)
+    e = sub.add_parser("reproduce", help="the reproduction's assumption study as ensembles of nudged starts")
+    e.add_argument("--out", default="reproduction/ensembles", help="output directory (reproduction/ensembles/)")
+    e.add_argument("--samples", type=int, default=100, help="nudged starts per variant (100)")
+    e.add_argument("--workers", type=int, default=None, help="processes of the local Dask cluster (all cores)")
+    e.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
+    e.add_argument("--quiet", action="store_true", help="no progress output")
+    e.set_defaults(func=study_reproduce)
+
+
+def study_reproduce(args) -> int:
+    """``par4 study reproduce``: the assumption study's variants as ensembles of nudged starts."""
+    from par4.studies.reproduce import ensemble_study
+
+    md = ensemble_study(args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler,
+                        quiet=args.quiet)
+    if not args.quiet:
+        print(md)
+    print(f"wrote {args.out}/ensembles.md", file=sys.stderr)
+    return 0

@@ -20,7 +20,7 @@ from par4.simulation.results import improvement
 from par4.simulation.scenario import Scenario
 from par4.simulation.loop import simulate
 
-__all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS"]
+__all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS", "ensemble_study", "ensemble_specs"]
 
 #: The paper's reported RMSE [m] (Tables 3 and 4) and improvements [%].
 PAPER = {"apd": 0.0068, "anpd": 0.0013, "nanpd": 0.0052, "table3_improvement": 78.27, "table4_improvement": 75.0}
@@ -289,3 +289,149 @@ def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "n
                          "Table 3 improvement [%] (paper 80.9)", "Table 4 improvement [%] (paper 75)"])
     return (f"Each cell: RMSE over all axes (eq 52) / over x and z only, 1 s, engine `{engine}`.\n\n"
             f"{t1}\n\nWhich of the paper's claims hold under each assumption:\n\n{t2}\n")
+
+
+# ---- the assumption study as ensembles ---------------------------------------
+
+
+def _slug(label: str) -> str:
+    import re
+
+    return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")[:60]
+
+
+def ensemble_specs(samples: int = 100, *, nudge: float = 1e-9, seed: int = 20240611, duration: float = 1.0,
+                   controllers=("apd", "anpd", "nanpd", "napd", "ctc")) -> list[tuple[str, dict]]:
+    """Every variant of :func:`assumption_study` as an ensemble study spec: (label, spec dict).
+
+    Each variant's start (the reference's start at rest, (-0.15, 0, -0.53),
+    where it starts on the reference) is nudged by a uniform draw in
+    [-nudge, nudge] m in x and in y, the same ``samples`` draws for every
+    controller (paired).
+    """
+    out = []
+    for label, changes, preset in _variants():
+        sim = {"duration": duration}
+        start = changes.get("start", (-0.15, 0.0, -0.53))
+        sim.update({k: v for k, v in changes.items() if k != "start"})
+        sim["start"] = list(start)
+        ctables = {}
+        if preset:
+            ctables = {n: {"preset": preset} for n in controllers if n in ("anpd", "nanpd")}
+        out.append((label, {
+            "study": {"kind": "ensemble", "name": label, "seed": seed, "samples": samples,
+                      "controllers": list(controllers), "metrics": ["rmse", "rmse_xz", "peak_torque"],
+                      "bootstrap": 2000},
+            "scenario": {"simulation": sim, "controllers": ctables},
+            "distributions": {f"simulation.start[{i}]": {"dist": "uniform", "low": -nudge, "high": nudge,
+                                                         "mode": "offset"} for i in (0, 1)},
+        }))
+    return out
+
+
+def _ci(s: dict, key: str, scale: float = 1.0, fmt: str = ".3g") -> str:
+    lo, hi = s[f"{key}_ci"]
+    return f"{s[key] * scale:{fmt}} [{lo * scale:{fmt}}, {hi * scale:{fmt}}]"
+
+
+def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int = 100, workers: int | None = None,
+                   scheduler: str | None = None, resume: bool = True, quiet: bool = True,
+                   variants: list[str] | None = None) -> str:
+    """Run the assumption study's variants as ensembles of nudged starts and write ``ensembles.md``.
+
+    Each variant is a study (``par4.studies``) under ``out/<variant>/``:
+    resumable, on Dask.  The markdown gives, per variant and controller, the
+    median RMSE with its bootstrap interval and the spread over the nudged
+    starts (coefficient of variation), and for the paper's two claims the
+    paired win rate with its interval, the median paired improvement with its
+    interval and the verdict.  Returns the markdown.
+
+    Parameters
+    ----------
+    out : str or Path
+        Directory of the studies and of ``ensembles.md``.
+    samples : int
+        Nudged starts per variant.
+    workers, scheduler
+        As for :func:`par4.studies.runner.run_study`.
+    resume : bool
+        Keep the runs of variants already (partly) done in ``out``.
+    quiet : bool
+        No progress output.
+    variants : list of str, optional
+        Labels of the variants to run (default: all of :data:`ASSUMPTIONS`).
+    """
+    from par4.studies.runner import run_study
+    from par4.studies.stats import study_statistics
+    from par4.studies.storage import StudyStore, load
+
+    out = Path(out)
+    rows, claims = [], []
+    names = None
+    for label, spec in ensemble_specs(samples):
+        if variants is not None and label not in variants:
+            continue
+        d = out / _slug(label)
+        run_study(spec, d, resume=resume and StudyStore(d).exists(), workers=workers, scheduler=scheduler,
+                  quiet=quiet)
+        st = study_statistics(load(d), StudyStore(d).read_spec()["spec"])
+        g = st["groups"][0]
+        names = list(g["controllers"])
+        cells = [label]
+        for n in names:
+            c = g["controllers"][n]
+            m = c["metrics"]["rmse"]
+            bad = {k: v for k, v in c["status"].items() if k != "completed"}
+            cv = m["std"] / m["mean"] if m["n"] > 1 and m["mean"] > 0 else 0.0
+            cells.append(f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
+                         f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else ""))
+        rows.append(cells)
+        pairs = {(p["a"], p["b"]): p for p in g["pairs"]}
+        t3 = pairs[("apd", "anpd")]["metrics"]["rmse"]
+        t4 = pairs[("anpd", "nanpd")]["metrics"]["rmse_xz"]
+
+        def claim(r, winner_is_a):
+            wr = r["win_rate"] if winner_is_a else 1 - r["win_rate"]
+            lo, hi = r["win_rate_ci"] if winner_is_a else (1 - r["win_rate_ci"][1], 1 - r["win_rate_ci"][0])
+            v = r["verdict"]
+            yes = "A better" if winner_is_a else "B better"
+            no = "B better" if winner_is_a else "A better"
+            word = "holds" if v == yes else "fails" if v == no else "not distinguishable"
+            return f"{100 * wr:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]: {word}"
+
+        claims.append([label, claim(t3, False), claim(t4, True),
+                       _improvement_text(load(d), "apd", "anpd", "rmse"),
+                       _improvement_text(load(d), "nanpd", "anpd", "rmse_xz")])
+    head = ["assumption"] + [f"{n.upper()} RMSE [mm]: median [95 % CI], CV" for n in (names or [])]
+    t1 = _table(rows, head)
+    t2 = _table(claims, ["assumption", "ANPD < APD (all axes): win rate [CI]", "ANPD < NANPD (x, z): win rate [CI]",
+                         "Table 3 improvement [%]: median [CI] (paper 80.9)",
+                         "Table 4 improvement [%]: median [CI] (paper 75)"])
+    md = (f"Each variant of the assumption study, run from {samples} starts nudged by up to 1e-9 m in x and in y "
+          "(uniform; the same starts for every controller).  RMSE over all axes: median over the starts with its "
+          "bootstrap 95 % interval, and the coefficient of variation (std / mean) over the starts.\n\n"
+          f"{t1}\n\nThe paper's claims, as paired comparisons on the same starts: the fraction of starts where "
+          "ANPD's RMSE is the lower, with its Wilson 95 % interval, and the verdict (holds / fails when both the "
+          "win rate's and the median paired difference's intervals exclude no difference, else not "
+          "distinguishable); the improvement 100 (baseline - ANPD) / baseline, median over the paired starts "
+          f"with its bootstrap interval.\n\n{t2}\n")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ensembles.md").write_text(md)
+    return md
+
+
+def _improvement_text(df, baseline: str, better: str, metric: str) -> str:
+    from par4.studies.stats import bootstrap_ci
+
+    df = df[df["status"] == "completed"]
+    a = df[df["controller"] == baseline].set_index("sample_id")[metric]
+    b = df[df["controller"] == better].set_index("sample_id")[metric]
+    ids = a.index.intersection(b.index)
+    if not len(ids):
+        return "n/a"
+    imp = np.array([improvement(a[i], b[i]) for i in ids])
+    imp = imp[np.isfinite(imp)]
+    if not len(imp):
+        return "n/a"
+    lo, hi = bootstrap_ci(imp, "median", seed=1)
+    return f"{np.median(imp):.1f} [{lo:.1f}, {hi:.1f}]"

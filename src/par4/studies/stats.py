@@ -14,6 +14,7 @@ being better:
 - a verdict: "A better" when the win rate's interval lies above 1/2 and the
   improvement's interval above 0, "B better" when both lie on the other side,
   and "not distinguishable" otherwise: when an interval contains no difference.
+  Where no sample completed on both sides, the win rate's interval decides alone.
 
 Every bootstrap is seeded, so a report is a pure function of its rows.
 """
@@ -146,6 +147,8 @@ def paired_comparison(a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confide
     med_ci = bootstrap_ci(d, "median", n_boot=n_boot, confidence=confidence, seed=seed)
     medp = float(np.median(pct)) if len(pct) else math.nan
     medp_ci = bootstrap_ci(pct, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1)
+    if not len(d):  # no sample where both completed: completing decides alone
+        med_ci = (math.inf, math.inf) if rate_ci[0] > 0.5 else (-math.inf, -math.inf) if rate_ci[1] < 0.5 else med_ci
     if rate_ci[0] > 0.5 and med_ci[0] > 0:
         verdict = "A better"
     elif rate_ci[1] < 0.5 and med_ci[1] < 0:
@@ -153,7 +156,8 @@ def paired_comparison(a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confide
     else:
         verdict = "not distinguishable"
     return {"n": int(n), "n_both_completed": int(both.sum()), "win_rate": rate, "win_rate_ci": list(rate_ci),
-            "median_improvement": med, "median_improvement_ci": list(med_ci),
+            "median_improvement": med,
+            "median_improvement_ci": list(med_ci) if len(d) else [math.nan, math.nan],
             "median_improvement_pct": medp, "median_improvement_pct_ci": list(medp_ci), "verdict": verdict}
 
 
