@@ -188,6 +188,32 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _no_sigint:
+    """Ignore SIGINT in this block (in the main thread; elsewhere a no-op)."""
+
+    def __enter__(self):
+        import signal
+
+        try:
+            self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        except ValueError:  # not the main thread
+            self.old = None
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
 def _warm() -> None:
     """Load the compiled kernel in this process (a 2-step run)."""
     from par4.simulation.loop import simulate
@@ -221,7 +247,7 @@ class _Pool:
         ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
         if ctx is not None:
             _warm()
-        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
         self.futures = []
 
     def map_unordered(self, fn, args_list):
@@ -260,7 +286,8 @@ class _Dask:
             method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
             if method == "fork":
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
-            with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+            # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
+            with dask.config.set({"distributed.worker.multiprocessing-method": method}), _no_sigint():
                 self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                             dashboard_address=":0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
