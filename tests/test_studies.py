@@ -354,3 +354,13 @@ def test_study_modules_document_their_public_names(modname):
         obj = getattr(mod, name)
         if inspect.isfunction(obj) or inspect.isclass(obj):
             assert obj.__doc__ and obj.__doc__.strip(), f"{modname}.{name} has no docstring"
+
+
+def test_the_realism_example_draws_a_noise_seed_per_sample():
+    from par4.studies.runner import run_unit
+
+    spec = load_study(EXAMPLES / "realism.toml")
+    assert spec.base_scenario("apd").settings.plant == "mujoco"
+    short = replace(spec, scenario={**spec.scenario, "simulation": {"duration": 0.002, "plant": "mujoco"}})
+    rows = [run_unit(short, ("ensemble", 0, i, "apd", -1, None)) for i in (0, 1)]
+    assert rows[0]["mujoco.seed"] != rows[1]["mujoco.seed"] and rows[0]["status"] == "completed"
