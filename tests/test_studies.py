@@ -64,6 +64,15 @@ def test_bootstrap_interval_covers_the_mean_of_a_known_sample():
     assert abs((hi - lo) / 2 - half) < 0.1 * half
 
 
+def test_median_interval_is_the_limit_of_resampling():
+    rng = np.random.default_rng(4)
+    for n in (7, 40, 201):
+        x = rng.lognormal(size=n)
+        v = np.median(x[rng.integers(0, n, size=(20000, n))], axis=1)
+        lo, hi = np.quantile(v, [0.025, 0.975])
+        assert bootstrap_ci(x, "median") == pytest.approx((lo, hi), rel=0.02)
+
+
 def test_summary_of_a_known_sample():
     s = summarize([1.0, 2.0, 3.0, 4.0, np.nan], n_boot=200)
     assert s["n"] == 4 and s["mean"] == 2.5 and s["median"] == 2.5

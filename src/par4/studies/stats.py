@@ -37,7 +37,7 @@ _BLOCK = 4_000_000  # resampled values per block of the bootstrap
 
 def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float = 0.95,
                  seed: int = 0) -> tuple[float, float]:
-    """Percentile-bootstrap interval of a sample's mean or median.
+    """Percentile-bootstrap interval of a sample's mean (resampled) or median (exact, see below).
 
     Parameters
     ----------
@@ -46,7 +46,8 @@ def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float
     stat : str
         ``mean`` or ``median``.
     n_boot : int
-        Resamples.
+        Resamples (the mean's; the median's interval is that of the exact
+        bootstrap distribution of the median, the limit of infinitely many).
     confidence : float
         Coverage of the interval (0.95).
     seed : int
@@ -63,7 +64,11 @@ def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float
         return (math.nan, math.nan)
     if n == 1 or np.all(x == x[0]):
         return (float(x[0]), float(x[0]))
-    fn = {"mean": np.mean, "median": np.median}[stat]
+    if stat == "median":
+        return _median_interval(np.sort(x), confidence)
+    if stat != "mean":
+        raise ValueError(f"stat = {stat!r}: choose mean or median")
+    fn = np.mean
     rng = np.random.default_rng(seed)
     per = max(1, _BLOCK // n)
     vals = []
@@ -77,6 +82,29 @@ def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float
     a = (1.0 - confidence) / 2
     lo, hi = np.quantile(v, [a, 1 - a])
     return (float(lo), float(hi))
+
+
+def _median_interval(xs: np.ndarray, confidence: float) -> tuple[float, float]:
+    """Percentile interval of the exact bootstrap distribution of the median of sorted ``xs``.
+
+    A resample's order statistic of rank r is at most xs[j] exactly when at
+    least r + 1 of its n draws fall on xs[0..j], a Binomial(n, (j + 1) / n)
+    count, so its distribution is known without resampling (Efron 1982): the
+    interval is the limit of infinitely many resamples.  For an even n the
+    ends are the means of those of the two middle ranks.
+    """
+    from scipy.stats import binom
+
+    n = len(xs)
+    a = (1.0 - confidence) / 2
+    p = np.arange(1, n + 1) / n
+    ends = []
+    for r in sorted({(n - 1) // 2, n // 2}):
+        cdf = binom.sf(r, n, p)  # P(rank-r statistic <= xs[j]), increasing in j
+        lo = int(np.searchsorted(cdf, a, side="left"))
+        hi = int(np.searchsorted(cdf, 1 - a, side="left"))
+        ends.append((xs[min(lo, n - 1)], xs[min(hi, n - 1)]))
+    return (float(np.mean([e[0] for e in ends])), float(np.mean([e[1] for e in ends])))
 
 
 def summarize(x, *, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
