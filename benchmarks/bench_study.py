@@ -11,7 +11,6 @@ runs x (s/run) / cores.
 """
 
 import argparse
-import os
 import shutil
 import subprocess
 import sys

@@ -43,7 +43,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import math
 import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -52,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError, read_toml
-from par4.studies.distributions import Distribution, parse_distribution
+from par4.studies.distributions import parse_distribution
 
 __all__ = ["StudySpec", "KINDS", "METRICS", "load_study", "parse_study", "get_value", "set_value"]
 
@@ -397,7 +396,3 @@ def load_study(path: str | Path) -> StudySpec:
     """Read and check a study spec TOML file."""
     p = Path(path)
     return parse_study(read_toml(p, "study spec"), p.parent)
-
-
-def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

@@ -263,7 +263,7 @@ def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor=
     import optuna
 
     from par4.studies.progress import Progress
-    from par4.studies.runner import StudyInterrupted, default_chunk, make_executor, run_chunks
+    from par4.studies.runner import StudyInterrupted, make_executor, run_chunks
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     tune = spec.tune
