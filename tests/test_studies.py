@@ -373,3 +373,15 @@ def test_the_realism_example_draws_a_noise_seed_per_sample():
     short = replace(spec, scenario={**spec.scenario, "simulation": {"duration": 0.002, "plant": "mujoco"}})
     rows = [run_unit(short, ("ensemble", 0, i, "apd", -1, None)) for i in (0, 1)]
     assert rows[0]["mujoco.seed"] != rows[1]["mujoco.seed"] and rows[0]["status"] == "completed"
+
+
+def test_progress_bar_on_a_terminal():
+    class Terminal(StringIO):
+        def isatty(self):
+            return True
+
+    s = Terminal()
+    p = Progress(10, label="x", stream=s)
+    p.update(["completed"] * 3 + ["diverged"])
+    p.close()
+    assert "4/10" in s.getvalue() and "completed 3, diverged 1" in s.getvalue()
