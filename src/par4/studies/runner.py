@@ -278,6 +278,7 @@ class _Dask:
                 self.client = Client(scheduler, timeout=30)
             except OSError as exc:
                 raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
+            _check_workers(self.client, scheduler)
         else:
             import dask
             import multiprocessing as mp
@@ -313,6 +314,27 @@ class _Dask:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+def _par4_version() -> str:
+    from par4 import __version__
+
+    return __version__
+
+
+def _check_workers(client, scheduler: str) -> None:
+    """Refuse a cluster whose workers run another par4 (their rows would not be this par4's)."""
+    from par4 import __version__
+
+    try:
+        versions = client.run(_par4_version)
+    except Exception as exc:  # noqa: BLE001 - a worker without par4 fails here
+        raise ConfigError(f"--scheduler {scheduler!r}: the workers cannot run par4 ({type(exc).__name__}: {exc}); "
+                          "install par4 where they run") from None
+    other = {w: v for w, v in versions.items() if v != __version__}
+    if other:
+        raise ConfigError(f"--scheduler {scheduler!r}: workers run par4 {sorted(set(other.values()))}, this is "
+                          f"par4 {__version__}; install the same version on every worker")
 
 
 def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None):
