@@ -178,11 +178,24 @@ def test_resume_after_an_interrupt_equals_an_uninterrupted_study(tmp_path):
     with pytest.raises(ConfigError, match="already holds a study"):
         run_study(spec, tmp_path / "cut", executor="inline")
     with pytest.raises(ConfigError, match="holds another study"):
-        run_study(spec, tmp_path / "cut", executor="inline", resume=True, samples=5)
+        run_study({**spec, "study": {**spec["study"], "seed": 4}}, tmp_path / "cut", executor="inline", resume=True)
+    with pytest.raises(ConfigError, match="holds another study"):
+        run_study(spec, tmp_path / "cut", executor="inline", resume=True, samples=3)  # shrinking is not resuming
     done = []
     run_study(spec, tmp_path / "cut", executor="inline", resume=True, on_chunk=lambda p, k, r: done.append(k))
     assert len(done) == 2  # only the two chunks that were missing
     frames_equal(load(tmp_path / "cut"), full)
+
+
+def test_an_ensemble_grows_with_resume_and_more_samples(tmp_path):
+    spec = small_ensemble(samples=2, duration=0.02, chunk_size=3)
+    run_study(spec, tmp_path / "grown", executor="inline")
+    ran = []
+    run_study(spec, tmp_path / "grown", executor="inline", resume=True, samples=5,
+              on_chunk=lambda p, k, rows: ran.extend(r["sample_id"] for r in rows))
+    assert sorted(set(ran)) == [2, 3, 4]  # only the new samples ran
+    full = run_study({**spec, "study": {**spec["study"], "samples": 5}}, tmp_path / "five", executor="inline")
+    frames_equal(load(tmp_path / "grown"), load(full))
 
 
 def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp_path):

@@ -28,7 +28,8 @@ from par4.studies.distributions import sample_rng
 from par4.studies.spec import METRICS, StudySpec, get_value, load_study, parse_study, set_value
 from par4.studies.storage import StudyStore
 
-__all__ = ["run_study", "StudyInterrupted", "evaluate_units", "plan_chunks", "make_executor", "EXECUTORS"]
+__all__ = ["run_study", "StudyInterrupted", "evaluate_units", "plan_chunks", "done_pairs", "make_executor",
+           "EXECUTORS", "available_cores"]
 
 #: Ways to run the chunks: ``dask`` (default), ``processes`` (a plain process pool, for comparison), ``inline``.
 EXECUTORS = ("dask", "processes", "inline")
@@ -165,16 +166,35 @@ def default_chunk(spec: StudySpec, n_items: int) -> int:
     return max(1, min(100, math.ceil(n_items / 64)))
 
 
-def plan_chunks(spec: StudySpec) -> list[tuple[str, list]]:
-    """The chunks of a grid or ensemble study: (key, units), fixed by the spec alone."""
+def plan_chunks(spec: StudySpec, done: set | None = None) -> list[tuple[str, list]]:
+    """The chunks of a grid or ensemble study's runs not yet ``done``: (key, units).
+
+    Chunks are cut from the spec alone (``chunk_size``, or from the study's
+    size); ``done`` is a set of finished (cell, sample id) pairs, left out.  A
+    chunk's key names its first pair, so the chunks of a resumed or grown
+    study never collide with the stored ones.
+    """
     phase = "grid" if spec.kind == "grid" else "ensemble"
-    pairs = [(ci, sid) for ci in range(len(spec.grid_cells())) for sid in range(spec.samples)]
-    size = default_chunk(spec, len(pairs))
+    done = done or set()
+    n_cells = len(spec.grid_cells())
+    size = default_chunk(spec, n_cells * spec.samples)
+    pairs = [(ci, sid) for ci in range(n_cells) for sid in range(spec.samples) if (ci, sid) not in done]
     out = []
     for k in range(0, len(pairs), size):
-        units = [(phase, ci, sid, label, -1, None) for ci, sid in pairs[k : k + size] for label in spec.controllers]
-        out.append((f"{k // size:06d}", units))
+        part = pairs[k : k + size]
+        units = [(phase, ci, sid, label, -1, None) for ci, sid in part for label in spec.controllers]
+        out.append((f"{part[0][0]:05d}-{part[0][1]:09d}", units))
     return out
+
+
+def done_pairs(store: StudyStore, spec: StudySpec) -> set:
+    """(cell, sample id) pairs whose runs are all stored."""
+    phase = "grid" if spec.kind == "grid" else "ensemble"
+    df = store.read_phase(phase)
+    if not len(df):
+        return set()
+    n = df.groupby(["cell", "sample_id"]).size()
+    return {(int(c), int(s)) for (c, s), k in n.items() if k >= len(spec.controllers)}
 
 
 # ---- executors -------------------------------------------------------------
@@ -392,7 +412,9 @@ def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: 
     scheduler : str, optional
         Address of an existing Dask scheduler (``tcp://host:port``), instead of a local cluster.
     resume : bool
-        Continue the study already in ``out``: finished chunks are kept, the others run.
+        Continue the study already in ``out``: finished runs are kept, the others run.  An
+        ensemble or grid may grow: resumed with more ``samples`` (and the spec otherwise
+        unchanged), it keeps every stored sample and runs the new ones.
     quiet : bool
         No progress output.
     executor : str
@@ -423,22 +445,22 @@ def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: 
 
         return run_tune(spec, store, workers=workers, scheduler=scheduler, quiet=quiet, executor=executor,
                         on_chunk=on_chunk, progress_stream=progress_stream)
-    chunks = plan_chunks(spec)
-    done = store.done(chunks[0][1][0][0])
-    total = sum(len(u) for _, u in chunks)
-    already = sum(len(u) for k, u in chunks if k in done)
+    phase = "grid" if spec.kind == "grid" else "ensemble"
+    total = len(spec.grid_cells()) * spec.samples * len(spec.controllers)
+    chunks = plan_chunks(spec, done_pairs(store, spec))
+    already = total - sum(len(u) for _, u in chunks)
     progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
     ex = None
     try:
-        if already < total:
+        if chunks:
             ex = make_executor(executor, workers=workers, scheduler=scheduler)
-            run_chunks(ex, store, spec, chunks[0][1][0][0], chunks, progress, on_chunk)
+            run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
         progress.close()
         if ex is not None:
             ex.close()
             ex = None
-        stored = sum(len(u) for k, u in chunks if k in store.done(chunks[0][1][0][0]))
+        stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
         raise StudyInterrupted(stored, total, store.dir) from None
     finally:
         if ex is not None:

@@ -139,6 +139,13 @@ class StudySpec:
         """SHA-256 of the canonical JSON: two specs with the same digest give the same study."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()
 
+    def growth_digest(self) -> str:
+        """The digest without the size of a grid or ensemble (two such specs share their samples)."""
+        d = self.to_dict()
+        if self.kind != "tune":
+            d["study"].pop("samples")
+        return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
     def with_samples(self, n: int | None) -> "StudySpec":
         """The spec with another size (``--samples``): ensemble size, or trials per controller for tune."""
         if n is None:

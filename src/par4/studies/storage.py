@@ -3,7 +3,7 @@
 Layout::
 
     DIR/study.json              the spec (as plain data), its digest, the par4 version
-    DIR/rows/<phase>-<k>.parquet one file per finished chunk of runs, written atomically
+    DIR/rows/<phase>-<key>.parquet one file per finished chunk of runs, written atomically
     DIR/optuna.journal          tuning state (kind = "tune"), optuna's JournalFileStorage
     DIR/best/<controller>.toml  tuned gains as scenario files (kind = "tune")
 
@@ -58,25 +58,35 @@ class StudyStore:
         ------
         ConfigError
             If the directory holds a study and ``resume`` is False, or holds
-            another study (a different spec digest) and ``resume`` is True.
+            another study (a different spec digest) and ``resume`` is True.  A
+            grid or ensemble resumed with more samples and an otherwise equal
+            spec is the same study, grown.
         """
-        from par4 import __version__
-
         if self.exists():
             stored = self.read_spec()
             if not resume:
                 raise ConfigError(f"--out {str(self.dir)!r}: the directory already holds a study "
                                   f"({stored.get('spec', {}).get('study', {}).get('name')!r}); "
                                   "pass --resume to continue it, or choose another directory")
-            if stored.get("digest") != spec.digest():
+            grows = (spec.kind != "tune" and stored.get("growth_digest") == spec.growth_digest()
+                     and spec.samples >= stored["spec"]["study"]["samples"])
+            if grows and stored.get("digest") != spec.digest():
+                self._write_spec(spec)  # the same study, more samples: the stored ones are kept
+            elif stored.get("digest") != spec.digest():
                 raise ConfigError(f"--resume {str(self.dir)!r}: the directory holds another study (spec digest "
                                   f"{stored.get('digest', '?')[:12]}, this spec {spec.digest()[:12]}); "
                                   "resume with the same spec and --samples")
         else:
             self.dir.mkdir(parents=True, exist_ok=True)
-            _atomic_write(self.spec_path, json.dumps({"par4_version": __version__, "digest": spec.digest(),
-                                                      "spec": spec.to_dict()}, indent=1).encode())
+            self._write_spec(spec)
         self.rows_dir.mkdir(exist_ok=True)
+
+    def _write_spec(self, spec) -> None:
+        from par4 import __version__
+
+        _atomic_write(self.spec_path, json.dumps({"par4_version": __version__, "digest": spec.digest(),
+                                                  "growth_digest": spec.growth_digest(),
+                                                  "spec": spec.to_dict()}, indent=1).encode())
 
     def chunk_path(self, phase: str, key: str) -> Path:
         return self.rows_dir / f"{phase}-{key}.parquet"
