@@ -4,9 +4,10 @@
 >>> run_study("examples/studies/ensemble.toml", "out/", samples=20)   # doctest: +SKIP
 >>> load("out/").groupby("controller").rmse.median()                 # doctest: +SKIP
 
-The study is cut into chunks of samples, fixed by the spec alone (not by the
-number of workers); each chunk's runs go to a worker as one task, and its
-rows are written to the Parquet dataset as soon as it finishes.  Every run is
+The study is cut into chunks of samples, from the spec and what is already
+stored (never from the number of workers); each chunk's runs go to a worker
+as one task, and its rows are written to the Parquet dataset as soon as it
+finishes.  Every run is
 a pure function of the spec and its sample id (its draws come from
 ``SeedSequence(seed, spawn_key=(stream, sample_id))``), so the rows are
 bit-identical whatever the cluster's shape, the order the chunks finish in,
