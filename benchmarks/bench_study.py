@@ -68,7 +68,7 @@ def overhead(runs: int, tmp: Path, reps: int = 2) -> dict:
         for ex in ("processes", "dask"):
             out = tmp / f"{ex}-{r}"
             t0 = time.perf_counter()
-            run_study(spec(runs), out, executor=ex)
+            run_study(spec(runs), out, executor=ex, fork_workers=True)  # as par4 study run does
             t = time.perf_counter() - t0
             best[ex] = min(best.get(ex, t), t)
             frames[ex] = load(out)

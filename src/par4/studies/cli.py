@@ -25,13 +25,21 @@ def study_run(args) -> int:
         raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
     try:
         out = run_study(args.spec, args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler,
-                        resume=args.resume, quiet=args.quiet)
+                        resume=args.resume, quiet=args.quiet, fork_workers=_entry_process())
     except StudyInterrupted as exc:
         print(f"par4 study run: {exc}", file=sys.stderr)
         return 130
     if not args.quiet:
         print(f"wrote {out}/ (study.json, rows/*.parquet); par4 study report {out}", file=sys.stderr)
     return 0
+
+
+def _entry_process() -> bool:
+    """Whether this process is the ``par4`` command itself (not a caller of :func:`par4.cli.main`)."""
+    import os
+
+    a0 = sys.argv[0] if sys.argv else ""
+    return os.path.basename(a0) == "par4" or a0.replace("\\", "/").endswith("par4/cli.py")
 
 
 def study_report(args) -> int:

@@ -290,7 +290,7 @@ class _Dask:
 
     name = "dask"
 
-    def __init__(self, workers=None, scheduler=None):
+    def __init__(self, workers=None, scheduler=None, fork=False):
         from dask.distributed import Client, LocalCluster
 
         self.cluster = None
@@ -305,7 +305,9 @@ class _Dask:
             import multiprocessing as mp
 
             n = workers or available_cores()
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            # forking is fast (workers inherit the loaded kernel) but safe only from a process whose
+            # threads hold no lock a child needs: par4's own command line; spawn elsewhere
+            method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
             if method == "fork":
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
             # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
@@ -358,12 +360,17 @@ def _check_workers(client, scheduler: str) -> None:
                           f"par4 {__version__}; install the same version on every worker")
 
 
-def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None):
-    """An executor: ``dask`` (local cluster of ``workers`` processes, or ``scheduler``), ``processes``, ``inline``."""
+def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None,
+                  fork: bool = False):
+    """An executor: ``dask`` (local cluster of ``workers`` processes, or ``scheduler``), ``processes``, ``inline``.
+
+    ``fork`` makes the local Dask cluster fork its workers (fast; only from a
+    process without other threads' locks, such as ``par4 study run`` itself).
+    """
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ConfigError(f"workers = {workers!r}: expected an integer >= 1")
     if kind == "dask":
-        return _Dask(workers, scheduler)
+        return _Dask(workers, scheduler, fork)
     if scheduler:
         raise ConfigError(f"scheduler = {scheduler!r}: only the dask executor takes a scheduler")
     if kind == "processes":
@@ -398,7 +405,8 @@ def run_chunks(executor, store: StudyStore, spec: StudySpec, phase: str, chunks:
 
 def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: int | None = None,
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, quiet: bool = True,
-              executor: str = "dask", on_chunk: Callable | None = None, progress_stream=None) -> Path:
+              executor: str = "dask", on_chunk: Callable | None = None, progress_stream=None,
+              fork_workers: bool = False) -> Path:
     """Run a study and store its rows under ``out``; returns the directory.
 
     Parameters
@@ -424,6 +432,11 @@ def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: 
         Called as ``on_chunk(phase, key, rows)`` after each chunk is stored.
     progress_stream : file, optional
         Where progress goes (stderr).
+    fork_workers : bool
+        Fork the local cluster's workers from this process, warmed (starts in
+        under a second instead of several): only from a process whose other
+        threads hold no lock, e.g. a script's main process; ``par4 study run``
+        does.  Spawned by default.
 
     Raises
     ------
@@ -445,7 +458,7 @@ def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: 
         from par4.studies.tune import run_tune
 
         return run_tune(spec, store, workers=workers, scheduler=scheduler, quiet=quiet, executor=executor,
-                        on_chunk=on_chunk, progress_stream=progress_stream)
+                        on_chunk=on_chunk, progress_stream=progress_stream, fork_workers=fork_workers)
     phase = "grid" if spec.kind == "grid" else "ensemble"
     total = len(spec.grid_cells()) * spec.samples * len(spec.controllers)
     chunks = plan_chunks(spec, done_pairs(store, spec))
@@ -454,7 +467,7 @@ def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: 
     ex = None
     try:
         if chunks:
-            ex = make_executor(executor, workers=workers, scheduler=scheduler)
+            ex = make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
             run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
         progress.close()

@@ -258,7 +258,7 @@ def _write_best(spec, store, label, trial, params, value, feasible) -> Path:
 
 
 def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor="dask", on_chunk=None,
-             progress_stream=None) -> Path:
+             progress_stream=None, fork_workers=False) -> Path:
     """Run (or resume) a tuning study whose store is open; see the module's notes."""
     import optuna
 
@@ -283,7 +283,7 @@ def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor=
     def executor_():
         nonlocal ex
         if ex is None:
-            ex = make_executor(executor, workers=workers, scheduler=scheduler)
+            ex = make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
         return ex
 
     try:
