@@ -465,6 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_commands(sub)
     _add_report_commands(sub)
+    from par4.studies.cli import add_commands as _add_study_commands
+
+    _add_study_commands(sub)  # par4 study run | report
     return p
 
 
