@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 import math
 import sys
 import warnings
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -99,8 +99,19 @@ def _scenario(args, controller_name=None):
     if args.trajectory:
         traj = make_trajectory(args.trajectory)
     sim = dict(cfg["settings"]) if cfg else {}
-    for key in ("duration", "dt", "control_dt", "saturation", "engine", "plant", "method", "distribution", "preload",
-                "record_every", "memory_budget"):
+    for key in (
+        "duration",
+        "dt",
+        "control_dt",
+        "saturation",
+        "engine",
+        "plant",
+        "method",
+        "distribution",
+        "preload",
+        "record_every",
+        "memory_budget",
+    ):
         if getattr(args, key, None) is not None:
             sim[key] = getattr(args, key)
     if args.start:
@@ -128,27 +139,35 @@ def _refuse_no_ops(args, sim, cfg):
     if method != "rk4":
         for opt, key in (("--control-dt", "control_dt"), ("--engine", "engine")):
             if getattr(args, key, None) is not None and not (key == "control_dt" and args.control_dt == 0):
-                raise CLIError(f"{opt} {getattr(args, key)!r}: has no effect with --method {method} (an adaptive "
-                               "method always uses continuous control on the NumPy engine); remove it or use rk4")
+                raise CLIError(
+                    f"{opt} {getattr(args, key)!r}: has no effect with --method {method} (an adaptive "
+                    "method always uses continuous control on the NumPy engine); remove it or use rk4"
+                )
     axes = [g.partition("=")[0].strip() for g in getattr(args, "grid", None) or []] + list((cfg or {}).get("grid", {}))
     if sim.get("plant", "model") != "mujoco" and not {"plant", "simulation.plant"} & set(axes):
         if getattr(args, "mujoco", None):
             raise CLIError(f"--mujoco {args.mujoco[0]!r}: has no effect without --plant mujoco")
         if cfg and cfg["mujoco"] != type(cfg["mujoco"])():
-            raise CLIError("[mujoco] options in the scenario file have no effect without plant = \"mujoco\" "
-                           "(--plant mujoco or simulation.plant)")
+            raise CLIError(
+                '[mujoco] options in the scenario file have no effect without plant = "mujoco" '
+                "(--plant mujoco or simulation.plant)"
+            )
 
 
 def _summary_line(name, summ):
     m = {k: (v if v is not None else float("nan")) for k, v in summ["metrics"].items()}
     m["max_abs_error"] = [float("nan") if v is None else v for v in summ["metrics"]["max_abs_error"]]
-    return (f"{name:<7} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
-            f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
-            f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}")
+    return (
+        f"{name:<7} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
+        f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
+        f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}"
+    )
 
 
-_HEADER = (f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e_x|':>10} "
-           f"{'max|e_z|':>10} {'peak tau':>9} {'sat %':>7}")
+_HEADER = (
+    f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e_x|':>10} "
+    f"{'max|e_z|':>10} {'peak tau':>9} {'sat %':>7}"
+)
 
 
 def _simulate(args) -> int:
@@ -192,7 +211,7 @@ def _compare(args) -> int:
     from par4.io import atomic_directory, dumps
 
     out, runs = {}, {}
-    with (atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext()) as tmp:
+    with atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext() as tmp:
         for name in names:
             sc, _ = _scenario(args, name)
             res = runs[name] = simulate(sc)
@@ -226,8 +245,9 @@ def _parse_grid_value(text: str):
         try:
             return [tuple(float(x) for x in part.split(",")) for part in text.split(";")]
         except ValueError:
-            raise CLIError(f"--grid value {text!r}: vectors are numbers, comma-separated, one vector per ';' "
-                           "(x,y,z;x,y,z)") from None
+            raise CLIError(
+                f"--grid value {text!r}: vectors are numbers, comma-separated, one vector per ';' (x,y,z;x,y,z)"
+            ) from None
     return [one(v) for v in text.split(",")]
 
 
@@ -250,8 +270,16 @@ def _batch(args) -> int:
         raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
     if args.workers is not None and args.workers < 1:
         raise CLIError(f"--workers {args.workers}: expected an integer >= 1")
-    res = run_batch(items, workers=args.workers, keep_series=args.series, base=base, out=args.out,
-                    overwrite=args.overwrite, resume=args.resume, axes=axes)
+    res = run_batch(
+        items,
+        workers=args.workers,
+        keep_series=args.series,
+        base=base,
+        out=args.out,
+        overwrite=args.overwrite,
+        resume=args.resume,
+        axes=axes,
+    )
     counts = res.statuses()
     summary = "runs: " + ", ".join(f"{n} {st}" for st, n in sorted(counts.items(), key=lambda kv: -kv[1]))
     if args.json:
@@ -287,21 +315,21 @@ def _config_show(args) -> int:
 
 
 def _validate(args) -> int:
-    from par4.studies.validation import validate
-
     from par4.io import atomic_directory
+    from par4.studies.validation import validate
 
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
         validate(tmp, n_states=args.states, realism=args.realism, verbose=True)
-    print(f"wrote {args.out}/validation.json and {args.out}/agreement.png"
-          + (f" and {args.out}/realism.md" if args.realism else ""))
+    print(
+        f"wrote {args.out}/validation.json and {args.out}/agreement.png"
+        + (f" and {args.out}/realism.md" if args.realism else "")
+    )
     return 0
 
 
 def _render(args) -> int:
-    from par4.viz.render import render_frames, render_still
-
     from par4.io import atomic_directory
+    from par4.viz.render import render_frames, render_still
 
     if args.video and not args.video.lower().endswith((".mp4", ".gif")):
         raise CLIError(f"--video {args.video!r}: expected a file name ending in .mp4 or .gif")
@@ -325,9 +353,8 @@ def _render(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from par4.studies.reproduce import reproduce
-
     from par4.io import atomic_directory
+    from par4.studies.reproduce import reproduce
 
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
         reproduce(tmp, engine=args.engine, study=args.study, verbose=not args.quiet, report=args.report)
@@ -339,38 +366,64 @@ def _add_run_options(sp, *, many=False):
     if many is None:  # batch: the base controller
         sp.add_argument("--controller", dest="controller_name", default=None, help="base controller (anpd)")
     elif many:
-        sp.add_argument("--controllers", default=None,
-                        help="comma-separated names or MODULE:CLASS (default: the built-ins)")
+        sp.add_argument(
+            "--controllers", default=None, help="comma-separated names or MODULE:CLASS (default: the built-ins)"
+        )
     else:
-        sp.add_argument("--controller", default=None,
-                        help="apd | anpd | nanpd | napd | ctc, or MODULE:CLASS of your own (docs/architecture.md); "
-                             "default: [controller] name of --config, else anpd")
+        sp.add_argument(
+            "--controller",
+            default=None,
+            help="apd | anpd | nanpd | napd | ctc, or MODULE:CLASS of your own (docs/architecture.md); "
+            "default: [controller] name of --config, else anpd",
+        )
     sp.add_argument("--config", default=None, help="scenario TOML file")
     sp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
     sp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
     sp.add_argument("--duration", type=float, default=None, help="horizon [s] (1)")
     sp.add_argument("--dt", type=float, default=None, help="RK4 step [s] (1e-4)")
-    sp.add_argument("--control-dt", dest="control_dt", type=float, default=None,
-                    help="controller period [s] (dt); 0 = continuous")
+    sp.add_argument(
+        "--control-dt", dest="control_dt", type=float, default=None, help="controller period [s] (dt); 0 = continuous"
+    )
     sp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m] (default: on the reference)")
     sp.add_argument("--saturation", default=None, help="clip | scale | none (clip)")
     sp.add_argument("--gains", default=None, help="gain preset: paper-literal (Table 2 with delta_y = 0)")
-    sp.add_argument("--distribution", default=None,
-                    help="pinv | minmax | preload | saturation_aware: how the motors share the force (pinv)")
+    sp.add_argument(
+        "--distribution",
+        default=None,
+        help="pinv | minmax | preload | saturation_aware: how the motors share the force (pinv)",
+    )
     sp.add_argument("--preload", type=float, default=None, help="internal torque of --distribution preload [N m]")
     sp.add_argument("--engine", default=None, help="compiled | reference (compiled)")
     sp.add_argument("--plant", default=None, help="model | mujoco (model)")
     sp.add_argument("--method", default=None, help="rk4 | DOP853 | Radau (rk4)")
-    sp.add_argument("--record-every", dest="record_every", type=int, default=None,
-                    help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
-                         "which are computed on every step either way")
-    sp.add_argument("--memory-budget", dest="memory_budget", type=float, default=None,
-                    help="bytes a run may allocate (default: half the available memory)")
-    sp.add_argument("--mujoco", action="append", metavar="KEY=VALUE",
-                    help="MuJoCo plant option, e.g. gravity=9.81, payload=0.5, viscous=0.05, coulomb=0.5, "
-                         "encoder_counts=65536, noise_std=1e-5, seed=1, delay=2, forearm_inertia=true")
-    sp.add_argument("--out", default=None, help="directory to save the time series, metrics and config "
-                                                "(written whole or not at all; refused if not empty)")
+    sp.add_argument(
+        "--record-every",
+        dest="record_every",
+        type=int,
+        default=None,
+        help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
+        "which are computed on every step either way",
+    )
+    sp.add_argument(
+        "--memory-budget",
+        dest="memory_budget",
+        type=float,
+        default=None,
+        help="bytes a run may allocate (default: half the available memory)",
+    )
+    sp.add_argument(
+        "--mujoco",
+        action="append",
+        metavar="KEY=VALUE",
+        help="MuJoCo plant option, e.g. gravity=9.81, payload=0.5, viscous=0.05, coulomb=0.5, "
+        "encoder_counts=65536, noise_std=1e-5, seed=1, delay=2, forearm_inertia=true",
+    )
+    sp.add_argument(
+        "--out",
+        default=None,
+        help="directory to save the time series, metrics and config "
+        "(written whole or not at all; refused if not empty)",
+    )
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
@@ -402,23 +455,30 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_compare)
 
     sp = sub.add_parser(
-        "batch", help="run a grid of scenario variants on all cores",
+        "batch",
+        help="run a grid of scenario variants on all cores",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="grid values:\n"
-               "  --grid controller=apd,anpd                 scalars: comma-separated\n"
-               "  --grid controller.kp=1e4,2e4               a gain, the same on every axis\n"
-               "  --grid 'simulation.start=-0.15,0,-0.53;-0.1,0,-0.53'\n"
-               "                                             vectors: x,y,z separated by ';' (quote it)\n"
-               "\nexit status: 0 every run completed; 1 some run stopped early (diverged,\n"
-               "left_workspace, ...); 2 some run was refused or failed, or the command was;\n"
-               "130 interrupted (the finished rows are kept in --out; rerun with --resume).")
+        "  --grid controller=apd,anpd                 scalars: comma-separated\n"
+        "  --grid controller.kp=1e4,2e4               a gain, the same on every axis\n"
+        "  --grid 'simulation.start=-0.15,0,-0.53;-0.1,0,-0.53'\n"
+        "                                             vectors: x,y,z separated by ';' (quote it)\n"
+        "\nexit status: 0 every run completed; 1 some run stopped early (diverged,\n"
+        "left_workspace, ...); 2 some run was refused or failed, or the command was;\n"
+        "130 interrupted (the finished rows are kept in --out; rerun with --resume).",
+    )
     _add_run_options(sp, many=None)
-    sp.add_argument("--grid", action="append", metavar="KEY=V1,V2",
-                    help="an axis of the grid: controller, controller.<gain>, robot.<field>, "
-                         "trajectory.<field>, simulation.<setting> (repeatable); vectors: "
-                         "KEY=x,y,z;x,y,z")
-    sp.add_argument("--resume", action="store_true",
-                    help="finish the interrupted batch in --out: run only the rows it lacks")
+    sp.add_argument(
+        "--grid",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="an axis of the grid: controller, controller.<gain>, robot.<field>, "
+        "trajectory.<field>, simulation.<setting> (repeatable); vectors: "
+        "KEY=x,y,z;x,y,z",
+    )
+    sp.add_argument(
+        "--resume", action="store_true", help="finish the interrupted batch in --out: run only the rows it lacks"
+    )
     sp.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sp.add_argument("--series", action="store_true", help="also save every run's time series")
     sp.set_defaults(func=_batch)
@@ -454,8 +514,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
     sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
     sp.add_argument("--engine", default="compiled", help="compiled | reference")
-    sp.add_argument("--study", action="store_true",
-                    help="also run the assumption study of docs/reproduction.md (about a minute)")
+    sp.add_argument(
+        "--study", action="store_true", help="also run the assumption study of docs/reproduction.md (about a minute)"
+    )
     sp.add_argument("--quiet", action="store_true")
     sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
@@ -516,7 +577,7 @@ def _render_video(args, robot) -> None:
         from par4.simulation.scenario import Scenario
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
-    w, h = (parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480))
+    w, h = parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480)
     print(f"wrote {write_video(res, args.video, fps=args.fps, speed=args.speed, width=int(w), height=int(h))}")
 
 

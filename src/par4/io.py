@@ -25,15 +25,24 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from par4.errors import ConfigError
 
-__all__ = ["OutputError", "atomic_directory", "write_atomic", "output_lock", "check_output_dir", "dumps",
-           "sanitize", "append_line"]
+__all__ = [
+    "OutputError",
+    "atomic_directory",
+    "write_atomic",
+    "output_lock",
+    "check_output_dir",
+    "dumps",
+    "sanitize",
+    "append_line",
+]
 
 
 class OutputError(ConfigError):
@@ -154,8 +163,9 @@ def install_directory(tmp: Path, path: Path) -> None:
 
 
 @contextlib.contextmanager
-def atomic_directory(path: str | Path, *, overwrite: bool = False, what: str = "--out",
-                     lock: bool = True) -> Iterator[Path]:
+def atomic_directory(
+    path: str | Path, *, overwrite: bool = False, what: str = "--out", lock: bool = True
+) -> Iterator[Path]:
     """Build output directory ``path`` in a temporary sibling; rename it into place on success.
 
     Parameters

@@ -9,8 +9,9 @@ a scalar or an array of shape (N,), giving arrays of shape (3,) or (N, 3)
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, fields
-from typing import Any, Callable, ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 

@@ -72,12 +72,13 @@ class ArmSet:
         passive = tuple(sorted({int(i) for i in self.passive}))
         if any(not 0 <= i < len(alpha) for i in passive) or len(alpha) - len(passive) < 3:
             raise ConfigError(
-                f"arms.passive = {self.passive!r}: expected indices in 0..{len(alpha) - 1} "
-                "leaving at least 3 motors"
+                f"arms.passive = {self.passive!r}: expected indices in 0..{len(alpha) - 1} leaving at least 3 motors"
             )
         object.__setattr__(self, "passive", passive)
-        if isinstance(self.payload, bool) or not isinstance(self.payload, (int, float)) or not (
-            math.isfinite(self.payload) and self.payload >= 0
+        if (
+            isinstance(self.payload, bool)
+            or not isinstance(self.payload, (int, float))
+            or not (math.isfinite(self.payload) and self.payload >= 0)
         ):
             raise ConfigError(f"payload = {self.payload!r}: expected a finite mass >= 0 [kg]")
         object.__setattr__(self, "payload", float(self.payload))

@@ -239,8 +239,9 @@ def capability(arms, X, direction=None) -> dict:
     return out
 
 
-def workspace_map(arms, z: float = -0.58, extent: float = 0.35, n: int = 41, directions: int = 0,
-                  seed: int = 0) -> dict:
+def workspace_map(
+    arms, z: float = -0.58, extent: float = 0.35, n: int = 41, directions: int = 0, seed: int = 0
+) -> dict:
     """Maps over the horizontal plane at height z: x, y in [-extent, extent].
 
     Parameters
@@ -303,8 +304,15 @@ def _summary(maps, radius: float = 0.3) -> dict:
     xx, yy = np.meshgrid(maps["x"], maps["y"])
     inside = np.hypot(xx, yy) <= radius + 1e-12
     s = {"z": maps["z"], "summary_radius": radius}
-    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin",
-              "direction_gain_mean", "direction_gain_max"):
+    for k in (
+        "isotropic_force",
+        "isotropic_force_pinv",
+        "gain",
+        "condition_number",
+        "reach_margin",
+        "direction_gain_mean",
+        "direction_gain_max",
+    ):
         if k not in maps:
             continue
         v = maps[k][inside]

@@ -42,8 +42,15 @@ def _workspace(args) -> int:
         return 0
     print(f"{arms.name}: {arms.n_motors} motors, plane z = {args.z:g} m, statistics within r <= 0.3 m")
     print(f"{'quantity':<24} {'min':>10} {'mean':>10} {'max':>10}")
-    for k in ("isotropic_force", "isotropic_force_pinv", "gain", "condition_number", "reach_margin",
-              "direction_gain_mean", "direction_gain_max"):
+    for k in (
+        "isotropic_force",
+        "isotropic_force_pinv",
+        "gain",
+        "condition_number",
+        "reach_margin",
+        "direction_gain_mean",
+        "direction_gain_max",
+    ):
         s = summ.get(k)
         if s:
             print(f"{k:<24} {s['min']:>10.4g} {s['mean']:>10.4g} {s['max']:>10.4g}")
@@ -69,8 +76,7 @@ def _capability(args) -> int:
     if d is not None:
         print(f"largest force along d    {out['max_force']:10.4g} N  (pinv only {out['max_force_pinv']:.4g} N)")
     g = out["direction_gain"]
-    print(f"null-space gain over {g['n']} random directions: mean {100 * g['mean']:.1f} %, "
-          f"max {100 * g['max']:.1f} %")
+    print(f"null-space gain over {g['n']} random directions: mean {100 * g['mean']:.1f} %, max {100 * g['max']:.1f} %")
     print(f"cond(J_m) {out['condition_number']:.4g}, reach margin {out['reach_margin']:.4g}")
     return 0
 
@@ -89,8 +95,12 @@ def _cycle(args) -> int:
     if args.distribution == "all" and arms.n_motors == 3 and args.setting:
         names.remove("preload")
     loads = cycle_loads(arms, traj, args.gravity, args.samples)
-    res = {nm: shortest_period(arms, traj, nm, gravity=args.gravity,
-                               setting=args.setting if nm == "preload" else 0.0, loads=loads) for nm in names}
+    res = {
+        nm: shortest_period(
+            arms, traj, nm, gravity=args.gravity, setting=args.setting if nm == "preload" else 0.0, loads=loads
+        )
+        for nm in names
+    }
     for r in res.values():
         r["trajectory"] = traj.name
     if args.write_scenario:
@@ -104,15 +114,19 @@ def _cycle(args) -> int:
     if args.json:
         print(json.dumps(res[names[0]] if len(names) == 1 else {"results": res}))
         return 0
-    print(f"{arms.name} ({arms.n_motors} motors), {traj.name}, payload {args.payload:g} kg, "
-          f"gravity {args.gravity:g} m/s^2, tau_max {arms.tau_max:g} N m")
+    print(
+        f"{arms.name} ({arms.n_motors} motors), {traj.name}, payload {args.payload:g} kg, "
+        f"gravity {args.gravity:g} m/s^2, tau_max {arms.tau_max:g} N m"
+    )
     print(f"{'distribution':<17} {'period [s]':>11} {'cycles/min':>11} {'peak acc [g]':>13} {'motor':>6}")
     for nm, r in res.items():
         if not r["feasible"]:
             print(f"{nm:<17} infeasible: {r['reason']}")
             continue
-        print(f"{nm:<17} {r['period']:>11.4f} {r['cycles_per_minute']:>11.1f} "
-              f"{r['peak_acceleration_g']:>13.2f} {r['limiting_motor']:>6}")
+        print(
+            f"{nm:<17} {r['period']:>11.4f} {r['cycles_per_minute']:>11.1f} "
+            f"{r['peak_acceleration_g']:>13.2f} {r['limiting_motor']:>6}"
+        )
     return 0
 
 
@@ -137,8 +151,12 @@ def add_commands(sub) -> None:
     sp.add_argument("--z", type=_finite, default=-0.58, help="plane height [m] (-0.58)")
     sp.add_argument("--extent", type=_finite, default=0.35, help="half-width of the square grid [m] (0.35)")
     sp.add_argument("--grid", type=int, default=41, help="points per side (41)")
-    sp.add_argument("--directions", type=int, default=0,
-                    help="also the null-space gain along N random directions at each point (0: off)")
+    sp.add_argument(
+        "--directions",
+        type=int,
+        default=0,
+        help="also the null-space gain along N random directions at each point (0: off)",
+    )
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--out", default="workspace", help="output directory (workspace/)")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
@@ -146,23 +164,32 @@ def add_commands(sub) -> None:
 
     sp = sub.add_parser("capability", help="force capability at one pose, with and without the null space")
     sp.add_argument("--pose", default="0,0,-0.58", help="plate position X,Y,Z [m]")
-    sp.add_argument("--direction", default=None, help="also the largest force along DX,DY,DZ (write --direction=-1,0,0)")
+    sp.add_argument(
+        "--direction", default=None, help="also the largest force along DX,DY,DZ (write --direction=-1,0,0)"
+    )
     sp.add_argument("--directions", type=int, default=500, help="random directions for the gain statistics")
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_capability)
 
     sp = sub.add_parser("cycle", help="shortest period of a time-scaled trajectory within tau_max")
-    sp.add_argument("--trajectory", default="pick_and_place", help="pick_and_place (25/305/25 mm) | sinusoid | circle | p2p")
+    sp.add_argument(
+        "--trajectory", default="pick_and_place", help="pick_and_place (25/305/25 mm) | sinusoid | circle | p2p"
+    )
     sp.add_argument("--distribution", default="pinv", help="pinv | minmax | preload | saturation_aware | all")
     sp.add_argument("--setting", type=_finite, default=0.0, help="preload [N m] for --distribution preload")
     sp.add_argument("--payload", type=_finite, default=0.0, help="mass added to the plate [kg]")
     sp.add_argument("--gravity", type=_finite, default=0.0, help="g along -z [m/s^2] (0: the paper's model)")
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--samples", type=int, default=2000, help="samples of the cycle (2000)")
-    sp.add_argument("--write-scenario", dest="write_scenario", default=None, metavar="FILE",
-                    help="write a scenario TOML running the trajectory at the (first) distribution's period "
-                         "for par4 compare --config FILE")
+    sp.add_argument(
+        "--write-scenario",
+        dest="write_scenario",
+        default=None,
+        metavar="FILE",
+        help="write a scenario TOML running the trajectory at the (first) distribution's period "
+        "for par4 compare --config FILE",
+    )
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_cycle)
 

@@ -46,8 +46,17 @@ from par4.control.distribution import (
 )
 from par4.errors import ConfigError
 
-__all__ = ["G0", "CycleLoads", "TimeScaled", "base_period", "cycle_loads", "peak_torque", "rescaled",
-           "scenario_at_period", "shortest_period"]
+__all__ = [
+    "G0",
+    "CycleLoads",
+    "TimeScaled",
+    "base_period",
+    "cycle_loads",
+    "peak_torque",
+    "rescaled",
+    "scenario_at_period",
+    "shortest_period",
+]
 
 #: Standard gravity [m/s^2], the unit of ``peak_acceleration_g``.
 G0 = 9.80665
@@ -111,8 +120,9 @@ def rescaled(traj, k: float):
         return replace(traj, frequency=traj.frequency / k)
     if name == "p2p":
         return replace(traj, move_time=traj.move_time * k, t0=traj.t0 * k)
-    raise ConfigError(f"trajectory {name or traj!r}: no time parameters to rescale; accepted: "
-                      "pick_and_place, sinusoid, circle, p2p")
+    raise ConfigError(
+        f"trajectory {name or traj!r}: no time parameters to rescale; accepted: pick_and_place, sinusoid, circle, p2p"
+    )
 
 
 def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> dict:
@@ -134,8 +144,11 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
         raise ConfigError("no feasible period to write a scenario for")
     traj = rescaled(trajectory, result["time_scale"])
     robot = arms.robot.replace(m_tp=arms.robot.m_tp + arms.payload).to_dict()
-    return {"robot": robot, "trajectory": traj.to_dict(),
-            "simulation": {"duration": float(cycles * result["period"]), "saturation": "clip"}}
+    return {
+        "robot": robot,
+        "trajectory": traj.to_dict(),
+        "simulation": {"duration": float(cycles * result["period"]), "saturation": "clip"},
+    }
 
 
 @dataclass(frozen=True)
@@ -238,21 +251,31 @@ def _peak(code, Js, Fd, Fg, c, tau_max, setting):
     return peak, smin, kk, ii
 
 
-def peak_torque(loads: CycleLoads, distribution: str, c: float = 1.0, tau_max: float = math.inf,
-                setting: float = 0.0) -> tuple[float, float, int, int]:
+def peak_torque(
+    loads: CycleLoads, distribution: str, c: float = 1.0, tau_max: float = math.inf, setting: float = 0.0
+) -> tuple[float, float, int, int]:
     """Peak |tau_i| [N m] over the cycle at c = 1/k^2, with the smallest force fraction s.
 
     Returns (peak, s_min, sample index, motor index); ``tau_max`` matters only
     for ``saturation_aware``.
     """
     key = check_distribution(distribution, loads.J.shape[1], setting)
-    p, s, k, i = _peak(DISTRIBUTION_CODES[key], loads.J, loads.F_dyn, loads.F_grav, float(c),
-                       float(tau_max), float(setting))
+    p, s, k, i = _peak(
+        DISTRIBUTION_CODES[key], loads.J, loads.F_dyn, loads.F_grav, float(c), float(tau_max), float(setting)
+    )
     return float(p), float(s), int(k), int(i)
 
 
-def shortest_period(arms, trajectory=None, distribution: str = "pinv", *, gravity: float = 0.0,
-                    setting: float = 0.0, n_samples: int = 2000, loads: CycleLoads | None = None) -> dict:
+def shortest_period(
+    arms,
+    trajectory=None,
+    distribution: str = "pinv",
+    *,
+    gravity: float = 0.0,
+    setting: float = 0.0,
+    n_samples: int = 2000,
+    loads: CycleLoads | None = None,
+) -> dict:
     """Shortest period of the time-scaled trajectory with every |tau_i| <= tau_max.
 
     Parameters
@@ -293,9 +316,17 @@ def shortest_period(arms, trajectory=None, distribution: str = "pinv", *, gravit
     homogeneous = key != "preload" or setting == 0.0
     exact = homogeneous and not np.any(loads.F_grav)
     check = "minmax" if key == "saturation_aware" else key  # the same feasibility (module notes)
-    out = {"distribution": key, "setting": float(setting), "payload": float(arms.payload),
-           "gravity": float(gravity), "robot": arms.name, "n_motors": arms.n_motors,
-           "tau_max": tau_max, "base_period": loads.T0, "n_samples": len(loads.t)}
+    out = {
+        "distribution": key,
+        "setting": float(setting),
+        "payload": float(arms.payload),
+        "gravity": float(gravity),
+        "robot": arms.name,
+        "n_motors": arms.n_motors,
+        "tau_max": tau_max,
+        "base_period": loads.T0,
+        "n_samples": len(loads.t),
+    }
     if exact:
         P0, _, _, _ = peak_torque(loads, check, 1.0, math.inf, setting)
         c = tau_max / P0
@@ -303,9 +334,16 @@ def shortest_period(arms, trajectory=None, distribution: str = "pinv", *, gravit
     else:
         p_static, _, _, _ = peak_torque(loads, check, 0.0, math.inf, setting)
         if p_static > tau_max:
-            return {**out, "period": math.inf, "cycles_per_minute": 0.0, "peak_acceleration_g": 0.0,
-                    "feasible": False, "method": "bisection", "peak_torque": p_static,
-                    "reason": f"gravity/preload alone need {p_static:.4g} N m > tau_max"}
+            return {
+                **out,
+                "period": math.inf,
+                "cycles_per_minute": 0.0,
+                "peak_acceleration_g": 0.0,
+                "feasible": False,
+                "method": "bisection",
+                "peak_torque": p_static,
+                "reason": f"gravity/preload alone need {p_static:.4g} N m > tau_max",
+            }
         lo, hi = 0.0, 1.0
 
         def ok(c):
@@ -324,6 +362,15 @@ def shortest_period(arms, trajectory=None, distribution: str = "pinv", *, gravit
     peak, _, ks, im = peak_torque(loads, check, c, math.inf, setting)
     T = k * loads.T0
     a_peak = float(np.max(np.linalg.norm(loads.A, axis=1))) / k**2
-    return {**out, "period": T, "cycles_per_minute": 60.0 / T, "peak_acceleration_g": a_peak / G0,
-            "time_scale": k, "peak_torque": peak, "limiting_motor": im + 1,
-            "limiting_time": float(loads.t[ks]) * k, "method": method, "feasible": True}
+    return {
+        **out,
+        "period": T,
+        "cycles_per_minute": 60.0 / T,
+        "peak_acceleration_g": a_peak / G0,
+        "time_scale": k,
+        "peak_torque": peak,
+        "limiting_motor": im + 1,
+        "limiting_time": float(loads.t[ks]) * k,
+        "method": method,
+        "feasible": True,
+    }

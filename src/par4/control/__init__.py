@@ -21,12 +21,29 @@ from par4.control.controllers import (
     register,
     resolve_controller,
 )
-from par4.control.laws import fal, fal_integral, linear_potential, fal_potential, nonlinear_gain
+from par4.control.laws import fal, fal_integral, fal_potential, linear_potential, nonlinear_gain
 from par4.control.saturation import SATURATION_MODES, saturate
 
 __all__ = [
-    "fal", "fal_integral", "nonlinear_gain", "linear_potential", "fal_potential",
-    "Gains", "LinearGains", "NonlinearGains", "ModelTerms", "Controller",
-    "APD", "ANPD", "NANPD", "NAPD", "CTC", "CONTROLLERS", "register", "resolve_controller", "make_controller",
-    "SATURATION_MODES", "saturate",
+    "fal",
+    "fal_integral",
+    "nonlinear_gain",
+    "linear_potential",
+    "fal_potential",
+    "Gains",
+    "LinearGains",
+    "NonlinearGains",
+    "ModelTerms",
+    "Controller",
+    "APD",
+    "ANPD",
+    "NANPD",
+    "NAPD",
+    "CTC",
+    "CONTROLLERS",
+    "register",
+    "resolve_controller",
+    "make_controller",
+    "SATURATION_MODES",
+    "saturate",
 ]

@@ -86,8 +86,9 @@ class Gains:
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            object.__setattr__(self, f.name, _vec3(f"gains.{f.name}", getattr(self, f.name),
-                                                   **self.limits.get(f.name, {})))
+            object.__setattr__(
+                self, f.name, _vec3(f"gains.{f.name}", getattr(self, f.name), **self.limits.get(f.name, {}))
+            )
 
     def array(self, name: str) -> np.ndarray:
         """One field as a (3,) array."""
@@ -155,7 +156,7 @@ class NonlinearGains(Gains):
     }
 
     @classmethod
-    def paper_literal(cls) -> "NonlinearGains":
+    def paper_literal(cls) -> NonlinearGains:
         """Table 2 exactly as printed, delta_y = 0 included."""
         return cls(delta1=(9e-4, 0.0, 3e-4), delta2=(416e-4, 0.0, 324e-4))
 
@@ -257,8 +258,18 @@ class Controller:
         F = np.empty(3)
         law, _ = self.laws()
         f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
-        law(float(t), f64(X), f64(V), f64(ref[0]), f64(ref[1]), f64(ref[2]), f64(terms.M), f64(terms.C),
-            self.packed_gains(), F)
+        law(
+            float(t),
+            f64(X),
+            f64(V),
+            f64(ref[0]),
+            f64(ref[1]),
+            f64(ref[2]),
+            f64(terms.M),
+            f64(terms.C),
+            self.packed_gains(),
+            F,
+        )
         return F
 
     def potential_terms(self, e, ed) -> tuple[float, float]:
@@ -438,12 +449,9 @@ def make_controller(name, gains: dict | None = None) -> Controller:
     known = {f.name for f in fields(base)}
     for k in gains:
         if k not in known:
-            raise ConfigError(
-                f"controllers.{key}.{k}: unknown gain; {key} accepts {', '.join(sorted(known))}"
-            )
+            raise ConfigError(f"controllers.{key}.{k}: unknown gain; {key} accepts {', '.join(sorted(known))}")
     try:
         new = replace(base, **gains)
     except ConfigError as exc:
         raise ConfigError(str(exc).replace("gains.", f"controllers.{key}.", 1)) from None
     return cls(gains=new)
-

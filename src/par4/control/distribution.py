@@ -377,8 +377,7 @@ def check_distribution(name: str, n: int = 4, setting: float = 0.0, where: str =
         )
     if key != "pinv" and n > 4:
         raise ConfigError(
-            f"{where} = {name!r}: compiled for n = 3 or 4 motors, got n = {n}; "
-            "use pinv (or minmax_lp in Python)"
+            f"{where} = {name!r}: compiled for n = 3 or 4 motors, got n = {n}; use pinv (or minmax_lp in Python)"
         )
     return key
 
@@ -419,8 +418,15 @@ def minmax_lp(J, F) -> np.ndarray:
     eye = np.eye(n)
     A_ub = np.block([[eye, -np.ones((n, 1))], [-eye, -np.ones((n, 1))]])
     A_eq = np.hstack([J.T, np.zeros((3, 1))])
-    res = linprog(c, A_ub=A_ub, b_ub=np.zeros(2 * n), A_eq=A_eq, b_eq=np.asarray(F, dtype=float),
-                  bounds=[(None, None)] * n + [(0, None)], method="highs")
+    res = linprog(
+        c,
+        A_ub=A_ub,
+        b_ub=np.zeros(2 * n),
+        A_eq=A_eq,
+        b_eq=np.asarray(F, dtype=float),
+        bounds=[(None, None)] * n + [(0, None)],
+        method="highs",
+    )
     if res.status != 0:
         raise RuntimeError(f"minmax_lp: linprog failed ({res.message})")
     return res.x[:n]

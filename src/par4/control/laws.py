@@ -23,7 +23,6 @@ e = X_d - X, e' = X_d' - X'.
 
 from __future__ import annotations
 
-import numpy as np
 from numba import njit, vectorize
 
 __all__ = [
@@ -140,7 +139,8 @@ def _nonlinear_pd(X, V, Xr, Vr, g, F):
     # F = k_p fal(e, alpha1, delta1) + k_d fal(e', alpha2, delta2), eq (50)
     for i in range(3):
         F[i] = g[0, i] * fal_scalar(Xr[i] - X[i], g[2, i], g[4, i]) + g[1, i] * fal_scalar(
-            Vr[i] - V[i], g[3, i], g[5, i])
+            Vr[i] - V[i], g[3, i], g[5, i]
+        )
 
 
 @njit(cache=True, error_model="numpy")
@@ -189,8 +189,7 @@ def ctc_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     a1 = Ar[1] + g[1, 1] * (Vr[1] - V[1]) + g[0, 1] * (Xr[1] - X[1])
     a2 = Ar[2] + g[1, 2] * (Vr[2] - V[2]) + g[0, 2] * (Xr[2] - X[2])
     for r in range(3):
-        F[r] = 0.0 + (M[r, 0] * a0 + C[r, 0] * V[0]) + (M[r, 1] * a1 + C[r, 1] * V[1]) + (
-            M[r, 2] * a2 + C[r, 2] * V[2])
+        F[r] = 0.0 + (M[r, 0] * a0 + C[r, 0] * V[0]) + (M[r, 1] * a1 + C[r, 1] * V[1]) + (M[r, 2] * a2 + C[r, 2] * V[2])
 
 
 @njit(cache=True, error_model="numpy")

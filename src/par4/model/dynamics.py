@@ -15,11 +15,9 @@ M' - 2C is skew-symmetric (the property used in eq 46).
 from __future__ import annotations
 
 import math
-
 from typing import NamedTuple
 
 import numpy as np
-
 from numba import njit
 
 from par4.model import terms

@@ -27,11 +27,11 @@ from numba import njit
 
 from par4.errors import (
     ForwardKinematicsError,
-    fmt_vector as _fmt,
     SingularityWarning,
     SingularPoseError,
     UnreachablePoseError,
 )
+from par4.errors import fmt_vector as _fmt
 from par4.model import terms
 from par4.model.robot import Robot
 from par4.model.terms import SINGULAR_JQ
@@ -66,8 +66,9 @@ def _closure_batch(geo, consts, X):
     out = np.empty((4, P, n))
     for p in range(P):
         for i in range(n):
-            a, c, K, rho = terms.closure(geo[i, 0], geo[i, 1], geo[i, 2], consts[0], consts[1], consts[2],
-                                         consts[3], X[p, 0], X[p, 1], X[p, 2])
+            a, c, K, rho = terms.closure(
+                geo[i, 0], geo[i, 1], geo[i, 2], consts[0], consts[1], consts[2], consts[3], X[p, 0], X[p, 1], X[p, 2]
+            )
             out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, rho
     return out
 
@@ -324,9 +325,7 @@ def forward_kinematics(
             f"(largest forearm length error {res:.3g} m after {max_iter} Gauss-Newton steps)"
         )
     if np.any(X[2] >= centres[:, 2]):
-        raise ForwardKinematicsError(
-            f"q = {_fmt(q)} rad: the only solution found has the plate above an elbow"
-        )
+        raise ForwardKinematicsError(f"q = {_fmt(q)} rad: the only solution found has the plate above an elbow")
     return X
 
 
@@ -357,9 +356,7 @@ class NominalWorkspace:
         """Whether X (..., 3) lies in the closed cylinder."""
         X = np.asarray(X, dtype=float)
         rr = np.hypot(X[..., 0], X[..., 1])
-        ok = (rr <= self.radius + tol) & (X[..., 2] <= self.z_top + tol) & (
-            X[..., 2] >= self.z_top - self.height - tol
-        )
+        ok = (rr <= self.radius + tol) & (X[..., 2] <= self.z_top + tol) & (X[..., 2] >= self.z_top - self.height - tol)
         return bool(ok) if np.ndim(ok) == 0 else ok
 
     def samples(self, n_r: int = 7, n_theta: int = 24, n_z: int = 5) -> np.ndarray:

@@ -80,9 +80,7 @@ class Robot:
     I_arm: float = 0.071
     m_f: float = 0.3
     tau_max: float = 90.0
-    alpha: tuple[float, ...] = field(
-        default=(0.0, math.pi / 2, math.pi, 3 * math.pi / 2)
-    )
+    alpha: tuple[float, ...] = field(default=(0.0, math.pi / 2, math.pi, 3 * math.pi / 2))
 
     def __post_init__(self) -> None:
         for name in ("R_b", "R_tp", "l_A", "l_B", "m_tp", "I_act", "I_arm", "m_f", "tau_max"):
@@ -102,8 +100,7 @@ class Robot:
         except TypeError:
             alpha = ()
         if len(alpha) < 3 or not all(
-            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and abs(a) < 1e6
-            for a in alpha
+            isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) and abs(a) < 1e6 for a in alpha
         ):
             raise ConfigError(
                 f"robot.alpha = {self.alpha!r}: expected 3 or more finite motor-axis angles in radians "
@@ -129,8 +126,10 @@ class Robot:
             finite = False
         if not finite:
             name = max(("R_b", "R_tp", "l_A", "l_B", "m_tp", "I_act", "I_arm", "m_f"), key=lambda k: getattr(self, k))
-            raise ConfigError(f"robot.{name} = {getattr(self, name)!r}: too large; the inertia I_tot = I_act + I_arm "
-                              "+ m_f l_A^2 / 2, the mass M_tot or the squared lengths overflow a float")
+            raise ConfigError(
+                f"robot.{name} = {getattr(self, name)!r}: too large; the inertia I_tot = I_act + I_arm "
+                "+ m_f l_A^2 / 2, the mass M_tot or the squared lengths overflow a float"
+            )
         if self.m_tp + 2 * self.m_f <= 0:
             raise ConfigError("robot: the plate and forearm masses must not all be zero")
         if self.I_act + self.I_arm + self.m_f * self.l_A**2 / 2 <= 0:
@@ -187,16 +186,14 @@ class Robot:
         return d
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "robot") -> "Robot":
+    def from_dict(cls, data: dict[str, Any], where: str = "robot") -> Robot:
         """Build from a mapping, refusing unknown keys with their path."""
         if not isinstance(data, dict):
             raise ConfigError(f"{where} = {data!r}: expected a table of robot parameters")
         known = {f.name for f in fields(cls)}
         for key in data:
             if key not in known:
-                raise ConfigError(
-                    f"{where}.{key}: unknown key; accepted keys are {', '.join(sorted(known))}"
-                )
+                raise ConfigError(f"{where}.{key}: unknown key; accepted keys are {', '.join(sorted(known))}")
         kwargs = dict(data)
         if "alpha" in kwargs:
             a = kwargs["alpha"]
@@ -206,11 +203,11 @@ class Robot:
         except ConfigError as exc:
             msg = str(exc)
             if where != "robot" and msg.startswith("robot"):
-                msg = where + msg[len("robot"):]
+                msg = where + msg[len("robot") :]
             raise ConfigError(msg) from None
 
     @classmethod
-    def load(cls, path: str | Path) -> "Robot":
+    def load(cls, path: str | Path) -> Robot:
         """Load from a TOML file; a ``[robot]`` table or top-level keys."""
         data = read_toml(path, "robot")
         if set(data) == {"robot"}:
@@ -223,7 +220,7 @@ class Robot:
 
         Path(path).write_text(tomli_w.dumps({"robot": self.to_dict()}))
 
-    def replace(self, **changes: Any) -> "Robot":
+    def replace(self, **changes: Any) -> Robot:
         """A copy with some parameters changed (validated again)."""
         return replace(self, **changes)
 
@@ -239,7 +236,7 @@ ROBOTS: dict[str, Robot] = {
 }
 
 
-def load_robot(spec: "str | Path | Robot | None") -> Robot:
+def load_robot(spec: str | Path | Robot | None) -> Robot:
     """A robot from a name in :data:`ROBOTS`, a TOML file, or a Robot (returned as is); None is ``par4``.
 
     Raises

@@ -57,8 +57,7 @@ def geometry(robot) -> np.ndarray:
 
 def constants(robot, max_speed: float = math.inf) -> np.ndarray:
     """(8,): R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed."""
-    return np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot, robot.tau_max,
-                     max_speed])
+    return np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot, robot.tau_max, max_speed])
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -205,8 +204,9 @@ def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
 @njit(cache=True, inline="always", error_model="numpy")
 def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
     """:func:`model_terms` plus the speed limit consts[7]: 0 or a status code (info: arm or -1, value)."""
-    code = model_terms(geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd,
-                       M, C, jqn, info)
+    code = model_terms(
+        geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C, jqn, info
+    )
     if code == 0:
         sp = math.sqrt(V[0] * V[0] + V[1] * V[1] + V[2] * V[2])
         if sp > consts[7]:

@@ -25,8 +25,9 @@ gives through :meth:`PlantType.stop_message`.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from par4.errors import ConfigError
 

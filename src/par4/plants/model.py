@@ -28,8 +28,9 @@ COMMAND = None  # bound to the loop's command function by par4.simulation.kernel
 
 def build_model_plant(scenario, X0, V0):
     """(P, work buffers) at (X0, V0)."""
-    return new_model_state(np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(V0, dtype=float),
-                           scenario.robot.n)
+    return new_model_state(
+        np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(V0, dtype=float), scenario.robot.n
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -39,9 +40,25 @@ def new_model_state(X0, V0, n):
     for i in range(3):
         P[0, i] = X0[i]
         P[1, i] = V0[i]
-    return (P, np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.empty((2, n)), np.empty(n),
-            np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty(n), np.empty((3, 3)),
-            np.empty(3), np.empty(3), np.empty(3), np.zeros(2))
+    return (
+        P,
+        np.empty(3),
+        np.empty(3),
+        np.empty((4, 3)),
+        np.empty((4, 3)),
+        np.empty((2, n)),
+        np.empty(n),
+        np.empty((n, 3)),
+        np.empty((n, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty(n),
+        np.empty((3, 3)),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.zeros(2),
+    )
 
 
 def model_observe(plant, X, V):
@@ -77,8 +94,24 @@ def model_check(plant, k, t):
 def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
     """One classical RK4 step from (X, V); stage s at t + c_s dt reads reference row 2k + {1, 1, 2}."""
     P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo = (
-        plant[0], plant[1], plant[2], plant[3], plant[4], plant[5], plant[6], plant[7], plant[8], plant[9],
-        plant[10], plant[11], plant[12], plant[13], plant[14], plant[15], plant[16])
+        plant[0],
+        plant[1],
+        plant[2],
+        plant[3],
+        plant[4],
+        plant[5],
+        plant[6],
+        plant[7],
+        plant[8],
+        plant[9],
+        plant[10],
+        plant[11],
+        plant[12],
+        plant[13],
+        plant[14],
+        plant[15],
+        plant[16],
+    )
     row = 2 * k
     for i in range(3):
         kx[0, i] = V[i]
@@ -115,8 +148,14 @@ def _completed(scenario) -> str:
 #: The simplified-model plant with RK4.
 MODEL = PlantType(
     name="model",
-    hooks={"observe": model_observe, "joints": model_joints, "measure": model_measure, "accel": model_accel,
-           "check": model_check, "step": model_step},
+    hooks={
+        "observe": model_observe,
+        "joints": model_joints,
+        "measure": model_measure,
+        "accel": model_accel,
+        "check": model_check,
+        "step": model_step,
+    },
     build=build_model_plant,
     compiled=True,
     completed=_completed,
@@ -152,9 +191,23 @@ class AdaptiveModel:
         self.start = 0
         self.message = ""
         n = scenario.robot.n
-        self.buf = (np.empty((2, n)), np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((3, 3)),
-                    np.empty((3, 3)), np.empty(n), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(n),
-                    np.empty(n), np.empty(3), np.zeros(2), np.empty(3))
+        self.buf = (
+            np.empty((2, n)),
+            np.empty(n),
+            np.empty((n, 3)),
+            np.empty((n, 3)),
+            np.empty((3, 3)),
+            np.empty((3, 3)),
+            np.empty(n),
+            np.empty((3, 3)),
+            np.empty(3),
+            np.empty(3),
+            np.empty(n),
+            np.empty(n),
+            np.empty(3),
+            np.zeros(2),
+            np.empty(3),
+        )
 
     def derivative(self, t, yy, geo, consts, g, sat, ref_fn, command):
         q, qd, J, Jd, M, C, jqn, G, y, F, tau_cmd, tau, rhs, sinfo, acc = self.buf
@@ -193,8 +246,15 @@ def adaptive_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, ta
     y0 = plant.y if plant.states is None else plant.states[:, -1]
     ref_fn = plant.ref_fn
     try:
-        sol = solve_ivp(lambda tt, yy: plant.derivative(tt, yy, geo, consts, g, sat, ref_fn, COMMAND), (seg[0], seg[-1]),
-                        y0, method=plant.method, t_eval=seg, rtol=plant.rtol, atol=plant.atol)
+        sol = solve_ivp(
+            lambda tt, yy: plant.derivative(tt, yy, geo, consts, g, sat, ref_fn, COMMAND),
+            (seg[0], seg[-1]),
+            y0,
+            method=plant.method,
+            t_eval=seg,
+            rtol=plant.rtol,
+            atol=plant.atol,
+        )
     except _Stop as stop:
         info[0] = stop.t
         info[1], info[2], info[3] = stop.X[0], stop.X[1], stop.X[2]
@@ -224,8 +284,14 @@ def _adaptive_completed(scenario) -> str:
 #: The simplified model under scipy's adaptive solvers (selected by ``Settings.method``).
 ADAPTIVE = PlantType(
     name="model-adaptive",
-    hooks={"observe": adaptive_observe, "joints": model_joints, "measure": model_measure, "accel": model_accel,
-           "check": model_check, "step": adaptive_step},
+    hooks={
+        "observe": adaptive_observe,
+        "joints": model_joints,
+        "measure": model_measure,
+        "accel": model_accel,
+        "check": model_check,
+        "step": adaptive_step,
+    },
     build=_build_adaptive,
     compiled=False,
     stop_message=lambda plant, code: plant.message,

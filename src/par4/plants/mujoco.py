@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from par4.model import kinematics
 from par4.errors import ConfigError, ForwardKinematicsError
+from par4.model import kinematics
 from par4.model.robot import Robot
 from par4.plants.base import PlantType
 
@@ -126,7 +126,7 @@ class MujocoOptions:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @classmethod
-    def from_dict(cls, data: dict, where: str = "mujoco") -> "MujocoOptions":
+    def from_dict(cls, data: dict, where: str = "mujoco") -> MujocoOptions:
         known = {f.name for f in fields(cls)}
         for k in data:
             if k not in known:
@@ -148,8 +148,9 @@ def build_mjcf(robot: Robot, options: MujocoOptions | None = None, dt: float = 1
     plate_mass = r.M_tot + o.payload
     if o.forearm_inertia:
         Ic = r.m_f * r.l_B**2 / 12
-        fa_inertial = (f'<inertial pos="{r.l_B / 2!r} 0 0" mass="{r.m_f!r}" '
-                       f'diaginertia="{max(Ic * 1e-3, 1e-9)!r} {Ic!r} {Ic!r}"/>')
+        fa_inertial = (
+            f'<inertial pos="{r.l_B / 2!r} 0 0" mass="{r.m_f!r}" diaginertia="{max(Ic * 1e-3, 1e-9)!r} {Ic!r} {Ic!r}"/>'
+        )
         elbow_mass = 1e-6
         plate_mass = r.m_tp + o.payload
     arms, eqs, acts, sites = [], [], [], []
@@ -168,8 +169,10 @@ def build_mjcf(robot: Robot, options: MujocoOptions | None = None, dt: float = 1
         <site name="forearm_end{n}" pos="{r.l_B!r} 0 0" size="0.01"/>
       </body>
     </body>""")
-        eqs.append(f'<connect name="loop{n}" site1="forearm_end{n}" site2="plate_att{n}" '
-                   f'solref="{o.timeconst!r} 1" solimp="0.9999 0.9999 0.001 0.5 2"/>')
+        eqs.append(
+            f'<connect name="loop{n}" site1="forearm_end{n}" site2="plate_att{n}" '
+            f'solref="{o.timeconst!r} 1" solimp="0.9999 0.9999 0.001 0.5 2"/>'
+        )
         acts.append(f'<motor name="tau{n}" joint="motor{n}" gear="1"/>')
         sites.append(f'<site name="plate_att{n}" pos="{_v(r.R_tp * u)}" size="0.01"/>')
     # the plate's rotational inertia never enters (slides only); any positive value
@@ -182,21 +185,21 @@ def build_mjcf(robot: Robot, options: MujocoOptions | None = None, dt: float = 1
   <worldbody>
     <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
     <geom name="base" type="cylinder" pos="0 0 0.02" size="{r.R_b * 1.15!r} 0.01" rgba="0.7 0.7 0.7 1"/>
-    <camera name="front" pos="1.6 -1.6 -0.1" xyaxes="1 1 0 -0.25 0.25 1"/>{''.join(arms)}
+    <camera name="front" pos="1.6 -1.6 -0.1" xyaxes="1 1 0 -0.25 0.25 1"/>{"".join(arms)}
     <body name="plate">
       <joint name="plate_x" type="slide" axis="1 0 0"/>
       <joint name="plate_y" type="slide" axis="0 1 0"/>
       <joint name="plate_z" type="slide" axis="0 0 1"/>
       <inertial pos="0 0 0" mass="{plate_mass!r}" diaginertia="1e-3 1e-3 1e-3"/>
       <geom type="cylinder" size="{r.R_tp * 1.1!r} 0.01" rgba="0.3 0.7 0.3 1" mass="0"/>
-      {' '.join(sites)}
+      {" ".join(sites)}
     </body>
   </worldbody>
   <equality>
-    {' '.join(eqs)}
+    {" ".join(eqs)}
   </equality>
   <actuator>
-    {' '.join(acts)}
+    {" ".join(acts)}
   </actuator>
 </mujoco>
 """
@@ -388,8 +391,10 @@ def mujoco_check(run, k, t):
     v = run.plant.violation()
     run.violation.append(v)
     if v > run.options.max_violation:
-        run.message = (f"loop-closure error {v:.3g} m exceeded max_violation = {run.options.max_violation:g} m "
-                       f"at t = {t:.6g} s (arm {_worst_arm(run.plant) + 1})")
+        run.message = (
+            f"loop-closure error {v:.3g} m exceeded max_violation = {run.options.max_violation:g} m "
+            f"at t = {t:.6g} s (arm {_worst_arm(run.plant) + 1})"
+        )
         run.code_status = "constraint_violated"
         return 4
     return 0
@@ -416,8 +421,14 @@ def _check_mujoco(scenario) -> None:
 
 MUJOCO = PlantType(
     name="mujoco",
-    hooks={"observe": mujoco_observe, "joints": mujoco_joints, "measure": mujoco_measure, "accel": mujoco_accel,
-           "check": mujoco_check, "step": mujoco_step},
+    hooks={
+        "observe": mujoco_observe,
+        "joints": mujoco_joints,
+        "measure": mujoco_measure,
+        "accel": mujoco_accel,
+        "check": mujoco_check,
+        "step": mujoco_step,
+    },
     build=MujocoRun,
     compiled=False,
     check_scenario=_check_mujoco,

@@ -82,8 +82,13 @@ def animation_data(runs: dict, robot, max_frames: int = MAX_FRAMES) -> dict:
         The geometry shared by the runs (taken from the first run's config).
     """
     P_A = np.asarray(robot.P_A, dtype=float)
-    out = {"n": int(len(P_A)), "P_A": _r(P_A), "base_radius": float(robot.R_b * 1.15),
-           "plate_radius": float(robot.R_tp), "runs": []}
+    out = {
+        "n": int(len(P_A)),
+        "P_A": _r(P_A),
+        "base_radius": float(robot.R_b * 1.15),
+        "plate_radius": float(robot.R_tp),
+        "runs": [],
+    }
     lo = np.vstack([P_A, [[0, 0, 0.03]]]).min(axis=0)
     hi = np.vstack([P_A, [[0, 0, 0.03]]]).max(axis=0)
     for name, res in runs.items():
@@ -96,16 +101,18 @@ def animation_data(runs: dict, robot, max_frames: int = MAX_FRAMES) -> dict:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts):
             lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
-        out["runs"].append({  # type: ignore[attr-defined]
-            "name": str(name),
-            "t": _r(res.t[idx], 7),
-            "P_B": _r(P_B.reshape(len(idx), -1)),
-            "P_C": _r(P_C.reshape(len(idx), -1)),
-            "X": _r(res.X[idx], 7),
-            "t_ref": _r(res.t[ref_idx], 7),
-            "X_ref": _r(res.X_ref[ref_idx], 7),
-            "status": res.status,
-        })
+        out["runs"].append(
+            {  # type: ignore[attr-defined]
+                "name": str(name),
+                "t": _r(res.t[idx], 7),
+                "P_B": _r(P_B.reshape(len(idx), -1)),
+                "P_C": _r(P_C.reshape(len(idx), -1)),
+                "X": _r(res.X[idx], 7),
+                "t_ref": _r(res.t[ref_idx], 7),
+                "X_ref": _r(res.X_ref[ref_idx], 7),
+                "status": res.status,
+            }
+        )
     pad = 0.05 * float(np.max(hi - lo)) + 0.02
     out["range"] = [[float(a - pad), float(b + pad)] for a, b in zip(lo, hi)]
     return out

@@ -44,14 +44,20 @@ def _style(j: int) -> dict:
 
 def _stack(rows: int, titles, height_per: int = 190, **kw):
     go, make_subplots = _go()
-    fig = make_subplots(rows=rows, cols=1, shared_xaxes=True, vertical_spacing=0.04 if rows > 3 else 0.06,
-                        subplot_titles=None, **kw)
+    fig = make_subplots(
+        rows=rows, cols=1, shared_xaxes=True, vertical_spacing=0.04 if rows > 3 else 0.06, subplot_titles=None, **kw
+    )
     for i, title in enumerate(titles):
         fig.update_yaxes(title_text=title, row=i + 1, col=1)
     fig.update_xaxes(title_text="t [s]", row=rows, col=1)
-    fig.update_layout(template=TEMPLATE, height=height_per * rows + 120, margin=dict(l=70, r=20, t=95, b=45),
-                      title=dict(y=0.99, yanchor="top", x=0.01),
-                      legend=dict(orientation="h", y=1.0, yanchor="bottom", x=0), hovermode="x unified")
+    fig.update_layout(
+        template=TEMPLATE,
+        height=height_per * rows + 120,
+        margin=dict(l=70, r=20, t=95, b=45),
+        title=dict(y=0.99, yanchor="top", x=0.01),
+        legend=dict(orientation="h", y=1.0, yanchor="bottom", x=0),
+        hovermode="x unified",
+    )
     return go, fig
 
 
@@ -61,14 +67,28 @@ def fig_path(runs: dict):
     first = next(iter(runs.values()))
     i0 = _idx(len(first.t))
     for a in range(3):
-        fig.add_trace(go.Scatter(x=_f32(first.t[i0]), y=_f32(first.X_ref[i0, a]), name="reference",
-                                 legendgroup="ref", showlegend=a == 0,
-                                 line=dict(color="black", width=1, dash="dot")), row=a + 1, col=1)
+        fig.add_trace(
+            go.Scatter(
+                x=_f32(first.t[i0]),
+                y=_f32(first.X_ref[i0, a]),
+                name="reference",
+                legendgroup="ref",
+                showlegend=a == 0,
+                line=dict(color="black", width=1, dash="dot"),
+            ),
+            row=a + 1,
+            col=1,
+        )
     for j, (name, r) in enumerate(runs.items()):
         i = _idx(len(r.t))
         for a in range(3):
-            fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.X[i, a]), name=name, legendgroup=name,
-                                     showlegend=a == 0, line=_style(j)), row=a + 1, col=1)
+            fig.add_trace(
+                go.Scatter(
+                    x=_f32(r.t[i]), y=_f32(r.X[i, a]), name=name, legendgroup=name, showlegend=a == 0, line=_style(j)
+                ),
+                row=a + 1,
+                col=1,
+            )
     fig.update_layout(title="Plate position: reference and actual")
     return fig
 
@@ -79,8 +99,18 @@ def fig_errors(runs: dict):
     for j, (name, r) in enumerate(runs.items()):
         i = _idx(len(r.t))
         for a in range(3):
-            fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(1e3 * r.error[i, a]), name=name, legendgroup=name,
-                                     showlegend=a == 0, line=_style(j)), row=a + 1, col=1)
+            fig.add_trace(
+                go.Scatter(
+                    x=_f32(r.t[i]),
+                    y=_f32(1e3 * r.error[i, a]),
+                    name=name,
+                    legendgroup=name,
+                    showlegend=a == 0,
+                    line=_style(j),
+                ),
+                row=a + 1,
+                col=1,
+            )
     fig.update_layout(title="Tracking error per axis (linear, mm)")
     return fig
 
@@ -93,13 +123,32 @@ def fig_errors_log(runs: dict):
         for a in range(3):
             e = np.abs(r.error[i, a]).astype(float)
             e[~(e > 0)] = np.nan  # exact zeros have no logarithm: a gap
-            fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(e), name=name, legendgroup=name, connectgaps=False,
-                                     showlegend=a == 0, line=_style(j)), row=a + 1, col=1)
+            fig.add_trace(
+                go.Scatter(
+                    x=_f32(r.t[i]),
+                    y=_f32(e),
+                    name=name,
+                    legendgroup=name,
+                    connectgaps=False,
+                    showlegend=a == 0,
+                    line=_style(j),
+                ),
+                row=a + 1,
+                col=1,
+            )
     fig.update_yaxes(type="log", exponentformat="power")
     for a in range(3):
         if not any(np.any(np.abs(r.error[:, a]) > 0) for r in runs.values()):
-            fig.add_annotation(text=f"e_{'xyz'[a]} = 0 exactly in every run", showarrow=False, x=0.5, y=0.5,
-                               xref="x domain", yref="y domain", row=a + 1, col=1)
+            fig.add_annotation(
+                text=f"e_{'xyz'[a]} = 0 exactly in every run",
+                showarrow=False,
+                x=0.5,
+                y=0.5,
+                xref="x domain",
+                yref="y domain",
+                row=a + 1,
+                col=1,
+            )
             fig.update_yaxes(showticklabels=False, row=a + 1, col=1)
     fig.update_layout(title="Tracking error magnitude per axis (log, m; gaps where it is exactly zero)")
     return fig
@@ -119,13 +168,32 @@ def fig_torques(runs: dict):
         # where nothing saturates the commanded torque is the applied one: hidden until clicked in the legend
         same = bool(np.array_equal(r.tau, r.tau_cmd))
         for m in range(r.tau.shape[1]):
-            fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.tau[i, m]), name=f"{name} applied",
-                                     legendgroup=name, showlegend=m == 0, line=_style(j)), row=m + 1, col=1)
-            fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.tau_cmd[i, m]), name=f"{name} commanded",
-                                     legendgroup=name + "cmd", showlegend=m == 0, opacity=0.8,
-                                     visible="legendonly" if same else True,
-                                     line=dict(color=COLORS[j % len(COLORS)], width=1, dash="dot")),
-                          row=m + 1, col=1)
+            fig.add_trace(
+                go.Scatter(
+                    x=_f32(r.t[i]),
+                    y=_f32(r.tau[i, m]),
+                    name=f"{name} applied",
+                    legendgroup=name,
+                    showlegend=m == 0,
+                    line=_style(j),
+                ),
+                row=m + 1,
+                col=1,
+            )
+            fig.add_trace(
+                go.Scatter(
+                    x=_f32(r.t[i]),
+                    y=_f32(r.tau_cmd[i, m]),
+                    name=f"{name} commanded",
+                    legendgroup=name + "cmd",
+                    showlegend=m == 0,
+                    opacity=0.8,
+                    visible="legendonly" if same else True,
+                    line=dict(color=COLORS[j % len(COLORS)], width=1, dash="dot"),
+                ),
+                row=m + 1,
+                col=1,
+            )
     for m in range(n):
         for s in (1, -1):
             fig.add_hline(y=s * tmax, line=dict(color="#b22222", width=1, dash="longdash"), row=m + 1, col=1)
@@ -142,12 +210,18 @@ def fig_saturation(runs: dict):
         cnt = np.sum(np.abs(r.tau_cmd) > tmax * (1 + 1e-12), axis=1)
         # the count of a thinned series could miss a short burst: take the max over each stride
         step = max(1, int(np.ceil(len(r.t) / MAX_POINTS)))
-        cnt_max = np.array([cnt[k:k + step].max() for k in i]) if len(cnt) else cnt
+        cnt_max = np.array([cnt[k : k + step].max() for k in i]) if len(cnt) else cnt
         ratio = np.max(np.abs(r.tau_cmd), axis=1) / tmax if r.tau_cmd.size else np.zeros(len(r.t))
-        fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=cnt_max, name=name, legendgroup=name, line_shape="hv",
-                                 line=_style(j)), row=1, col=1)
-        fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(ratio[i]), name=name, legendgroup=name,
-                                 showlegend=False, line=_style(j)), row=2, col=1)
+        fig.add_trace(
+            go.Scatter(x=_f32(r.t[i]), y=cnt_max, name=name, legendgroup=name, line_shape="hv", line=_style(j)),
+            row=1,
+            col=1,
+        )
+        fig.add_trace(
+            go.Scatter(x=_f32(r.t[i]), y=_f32(ratio[i]), name=name, legendgroup=name, showlegend=False, line=_style(j)),
+            row=2,
+            col=1,
+        )
     fig.add_hline(y=1.0, line=dict(color="#b22222", width=1, dash="longdash"), row=2, col=1)
     fig.update_layout(title="Saturation: the commanded torque against the limit")
     return fig
@@ -176,10 +250,19 @@ def fig_lyapunov(runs: dict):
         V = np.asarray(r.lyapunov, dtype=float)
         Vp = V[i].copy()
         Vp[~(Vp > 0)] = np.nan
-        fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(Vp), name=name, legendgroup=name, line=_style(j)),
-                      row=1, col=1)
-        fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(r.lyapunov_rate[i]), name=name, legendgroup=name,
-                                 showlegend=False, line=_style(j)), row=2, col=1)
+        fig.add_trace(go.Scatter(x=_f32(r.t[i]), y=_f32(Vp), name=name, legendgroup=name, line=_style(j)), row=1, col=1)
+        fig.add_trace(
+            go.Scatter(
+                x=_f32(r.t[i]),
+                y=_f32(r.lyapunov_rate[i]),
+                name=name,
+                legendgroup=name,
+                showlegend=False,
+                line=_style(j),
+            ),
+            row=2,
+            col=1,
+        )
         if len(r.t) > 1:
             t0 = r.t[0] + 0.01 * (r.t[-1] - r.t[0])
             tail.append(V[r.t >= t0])
@@ -187,14 +270,17 @@ def fig_lyapunov(runs: dict):
     rng = _log_range(tail)
     if rng:
         fig.update_yaxes(range=rng, row=1, col=1)
-    rate_list = [np.asarray(r.lyapunov_rate)[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])] for r in runs.values()
-             if len(r.t) > 1]
+    rate_list = [
+        np.asarray(r.lyapunov_rate)[r.t >= r.t[0] + 0.01 * (r.t[-1] - r.t[0])] for r in runs.values() if len(r.t) > 1
+    ]
     rates = np.concatenate(rate_list) if rate_list else np.array([])
     rates = rates[np.isfinite(rates)]
     if rates.size and rates.max() > rates.min():
         pad = 0.08 * (rates.max() - rates.min())
         fig.update_yaxes(range=[float(rates.min() - pad), float(rates.max() + pad)], row=2, col=1)
-    fig.update_layout(title="Lyapunov function V(t) of eq (39) and its rate (axes scaled past the first 1 %; double-click: all)")
+    fig.update_layout(
+        title="Lyapunov function V(t) of eq (39) and its rate (axes scaled past the first 1 %; double-click: all)"
+    )
     return fig
 
 
@@ -204,13 +290,25 @@ def fig_plane(runs: dict):
     fig = go.Figure()
     first = next(iter(runs.values()))
     i0 = _idx(len(first.t))
-    fig.add_trace(go.Scatter(x=_f32(first.X_ref[i0, 0]), y=_f32(first.X_ref[i0, 2]), name="reference",
-                             line=dict(color="black", width=1, dash="dot")))
+    fig.add_trace(
+        go.Scatter(
+            x=_f32(first.X_ref[i0, 0]),
+            y=_f32(first.X_ref[i0, 2]),
+            name="reference",
+            line=dict(color="black", width=1, dash="dot"),
+        )
+    )
     for j, (name, r) in enumerate(runs.items()):
         i = _idx(len(r.t))
         fig.add_trace(go.Scatter(x=_f32(r.X[i, 0]), y=_f32(r.X[i, 2]), name=name, line=_style(j)))
-    fig.update_layout(template=TEMPLATE, title="Path in the x-z plane", height=420,
-                      xaxis_title="x [m]", yaxis_title="z [m]", margin=dict(l=70, r=20, t=50, b=45))
+    fig.update_layout(
+        template=TEMPLATE,
+        title="Path in the x-z plane",
+        height=420,
+        xaxis_title="x [m]",
+        yaxis_title="z [m]",
+        margin=dict(l=70, r=20, t=50, b=45),
+    )
     fig.update_yaxes(scaleanchor="x", scaleratio=1)
     return fig
 
@@ -281,26 +379,58 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     for c, m in enumerate(metrics):
         for j, g in enumerate(groups):
             vals = [float(r[m]) for r in rows if str(r.get(group, "all")) == g and _is_num(r.get(m))]
-            fig.add_trace(go.Box(y=vals, name=g, boxpoints="all", jitter=0.4, pointpos=0, legendgroup=g,
-                                 showlegend=c == 0, marker_color=COLORS[j % len(COLORS)]), row=1, col=c + 1)
+            fig.add_trace(
+                go.Box(
+                    y=vals,
+                    name=g,
+                    boxpoints="all",
+                    jitter=0.4,
+                    pointpos=0,
+                    legendgroup=g,
+                    showlegend=c == 0,
+                    marker_color=COLORS[j % len(COLORS)],
+                ),
+                row=1,
+                col=c + 1,
+            )
         if m == "rmse":
             fig.update_yaxes(type="log", exponentformat="power", row=1, col=c + 1)
-    fig.update_layout(template=TEMPLATE, height=460, title=f"Distributions per {group} (every run a point)",
-                      margin=dict(l=60, r=20, t=70, b=40))
+    fig.update_layout(
+        template=TEMPLATE,
+        height=460,
+        title=f"Distributions per {group} (every run a point)",
+        margin=dict(l=60, r=20, t=70, b=40),
+    )
     out = [("distributions", "Distributions", fig)]
     pairs = {m: paired_differences(rows, m, group) for m in metrics}
     pairs = {m: p for m, p in pairs.items() if p}
     if pairs:
         fig2 = make_subplots(rows=len(pairs), cols=1, subplot_titles=list(pairs), vertical_spacing=0.12)
         for c, ps in enumerate(pairs.values()):
-            fig2.add_trace(go.Scatter(
-                x=[p["mean"] for p in ps], y=[f"{p['b']} - {p['a']} ({p['pairs']} pairs)" for p in ps],
-                mode="markers", marker=dict(size=10, color="#1f77b4"), showlegend=False,
-                error_x=dict(type="data", symmetric=False, array=[p["hi"] - p["mean"] for p in ps],
-                             arrayminus=[p["mean"] - p["lo"] for p in ps])), row=c + 1, col=1)
+            fig2.add_trace(
+                go.Scatter(
+                    x=[p["mean"] for p in ps],
+                    y=[f"{p['b']} - {p['a']} ({p['pairs']} pairs)" for p in ps],
+                    mode="markers",
+                    marker=dict(size=10, color="#1f77b4"),
+                    showlegend=False,
+                    error_x=dict(
+                        type="data",
+                        symmetric=False,
+                        array=[p["hi"] - p["mean"] for p in ps],
+                        arrayminus=[p["mean"] - p["lo"] for p in ps],
+                    ),
+                ),
+                row=c + 1,
+                col=1,
+            )
             fig2.add_vline(x=0, line=dict(color="black", width=1), row=c + 1, col=1)
-        fig2.update_layout(template=TEMPLATE, height=140 + 150 * len(pairs), margin=dict(l=260, r=20, t=70, b=40),
-                           title="Paired differences (same variant, b - a) with 95 % bootstrap intervals")
+        fig2.update_layout(
+            template=TEMPLATE,
+            height=140 + 150 * len(pairs),
+            margin=dict(l=260, r=20, t=70, b=40),
+            title="Paired differences (same variant, b - a) with 95 % bootstrap intervals",
+        )
         out.append(("paired", "Paired comparisons", fig2))
     return out
 

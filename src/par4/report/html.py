@@ -76,8 +76,10 @@ def load_source(path: str | Path):
         subs = sorted(d for d in p.iterdir() if (d / "timeseries.npz").exists())
         if subs:
             return "runs", {d.name: SimulationResult.load(d) for d in subs}
-    raise ValueError(f"report source {str(p)!r}: expected a run directory (timeseries.npz), a directory of runs "
-                     "(par4 compare --out) or a batch directory (batch.json)")
+    raise ValueError(
+        f"report source {str(p)!r}: expected a run directory (timeseries.npz), a directory of runs "
+        "(par4 compare --out) or a batch directory (batch.json)"
+    )
 
 
 def _name(res, fallback: str) -> str:
@@ -92,8 +94,19 @@ def _robot_of(res):
 
 
 def _summary_table(runs: Mapping) -> str:
-    head = ["run", "status", "RMSE [m]", "RMSE_xz [m]", "max|e_x| [m]", "max|e_y| [m]", "max|e_z| [m]",
-            "peak tau [N m]", "saturated [%]", "samples", "t_end [s]"]
+    head = [
+        "run",
+        "status",
+        "RMSE [m]",
+        "RMSE_xz [m]",
+        "max|e_x| [m]",
+        "max|e_y| [m]",
+        "max|e_z| [m]",
+        "peak tau [N m]",
+        "saturated [%]",
+        "samples",
+        "t_end [s]",
+    ]
     rows = []
     for name, r in runs.items():
         s = r.summary()
@@ -101,21 +114,35 @@ def _summary_table(runs: Mapping) -> str:
         cls = "status-completed" if r.status == "completed" else "status-bad"
         cells = [f'<td class="l">{_esc(name)}</td>', f'<td class="l {cls}">{_esc(r.status)}</td>']
         cells += [f"<td>{v:.4e}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
-        cells += [f"<td>{m['peak_torque']:.2f}</td>", f"<td>{100 * m['saturated_fraction']:.1f}</td>",
-                  f"<td>{s['samples']}</td>", f"<td>{s['final_time']:.4g}</td>"]
+        cells += [
+            f"<td>{m['peak_torque']:.2f}</td>",
+            f"<td>{100 * m['saturated_fraction']:.1f}</td>",
+            f"<td>{s['samples']}</td>",
+            f"<td>{s['final_time']:.4g}</td>",
+        ]
         rows.append("<tr>" + "".join(cells) + "</tr>")
     msgs = "".join(f"<li><b>{_esc(n)}</b>: {_esc(r.message)}</li>" for n, r in runs.items() if r.message)
-    return ("<table><tr>" + "".join(f"<th>{h}</th>" for h in head) + "</tr>" + "".join(rows) + "</table>"
-            + (f"<ul>{msgs}</ul>" if msgs else ""))
+    return (
+        "<table><tr>"
+        + "".join(f"<th>{h}</th>" for h in head)
+        + "</tr>"
+        + "".join(rows)
+        + "</table>"
+        + (f"<ul>{msgs}</ul>" if msgs else "")
+    )
 
 
 def _metrics_details(runs: Mapping) -> str:
     out = []
     for name, r in runs.items():
-        out.append(f"<details><summary>{_esc(name)}: metrics.json</summary><pre>"
-                   f"{_esc(json.dumps(r.summary(), indent=2))}</pre></details>")
-        out.append(f"<details><summary>{_esc(name)}: config.json</summary><pre>"
-                   f"{_esc(json.dumps(r.config, indent=2))}</pre></details>")
+        out.append(
+            f"<details><summary>{_esc(name)}: metrics.json</summary><pre>"
+            f"{_esc(json.dumps(r.summary(), indent=2))}</pre></details>"
+        )
+        out.append(
+            f"<details><summary>{_esc(name)}: config.json</summary><pre>"
+            f"{_esc(json.dumps(r.config, indent=2))}</pre></details>"
+        )
     return "".join(out)
 
 
@@ -125,8 +152,10 @@ def _figure_div(anchor: str, fig) -> str:
     spec = json.loads(pio.to_json(fig, validate=False))
     div = f"par4-fig-{anchor}"
     cfg = {"displaylogo": False, "responsive": True}
-    return (f'<div id="{div}" class="par4-fig"></div><script>Plotly.newPlot("{div}",'
-            f'{_script_json(spec["data"])},{_script_json(spec["layout"])},{_script_json(cfg)});</script>')
+    return (
+        f'<div id="{div}" class="par4-fig"></div><script>Plotly.newPlot("{div}",'
+        f"{_script_json(spec['data'])},{_script_json(spec['layout'])},{_script_json(cfg)});</script>"
+    )
 
 
 def _animation_section(runs: Mapping, robot=None) -> str:
@@ -134,27 +163,33 @@ def _animation_section(runs: Mapping, robot=None) -> str:
     if not data["runs"]:
         return "<p>No samples to animate.</p>"
     options = "".join(f'<option value="{i}">{_esc(r["name"])}</option>' for i, r in enumerate(data["runs"]))
-    sel = (f'<label>run <select id="par4-anim-run">{options}</select></label>' if len(data["runs"]) > 1 else "")
-    speeds = "".join(f'<option value="{v}"{" selected" if v == 0.25 else ""}>{v:g}x</option>'
-                     for v in (0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0))
-    return (f'<div class="controls"><button id="par4-anim-play" type="button">Play</button>'
-            f'<input id="par4-anim-slider" type="range" min="0" max="{len(data["runs"][0]["t"]) - 1}" value="0" '
-            f'aria-label="time">'
-            f'<span id="par4-anim-time">t = 0 s</span>'
-            f'<label>speed <select id="par4-anim-speed">{speeds}</select></label>{sel}</div>'
-            f'<div id="par4-anim"></div>{animation.data_script(data)}'
-            f"<p>{data['n']} arms, drawn from the run's own joint angles q and plate positions X "
-            f"({len(data['runs'][0]['t'])} frames; speed in simulated seconds per second). Drag to rotate, "
-            f"scroll to zoom.</p>"
-            f"<script>{animation.ANIMATION_JS}</script>")
+    sel = f'<label>run <select id="par4-anim-run">{options}</select></label>' if len(data["runs"]) > 1 else ""
+    speeds = "".join(
+        f'<option value="{v}"{" selected" if v == 0.25 else ""}>{v:g}x</option>'
+        for v in (0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0)
+    )
+    return (
+        f'<div class="controls"><button id="par4-anim-play" type="button">Play</button>'
+        f'<input id="par4-anim-slider" type="range" min="0" max="{len(data["runs"][0]["t"]) - 1}" value="0" '
+        f'aria-label="time">'
+        f'<span id="par4-anim-time">t = 0 s</span>'
+        f'<label>speed <select id="par4-anim-speed">{speeds}</select></label>{sel}</div>'
+        f'<div id="par4-anim"></div>{animation.data_script(data)}'
+        f"<p>{data['n']} arms, drawn from the run's own joint angles q and plate positions X "
+        f"({len(data['runs'][0]['t'])} frames; speed in simulated seconds per second). Drag to rotate, "
+        f"scroll to zoom.</p>"
+        f"<script>{animation.ANIMATION_JS}</script>"
+    )
 
 
 def _study_table(rows: list[dict], limit: int = 300) -> str:
     if not rows:
         return "<p>No rows.</p>"
     cols = [c for c in rows[0] if c != "message"]
+
     def cell(v):
         return f"{v:.4e}" if isinstance(v, float) else _esc(v)
+
     body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
     more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""
     return "<table><tr>" + "".join(f"<th>{_esc(c)}</th>" for c in cols) + "</tr>" + body + "</table>" + more
@@ -163,12 +198,14 @@ def _study_table(rows: list[dict], limit: int = 300) -> str:
 def _page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:
     nav = "".join(f'<a href="#{a}">{_esc(h)}</a>' for a, h, _ in sections)
     body = "".join(f'<section id="{a}"><h2>{_esc(h)}</h2>{c}</section>' for a, h, c in sections)
-    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
-            f'<meta name="viewport" content="width=device-width, initial-scale=1">'
-            f"<title>{_esc(title)}</title><style>{_CSS}</style>"
-            f"<script>{_plotly_js()}</script></head><body>"
-            f"<header><h1>{_esc(title)}</h1><p>{_esc(subtitle)}</p></header><nav>{nav}</nav>"
-            f"<main>{body}</main></body></html>\n")
+    return (
+        f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">'
+        f'<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{_esc(title)}</title><style>{_CSS}</style>"
+        f"<script>{_plotly_js()}</script></head><body>"
+        f"<header><h1>{_esc(title)}</h1><p>{_esc(subtitle)}</p></header><nav>{nav}</nav>"
+        f"<main>{body}</main></body></html>\n"
+    )
 
 
 def _as_source(source):
@@ -181,17 +218,20 @@ def _as_source(source):
     if isinstance(source, Mapping):
         bad = [k for k, v in source.items() if not isinstance(v, SimulationResult)]
         if bad or not source:
-            raise TypeError(f"report source: expected a mapping of names to SimulationResult; "
-                            f"{'it is empty' if not source else f'{bad[0]!r} is not one'}")
+            raise TypeError(
+                f"report source: expected a mapping of names to SimulationResult; "
+                f"{'it is empty' if not source else f'{bad[0]!r} is not one'}"
+            )
         return "runs", dict(source)
     if hasattr(source, "rows") and hasattr(source, "base_config"):  # BatchResult
         return "study", list(source.rows), dict(source.base_config)
-    raise TypeError(f"report source {type(source).__name__}: expected a SimulationResult, a mapping of them, "
-                    "a BatchResult or a saved path")
+    raise TypeError(
+        f"report source {type(source).__name__}: expected a SimulationResult, a mapping of them, "
+        "a BatchResult or a saved path"
+    )
 
 
-def build_report(source, *, title: str | None = None, notes: list[tuple[str, str]] | None = None,
-                 robot=None) -> str:
+def build_report(source, *, title: str | None = None, notes: list[tuple[str, str]] | None = None, robot=None) -> str:
     """The report's HTML text.
 
     Parameters
@@ -208,12 +248,11 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
     from par4 import __version__
 
     kind, *payload = _as_source(source)
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     sections: list[tuple[str, str, str]] = []
     if kind == "runs":
         runs = payload[0]
-        title = title or ("par4 run: " + ", ".join(runs) if len(runs) == 1 else
-                          "par4 comparison: " + ", ".join(runs))
+        title = title or ("par4 run: " + ", ".join(runs) if len(runs) == 1 else "par4 comparison: " + ", ".join(runs))
         sections.append(("summary", "Summary", _summary_table(runs)))
         sections.append(("animation", "3D animation", _animation_section(runs, robot)))
         for anchor, heading, fig in figures.run_figures(runs):
@@ -225,15 +264,15 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
         for anchor, heading, fig in figures.study_figures(rows):
             sections.append((anchor, heading, _figure_div(anchor, fig)))
         sections.append(("rows", "Runs", _study_table(rows)))
-        sections.append(("config", "Base configuration",
-                         f"<pre>{_esc(json.dumps(base, indent=2))}</pre>"))
+        sections.append(("config", "Base configuration", f"<pre>{_esc(json.dumps(base, indent=2))}</pre>"))
     for i, (heading, text) in enumerate(notes or []):
         sections.append((f"note{i}", heading, f"<pre>{_esc(text)}</pre>"))
     return _page(title, f"written by par4 {__version__} on {stamp}; self-contained, works offline", sections)
 
 
-def write_report(source, path: str | Path, *, title: str | None = None,
-                 notes: list[tuple[str, str]] | None = None, robot=None) -> Path:
+def write_report(
+    source, path: str | Path, *, title: str | None = None, notes: list[tuple[str, str]] | None = None, robot=None
+) -> Path:
     """Write :func:`build_report`'s page to ``path`` (``.html``); returns the path."""
     p = Path(path)
     if p.suffix.lower() not in (".html", ".htm"):
@@ -242,4 +281,3 @@ def write_report(source, path: str | Path, *, title: str | None = None,
     p.parent.mkdir(parents=True, exist_ok=True)
     p.write_text(text, encoding="utf-8")
     return p
-

@@ -22,8 +22,9 @@ def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 
     """
     d = Path(run_dir)
     if not (d / "timeseries.npz").exists():
-        raise FileNotFoundError(f"run directory {str(d)!r}: no timeseries.npz (expected a directory written "
-                                "by par4 simulate --out)")
+        raise FileNotFoundError(
+            f"run directory {str(d)!r}: no timeseries.npz (expected a directory written by par4 simulate --out)"
+        )
     res = SimulationResult.load(d)
     o = Path(out) if out else d / "plots"
     o.mkdir(parents=True, exist_ok=True)

@@ -24,8 +24,7 @@ import time
 
 from par4.errors import ConfigError
 
-__all__ = ["estimate_bytes", "available_memory", "default_budget", "check_budget", "DEFAULT_FRACTION",
-           "SERIES_COLUMNS"]
+__all__ = ["estimate_bytes", "available_memory", "default_budget", "check_budget", "DEFAULT_FRACTION", "SERIES_COLUMNS"]
 
 #: Fraction of the available memory one run may use by default.
 DEFAULT_FRACTION = 0.5
@@ -109,8 +108,11 @@ def check_budget(settings, mujoco=None) -> None:
     if est["total"] <= budget:
         return
     parts = ", ".join(f"{k} {_fmt_bytes(v)}" for k, v in est.items() if k != "total" and v > 0)
-    where = ("simulation.memory_budget = " + repr(settings.memory_budget)) if settings.memory_budget is not None \
+    where = (
+        ("simulation.memory_budget = " + repr(settings.memory_budget))
+        if settings.memory_budget is not None
         else f"the default budget, {DEFAULT_FRACTION:g} of the {_fmt_bytes(available_memory())} available"
+    )
     steps = settings.duration / settings.dt
     raise ConfigError(
         f"simulation.duration = {settings.duration!r}, simulation.dt = {settings.dt!r}: the run would allocate "

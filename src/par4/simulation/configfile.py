@@ -43,8 +43,9 @@ def file_dict(config: dict, *, grid: dict | None = None, controllers: list | Non
     return out
 
 
-def config_toml(config: dict, *, grid: dict | None = None, controllers: list | None = None,
-                header: str | None = None) -> str | None:
+def config_toml(
+    config: dict, *, grid: dict | None = None, controllers: list | None = None, header: str | None = None
+) -> str | None:
     """TOML text of a configuration (``Scenario.to_dict()`` or a result's ``config``), or None."""
     import tomli_w
 
@@ -52,8 +53,10 @@ def config_toml(config: dict, *, grid: dict | None = None, controllers: list | N
     if d is None:
         return None
     version = config.get("par4_version", "")
-    head = header or (f"# par4 {version} scenario: every setting in effect, defaults included.\n"
-                      "# Re-run it with: par4 simulate --config scenario.toml\n")
+    head = header or (
+        f"# par4 {version} scenario: every setting in effect, defaults included.\n"
+        "# Re-run it with: par4 simulate --config scenario.toml\n"
+    )
     return head + "\n" + tomli_w.dumps(d)
 
 

@@ -31,8 +31,22 @@ from par4.simulation.loop import N_METRICS, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
 
-__all__ = ["simulate", "run_arrays", "kernel_metrics", "reference_table", "initial_state", "check_reference",
-           "check_start", "stop_message", "STATUS_CODES", "RunOutput", "Prepared", "prepare", "finish", "new_outputs"]
+__all__ = [
+    "simulate",
+    "run_arrays",
+    "kernel_metrics",
+    "reference_table",
+    "initial_state",
+    "check_reference",
+    "check_start",
+    "stop_message",
+    "STATUS_CODES",
+    "RunOutput",
+    "Prepared",
+    "prepare",
+    "finish",
+    "new_outputs",
+]
 
 #: Status names of the loop's stop codes.
 STATUS_CODES = STOP_CODES
@@ -101,8 +115,7 @@ def stop_message(status: str, t: float, X, *, arm: int = 0, value: float = 0.0, 
     if status == "nonfinite":
         return f"the state became non-finite at t = {t:.6g} s"
     if status == "diverged":
-        return (f"plate speed {value:.4g} m/s exceeded max_speed = {max_speed:g} m/s "
-                f"at t = {t:.6g} s, pose {_fmt(X)} m")
+        return f"plate speed {value:.4g} m/s exceeded max_speed = {max_speed:g} m/s at t = {t:.6g} s, pose {_fmt(X)} m"
     if status == "left_workspace":
         return f"the plate left the reachable workspace at t = {t:.6g} s, pose {_fmt(X)} m (arm {arm} cannot reach it)"
     return f"arm {arm} reached a singularity at t = {t:.6g} s, pose {_fmt(X)} m (|J_q|/(l_A l_B) = {value:.3g})"
@@ -125,8 +138,9 @@ def _mode(scenario: Scenario, kind) -> str:
 class Prepared:
     """A scenario checked and packed for the loop: what :func:`run_arrays` and the ensemble pass to a kernel."""
 
-    def __init__(self, scenario, kind, geo, consts, ref, X0, V0, law, potential, gains, sat, hold, delay,
-                 distribution=None):
+    def __init__(
+        self, scenario, kind, geo, consts, ref, X0, V0, law, potential, gains, sat, hold, delay, distribution=None
+    ):
         self.scenario, self.kind, self.geo, self.consts, self.ref = scenario, kind, geo, consts, ref
         self.X0, self.V0, self.law, self.potential, self.gains = X0, V0, law, potential, gains
         self.sat, self.hold, self.delay = sat, hold, delay
@@ -164,17 +178,37 @@ def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
     law, potential = type(ctrl).laws()
-    return Prepared(scenario, kind, geo, consts, ref, X0, V0, law, potential, ctrl.packed_gains(),
-                    saturation_code(s.saturation), s.hold_steps, int(kind.delay(scenario)),
-                    DISTRIBUTIONS[s.distribution])
+    return Prepared(
+        scenario,
+        kind,
+        geo,
+        consts,
+        ref,
+        X0,
+        V0,
+        law,
+        potential,
+        ctrl.packed_gains(),
+        saturation_code(s.saturation),
+        s.hold_steps,
+        int(kind.delay(scenario)),
+        DISTRIBUTIONS[s.distribution],
+    )
 
 
 def new_outputs(N: int, m: int) -> dict:
     """The loop's output buffers for N samples of an m-armed robot."""
     return {
-        "t": np.empty(N), "X": np.empty((N, 3)), "V": np.empty((N, 3)), "A": np.empty((N, 3)),
-        "tau_cmd": np.empty((N, m)), "tau": np.empty((N, m)), "q": np.empty((N, m)),
-        "qd": np.empty((N, m)), "lyapunov": np.empty(N), "lyapunov_rate": np.empty(N),
+        "t": np.empty(N),
+        "X": np.empty((N, 3)),
+        "V": np.empty((N, 3)),
+        "A": np.empty((N, 3)),
+        "tau_cmd": np.empty((N, m)),
+        "tau": np.empty((N, m)),
+        "q": np.empty((N, m)),
+        "qd": np.empty((N, m)),
+        "lyapunov": np.empty(N),
+        "lyapunov_rate": np.empty(N),
     }
 
 
@@ -216,9 +250,28 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     metrics = np.zeros(N_METRICS + 2 * m)
     info = np.zeros(6)
     samples, code = run(
-        plant, p.geo, p.consts, p.gains, p.sat, s.dt, s.n_steps, p.hold, p.delay, p.ref, out["t"], out["X"],
-        out["V"], out["A"], out["tau_cmd"], out["tau"], out["q"], out["qd"], out["lyapunov"], out["lyapunov_rate"],
-        metrics, info,
+        plant,
+        p.geo,
+        p.consts,
+        p.gains,
+        p.sat,
+        s.dt,
+        s.n_steps,
+        p.hold,
+        p.delay,
+        p.ref,
+        out["t"],
+        out["X"],
+        out["V"],
+        out["A"],
+        out["tau_cmd"],
+        out["tau"],
+        out["q"],
+        out["qd"],
+        out["lyapunov"],
+        out["lyapunov_rate"],
+        metrics,
+        info,
     )
     return finish(p, plant, out, samples, code, metrics, info)
 

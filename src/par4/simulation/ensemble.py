@@ -49,12 +49,20 @@ def ensemble_key(scenario: Scenario):
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
         return None
     law, potential = type(scenario.controller).laws()
-    return (id(law), id(potential), s.distribution, float(s.dt), int(s.n_steps), int(scenario.robot.n),
-            scenario.controller.packed_gains().shape)
+    return (
+        id(law),
+        id(potential),
+        s.distribution,
+        float(s.dt),
+        int(s.n_steps),
+        int(scenario.robot.n),
+        scenario.controller.packed_gains().shape,
+    )
 
 
-def run_group(prepared: list, *, keep_series: bool = False, threads: int | None = None,
-              chunk: int | None = None) -> list[RunOutput]:
+def run_group(
+    prepared: list, *, keep_series: bool = False, threads: int | None = None, chunk: int | None = None
+) -> list[RunOutput]:
     """One ensemble kernel call for prepared samples of one group (:func:`ensemble_key`).
 
     Parameters
@@ -99,8 +107,14 @@ def run_group(prepared: list, *, keep_series: bool = False, threads: int | None 
     chunk = int(chunk or max(1, -(-B // (4 * nt))))
     nt = max(1, min(nt, -(-B // chunk)))  # no more threads than chunks: idle ones would only wait
     rows = B if keep_series else 0
-    ser = {k: (np.empty((rows, N)) if k in ("t", "lyapunov", "lyapunov_rate") else
-               np.empty((rows, N, 3 if k in ("X", "V", "A") else m))) for k in _SERIES}
+    ser = {
+        k: (
+            np.empty((rows, N))
+            if k in ("t", "lyapunov", "lyapunov_rate")
+            else np.empty((rows, N, 3 if k in ("X", "V", "A") else m))
+        )
+        for k in _SERIES
+    }
     metrics = np.zeros((B, N_METRICS + 2 * m))
     info = np.zeros((B, 6))
     samples = np.zeros(B, dtype=np.int64)
@@ -109,9 +123,36 @@ def run_group(prepared: list, *, keep_series: bool = False, threads: int | None 
     before = numba.get_num_threads()
     numba.set_num_threads(nt)
     try:
-        kernel(geo, consts, g, sat, dt, n, hold, delay, np.ascontiguousarray(np.stack(refs)), ref_index, X0, V0,
-               chunk, keep_series, ser["t"], ser["X"], ser["V"], ser["A"], ser["tau_cmd"], ser["tau"], ser["q"],
-               ser["qd"], ser["lyapunov"], ser["lyapunov_rate"], metrics, info, samples, codes)
+        kernel(
+            geo,
+            consts,
+            g,
+            sat,
+            dt,
+            n,
+            hold,
+            delay,
+            np.ascontiguousarray(np.stack(refs)),
+            ref_index,
+            X0,
+            V0,
+            chunk,
+            keep_series,
+            ser["t"],
+            ser["X"],
+            ser["V"],
+            ser["A"],
+            ser["tau_cmd"],
+            ser["tau"],
+            ser["q"],
+            ser["qd"],
+            ser["lyapunov"],
+            ser["lyapunov_rate"],
+            metrics,
+            info,
+            samples,
+            codes,
+        )
     finally:
         numba.set_num_threads(before)
     out = []
@@ -121,8 +162,9 @@ def run_group(prepared: list, *, keep_series: bool = False, threads: int | None 
     return out
 
 
-def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, threads: int | None = None,
-                 chunk: int | None = None) -> list:
+def run_ensemble(
+    scenarios: list[Scenario], *, keep_series: bool = False, threads: int | None = None, chunk: int | None = None
+) -> list:
     """Run many scenarios: the ensemble kernel for each group that shares a law, dt and horizon.
 
     Parameters
@@ -170,4 +212,3 @@ def run_ensemble(scenarios: list[Scenario], *, keep_series: bool = False, thread
 def _single(sc: Scenario, keep_series: bool) -> RunOutput:
     r = run_arrays(sc)
     return r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
-

@@ -24,7 +24,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import types
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 from numba import njit
@@ -73,7 +73,7 @@ def interpreted(obj):
     return obj
 
 
-@lru_cache(maxsize=None)
+@cache
 def _module_proxy(modname: str):
     import importlib
 
@@ -126,14 +126,16 @@ _loops: dict[tuple, object] = {}
 def _inlined(f, tag: str):
     """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept)."""
     py = getattr(f, "py_func", f)
-    return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, py.__globals__,
-                                                                              f"{py.__name__}__{tag}"))
+    return njit(cache=True, error_model="numpy", inline="always")(
+        _with_globals(py, py.__globals__, f"{py.__name__}__{tag}")
+    )
 
 
-@lru_cache(maxsize=None)
+@cache
 def _nan_potential():
     # one dispatcher, so that the kernels of laws without a potential are found again in _loops
     return njit(cache=True)(_loop_module.nan_potential)
+
 
 _globals: dict[tuple, dict] = {}
 
@@ -200,8 +202,9 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         for hname, h in hooks.items():
             name = f"{h.__name__}__{tag}{suffix}"
             copy = _with_globals(h, g, name)
-            g[f"PLANT_{hname.upper()}"] = njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all \
-                else copy
+            g[f"PLANT_{hname.upper()}"] = (
+                njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all else copy
+            )
         return made["closed_loop"], g
 
     run, g = make(False, "")

@@ -28,19 +28,38 @@ from numba import prange
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
 
-__all__ = ["command", "lyapunov", "record", "closed_loop", "loop_body", "ensemble_loop", "nan_potential", "N_METRICS",
-           "STOP_CODES", "LOOP_FUNCTIONS"]
+__all__ = [
+    "command",
+    "lyapunov",
+    "record",
+    "closed_loop",
+    "loop_body",
+    "ensemble_loop",
+    "nan_potential",
+    "N_METRICS",
+    "STOP_CODES",
+    "LOOP_FUNCTIONS",
+]
 
 #: Length of the metrics vector the loop accumulates: sum e^2 (3), IAE (3),
 #: ISE (3), max |e| (3), saturated samples (1), then per motor peak |tau| (n)
 #: and sum tau^2 (n).
 N_METRICS = 13
 #: Status codes a loop returns (0 is "completed"); codes above 3 carry the plant's own message.
-STOP_CODES = {0: "completed", 1: "diverged", 2: "left_workspace", 3: "singular", 4: "constraint_violated",
-              5: "plant_error", 6: "left_workspace"}
+STOP_CODES = {
+    0: "completed",
+    1: "diverged",
+    2: "left_workspace",
+    3: "singular",
+    4: "constraint_violated",
+    5: "plant_error",
+    6: "left_workspace",
+}
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
-LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = None
+LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = (
+    None
+)
 PLANT_NEW = None
 
 
@@ -82,8 +101,31 @@ def lyapunov(I_tot, g, X, V, acc, ref, row, M, J, Jd, e, ed):
     return kin + P, kin_rate + Pd
 
 
-def record(k, t, dt, consts, X, V, acc, tau_cmd, tau, ref, row, lyap, lyapd, o_t, o_X, o_V, o_A, o_tc, o_tau,
-           o_lyap, o_lyapd, metrics, prev):
+def record(
+    k,
+    t,
+    dt,
+    consts,
+    X,
+    V,
+    acc,
+    tau_cmd,
+    tau,
+    ref,
+    row,
+    lyap,
+    lyapd,
+    o_t,
+    o_X,
+    o_V,
+    o_A,
+    o_tc,
+    o_tau,
+    o_lyap,
+    o_lyapd,
+    metrics,
+    prev,
+):
     """Write sample k and accumulate the metrics (trapezoidal IAE and ISE)."""
     n = tau.shape[0]
     o_t[k] = t
@@ -119,8 +161,30 @@ def record(k, t, dt, consts, X, V, acc, tau_cmd, tau, ref, row, lyap, lyapd, o_t
         metrics[12] += 1.0
 
 
-def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd,
-                o_lyap, o_lyapd, metrics, info):
+def closed_loop(
+    plant,
+    geo,
+    consts,
+    g,
+    sat,
+    dt,
+    n,
+    hold,
+    delay,
+    ref,
+    o_t,
+    o_X,
+    o_V,
+    o_A,
+    o_tc,
+    o_tau,
+    o_q,
+    o_qd,
+    o_lyap,
+    o_lyapd,
+    metrics,
+    info,
+):
     """Run the loop for n steps of dt.  Returns (samples recorded, status code).
 
     consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed, distribution code,
@@ -133,17 +197,91 @@ def closed_loop(plant, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o
     Allocates the loop's work buffers and runs :func:`loop_body` on them.
     """
     m = geo.shape[0]
-    work = (np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)),
-            np.empty((3, 3)), np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty(3),
-            np.empty(3), np.zeros(6), np.empty(3), np.empty(3), np.empty(3), np.empty(3), np.empty((m, 3)),
-            np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3)), np.empty((2, m)), np.empty(m), np.empty(m),
-            np.zeros(m), np.zeros(m), np.zeros(m), np.zeros((delay + 1, m)), np.zeros(2))
-    return loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau,
-                     o_q, o_qd, o_lyap, o_lyapd, metrics, info)
+    work = (
+        np.empty((2, m)),
+        np.empty(m),
+        np.empty(m),
+        np.empty((m, 3)),
+        np.empty((m, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.zeros(6),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty((m, 3)),
+        np.empty((m, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((2, m)),
+        np.empty(m),
+        np.empty(m),
+        np.zeros(m),
+        np.zeros(m),
+        np.zeros(m),
+        np.zeros((delay + 1, m)),
+        np.zeros(2),
+    )
+    return loop_body(
+        plant,
+        work,
+        geo,
+        consts,
+        g,
+        sat,
+        dt,
+        n,
+        hold,
+        delay,
+        ref,
+        o_t,
+        o_X,
+        o_V,
+        o_A,
+        o_tc,
+        o_tau,
+        o_q,
+        o_qd,
+        o_lyap,
+        o_lyapd,
+        metrics,
+        info,
+    )
 
 
-def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd,
-              o_lyap, o_lyapd, metrics, info):
+def loop_body(
+    plant,
+    work,
+    geo,
+    consts,
+    g,
+    sat,
+    dt,
+    n,
+    hold,
+    delay,
+    ref,
+    o_t,
+    o_X,
+    o_V,
+    o_A,
+    o_tc,
+    o_tau,
+    o_q,
+    o_qd,
+    o_lyap,
+    o_lyapd,
+    metrics,
+    info,
+):
     """:func:`closed_loop` on preallocated work buffers; it allocates nothing.
 
     Compiled without numba's reference counting (``_nrt=False``,
@@ -152,8 +290,39 @@ def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_
     reference counts on the arrays passed between the inlined laws, model
     terms and hooks were most of a step's cost.
     """
-    (q, qd, jqn, J, Jd, M, C, G, y, F, rhs, acc, e, ed, prev, X, V, Xm, Vm, Jm, Jdm, Mm, Cm, qm, qdm, jqnm,
-     tau_cmd, tau, tau_new, queue, sinfo) = work  # q, qm: cos q, sin q (terms.model_terms)
+    (
+        q,
+        qd,
+        jqn,
+        J,
+        Jd,
+        M,
+        C,
+        G,
+        y,
+        F,
+        rhs,
+        acc,
+        e,
+        ed,
+        prev,
+        X,
+        V,
+        Xm,
+        Vm,
+        Jm,
+        Jdm,
+        Mm,
+        Cm,
+        qm,
+        qdm,
+        jqnm,
+        tau_cmd,
+        tau,
+        tau_new,
+        queue,
+        sinfo,
+    ) = work  # q, qm: cos q, sin q (terms.model_terms)
     m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
@@ -192,8 +361,31 @@ def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_
             samples += 1
         PLANT_ACCEL(plant, J, M, C, V, tau, rhs, acc)
         lyap, lyapd = lyapunov(consts[4], g, X, V, acc, ref, row, M, J, Jd, e, ed)
-        record(k, t, dt, consts, X, V, acc, tau_cmd, tau, ref, row, lyap, lyapd, o_t, o_X, o_V, o_A, o_tc, o_tau,
-               o_lyap, o_lyapd, metrics, prev)
+        record(
+            k,
+            t,
+            dt,
+            consts,
+            X,
+            V,
+            acc,
+            tau_cmd,
+            tau,
+            ref,
+            row,
+            lyap,
+            lyapd,
+            o_t,
+            o_X,
+            o_V,
+            o_A,
+            o_tc,
+            o_tau,
+            o_lyap,
+            o_lyapd,
+            metrics,
+            prev,
+        )
         PLANT_JOINTS(plant, k, q, qd, o_q, o_qd)
         code = PLANT_CHECK(plant, k, t)
         if code != 0:
@@ -207,8 +399,36 @@ def loop_body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, o_t, o_
         k += 1
 
 
-def ensemble_loop(geo, consts, g, sat, dt, n, hold, delay, refs, ref_index, X0, V0, chunk, keep, s_t, s_X, s_V,
-                  s_A, s_tc, s_tau, s_q, s_qd, s_lyap, s_lyapd, metrics, info, samples, codes):
+def ensemble_loop(
+    geo,
+    consts,
+    g,
+    sat,
+    dt,
+    n,
+    hold,
+    delay,
+    refs,
+    ref_index,
+    X0,
+    V0,
+    chunk,
+    keep,
+    s_t,
+    s_X,
+    s_V,
+    s_A,
+    s_tc,
+    s_tau,
+    s_q,
+    s_qd,
+    s_lyap,
+    s_lyapd,
+    metrics,
+    info,
+    samples,
+    codes,
+):
     """:func:`closed_loop` for B samples of one law, dt and horizon, threads over chunks of samples.
 
     Sample b has its own robot (geo[b] (m, 6), consts[b]), gains g[b],
@@ -232,13 +452,55 @@ def ensemble_loop(geo, consts, g, sat, dt, n, hold, delay, refs, ref_index, X0, 
         for b in range(c * chunk, min(B, (c + 1) * chunk)):
             plant = PLANT_NEW(X0[b], V0[b], m)
             if keep:
-                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
-                                      refs[ref_index[b]], s_t[b], s_X[b], s_V[b], s_A[b], s_tc[b], s_tau[b],
-                                      s_q[b], s_qd[b], s_lyap[b], s_lyapd[b], metrics[b], info[b])
+                k, code = closed_loop(
+                    plant,
+                    geo[b],
+                    consts[b],
+                    g[b],
+                    sat[b],
+                    dt,
+                    n,
+                    hold[b],
+                    delay[b],
+                    refs[ref_index[b]],
+                    s_t[b],
+                    s_X[b],
+                    s_V[b],
+                    s_A[b],
+                    s_tc[b],
+                    s_tau[b],
+                    s_q[b],
+                    s_qd[b],
+                    s_lyap[b],
+                    s_lyapd[b],
+                    metrics[b],
+                    info[b],
+                )
             else:
-                k, code = closed_loop(plant, geo[b], consts[b], g[b], sat[b], dt, n, hold[b], delay[b],
-                                      refs[ref_index[b]], o_t, o_X, o_V, o_A, o_tc, o_tau, o_q, o_qd, o_lyap,
-                                      o_lyapd, metrics[b], info[b])
+                k, code = closed_loop(
+                    plant,
+                    geo[b],
+                    consts[b],
+                    g[b],
+                    sat[b],
+                    dt,
+                    n,
+                    hold[b],
+                    delay[b],
+                    refs[ref_index[b]],
+                    o_t,
+                    o_X,
+                    o_V,
+                    o_A,
+                    o_tc,
+                    o_tau,
+                    o_q,
+                    o_qd,
+                    o_lyap,
+                    o_lyapd,
+                    metrics[b],
+                    info[b],
+                )
             samples[b] = k
             codes[b] = code
 

@@ -76,23 +76,41 @@ def _draw(ax, kind: str, r) -> None:
         ax.set_ylabel("X [m]")
     elif kind == "errors":
         for j, s in enumerate("xyz"):
-            ax.plot(t, 1e3 * r.error[:, j], color=f"C{j}", ls=DASHES[j], marker=MARKERS[j], markevery=me,
-                    ms=3, lw=1, label=f"e_{s}")
+            ax.plot(
+                t,
+                1e3 * r.error[:, j],
+                color=f"C{j}",
+                ls=DASHES[j],
+                marker=MARKERS[j],
+                markevery=me,
+                ms=3,
+                lw=1,
+                label=f"e_{s}",
+            )
         ax.set_ylabel("e [mm]")
     elif kind == "errors_log":
         for j, s in enumerate("xyz"):
             e = np.abs(r.error[:, j]).astype(float)
             e[~(e > 0)] = np.nan
             if np.any(np.isfinite(e)):
-                ax.semilogy(t, e, color=f"C{j}", ls=DASHES[j], marker=MARKERS[j], markevery=me, ms=3, lw=1,
-                            label=f"|e_{s}|")
+                ax.semilogy(
+                    t, e, color=f"C{j}", ls=DASHES[j], marker=MARKERS[j], markevery=me, ms=3, lw=1, label=f"|e_{s}|"
+                )
         ax.set_ylabel("|e| [m] (log)")
     elif kind == "torques":
         tmax = float(r.config.get("robot", {}).get("tau_max", 90.0)) if r.config else 90.0
         for m in range(r.tau.shape[1]):
-            ax.plot(t, r.tau[:, m], color=f"C{m % 10}", ls=DASHES[m % len(DASHES)],
-                    marker=MARKERS[m % len(MARKERS)], markevery=(m * int(me) // max(r.tau.shape[1], 1), int(me)), ms=3,
-                    lw=1.1, label=f"tau_{m + 1}")
+            ax.plot(
+                t,
+                r.tau[:, m],
+                color=f"C{m % 10}",
+                ls=DASHES[m % len(DASHES)],
+                marker=MARKERS[m % len(MARKERS)],
+                markevery=(m * int(me) // max(r.tau.shape[1], 1), int(me)),
+                ms=3,
+                lw=1.1,
+                label=f"tau_{m + 1}",
+            )
         for sign in (1, -1):
             ax.axhline(sign * tmax, color="firebrick", ls="--", lw=0.8)
         ax.set_ylabel("tau [N m]")
@@ -113,8 +131,13 @@ def _draw(ax, kind: str, r) -> None:
         ax.legend(fontsize=7, loc="best")
 
 
-_TITLES = {"path": "plate position (dotted: reference)", "errors": "tracking error", "errors_log":
-           "tracking error magnitude", "torques": "applied torques (limits dashed)", "lyapunov": "V(t), eq (39)"}
+_TITLES = {
+    "path": "plate position (dotted: reference)",
+    "errors": "tracking error",
+    "errors_log": "tracking error magnitude",
+    "torques": "applied torques (limits dashed)",
+    "lyapunov": "V(t), eq (39)",
+}
 
 
 def plot_result(result, kind: str = "overview", ax=None):

@@ -66,7 +66,7 @@ class SimulationResult:
     config: dict = field(default_factory=dict)
     constraint_violation: np.ndarray | None = None
     #: metrics of the full-resolution run, computed before any thinning
-    full_metrics: "Metrics | None" = field(default=None, repr=False)
+    full_metrics: Metrics | None = field(default=None, repr=False)
     #: samples the run recorded and its last time, before any thinning
     run_samples: int | None = None
     run_final_time: float | None = None
@@ -101,7 +101,7 @@ class SimulationResult:
     def success(self) -> bool:
         return self.status == "completed"
 
-    def metrics(self, tau_max: float | None = None) -> "Metrics":
+    def metrics(self, tau_max: float | None = None) -> Metrics:
         default = self.config.get("robot", {}).get("tau_max", 90.0)
         if tau_max is None:
             tau_max = default
@@ -156,8 +156,14 @@ class SimulationResult:
     def write_files(self, d: Path) -> None:
         """Write the files of :meth:`save` into an existing directory ``d`` (not atomically)."""
         arrays = self.arrays()
-        np.savez_compressed(d / "timeseries.npz", **arrays, status=self.status, message=self.message,  # type: ignore[arg-type]
-                            config=dumps(self.config), summary=dumps(self.summary()))
+        np.savez_compressed(
+            d / "timeseries.npz",
+            **arrays,
+            status=self.status,
+            message=self.message,  # type: ignore[arg-type]
+            config=dumps(self.config),
+            summary=dumps(self.summary()),
+        )
         cols, data = [], []
         for k, a in arrays.items():
             a2 = a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
@@ -183,7 +189,7 @@ class SimulationResult:
             (d / "scenario.toml").write_text(text)
 
     @classmethod
-    def load(cls, path: str | Path) -> "SimulationResult":
+    def load(cls, path: str | Path) -> SimulationResult:
         """Read back a result written by :meth:`save` (from its ``timeseries.npz``)."""
         p = Path(path)
         if p.is_dir():
@@ -195,10 +201,19 @@ class SimulationResult:
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
                 m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
-                extra = dict(full_metrics=Metrics(**m),  # type: ignore[arg-type]
-                             run_samples=summ["samples"], run_final_time=summ["final_time"])
-            return cls(**kw, status=str(z["status"]), message=str(z["message"]),
-                       config=json.loads(str(z["config"])), constraint_violation=cv, **extra)
+                extra = dict(
+                    full_metrics=Metrics(**m),  # type: ignore[arg-type]
+                    run_samples=summ["samples"],
+                    run_final_time=summ["final_time"],
+                )
+            return cls(
+                **kw,
+                status=str(z["status"]),
+                message=str(z["message"]),
+                config=json.loads(str(z["config"])),
+                constraint_violation=cv,
+                **extra,
+            )
 
 
 @dataclass(frozen=True)
@@ -227,10 +242,20 @@ class Metrics:
     saturated_fraction: float | None
 
     @classmethod
-    def empty(cls, n_motors: int = 4) -> "Metrics":
+    def empty(cls, n_motors: int = 4) -> Metrics:
         """The metrics of a run with fewer than two samples: every figure None."""
-        return cls(None, None, (None,) * 3, (None,) * 3, (None,) * 3, (None,) * 3, None, (None,) * n_motors,
-                   (None,) * n_motors, None)
+        return cls(
+            None,
+            None,
+            (None,) * 3,
+            (None,) * 3,
+            (None,) * 3,
+            (None,) * 3,
+            None,
+            (None,) * n_motors,
+            (None,) * n_motors,
+            None,
+        )
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}

@@ -135,8 +135,10 @@ class Settings:
         if self.dt > self.duration:
             raise ConfigError(f"{w}.dt = {self.dt!r}: expected a step no longer than duration = {self.duration!r}")
         if not self.duration / self.dt < 1e15:
-            raise ConfigError(f"{w}.dt = {self.dt!r}: duration / dt = {self.duration / self.dt:.4g} steps; "
-                              "expected fewer than 1e15 (lengthen dt or shorten the duration)")
+            raise ConfigError(
+                f"{w}.dt = {self.dt!r}: duration / dt = {self.duration / self.dt:.4g} steps; "
+                "expected fewer than 1e15 (lengthen dt or shorten the duration)"
+            )
         if self.control_dt is not None:
             c = _num(f"{w}.control_dt", self.control_dt, nonneg=True)
             if c > 0:
@@ -147,13 +149,13 @@ class Settings:
                         f"of dt = {self.dt!r} (got {ratio:.6g} steps)"
                     )
             if c > self.duration:
-                raise ConfigError(f"{w}.control_dt = {c!r}: the controller period is longer than the run "
-                                  f"(duration = {self.duration!r}); the controller would act once")
+                raise ConfigError(
+                    f"{w}.control_dt = {c!r}: the controller period is longer than the run "
+                    f"(duration = {self.duration!r}); the controller would act once"
+                )
             object.__setattr__(self, "control_dt", c)
         if self.saturation not in SATURATION_MODES:
-            raise ConfigError(
-                f"{w}.saturation = {self.saturation!r}: choose one of {', '.join(SATURATION_MODES)}"
-            )
+            raise ConfigError(f"{w}.saturation = {self.saturation!r}: choose one of {', '.join(SATURATION_MODES)}")
         if self.start is not None:
             try:
                 st = tuple(float(v) for v in self.start)
@@ -172,24 +174,31 @@ class Settings:
         from par4.control.distribution import check_distribution
 
         object.__setattr__(self, "preload", _num(f"{w}.preload", self.preload))
-        object.__setattr__(self, "distribution", check_distribution(self.distribution, 4, self.preload,
-                                                                    where=f"{w}.distribution"))
+        object.__setattr__(
+            self, "distribution", check_distribution(self.distribution, 4, self.preload, where=f"{w}.distribution")
+        )
         if self.preload != 0 and self.distribution != "preload":
-            raise ConfigError(f"{w}.preload = {self.preload!r}: has no effect with distribution = "
-                              f"{self.distribution!r}; set distribution = 'preload' or leave preload at 0")
+            raise ConfigError(
+                f"{w}.preload = {self.preload!r}: has no effect with distribution = "
+                f"{self.distribution!r}; set distribution = 'preload' or leave preload at 0"
+            )
         if not isinstance(self.plant, str) or self.plant not in PLANTS:
             raise ConfigError(f"{w}.plant = {self.plant!r}: choose one of {', '.join(PLANTS)}")
         if self.method != "rk4" and self.control_dt:
-            raise ConfigError(f"{w}.control_dt = {self.control_dt!r}: {self.method} always uses continuous "
-                              "control; give control_dt = 0 (or none) or method = rk4")
+            raise ConfigError(
+                f"{w}.control_dt = {self.control_dt!r}: {self.method} always uses continuous "
+                "control; give control_dt = 0 (or none) or method = rk4"
+            )
         if self.memory_budget is not None:
             object.__setattr__(self, "memory_budget", _num(f"{w}.memory_budget", self.memory_budget, positive=True))
         r = self.record_every
         if isinstance(r, float) and r.is_integer():
             r = int(r)
         if isinstance(r, bool) or not isinstance(r, int) or r < 0:
-            raise ConfigError(f"{w}.record_every = {self.record_every!r}: expected an integer >= 0 "
-                              "(1 keeps every sample, k every k-th, 0 only the metrics)")
+            raise ConfigError(
+                f"{w}.record_every = {self.record_every!r}: expected an integer >= 0 "
+                "(1 keeps every sample, k every k-th, 0 only the metrics)"
+            )
         object.__setattr__(self, "record_every", r)
 
     @property
@@ -227,8 +236,12 @@ class Scenario:
 
     def __post_init__(self):
         s = self.settings
-        if isinstance(s, Settings) and s.plant == "mujoco" and isinstance(self.mujoco, MujocoOptions) \
-                and self.mujoco.delay:
+        if (
+            isinstance(s, Settings)
+            and s.plant == "mujoco"
+            and isinstance(self.mujoco, MujocoOptions)
+            and self.mujoco.delay
+        ):
             period = s.dt if s.control_dt is None else s.control_dt
             if self.mujoco.delay * period >= s.duration:
                 raise ConfigError(
@@ -240,7 +253,7 @@ class Scenario:
 
             check_budget(s, self.mujoco if s.plant == "mujoco" else None)
 
-    def replace(self, **changes) -> "Scenario":
+    def replace(self, **changes) -> Scenario:
         """A copy with some parts replaced; ``settings`` keys may be given directly."""
         sk = {k: changes.pop(k) for k in list(changes) if k in {f.name for f in fields(Settings)}}
         s = replace(self, **changes)
@@ -303,8 +316,9 @@ def parse_scenario(data: dict) -> dict:
     rdata = data.get("robot", {})
     if isinstance(rdata, str):
         if rdata not in ROBOTS:
-            raise ConfigError(f"robot = {rdata!r}: unknown named robot; choose one of {', '.join(ROBOTS)} "
-                              "or give a [robot] table")
+            raise ConfigError(
+                f"robot = {rdata!r}: unknown named robot; choose one of {', '.join(ROBOTS)} or give a [robot] table"
+            )
         robot = load_robot(rdata)
     else:
         robot = Robot.from_dict(rdata, "robot")
@@ -343,12 +357,23 @@ def parse_scenario(data: dict) -> dict:
     mujoco = MujocoOptions.from_dict(data.get("mujoco", {}))
     ctrl = data.get("controller", {})
     if not isinstance(ctrl, dict) or set(ctrl) - {"name"} or not isinstance(ctrl.get("name", ""), str):
-        raise ConfigError(f"controller = {ctrl!r}: expected a table with one key, name (gains go in "
-                          "[controllers.NAME])")
+        raise ConfigError(
+            f"controller = {ctrl!r}: expected a table with one key, name (gains go in [controllers.NAME])"
+        )
     if "name" in ctrl:
         make_controller(ctrl["name"])  # validate
     if sim.get("method", "rk4") != "rk4" and sim.get("engine") == "compiled":
-        raise ConfigError(f"simulation.engine = 'compiled': method = {sim['method']!r} always runs on the "
-                          "reference (NumPy) engine; remove engine or use method = rk4")
-    return {"robot": robot, "trajectory": trajectory, "settings": sim, "gains": gains, "controllers": names,
-            "grid": grid, "mujoco": mujoco, "controller": ctrl.get("name")}
+        raise ConfigError(
+            f"simulation.engine = 'compiled': method = {sim['method']!r} always runs on the "
+            "reference (NumPy) engine; remove engine or use method = rk4"
+        )
+    return {
+        "robot": robot,
+        "trajectory": trajectory,
+        "settings": sim,
+        "gains": gains,
+        "controllers": names,
+        "grid": grid,
+        "mujoco": mujoco,
+        "controller": ctrl.get("name"),
+    }

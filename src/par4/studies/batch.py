@@ -25,26 +25,54 @@ import shutil
 import signal
 import tempfile
 import traceback
+from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
 from par4.control import make_controller
 from par4.errors import ConfigError
-from par4.io import (OutputError, append_line, atomic_directory, check_output_dir, dumps, install_directory,
-                     output_lock, write_atomic)
+from par4.io import (
+    OutputError,
+    append_line,
+    atomic_directory,
+    check_output_dir,
+    dumps,
+    install_directory,
+    output_lock,
+    write_atomic,
+)
 from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario, Settings
 
 __all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS"]
 
 #: Metric columns of a batch row (vectors are split per axis / motor).
-METRIC_COLUMNS = ("rmse", "rmse_xz", "rmse_x", "rmse_y", "rmse_z", "iae_x", "iae_y", "iae_z", "ise_x", "ise_y",
-                  "ise_z", "max_abs_error_x", "max_abs_error_y", "max_abs_error_z", "peak_torque",
-                  "rms_torque_1", "rms_torque_2", "rms_torque_3", "rms_torque_4", "saturated_fraction")
+METRIC_COLUMNS = (
+    "rmse",
+    "rmse_xz",
+    "rmse_x",
+    "rmse_y",
+    "rmse_z",
+    "iae_x",
+    "iae_y",
+    "iae_z",
+    "ise_x",
+    "ise_y",
+    "ise_z",
+    "max_abs_error_x",
+    "max_abs_error_y",
+    "max_abs_error_z",
+    "peak_torque",
+    "rms_torque_1",
+    "rms_torque_2",
+    "rms_torque_3",
+    "rms_torque_4",
+    "saturated_fraction",
+)
 
 
 def apply_change(sc: Scenario, key: str, value: Any) -> Scenario:
@@ -84,7 +112,7 @@ def grid(base: Scenario, axes: dict[str, Sequence[Any]]) -> list[tuple[dict, Sce
     ``controller`` is applied first so that gain keys refer to the chosen controller.
     Invalid combinations are kept as (changes, exception) and become failed rows.
     """
-    keys = sorted(axes, key=lambda k: (k != "controller", ))
+    keys = sorted(axes, key=lambda k: (k != "controller",))
     out = []
     for values in itertools.product(*(axes[k] for k in keys)):
         changes = dict(zip(keys, values))
@@ -99,8 +127,7 @@ def grid(base: Scenario, axes: dict[str, Sequence[Any]]) -> list[tuple[dict, Sce
 
 
 def _row_from_metrics(m) -> dict:
-    d = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque,
-         "saturated_fraction": m.saturated_fraction}
+    d = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque, "saturated_fraction": m.saturated_fraction}
     for name, vec in (("rmse", m.rmse_axis), ("iae", m.iae), ("ise", m.ise), ("max_abs_error", m.max_abs_error)):
         for ax, v in zip("xyz", vec):
             d[f"{name}_{ax}"] = v
@@ -127,18 +154,20 @@ def _run_one(item) -> tuple[dict, Any]:
         from par4.simulation import simulate
 
         res = simulate(sc)
-        row.update(status=res.status, message=res.message, samples=res.summary()["samples"],
-                   **_row_from_metrics(res.metrics()))
+        row.update(
+            status=res.status, message=res.message, samples=res.summary()["samples"], **_row_from_metrics(res.metrics())
+        )
         if keep and series_dir is not None:
             res.save(Path(series_dir) / f"run_{index:05d}", overwrite=True)
             res = None
     except (ValueError, RuntimeError, ArithmeticError) as exc:
-        row.update(status="refused" if isinstance(exc, ValueError) else "error",
-                   message=f"{type(exc).__name__}: {exc}")
+        row.update(status="refused" if isinstance(exc, ValueError) else "error", message=f"{type(exc).__name__}: {exc}")
         res = None
     except MemoryError:
-        row.update(status="error", message="MemoryError: the run did not fit in memory; lower "
-                                           "simulation.memory_budget or shorten the run")
+        row.update(
+            status="error",
+            message="MemoryError: the run did not fit in memory; lower simulation.memory_budget or shorten the run",
+        )
         res = None
     except Exception as exc:  # noqa: BLE001 - a batch never loses a row
         row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})")
@@ -199,7 +228,9 @@ class BatchResult:
         return cols
 
     def column(self, name: str) -> np.ndarray:
-        return np.array([r.get(name, np.nan) for r in self.rows], dtype=object if name in ("status", "message") else float)
+        return np.array(
+            [r.get(name, np.nan) for r in self.rows], dtype=object if name in ("status", "message") else float
+        )
 
     def csv_text(self) -> str:
         """The table as CSV text (floats with ``repr``: they read back exactly; None is empty)."""
@@ -216,9 +247,16 @@ class BatchResult:
     def json_text(self, complete: bool = True, total: int | None = None) -> str:
         from par4 import __version__
 
-        return dumps({"par4_version": __version__, "complete": complete,
-                      "runs": len(self.rows) if total is None else total, "base": self.base_config,
-                      "rows": self.rows}, indent=1)
+        return dumps(
+            {
+                "par4_version": __version__,
+                "complete": complete,
+                "runs": len(self.rows) if total is None else total,
+                "base": self.base_config,
+                "rows": self.rows,
+            },
+            indent=1,
+        )
 
     def statuses(self) -> dict[str, int]:
         """How many rows ended with each status."""
@@ -291,11 +329,14 @@ class _BatchDir:
         if self.resume and out.is_dir() and any(out.iterdir()):
             fp = out / "fingerprint.json"
             if not fp.exists():
-                raise OutputError(f"--out {str(out)!r}: not a par4 batch directory (no fingerprint.json); "
-                                  "cannot --resume it")
+                raise OutputError(
+                    f"--out {str(out)!r}: not a par4 batch directory (no fingerprint.json); cannot --resume it"
+                )
             if fp.read_text() != self.fp:
-                raise OutputError(f"--out {str(out)!r}: the batch saved there has another base scenario or grid; "
-                                  "--resume needs the same command (or use --overwrite to start again)")
+                raise OutputError(
+                    f"--out {str(out)!r}: the batch saved there has another base scenario or grid; "
+                    "--resume needs the same command (or use --overwrite to start again)"
+                )
             return _read_rows(out / _ROWS)
         check_output_dir(out, overwrite=self.overwrite)
         from par4.simulation.configfile import config_toml
@@ -318,7 +359,7 @@ class _BatchDir:
     def append(self, row: dict) -> None:
         append_line(self.out / _ROWS, dumps(row))
 
-    def finish(self, result: "BatchResult", complete: bool) -> None:
+    def finish(self, result: BatchResult, complete: bool) -> None:
         write_atomic(self.out / "batch.csv", result.csv_text())
         write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
 
@@ -361,9 +402,20 @@ def _run_pool(todo, workers, size, on_done):
                 try:
                     out = f.result()
                 except BrokenProcessPool:
-                    out = [(_exact({"index": it[0], **{k: _cell(v) for k, v in it[1].items()}, "status": "error",
-                                    "message": "a worker process died (killed, perhaps for memory)"}), None)
-                           for it in chunk]
+                    out = [
+                        (
+                            _exact(
+                                {
+                                    "index": it[0],
+                                    **{k: _cell(v) for k, v in it[1].items()},
+                                    "status": "error",
+                                    "message": "a worker process died (killed, perhaps for memory)",
+                                }
+                            ),
+                            None,
+                        )
+                        for it in chunk
+                    ]
                 for row, res in out:
                     on_done(row, res)
         ex.shutdown(wait=True)
@@ -455,9 +507,11 @@ def run_batch(
 
         def result() -> BatchResult:
             order = sorted(done)
-            return BatchResult(rows=[done[i] for i in order],
-                               results=[kept.get(i) for i in order] if keep_series and out is None else None,
-                               base_config=base_config)
+            return BatchResult(
+                rows=[done[i] for i in order],
+                results=[kept.get(i) for i in order] if keep_series and out is None else None,
+                base_config=base_config,
+            )
 
         todo = [it for it in items if it[0] not in done]
         try:

@@ -19,13 +19,22 @@ __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 
 def study_run(args) -> int:
     """``par4 study run``: 0 when done, 130 when interrupted (every finished chunk kept)."""
-    from par4.studies.runner import StudyInterrupted, run_study
+    from par4.studies.runner import StudyInterrupted
+    from par4.studies.study import run_study
 
     if args.workers is not None and args.scheduler:
         raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
     try:
-        out = run_study(args.spec, args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler,
-                        resume=args.resume, quiet=args.quiet, fork_workers=_entry_process())
+        out = run_study(
+            args.spec,
+            args.out,
+            samples=args.samples,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            resume=args.resume,
+            quiet=args.quiet,
+            fork_workers=_entry_process(),
+        )
     except StudyInterrupted as exc:
         print(f"par4 study run: {exc}", file=sys.stderr)
         return 130
@@ -81,8 +90,9 @@ def study_reproduce(args) -> int:
     """``par4 study reproduce``: the assumption study's variants as ensembles of nudged starts."""
     from par4.studies.reproduce import ensemble_study
 
-    md = ensemble_study(args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler,
-                        quiet=args.quiet)
+    md = ensemble_study(
+        args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet
+    )
     if not args.quiet:
         print(md)
     print(f"wrote {args.out}/ensembles.md", file=sys.stderr)

@@ -106,8 +106,10 @@ class Distribution:
         if self.mode == "absolute":
             return draw
         if base is None:
-            raise ConfigError(f"distributions.{self.key}.mode = {self.mode!r}: the base scenario has no value "
-                              "there; accepted: absolute")
+            raise ConfigError(
+                f"distributions.{self.key}.mode = {self.mode!r}: the base scenario has no value "
+                "there; accepted: absolute"
+            )
         b = np.asarray(base, dtype=float)
         v = b + draw if self.mode == "offset" else b * (1.0 + draw)
         return float(v) if v.ndim == 0 else tuple(float(a) for a in v)
@@ -125,8 +127,9 @@ def parse_distribution(key: str, table: Any) -> Distribution:
     """Check one ``[distributions."KEY"]`` table and build its :class:`Distribution`."""
     w = f"distributions.{key}"
     if not isinstance(table, dict):
-        raise ConfigError(f"{w} = {table!r}: expected a table with dist = "
-                          f"{' | '.join(DISTRIBUTIONS)} and its parameters")
+        raise ConfigError(
+            f"{w} = {table!r}: expected a table with dist = {' | '.join(DISTRIBUTIONS)} and its parameters"
+        )
     t = dict(table)
     dist = t.pop("dist", None)
     if dist not in DISTRIBUTIONS:
@@ -160,8 +163,12 @@ def parse_distribution(key: str, table: Any) -> Distribution:
             raise ConfigError(f"{w}.values = {vals!r}: expected a non-empty list")
         if "weights" in t:
             wts = t["weights"]
-            if (not isinstance(wts, list) or len(wts) != len(vals)
-                    or not all(_number(f"{w}.weights", x) >= 0 for x in wts) or sum(wts) <= 0):
+            if (
+                not isinstance(wts, list)
+                or len(wts) != len(vals)
+                or not all(_number(f"{w}.weights", x) >= 0 for x in wts)
+                or sum(wts) <= 0
+            ):
                 raise ConfigError(f"{w}.weights = {wts!r}: expected {len(vals)} numbers >= 0, not all 0")
             s = float(sum(wts))
             t["weights"] = [float(x) / s for x in wts]

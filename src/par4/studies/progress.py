@@ -32,8 +32,16 @@ class Progress:
         Seconds between plain lines (when the stream is not a terminal).
     """
 
-    def __init__(self, total: int, *, done: int = 0, label: str = "study", quiet: bool = False, stream=None,
-                 interval: float = 5.0):
+    def __init__(
+        self,
+        total: int,
+        *,
+        done: int = 0,
+        label: str = "study",
+        quiet: bool = False,
+        stream=None,
+        interval: float = 5.0,
+    ):
         self.total, self.done, self.label, self.quiet = int(total), int(done), label, quiet
         self.stream = stream if stream is not None else sys.stderr
         self.interval = interval
@@ -48,8 +56,15 @@ class Progress:
         if tty:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=self.total, initial=self.done, desc=label, unit="run", file=self.stream,
-                             dynamic_ncols=True, smoothing=0.1)
+            self._bar = tqdm(
+                total=self.total,
+                initial=self.done,
+                desc=label,
+                unit="run",
+                file=self.stream,
+                dynamic_ncols=True,
+                smoothing=0.1,
+            )
         else:
             self._line(force=True)
 
@@ -68,8 +83,12 @@ class Progress:
         eta = f"{left / rate:.0f} s" if rate > 0 else "?"
         pct = 100.0 * self.done / self.total if self.total else 100.0
         st = self._status_text()
-        print(f"{self.label}: {self.done}/{self.total} runs ({pct:.0f} %), {rate:.1f} runs/s, "
-              f"elapsed {el:.0f} s, ETA {eta}" + (f"; {st}" if st else ""), file=self.stream, flush=True)
+        print(
+            f"{self.label}: {self.done}/{self.total} runs ({pct:.0f} %), {rate:.1f} runs/s, "
+            f"elapsed {el:.0f} s, ETA {eta}" + (f"; {st}" if st else ""),
+            file=self.stream,
+            flush=True,
+        )
 
     def update(self, statuses) -> None:
         """Count a finished chunk's runs, given their statuses."""

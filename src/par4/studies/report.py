@@ -24,17 +24,22 @@ def report(directory: str | Path) -> tuple[dict, str]:
     stats["planned_runs"] = total
     text = format_statistics(stats)
     if not stats["complete"]:
-        text = (f"INCOMPLETE: {len(df)} of {total} runs stored (par4 study run ... --resume continues)\n\n" + text)
+        text = f"INCOMPLETE: {len(df)} of {total} runs stored (par4 study run ... --resume continues)\n\n" + text
     if spec["study"]["kind"] == "tune":
         best_path = Path(directory) / "best" / "best.json"
         best = json.loads(best_path.read_text()) if best_path.exists() else {}
         stats["best"] = best
-        lines = ["", f"tuning: {spec['tune']['sampler']}, {spec['tune']['trials']} trials per controller, "
-                     f"each on {spec['tune']['ensemble']} samples; objective {spec['tune']['objective']}"]
+        lines = [
+            "",
+            f"tuning: {spec['tune']['sampler']}, {spec['tune']['trials']} trials per controller, "
+            f"each on {spec['tune']['ensemble']} samples; objective {spec['tune']['objective']}",
+        ]
         for label, b in best.items():
             ps = ", ".join(f"{k} = {v:.6g}" for k, v in b["params"].items())
-            lines.append(f"  {label:<8} best trial {b['trial']:>4}: objective {b['objective']:.6g} "
-                         f"({'feasible' if b['feasible'] else 'infeasible'}); {ps}  -> best/{label}.toml")
+            lines.append(
+                f"  {label:<8} best trial {b['trial']:>4}: objective {b['objective']:.6g} "
+                f"({'feasible' if b['feasible'] else 'infeasible'}); {ps}  -> best/{label}.toml"
+            )
         text = text + "\n" + "\n".join(lines)
     return stats, text
 

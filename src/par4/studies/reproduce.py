@@ -16,9 +16,9 @@ import numpy as np
 
 from par4 import __version__
 from par4.control import fal, make_controller
+from par4.simulation import simulate
 from par4.simulation.results import improvement
 from par4.simulation.scenario import Scenario
-from par4.simulation import simulate
 
 __all__ = ["PAPER", "reproduce", "assumption_study", "ASSUMPTIONS", "ensemble_study", "ensemble_specs"]
 
@@ -97,8 +97,15 @@ def _fig_series(runs, names, series, title, path: Path):
     for j, name in enumerate(names):
         r = runs[name]
         data = getattr(r, series)
-        style = dict(label=name.upper(), lw=1.1, ls=_DASHES[j % 4], marker=_MARKERS[j % 4], ms=3.5,
-                     markevery=(j * max(1, len(r.t) // 24), max(1, len(r.t) // 12)), color=f"C{j}")
+        style = dict(
+            label=name.upper(),
+            lw=1.1,
+            ls=_DASHES[j % 4],
+            marker=_MARKERS[j % 4],
+            ms=3.5,
+            markevery=(j * max(1, len(r.t) // 24), max(1, len(r.t) // 12)),
+            color=f"C{j}",
+        )
         for i in range(n):
             axs[i, 0].plot(r.t, data[:, i] * scale, **style)
             if errors:
@@ -108,8 +115,14 @@ def _fig_series(runs, names, series, title, path: Path):
                     axs[i, 1].semilogy(r.t, e, **style)
     for i, lab in enumerate(labels):
         if errors and not axs[i, 1].lines:
-            axs[i, 1].text(0.5, 0.5, f"e_{'xyz'[i]} = 0 exactly in every run", ha="center", va="center",
-                           transform=axs[i, 1].transAxes)
+            axs[i, 1].text(
+                0.5,
+                0.5,
+                f"e_{'xyz'[i]} = 0 exactly in every run",
+                ha="center",
+                va="center",
+                transform=axs[i, 1].transAxes,
+            )
             axs[i, 1].set_yticks([])
         axs[i, 0].set_ylabel(lab)
         for c in range(cols):
@@ -142,8 +155,11 @@ def _fig_lyapunov(runs, path: Path):
     tail = tail[np.isfinite(tail)]
     if tail.size:
         ax.set_ylim(np.percentile(tail, 0.5) / 3, tail.max() * 3)
-    ax.set(xlabel="t [s]", ylabel="V(t) [J]",
-           title="Lyapunov function of eq (39) along each run\n(axis scaled past the start-up value at t = 0)")
+    ax.set(
+        xlabel="t [s]",
+        ylabel="V(t) [J]",
+        title="Lyapunov function of eq (39) along each run\n(axis scaled past the start-up value at t = 0)",
+    )
     ax.grid(alpha=0.3, which="both")
     ax.legend()
     fig.tight_layout()
@@ -157,8 +173,14 @@ def _table(rows, header):
     return "\n".join(lines)
 
 
-def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", study: bool = False,
-              verbose: bool = True, report: str | Path | None = None) -> Path:
+def reproduce(
+    out: str | Path = "reproduction",
+    *,
+    engine: str = "compiled",
+    study: bool = False,
+    verbose: bool = True,
+    report: str | Path | None = None,
+) -> Path:
     """Run the reproduction and write its files to ``out``; returns the directory.
 
     Files: ``table3.md``, ``table4.md``, ``results.json`` (every metric and
@@ -176,18 +198,26 @@ def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", stu
     m = {k: r.metrics() for k, r in runs.items()}
     for k, r in runs.items():
         if verbose:
-            print(f"  {k:<6} {r.status:<10} RMSE {m[k].rmse:.4e} m, RMSE_xz {m[k].rmse_xz:.4e} m, "
-                  f"peak {m[k].peak_torque:.1f} N m")
+            print(
+                f"  {k:<6} {r.status:<10} RMSE {m[k].rmse:.4e} m, RMSE_xz {m[k].rmse_xz:.4e} m, "
+                f"peak {m[k].peak_torque:.1f} N m"
+            )
     imp3 = improvement(m["apd"].rmse, m["anpd"].rmse)
     imp4 = improvement(m["nanpd"].rmse_xz, m["anpd"].rmse_xz)
     t3 = _table(
-        [["APD", PAPER["apd"], _fmt(m["apd"].rmse)], ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse)],
-         ["improvement [%]", f"{PAPER['table3_improvement']} (80.9 recomputed)", f"{imp3:.2f}"]],
+        [
+            ["APD", PAPER["apd"], _fmt(m["apd"].rmse)],
+            ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse)],
+            ["improvement [%]", f"{PAPER['table3_improvement']} (80.9 recomputed)", f"{imp3:.2f}"],
+        ],
         ["Table 3: RMSE, all axes [m]", "paper", "par4"],
     )
     t4 = _table(
-        [["NANPD", PAPER["nanpd"], _fmt(m["nanpd"].rmse_xz)], ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse_xz)],
-         ["improvement [%]", PAPER["table4_improvement"], f"{imp4:.2f}"]],
+        [
+            ["NANPD", PAPER["nanpd"], _fmt(m["nanpd"].rmse_xz)],
+            ["ANPD", PAPER["anpd"], _fmt(m["anpd"].rmse_xz)],
+            ["improvement [%]", PAPER["table4_improvement"], f"{imp4:.2f}"],
+        ],
         ["Table 4: RMSE, x and z [m]", "paper", "par4"],
     )
     (out / "table3.md").write_text(t3 + "\n")
@@ -201,25 +231,46 @@ def reproduce(out: str | Path = "reproduction", *, engine: str = "compiled", stu
     (out / "results.json").write_text(json.dumps(results, indent=2))
     _fig_fal(out / "fig04_fal.png")
     _fig_reference(runs["apd"], out / "fig08_reference.png")
-    _fig_series(runs, ["apd", "anpd"], "error", "Fig. 9: tracking errors, APD vs ANPD", out / "fig09_errors_apd_anpd.png")
+    _fig_series(
+        runs, ["apd", "anpd"], "error", "Fig. 9: tracking errors, APD vs ANPD", out / "fig09_errors_apd_anpd.png"
+    )
     _fig_series(runs, ["apd", "anpd"], "tau", "Fig. 10: motor torques, APD vs ANPD", out / "fig10_torques_apd_anpd.png")
-    _fig_series(runs, ["nanpd", "anpd"], "error", "Fig. 11: tracking errors, NANPD vs ANPD",
-                out / "fig11_errors_nanpd_anpd.png")
-    _fig_series(runs, ["nanpd", "anpd"], "tau", "Fig. 12: motor torques, NANPD vs ANPD",
-                out / "fig12_torques_nanpd_anpd.png")
+    _fig_series(
+        runs, ["nanpd", "anpd"], "error", "Fig. 11: tracking errors, NANPD vs ANPD", out / "fig11_errors_nanpd_anpd.png"
+    )
+    _fig_series(
+        runs, ["nanpd", "anpd"], "tau", "Fig. 12: motor torques, NANPD vs ANPD", out / "fig12_torques_nanpd_anpd.png"
+    )
     _fig_lyapunov(runs, out / "lyapunov.png")
-    offset = {k: simulate(Scenario(controller=make_controller(k)).replace(engine=engine, start=(-0.145, 0.0, -0.53)))
-              for k in ("apd", "anpd", "nanpd")}
-    _fig_series(offset, ["apd", "anpd", "nanpd"], "error",
-                "Started at rest 5 mm off the reference (saturation on)", out / "offset_errors.png")
+    offset = {
+        k: simulate(Scenario(controller=make_controller(k)).replace(engine=engine, start=(-0.145, 0.0, -0.53)))
+        for k in ("apd", "anpd", "nanpd")
+    }
+    _fig_series(
+        offset,
+        ["apd", "anpd", "nanpd"],
+        "error",
+        "Started at rest 5 mm off the reference (saturation on)",
+        out / "offset_errors.png",
+    )
     study_md = ""
     if study:
         study_md = assumption_study(engine=engine, verbose=verbose)
         (out / "assumptions.md").write_text(study_md)
     s = Scenario().settings
-    rows = [[k.upper(), r.status, _fmt(m[k].rmse), _fmt(m[k].rmse_xz), f"{m[k].max_abs_error[0]:.3e}",
-             f"{m[k].max_abs_error[2]:.3e}", f"{m[k].peak_torque:.2f}", f"{100 * m[k].saturated_fraction:.1f}"]
-            for k, r in runs.items()]
+    rows = [
+        [
+            k.upper(),
+            r.status,
+            _fmt(m[k].rmse),
+            _fmt(m[k].rmse_xz),
+            f"{m[k].max_abs_error[0]:.3e}",
+            f"{m[k].max_abs_error[2]:.3e}",
+            f"{m[k].peak_torque:.2f}",
+            f"{100 * m[k].saturated_fraction:.1f}",
+        ]
+        for k, r in runs.items()
+    ]
     report = f"""# par4 reproduction of the paper's simulations
 
 par4 {__version__}, engine `{engine}`.  Scenario: the sinusoid of eq (51) for
@@ -270,8 +321,9 @@ Every metric and the full configuration of each run are in `results.json`.
         from par4.report import write_report
 
         both = {**runs, **{f"{k} (5 mm off)": r for k, r in offset.items()}}
-        write_report(both, html_report, title="par4 reproduction of the paper's simulations",
-                     notes=[("report.md", report)])
+        write_report(
+            both, html_report, title="par4 reproduction of the paper's simulations", notes=[("report.md", report)]
+        )
     return out
 
 
@@ -311,8 +363,9 @@ def _verdict(baseline: float, candidate: float) -> str:
     return "yes" if candidate < baseline else "no"
 
 
-def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "nanpd", "napd", "ctc"),
-                     verbose: bool = False) -> str:
+def assumption_study(
+    *, engine: str = "compiled", controllers=("apd", "anpd", "nanpd", "napd", "ctc"), verbose: bool = False
+) -> str:
     """RMSE of each controller as each unstated assumption changes; returns markdown."""
     rows = []
     claims = []
@@ -328,15 +381,32 @@ def assumption_study(*, engine: str = "compiled", controllers=("apd", "anpd", "n
             row.append(f"{mm.rmse:.3e} / {mm.rmse_xz:.3e}{flag}")
         rows.append(row)
         a, b, c = rm["apd"].rmse, rm["anpd"].rmse, rm["nanpd"].rmse_xz
-        claims.append([label, _verdict(a, b), _verdict(c, rm["anpd"].rmse_xz),
-                       f"{improvement(a, b):.1f}", f"{improvement(c, rm['anpd'].rmse_xz):.1f}"])
+        claims.append(
+            [
+                label,
+                _verdict(a, b),
+                _verdict(c, rm["anpd"].rmse_xz),
+                f"{improvement(a, b):.1f}",
+                f"{improvement(c, rm['anpd'].rmse_xz):.1f}",
+            ]
+        )
         if verbose:
             print("  " + " | ".join(row))
     t1 = _table(rows, ["assumption"] + [f"{n.upper()} RMSE / RMSE_xz [m]" for n in controllers])
-    t2 = _table(claims, ["assumption", "ANPD < APD (all axes)", "ANPD < NANPD (x, z)",
-                         "Table 3 improvement [%] (paper 80.9)", "Table 4 improvement [%] (paper 75)"])
-    return (f"Each cell: RMSE over all axes (eq 52) / over x and z only, 1 s, engine `{engine}`.\n\n"
-            f"{t1}\n\nWhich of the paper's claims hold under each assumption:\n\n{t2}\n")
+    t2 = _table(
+        claims,
+        [
+            "assumption",
+            "ANPD < APD (all axes)",
+            "ANPD < NANPD (x, z)",
+            "Table 3 improvement [%] (paper 80.9)",
+            "Table 4 improvement [%] (paper 75)",
+        ],
+    )
+    return (
+        f"Each cell: RMSE over all axes (eq 52) / over x and z only, 1 s, engine `{engine}`.\n\n"
+        f"{t1}\n\nWhich of the paper's claims hold under each assumption:\n\n{t2}\n"
+    )
 
 
 # ---- the assumption study as ensembles ---------------------------------------
@@ -348,8 +418,14 @@ def _slug(label: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")[:60]
 
 
-def ensemble_specs(samples: int = 100, *, nudge: float = 1e-9, seed: int = 20240611, duration: float = 1.0,
-                   controllers=("apd", "anpd", "nanpd", "napd", "ctc")) -> list[tuple[str, dict]]:
+def ensemble_specs(
+    samples: int = 100,
+    *,
+    nudge: float = 1e-9,
+    seed: int = 20240611,
+    duration: float = 1.0,
+    controllers=("apd", "anpd", "nanpd", "napd", "ctc"),
+) -> list[tuple[str, dict]]:
     """Every variant of :func:`assumption_study` as an ensemble study spec: (label, spec dict).
 
     Each variant's start (the reference's start at rest, (-0.15, 0, -0.53),
@@ -366,14 +442,27 @@ def ensemble_specs(samples: int = 100, *, nudge: float = 1e-9, seed: int = 20240
         ctables = {}
         if preset:
             ctables = {n: {"preset": preset} for n in controllers if n in ("anpd", "nanpd")}
-        out.append((label, {
-            "study": {"kind": "ensemble", "name": label, "seed": seed, "samples": samples,
-                      "controllers": list(controllers), "metrics": ["rmse", "rmse_xz", "peak_torque"],
-                      "bootstrap": 2000},
-            "scenario": {"simulation": sim, "controllers": ctables},
-            "distributions": {f"simulation.start[{i}]": {"dist": "uniform", "low": -nudge, "high": nudge,
-                                                         "mode": "offset"} for i in (0, 1)},
-        }))
+        out.append(
+            (
+                label,
+                {
+                    "study": {
+                        "kind": "ensemble",
+                        "name": label,
+                        "seed": seed,
+                        "samples": samples,
+                        "controllers": list(controllers),
+                        "metrics": ["rmse", "rmse_xz", "peak_torque"],
+                        "bootstrap": 2000,
+                    },
+                    "scenario": {"simulation": sim, "controllers": ctables},
+                    "distributions": {
+                        f"simulation.start[{i}]": {"dist": "uniform", "low": -nudge, "high": nudge, "mode": "offset"}
+                        for i in (0, 1)
+                    },
+                },
+            )
+        )
     return out
 
 
@@ -382,9 +471,16 @@ def _ci(s: dict, key: str, scale: float = 1.0, fmt: str = ".3g") -> str:
     return f"{s[key] * scale:{fmt}} [{lo * scale:{fmt}}, {hi * scale:{fmt}}]"
 
 
-def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int = 100, workers: int | None = None,
-                   scheduler: str | None = None, resume: bool = True, quiet: bool = True,
-                   variants: list[str] | None = None) -> str:
+def ensemble_study(
+    out: str | Path = "reproduction/ensembles",
+    *,
+    samples: int = 100,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    resume: bool = True,
+    quiet: bool = True,
+    variants: list[str] | None = None,
+) -> str:
     """Run the assumption study's variants as ensembles of nudged starts and write ``ensembles.md``.
 
     Each variant is a study (``par4.studies``) under ``out/<variant>/``:
@@ -409,9 +505,9 @@ def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int =
     variants : list of str, optional
         Labels of the variants to run (default: all of :data:`ASSUMPTIONS`).
     """
-    from par4.studies.runner import run_study
     from par4.studies.stats import study_statistics
     from par4.studies.storage import StudyStore, load
+    from par4.studies.study import run_study
 
     out = Path(out)
     rows, claims = [], []
@@ -420,8 +516,7 @@ def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int =
         if variants is not None and label not in variants:
             continue
         d = out / _slug(label)
-        run_study(spec, d, resume=resume and StudyStore(d).exists(), workers=workers, scheduler=scheduler,
-                  quiet=quiet)
+        run_study(spec, d, resume=resume and StudyStore(d).exists(), workers=workers, scheduler=scheduler, quiet=quiet)
         st = study_statistics(load(d), StudyStore(d).read_spec()["spec"])
         g = st["groups"][0]
         names = list(g["controllers"])
@@ -431,8 +526,10 @@ def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int =
             m = c["metrics"]["rmse"]
             bad = {k: v for k, v in c["status"].items() if k != "completed"}
             cv = m["std"] / m["mean"] if m["n"] > 1 and m["mean"] > 0 else 0.0
-            cells.append(f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
-                         f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else ""))
+            cells.append(
+                f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
+                f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else "")
+            )
         rows.append(cells)
         pairs = {(p["a"], p["b"]): p for p in g["pairs"]}
         t3 = pairs[("apd", "anpd")]["metrics"]["rmse"]
@@ -447,22 +544,37 @@ def ensemble_study(out: str | Path = "reproduction/ensembles", *, samples: int =
             word = "holds" if v == yes else "fails" if v == no else "not distinguishable"
             return f"{100 * wr:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]: {word}"
 
-        claims.append([label, claim(t3, False), claim(t4, True),
-                       _improvement_text(load(d), "apd", "anpd", "rmse"),
-                       _improvement_text(load(d), "nanpd", "anpd", "rmse_xz")])
+        claims.append(
+            [
+                label,
+                claim(t3, False),
+                claim(t4, True),
+                _improvement_text(load(d), "apd", "anpd", "rmse"),
+                _improvement_text(load(d), "nanpd", "anpd", "rmse_xz"),
+            ]
+        )
     head = ["assumption"] + [f"{n.upper()} RMSE [mm]: median [95 % CI], CV" for n in (names or [])]
     t1 = _table(rows, head)
-    t2 = _table(claims, ["assumption", "ANPD < APD (all axes): win rate [CI]", "ANPD < NANPD (x, z): win rate [CI]",
-                         "Table 3 improvement [%]: median [CI] (paper 80.9)",
-                         "Table 4 improvement [%]: median [CI] (paper 75)"])
-    md = (f"Each variant of the assumption study, run from {samples} starts nudged by up to 1e-9 m in x and in y "
-          "(uniform; the same starts for every controller).  RMSE over all axes: median over the starts with its "
-          "bootstrap 95 % interval, and the coefficient of variation (std / mean) over the starts.\n\n"
-          f"{t1}\n\nThe paper's claims, as paired comparisons on the same starts: the fraction of starts where "
-          "ANPD's RMSE is the lower, with its Wilson 95 % interval, and the verdict (holds / fails when both the "
-          "win rate's and the median paired difference's intervals exclude no difference, else not "
-          "distinguishable); the improvement 100 (baseline - ANPD) / baseline, median over the paired starts "
-          f"with its bootstrap interval.\n\n{t2}\n")
+    t2 = _table(
+        claims,
+        [
+            "assumption",
+            "ANPD < APD (all axes): win rate [CI]",
+            "ANPD < NANPD (x, z): win rate [CI]",
+            "Table 3 improvement [%]: median [CI] (paper 80.9)",
+            "Table 4 improvement [%]: median [CI] (paper 75)",
+        ],
+    )
+    md = (
+        f"Each variant of the assumption study, run from {samples} starts nudged by up to 1e-9 m in x and in y "
+        "(uniform; the same starts for every controller).  RMSE over all axes: median over the starts with its "
+        "bootstrap 95 % interval, and the coefficient of variation (std / mean) over the starts.\n\n"
+        f"{t1}\n\nThe paper's claims, as paired comparisons on the same starts: the fraction of starts where "
+        "ANPD's RMSE is the lower, with its Wilson 95 % interval, and the verdict (holds / fails when both the "
+        "win rate's and the median paired difference's intervals exclude no difference, else not "
+        "distinguishable); the improvement 100 (baseline - ANPD) / baseline, median over the paired starts "
+        f"with its bootstrap interval.\n\n{t2}\n"
+    )
     out.mkdir(parents=True, exist_ok=True)
     (out / "ensembles.md").write_text(md)
     return md

@@ -1,6 +1,6 @@
 """Run a study on ``dask.distributed``: a local cluster on all cores, or an existing one.
 
->>> from par4.studies import load, run_study
+>>> from par4.studies import load, run_study  # run_study lives in par4.studies.study
 >>> run_study("examples/studies/ensemble.toml", "out/", samples=20)   # doctest: +SKIP
 >>> load("out/").groupby("controller").rmse.median()                 # doctest: +SKIP
 
@@ -21,16 +21,24 @@ import logging
 import math
 import os
 import traceback
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from par4.errors import ConfigError
 from par4.studies.distributions import sample_rng
-from par4.studies.spec import METRICS, StudySpec, get_value, load_study, parse_study, set_value
+from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
 from par4.studies.storage import StudyStore
 
-__all__ = ["run_study", "StudyInterrupted", "evaluate_units", "plan_chunks", "done_pairs", "make_executor",
-           "EXECUTORS", "available_cores"]
+__all__ = [
+    "StudyInterrupted",
+    "evaluate_units",
+    "plan_chunks",
+    "done_pairs",
+    "make_executor",
+    "EXECUTORS",
+    "available_cores",
+]
 
 #: Ways to run the chunks: ``dask`` (default), ``processes`` (a plain process pool, for comparison), ``inline``.
 EXECUTORS = ("dask", "processes", "inline")
@@ -47,8 +55,9 @@ class StudyInterrupted(KeyboardInterrupt):
     """
 
     def __init__(self, done: int, total: int, directory: Path):
-        super().__init__(f"interrupted: {done} of {total} runs stored in {directory}; "
-                         "run the same command with --resume to continue")
+        super().__init__(
+            f"interrupted: {done} of {total} runs stored in {directory}; run the same command with --resume to continue"
+        )
         self.done, self.total, self.directory = done, total, directory
 
 
@@ -56,8 +65,7 @@ class StudyInterrupted(KeyboardInterrupt):
 
 
 def _metric_columns(m) -> dict:
-    d = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque,
-         "saturated_fraction": m.saturated_fraction}
+    d = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque, "saturated_fraction": m.saturated_fraction}
     for name, vec in (("rmse", m.rmse_axis), ("iae", m.iae), ("ise", m.ise), ("max_abs_error", m.max_abs_error)):
         for ax, v in zip("xyz", vec):
             d[f"{name}_{ax}"] = float(v)
@@ -78,22 +86,20 @@ def _cell(v):
 def _simulate(sc) -> dict:
     """status, message, samples and metrics of one run (the compiled kernel's own metrics where it can)."""
     s = sc.settings
-    if s.engine == "compiled" and s.method == "rk4" and s.plant == "model":
-        try:
-            from par4.simulation.engine import STATUS_CODES, kernel_metrics, run_arrays
-            from par4.simulation.engine import _stop_message
-        except ImportError:  # the engine's fast path moved: fall back to simulate()
-            pass
-        else:
-            _, samples, code, info, mvec = run_arrays(sc)
-            msg = "completed" if code == 0 else _stop_message(code, info, s.max_speed)
-            return {"status": STATUS_CODES[code], "message": msg, "samples": int(samples),
-                    **_metric_columns(kernel_metrics(mvec, samples))}
-    from par4.simulation.loop import simulate
+    if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and s.record_every == 1:
+        from par4.simulation.engine import kernel_metrics, run_arrays
+
+        r = run_arrays(sc)
+        return {
+            "status": r.status,
+            "message": r.message,
+            "samples": int(r.samples),
+            **_metric_columns(kernel_metrics(r.metrics, r.samples)),
+        }
+    from par4.simulation import simulate
 
     res = simulate(sc)
-    return {"status": res.status, "message": res.message, "samples": int(len(res.t)),
-            **_metric_columns(res.metrics())}
+    return {"status": res.status, "message": res.message, "samples": int(len(res.t)), **_metric_columns(res.metrics())}
 
 
 def run_unit(spec: StudySpec, unit: tuple) -> dict:
@@ -108,8 +114,13 @@ def run_unit(spec: StudySpec, unit: tuple) -> dict:
         none) and gain overrides (a dict, or None).
     """
     phase, ci, sid, label, trial, gains = unit
-    row: dict[str, Any] = {"phase": phase, "cell": int(ci), "sample_id": int(sid), "controller": label,
-                           "trial": int(trial)}
+    row: dict[str, Any] = {
+        "phase": phase,
+        "cell": int(ci),
+        "sample_id": int(sid),
+        "controller": label,
+        "trial": int(trial),
+    }
     try:
         sc = spec.base_scenario(label)
         cell = spec.grid_cells()[ci]
@@ -134,8 +145,7 @@ def run_unit(spec: StudySpec, unit: tuple) -> dict:
     except (ValueError, TypeError) as exc:  # an unreachable start, a bad value: a refused row
         row.update(status="refused", message=f"{type(exc).__name__}: {exc}", samples=0)
     except Exception as exc:  # noqa: BLE001 - a study never loses a row
-        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})",
-                   samples=0)
+        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})", samples=0)
     for m in METRICS:
         row.setdefault(m, math.nan)
     return row
@@ -237,7 +247,7 @@ class _no_sigint:
 
 def _warm() -> None:
     """Load the compiled kernel in this process (a 2-step run)."""
-    from par4.simulation.loop import simulate
+    from par4.simulation import simulate
     from par4.simulation.scenario import Scenario
 
     simulate(Scenario(), duration=2e-4)
@@ -301,8 +311,9 @@ class _Dask:
                 raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
             _check_workers(self.client, scheduler)
         else:
-            import dask
             import multiprocessing as mp
+
+            import dask
 
             n = workers or available_cores()
             # forking is fast (workers inherit the loaded kernel) but safe only from a process whose
@@ -312,8 +323,13 @@ class _Dask:
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
             # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
             with dask.config.set({"distributed.worker.multiprocessing-method": method}), _no_sigint():
-                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                            dashboard_address=":0", silence_logs=logging.ERROR)
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=":0",
+                    silence_logs=logging.ERROR,
+                )
             self.client = Client(self.cluster)
         self.futures = []
 
@@ -352,16 +368,19 @@ def _check_workers(client, scheduler: str) -> None:
     try:
         versions = client.run(_par4_version)
     except Exception as exc:  # noqa: BLE001 - a worker without par4 fails here
-        raise ConfigError(f"--scheduler {scheduler!r}: the workers cannot run par4 ({type(exc).__name__}: {exc}); "
-                          "install par4 where they run") from None
+        raise ConfigError(
+            f"--scheduler {scheduler!r}: the workers cannot run par4 ({type(exc).__name__}: {exc}); "
+            "install par4 where they run"
+        ) from None
     other = {w: v for w, v in versions.items() if v != __version__}
     if other:
-        raise ConfigError(f"--scheduler {scheduler!r}: workers run par4 {sorted(set(other.values()))}, this is "
-                          f"par4 {__version__}; install the same version on every worker")
+        raise ConfigError(
+            f"--scheduler {scheduler!r}: workers run par4 {sorted(set(other.values()))}, this is "
+            f"par4 {__version__}; install the same version on every worker"
+        )
 
 
-def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None,
-                  fork: bool = False):
+def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None, fork: bool = False):
     """An executor: ``dask`` (local cluster of ``workers`` processes, or ``scheduler``), ``processes``, ``inline``.
 
     ``fork`` makes the local Dask cluster fork its workers (fast; only from a
@@ -380,8 +399,15 @@ def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: 
     raise ConfigError(f"executor = {kind!r}: choose one of {', '.join(EXECUTORS)}")
 
 
-def run_chunks(executor, store: StudyStore, spec: StudySpec, phase: str, chunks: list, progress=None,
-               on_chunk: Callable | None = None) -> dict:
+def run_chunks(
+    executor,
+    store: StudyStore,
+    spec: StudySpec,
+    phase: str,
+    chunks: list,
+    progress=None,
+    on_chunk: Callable | None = None,
+) -> dict:
     """Run the chunks not yet stored, writing each as it finishes; returns {key: rows} of those run."""
     done = store.done(phase)
     todo = [(k, u) for k, u in chunks if k not in done]
@@ -401,83 +427,3 @@ def run_chunks(executor, store: StudyStore, spec: StudySpec, phase: str, chunks:
 
 
 # ---- the study -------------------------------------------------------------
-
-
-def run_study(spec: StudySpec | str | Path | dict, out: str | Path, *, samples: int | None = None,
-              workers: int | None = None, scheduler: str | None = None, resume: bool = False, quiet: bool = True,
-              executor: str = "dask", on_chunk: Callable | None = None, progress_stream=None,
-              fork_workers: bool = False) -> Path:
-    """Run a study and store its rows under ``out``; returns the directory.
-
-    Parameters
-    ----------
-    spec : StudySpec, path of a spec TOML file, or a dict of its tables
-    out : str or Path
-        Output directory (see :mod:`par4.studies.storage`).
-    samples : int, optional
-        Override the size: the ensemble size, or a tuning study's trials per controller.
-    workers : int, optional
-        Processes of the local cluster (default: all cores).
-    scheduler : str, optional
-        Address of an existing Dask scheduler (``tcp://host:port``), instead of a local cluster.
-    resume : bool
-        Continue the study already in ``out``: finished runs are kept, the others run.  An
-        ensemble or grid may grow: resumed with more ``samples`` (and the spec otherwise
-        unchanged), it keeps every stored sample and runs the new ones.
-    quiet : bool
-        No progress output.
-    executor : str
-        ``dask`` (default), ``processes`` (a plain process pool) or ``inline`` (this process).
-    on_chunk : callable, optional
-        Called as ``on_chunk(phase, key, rows)`` after each chunk is stored.
-    progress_stream : file, optional
-        Where progress goes (stderr).
-    fork_workers : bool
-        Fork the local cluster's workers from this process, warmed (starts in
-        under a second instead of several): only from a process whose other
-        threads hold no lock, e.g. a script's main process; ``par4 study run``
-        does.  Spawned by default.
-
-    Raises
-    ------
-    StudyInterrupted
-        On Ctrl-C, after the finished chunks are stored and the cluster stopped.
-    ConfigError
-        For a bad spec, or an output directory that holds another study.
-    """
-    from par4.studies.progress import Progress
-
-    if isinstance(spec, (str, Path)):
-        spec = load_study(spec)
-    elif isinstance(spec, dict):
-        spec = parse_study(spec)
-    spec = spec.with_samples(samples)
-    store = StudyStore(out)
-    store.open(spec, resume=resume)
-    if spec.kind == "tune":
-        from par4.studies.tune import run_tune
-
-        return run_tune(spec, store, workers=workers, scheduler=scheduler, quiet=quiet, executor=executor,
-                        on_chunk=on_chunk, progress_stream=progress_stream, fork_workers=fork_workers)
-    phase = "grid" if spec.kind == "grid" else "ensemble"
-    total = len(spec.grid_cells()) * spec.samples * len(spec.controllers)
-    chunks = plan_chunks(spec, done_pairs(store, spec))
-    already = total - sum(len(u) for _, u in chunks)
-    progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
-    ex = None
-    try:
-        if chunks:
-            ex = make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
-            run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
-    except KeyboardInterrupt:
-        progress.close()
-        if ex is not None:
-            ex.close()
-            ex = None
-        stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
-        raise StudyInterrupted(stored, total, store.dir) from None
-    finally:
-        if ex is not None:
-            ex.close()
-    progress.close()
-    return store.dir

@@ -43,6 +43,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
+import math
 import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -53,14 +54,48 @@ import numpy as np
 from par4.errors import ConfigError, read_toml
 from par4.studies.distributions import parse_distribution
 
-__all__ = ["StudySpec", "KINDS", "METRICS", "load_study", "parse_study", "get_value", "set_value"]
+__all__ = [
+    "StudySpec",
+    "KINDS",
+    "METRICS",
+    "load_study",
+    "parse_study",
+    "get_value",
+    "set_value",
+    "build_scenario",
+    "check_tune",
+    "SAMPLERS",
+    "AGGREGATES",
+    "int_setting",
+    "num_setting",
+    "space_key",
+]
 
 #: Kinds of study.
 KINDS = ("grid", "ensemble", "tune")
 #: Metric columns of a study row (vectors split per axis / motor).
-METRICS = ("rmse", "rmse_xz", "rmse_x", "rmse_y", "rmse_z", "iae_x", "iae_y", "iae_z", "ise_x", "ise_y", "ise_z",
-           "max_abs_error_x", "max_abs_error_y", "max_abs_error_z", "peak_torque", "rms_torque_1", "rms_torque_2",
-           "rms_torque_3", "rms_torque_4", "saturated_fraction")
+METRICS = (
+    "rmse",
+    "rmse_xz",
+    "rmse_x",
+    "rmse_y",
+    "rmse_z",
+    "iae_x",
+    "iae_y",
+    "iae_z",
+    "ise_x",
+    "ise_y",
+    "ise_z",
+    "max_abs_error_x",
+    "max_abs_error_y",
+    "max_abs_error_z",
+    "peak_torque",
+    "rms_torque_1",
+    "rms_torque_2",
+    "rms_torque_3",
+    "rms_torque_4",
+    "saturated_fraction",
+)
 DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
 _STUDY_KEYS = {"kind", "name", "seed", "samples", "controllers", "metrics", "chunk_size", "bootstrap"}
@@ -118,8 +153,15 @@ class StudySpec:
 
     def to_dict(self) -> dict:
         """The spec as plain data (what ``study.json`` stores, and what workers rebuild it from)."""
-        study = {"kind": self.kind, "name": self.name, "seed": self.seed, "samples": self.samples,
-                 "controllers": list(self.controllers), "metrics": list(self.metrics), "bootstrap": self.bootstrap}
+        study = {
+            "kind": self.kind,
+            "name": self.name,
+            "seed": self.seed,
+            "samples": self.samples,
+            "controllers": list(self.controllers),
+            "metrics": list(self.metrics),
+            "bootstrap": self.bootstrap,
+        }
         if self.chunk_size is not None:
             study["chunk_size"] = self.chunk_size
         d: dict[str, Any] = {"study": study, "scenario": copy.deepcopy(self.scenario)}
@@ -146,7 +188,7 @@ class StudySpec:
             d["study"].pop("samples")
         return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
-    def with_samples(self, n: int | None) -> "StudySpec":
+    def with_samples(self, n: int | None) -> StudySpec:
         """The spec with another size (``--samples``): ensemble size, or trials per controller for tune."""
         if n is None:
             return self
@@ -187,11 +229,11 @@ def _base_scenario(spec_json: str, label: str):
         if len(_CACHE) > 64:
             _CACHE.clear()
         spec = parse_study(json.loads(spec_json))
-        _CACHE[key] = _build_scenario(spec.scenario, label)
+        _CACHE[key] = build_scenario(spec.scenario, label)
     return _CACHE[key]
 
 
-def _build_scenario(tables: dict, label: str):
+def build_scenario(tables: dict, label: str):
     from par4.control import make_controller
     from par4.model.robot import Robot
     from par4.plants.mujoco import MujocoOptions
@@ -355,7 +397,7 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
 
     dists = data.get("distributions", {})
     if not isinstance(dists, dict):
-        raise ConfigError(f"distributions = {dists!r}: expected tables [distributions.\"KEY\"]")
+        raise ConfigError(f'distributions = {dists!r}: expected tables [distributions."KEY"]')
     dist_objs = tuple(parse_distribution(k, v) for k, v in dists.items())
 
     grid = data.get("grid", {})
@@ -369,12 +411,21 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     tune = data.get("tune", {})
     if tune and kind != "tune":
         raise ConfigError(f"tune: only a study of kind 'tune' has one (study.kind = {kind!r})")
-    spec = StudySpec(kind=kind, name=str(st.get("name", "study")), seed=seed, samples=samples,
-                     controllers=tuple(controllers), metrics=tuple(metrics), chunk_size=chunk, bootstrap=boot,
-                     scenario=sc, distributions=dist_objs, grid=dict(grid), tune=dict(tune))
+    spec = StudySpec(
+        kind=kind,
+        name=str(st.get("name", "study")),
+        seed=seed,
+        samples=samples,
+        controllers=tuple(controllers),
+        metrics=tuple(metrics),
+        chunk_size=chunk,
+        bootstrap=boot,
+        scenario=sc,
+        distributions=dist_objs,
+        grid=dict(grid),
+        tune=dict(tune),
+    )
     if kind == "tune":
-        from par4.studies.tune import check_tune
-
         spec = replace(spec, tune=check_tune(spec))
     _check_keys(spec)
     return spec
@@ -383,7 +434,7 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
 def _check_keys(spec: StudySpec) -> None:
     """Build every controller's base scenario and apply each key once, so that bad keys fail before any run."""
     for label in spec.controllers:
-        sc = _build_scenario(spec.scenario, label)
+        sc = build_scenario(spec.scenario, label)
         for d in spec.distributions:
             base = get_value(sc, d.key, label)
             try:
@@ -403,3 +454,127 @@ def load_study(path: str | Path) -> StudySpec:
     """Read and check a study spec TOML file."""
     p = Path(path)
     return parse_study(read_toml(p, "study spec"), p.parent)
+
+
+# ---- the [tune] table ----------------------------------------------------
+
+#: optuna samplers.
+SAMPLERS = ("cmaes", "tpe", "random")
+#: How a trial's runs are aggregated.
+AGGREGATES = ("mean", "median", "max", "quantile")
+
+_TUNE_KEYS = {"sampler", "trials", "batch", "ensemble", "evaluate", "penalty", "objective", "constraints", "space"}
+_CONSTRAINTS = {"status", "max_saturated_fraction", "max_peak_torque"}
+
+
+def int_setting(where, v, lo):
+    """An integer setting >= lo (a whole float is accepted), or ConfigError naming ``where``."""
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise ConfigError(f"{where} = {v!r}: expected an integer >= {lo}")
+    return v
+
+
+def num_setting(where, v, *, positive=False):
+    """A finite number (> 0 with ``positive``), or ConfigError naming ``where``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
+        raise ConfigError(f"{where} = {v!r}: expected a finite number" + (" > 0" if positive else ""))
+    return float(v)
+
+
+def space_key(k: str) -> str:
+    """A search-space key as a scenario key: a bare gain name means ``controller.<gain>``."""
+    return k if "." in k else f"controller.{k}"
+
+
+def check_tune(spec) -> dict:
+    """Check a spec's ``[tune]`` table; returns it with every default filled in."""
+    t = dict(spec.tune)
+    for k in t:
+        if k not in _TUNE_KEYS:
+            raise ConfigError(f"tune.{k}: unknown key; accepted: {', '.join(sorted(_TUNE_KEYS))}")
+    sampler = t.get("sampler", "cmaes")
+    if sampler not in SAMPLERS:
+        raise ConfigError(f"tune.sampler = {sampler!r}: choose one of {', '.join(SAMPLERS)}")
+    trials = int_setting("tune.trials", t.get("trials", 40), 1)
+    batch = int_setting("tune.batch", t.get("batch", min(8, trials)), 1)
+    ensemble = int_setting("tune.ensemble", t.get("ensemble", 4), 1)
+    evaluate = int_setting("tune.evaluate", t.get("evaluate", 0), 0)
+    penalty = num_setting("tune.penalty", t.get("penalty", 1.0))
+    obj = dict(t.get("objective", {}))
+    for k in obj:
+        if k not in {"metric", "weights", "aggregate", "quantile"}:
+            raise ConfigError(f"tune.objective.{k}: unknown key; accepted: aggregate, metric, quantile, weights")
+    if "metric" in obj and "weights" in obj:
+        raise ConfigError("tune.objective: give metric or weights, not both")
+    weights = obj.get("weights", {obj.get("metric", "rmse"): 1.0})
+    if not isinstance(weights, dict) or not weights:
+        raise ConfigError(f"tune.objective.weights = {weights!r}: expected a table metric = weight")
+    for m, wv in weights.items():
+        if m not in METRICS:
+            raise ConfigError(f"tune.objective: metric {m!r} is unknown; accepted: {', '.join(METRICS)}")
+        num_setting(f"tune.objective.weights.{m}", wv)
+    agg = obj.get("aggregate", "mean")
+    if agg not in AGGREGATES:
+        raise ConfigError(f"tune.objective.aggregate = {agg!r}: choose one of {', '.join(AGGREGATES)}")
+    q = num_setting("tune.objective.quantile", obj.get("quantile", 0.9))
+    if not 0 <= q <= 1:
+        raise ConfigError(f"tune.objective.quantile = {q!r}: expected a value in [0, 1]")
+    cons = dict(t.get("constraints", {"status": "completed"}))
+    for k in cons:
+        if k not in _CONSTRAINTS:
+            raise ConfigError(f"tune.constraints.{k}: unknown; accepted: {', '.join(sorted(_CONSTRAINTS))}")
+    if cons.get("status", "completed") not in ("completed", "any"):
+        raise ConfigError(f"tune.constraints.status = {cons['status']!r}: choose completed or any")
+    cons.setdefault("status", "completed")
+    for k in ("max_saturated_fraction", "max_peak_torque"):
+        if k in cons:
+            cons[k] = num_setting(f"tune.constraints.{k}", cons[k])
+    space = t.get("space", {})
+    if not isinstance(space, dict):
+        raise ConfigError(f"tune.space = {space!r}: expected tables [tune.space.LABEL]")
+    for label in spec.controllers:
+        if label not in space or not space[label]:
+            raise ConfigError(
+                f"tune.space.{label}: missing; every controller of study.controllers needs a "
+                "search space (gain = {low = ..., high = ..., log = true|false})"
+            )
+    norm_space = {}
+    for label, table in space.items():
+        if label not in spec.controllers:
+            raise ConfigError(
+                f"tune.space.{label}: not a controller of study.controllers ({', '.join(spec.controllers)})"
+            )
+        sc = build_scenario(spec.scenario, label)
+        norm_space[label] = {}
+        for k, r in table.items():
+            w = f"tune.space.{label}.{k}"
+            if not isinstance(r, dict) or not {"low", "high"} <= set(r) or not set(r) <= {"low", "high", "log"}:
+                raise ConfigError(f"{w} = {r!r}: expected {{low = ..., high = ..., log = true|false}}")
+            lo, hi = num_setting(f"{w}.low", r["low"]), num_setting(f"{w}.high", r["high"])
+            log = bool(r.get("log", False))
+            if not hi > lo or (log and lo <= 0):
+                raise ConfigError(
+                    f"{w}: low = {lo!r}, high = {hi!r}: expected low < high" + (", low > 0" if log else "")
+                )
+            try:
+                set_value(sc, space_key(k), lo, label)
+                set_value(sc, space_key(k), hi, label)
+            except (ValueError, TypeError) as exc:
+                raise ConfigError(f"{w}: {exc}") from None
+            norm_space[label][k] = {"low": lo, "high": hi, "log": log}
+    return {
+        "sampler": sampler,
+        "trials": trials,
+        "batch": batch,
+        "ensemble": ensemble,
+        "evaluate": evaluate,
+        "penalty": penalty,
+        "objective": {"weights": {k: float(v) for k, v in weights.items()}, "aggregate": agg, "quantile": q},
+        "constraints": cons,
+        "space": norm_space,
+    }
+
+
+# ---- scoring ---------------------------------------------------------------

@@ -26,8 +26,15 @@ from statistics import NormalDist
 
 import numpy as np
 
-__all__ = ["bootstrap_ci", "summarize", "wilson_interval", "paired_comparison", "study_statistics",
-           "format_statistics", "VERDICTS"]
+__all__ = [
+    "bootstrap_ci",
+    "summarize",
+    "wilson_interval",
+    "paired_comparison",
+    "study_statistics",
+    "format_statistics",
+    "VERDICTS",
+]
 
 #: Verdicts of a paired comparison.
 VERDICTS = ("A better", "B better", "not distinguishable")
@@ -35,8 +42,9 @@ VERDICTS = ("A better", "B better", "not distinguishable")
 _BLOCK = 4_000_000  # resampled values per block of the bootstrap
 
 
-def bootstrap_ci(x, stat: str = "mean", *, n_boot: int = 2000, confidence: float = 0.95,
-                 seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    x, stat: str = "mean", *, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
     """Percentile-bootstrap interval of a sample's mean (resampled) or median (exact, see below).
 
     Parameters
@@ -137,8 +145,9 @@ def wilson_interval(wins: float, n: int, confidence: float = 0.95) -> tuple[floa
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def paired_comparison(a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confidence: float = 0.95,
-                      seed: int = 0) -> dict:
+def paired_comparison(
+    a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> dict:
     """Compare A and B on the same samples, lower being better (see the module's notes).
 
     Parameters
@@ -183,10 +192,17 @@ def paired_comparison(a, b, ok_a=None, ok_b=None, *, n_boot: int = 2000, confide
         verdict = "B better"
     else:
         verdict = "not distinguishable"
-    return {"n": int(n), "n_both_completed": int(both.sum()), "win_rate": rate, "win_rate_ci": list(rate_ci),
-            "median_improvement": med,
-            "median_improvement_ci": list(med_ci) if len(d) else [math.nan, math.nan],
-            "median_improvement_pct": medp, "median_improvement_pct_ci": list(medp_ci), "verdict": verdict}
+    return {
+        "n": int(n),
+        "n_both_completed": int(both.sum()),
+        "win_rate": rate,
+        "win_rate_ci": list(rate_ci),
+        "median_improvement": med,
+        "median_improvement_ci": list(med_ci) if len(d) else [math.nan, math.nan],
+        "median_improvement_pct": medp,
+        "median_improvement_pct_ci": list(medp_ci),
+        "verdict": verdict,
+    }
 
 
 # ---- a study's statistics --------------------------------------------------
@@ -212,8 +228,13 @@ def _group_stats(df, controllers, metrics, n_boot, seed) -> dict:
             pair = {"a": ca, "b": cb, "metrics": {}}
             for m in metrics:
                 pair["metrics"][m] = paired_comparison(
-                    A[m].to_numpy(float), B[m].to_numpy(float), (A["status"] == "completed").to_numpy(),
-                    (B["status"] == "completed").to_numpy(), n_boot=n_boot, seed=seed)
+                    A[m].to_numpy(float),
+                    B[m].to_numpy(float),
+                    (A["status"] == "completed").to_numpy(),
+                    (B["status"] == "completed").to_numpy(),
+                    n_boot=n_boot,
+                    seed=seed,
+                )
             out["pairs"].append(pair)
     return out
 
@@ -246,15 +267,20 @@ def study_statistics(df, spec: dict, *, phase: str | None = None) -> dict:
     metrics = list(st["metrics"])
     n_boot = int(st.get("bootstrap", 2000))
     seed = int(st.get("seed", 0))
-    out = {"name": st.get("name"), "kind": kind, "phase": phase, "runs": int(len(rows)), "metrics": metrics,
-           "groups": []}
+    out = {
+        "name": st.get("name"),
+        "kind": kind,
+        "phase": phase,
+        "runs": int(len(rows)),
+        "metrics": metrics,
+        "groups": [],
+    }
     if not len(rows):
         return out
     grid_keys = list(spec.get("grid", {}))
     for ci, g in rows.groupby("cell", sort=True):
         inputs = {k: _plain(g[k].iloc[0]) for k in grid_keys if k in g}
-        out["groups"].append({"cell": int(ci), "inputs": inputs,
-                              **_group_stats(g, controllers, metrics, n_boot, seed)})
+        out["groups"].append({"cell": int(ci), "inputs": inputs, **_group_stats(g, controllers, metrics, n_boot, seed)})
     return out
 
 
@@ -276,19 +302,27 @@ def format_statistics(stats: dict) -> str:
             lines.append("")
             lines.append("cell " + str(grp["cell"]) + ": " + ", ".join(f"{k} = {v}" for k, v in grp["inputs"].items()))
         lines.append("")
-        lines.append("status: " + "; ".join(
-            f"{c} " + ", ".join(f"{k} {v}" for k, v in d["status"].items()) for c, d in grp["controllers"].items()))
+        lines.append(
+            "status: "
+            + "; ".join(
+                f"{c} " + ", ".join(f"{k} {v}" for k, v in d["status"].items()) for c, d in grp["controllers"].items()
+            )
+        )
         for m in stats["metrics"]:
             lines.append("")
             lines.append(f"{m} (completed runs)")
-            lines.append(f"  {'controller':<14} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
-                         f"{'95% CI of mean':>25} {'95% CI of median':>25}")
+            lines.append(
+                f"  {'controller':<14} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
+                f"{'95% CI of mean':>25} {'95% CI of median':>25}"
+            )
             for c, d in grp["controllers"].items():
                 s = d["metrics"][m]
                 ci = f"[{_g(s['mean_ci'][0])}, {_g(s['mean_ci'][1])}]"
                 cm = f"[{_g(s['median_ci'][0])}, {_g(s['median_ci'][1])}]"
-                lines.append(f"  {c:<14} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
-                             f"{ci:>25} {cm:>25}")
+                lines.append(
+                    f"  {c:<14} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
+                    f"{ci:>25} {cm:>25}"
+                )
         if grp["pairs"]:
             lines.append("")
             lines.append("paired comparisons (A vs B on the same samples; lower is better)")
@@ -301,5 +335,6 @@ def format_statistics(stats: dict) -> str:
                         f"median improvement {_g(r['median_improvement'])} "
                         f"[{_g(r['median_improvement_ci'][0])}, {_g(r['median_improvement_ci'][1])}], "
                         f"{_g(r['median_improvement_pct'])} % [{_g(r['median_improvement_pct_ci'][0])}, "
-                        f"{_g(r['median_improvement_pct_ci'][1])}] -> {v}")
+                        f"{_g(r['median_improvement_pct_ci'][1])}] -> {v}"
+                    )
     return "\n".join(lines)

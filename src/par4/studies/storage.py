@@ -65,17 +65,24 @@ class StudyStore:
         if self.exists():
             stored = self.read_spec()
             if not resume:
-                raise ConfigError(f"--out {str(self.dir)!r}: the directory already holds a study "
-                                  f"({stored.get('spec', {}).get('study', {}).get('name')!r}); "
-                                  "pass --resume to continue it, or choose another directory")
-            grows = (spec.kind != "tune" and stored.get("growth_digest") == spec.growth_digest()
-                     and spec.samples >= stored["spec"]["study"]["samples"])
+                raise ConfigError(
+                    f"--out {str(self.dir)!r}: the directory already holds a study "
+                    f"({stored.get('spec', {}).get('study', {}).get('name')!r}); "
+                    "pass --resume to continue it, or choose another directory"
+                )
+            grows = (
+                spec.kind != "tune"
+                and stored.get("growth_digest") == spec.growth_digest()
+                and spec.samples >= stored["spec"]["study"]["samples"]
+            )
             if grows and stored.get("digest") != spec.digest():
                 self._write_spec(spec)  # the same study, more samples: the stored ones are kept
             elif stored.get("digest") != spec.digest():
-                raise ConfigError(f"--resume {str(self.dir)!r}: the directory holds another study (spec digest "
-                                  f"{stored.get('digest', '?')[:12]}, this spec {spec.digest()[:12]}); "
-                                  "resume with the same spec and --samples")
+                raise ConfigError(
+                    f"--resume {str(self.dir)!r}: the directory holds another study (spec digest "
+                    f"{stored.get('digest', '?')[:12]}, this spec {spec.digest()[:12]}); "
+                    "resume with the same spec and --samples"
+                )
         else:
             self.dir.mkdir(parents=True, exist_ok=True)
             self._write_spec(spec)
@@ -84,9 +91,18 @@ class StudyStore:
     def _write_spec(self, spec) -> None:
         from par4 import __version__
 
-        _atomic_write(self.spec_path, json.dumps({"par4_version": __version__, "digest": spec.digest(),
-                                                  "growth_digest": spec.growth_digest(),
-                                                  "spec": spec.to_dict()}, indent=1).encode())
+        _atomic_write(
+            self.spec_path,
+            json.dumps(
+                {
+                    "par4_version": __version__,
+                    "digest": spec.digest(),
+                    "growth_digest": spec.growth_digest(),
+                    "spec": spec.to_dict(),
+                },
+                indent=1,
+            ).encode(),
+        )
 
     def chunk_path(self, phase: str, key: str) -> Path:
         return self.rows_dir / f"{phase}-{key}.parquet"

@@ -47,117 +47,19 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.errors import ConfigError
+from par4.studies.spec import (  # noqa: F401 - re-exported
+    AGGREGATES,
+    METRICS,
+    SAMPLERS,
+    build_scenario,
+    check_tune,
+    set_value,
+)
+from par4.studies.spec import space_key as _space_key
 
 __all__ = ["check_tune", "run_tune", "SAMPLERS", "AGGREGATES", "trial_score", "best_trials"]
 
-#: optuna samplers.
-SAMPLERS = ("cmaes", "tpe", "random")
-#: How a trial's runs are aggregated.
-AGGREGATES = ("mean", "median", "max", "quantile")
-
-_TUNE_KEYS = {"sampler", "trials", "batch", "ensemble", "evaluate", "penalty", "objective", "constraints", "space"}
-_CONSTRAINTS = {"status", "max_saturated_fraction", "max_peak_torque"}
-
-
-def _int(where, v, lo):
-    if isinstance(v, float) and v.is_integer():
-        v = int(v)
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-        raise ConfigError(f"{where} = {v!r}: expected an integer >= {lo}")
-    return v
-
-
-def _num(where, v, *, positive=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
-        raise ConfigError(f"{where} = {v!r}: expected a finite number" + (" > 0" if positive else ""))
-    return float(v)
-
-
-def _space_key(k: str) -> str:
-    return k if "." in k else f"controller.{k}"
-
-
-def check_tune(spec) -> dict:
-    """Check a spec's ``[tune]`` table; returns it with every default filled in."""
-    from par4.studies.spec import METRICS, _build_scenario, set_value
-
-    t = dict(spec.tune)
-    for k in t:
-        if k not in _TUNE_KEYS:
-            raise ConfigError(f"tune.{k}: unknown key; accepted: {', '.join(sorted(_TUNE_KEYS))}")
-    sampler = t.get("sampler", "cmaes")
-    if sampler not in SAMPLERS:
-        raise ConfigError(f"tune.sampler = {sampler!r}: choose one of {', '.join(SAMPLERS)}")
-    trials = _int("tune.trials", t.get("trials", 40), 1)
-    batch = _int("tune.batch", t.get("batch", min(8, trials)), 1)
-    ensemble = _int("tune.ensemble", t.get("ensemble", 4), 1)
-    evaluate = _int("tune.evaluate", t.get("evaluate", 0), 0)
-    penalty = _num("tune.penalty", t.get("penalty", 1.0))
-    obj = dict(t.get("objective", {}))
-    for k in obj:
-        if k not in {"metric", "weights", "aggregate", "quantile"}:
-            raise ConfigError(f"tune.objective.{k}: unknown key; accepted: aggregate, metric, quantile, weights")
-    if "metric" in obj and "weights" in obj:
-        raise ConfigError("tune.objective: give metric or weights, not both")
-    weights = obj.get("weights", {obj.get("metric", "rmse"): 1.0})
-    if not isinstance(weights, dict) or not weights:
-        raise ConfigError(f"tune.objective.weights = {weights!r}: expected a table metric = weight")
-    for m, wv in weights.items():
-        if m not in METRICS:
-            raise ConfigError(f"tune.objective: metric {m!r} is unknown; accepted: {', '.join(METRICS)}")
-        _num(f"tune.objective.weights.{m}", wv)
-    agg = obj.get("aggregate", "mean")
-    if agg not in AGGREGATES:
-        raise ConfigError(f"tune.objective.aggregate = {agg!r}: choose one of {', '.join(AGGREGATES)}")
-    q = _num("tune.objective.quantile", obj.get("quantile", 0.9))
-    if not 0 <= q <= 1:
-        raise ConfigError(f"tune.objective.quantile = {q!r}: expected a value in [0, 1]")
-    cons = dict(t.get("constraints", {"status": "completed"}))
-    for k in cons:
-        if k not in _CONSTRAINTS:
-            raise ConfigError(f"tune.constraints.{k}: unknown; accepted: {', '.join(sorted(_CONSTRAINTS))}")
-    if cons.get("status", "completed") not in ("completed", "any"):
-        raise ConfigError(f"tune.constraints.status = {cons['status']!r}: choose completed or any")
-    cons.setdefault("status", "completed")
-    for k in ("max_saturated_fraction", "max_peak_torque"):
-        if k in cons:
-            cons[k] = _num(f"tune.constraints.{k}", cons[k])
-    space = t.get("space", {})
-    if not isinstance(space, dict):
-        raise ConfigError(f"tune.space = {space!r}: expected tables [tune.space.LABEL]")
-    for label in spec.controllers:
-        if label not in space or not space[label]:
-            raise ConfigError(f"tune.space.{label}: missing; every controller of study.controllers needs a "
-                              "search space (gain = {low = ..., high = ..., log = true|false})")
-    norm_space = {}
-    for label, table in space.items():
-        if label not in spec.controllers:
-            raise ConfigError(f"tune.space.{label}: not a controller of study.controllers "
-                              f"({', '.join(spec.controllers)})")
-        sc = _build_scenario(spec.scenario, label)
-        norm_space[label] = {}
-        for k, r in table.items():
-            w = f"tune.space.{label}.{k}"
-            if not isinstance(r, dict) or not {"low", "high"} <= set(r) or not set(r) <= {"low", "high", "log"}:
-                raise ConfigError(f"{w} = {r!r}: expected {{low = ..., high = ..., log = true|false}}")
-            lo, hi = _num(f"{w}.low", r["low"]), _num(f"{w}.high", r["high"])
-            log = bool(r.get("log", False))
-            if not hi > lo or (log and lo <= 0):
-                raise ConfigError(f"{w}: low = {lo!r}, high = {hi!r}: expected low < high" + (", low > 0" if log else ""))
-            try:
-                set_value(sc, _space_key(k), lo, label)
-                set_value(sc, _space_key(k), hi, label)
-            except (ValueError, TypeError) as exc:
-                raise ConfigError(f"{w}: {exc}") from None
-            norm_space[label][k] = {"low": lo, "high": hi, "log": log}
-    return {"sampler": sampler, "trials": trials, "batch": batch, "ensemble": ensemble, "evaluate": evaluate,
-            "penalty": penalty, "objective": {"weights": {k: float(v) for k, v in weights.items()},
-                                              "aggregate": agg, "quantile": q},
-            "constraints": cons, "space": norm_space}
-
-
-# ---- scoring ---------------------------------------------------------------
+# the [tune] table is checked where the spec is parsed (par4.studies.spec); re-exported here
 
 
 def _violates(row: dict, cons: dict) -> bool:
@@ -235,8 +137,6 @@ def best_trials(studies: dict) -> dict:
 def _write_best(spec, store, label, trial, params, value, feasible) -> Path:
     import tomli_w
 
-    from par4.studies.spec import set_value
-
     sc = spec.base_scenario(label)
     for k, v in _params_to_gains(params).items():
         sc = set_value(sc, k, v, label)
@@ -246,19 +146,31 @@ def _write_best(spec, store, label, trial, params, value, feasible) -> Path:
     data = {**json.loads(json.dumps(tables)), "controllers": {name: ctrl}, "compare": {"controllers": [name]}}
     path = store.dir / "best" / f"{label}.toml"
     path.parent.mkdir(exist_ok=True)
-    head = (f"# par4 study {spec.name!r}: {label} ({name}) tuned with {spec.tune['sampler']}, "
-            f"{spec.tune['trials']} trials on {spec.tune['ensemble']} samples;\n"
-            f"# best trial {trial}: objective {value:.6g} ({'feasible' if feasible else 'INFEASIBLE'}); "
-            f"tuned {', '.join(f'{k} = {v:.6g}' for k, v in params.items())}\n"
-            f"# run it: par4 simulate --config {path.name} --controller {name}\n")
+    head = (
+        f"# par4 study {spec.name!r}: {label} ({name}) tuned with {spec.tune['sampler']}, "
+        f"{spec.tune['trials']} trials on {spec.tune['ensemble']} samples;\n"
+        f"# best trial {trial}: objective {value:.6g} ({'feasible' if feasible else 'INFEASIBLE'}); "
+        f"tuned {', '.join(f'{k} = {v:.6g}' for k, v in params.items())}\n"
+        f"# run it: par4 simulate --config {path.name} --controller {name}\n"
+    )
     tmp = path.with_suffix(".tmp")
     tmp.write_text(head + tomli_w.dumps(data))
     tmp.replace(path)
     return path
 
 
-def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor="dask", on_chunk=None,
-             progress_stream=None, fork_workers=False) -> Path:
+def run_tune(
+    spec,
+    store,
+    *,
+    workers=None,
+    scheduler=None,
+    quiet=True,
+    executor="dask",
+    on_chunk=None,
+    progress_stream=None,
+    fork_workers=False,
+) -> Path:
     """Run (or resume) a tuning study whose store is open; see the module's notes."""
     import optuna
 
@@ -268,9 +180,14 @@ def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor=
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     tune = spec.tune
     storage = optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(str(store.dir / "optuna.journal")))
-    studies = {label: optuna.create_study(study_name=f"par4-{label}", storage=storage, direction="minimize",
-                                          load_if_exists=True) for label in spec.controllers}
+        optuna.storages.journal.JournalFileBackend(str(store.dir / "optuna.journal"))
+    )
+    studies = {
+        label: optuna.create_study(
+            study_name=f"par4-{label}", storage=storage, direction="minimize", load_if_exists=True
+        )
+        for label in spec.controllers
+    }
     n_ctrl, T, E = len(spec.controllers), tune["trials"], tune["ensemble"]
     total = n_ctrl * T * E + n_ctrl * tune["evaluate"]
     done_keys = store.done("tune")
@@ -310,8 +227,11 @@ def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor=
                 round_trials[label] = asked
             if not round_trials:
                 break
-            chunks = [(f"{label}-{num:05d}", _units(tune, label, num, _params_to_gains(params)))
-                      for label, lst in round_trials.items() for num, params in lst]
+            chunks = [
+                (f"{label}-{num:05d}", _units(tune, label, num, _params_to_gains(params)))
+                for label, lst in round_trials.items()
+                for num, params in lst
+            ]
             if any(k not in store.done("tune") for k, _ in chunks):
                 run_chunks(executor_(), store, spec, "tune", chunks, progress, on_chunk)
             rows = store.read_phase("tune")
@@ -324,9 +244,15 @@ def run_tune(spec, store, *, workers=None, scheduler=None, quiet=True, executor=
         best = best_trials(studies)
         for label, (num, params, value, feas) in best.items():
             _write_best(spec, store, label, num, params, value, feas)
-        (store.dir / "best" / "best.json").write_text(json.dumps(
-            {label: {"trial": num, "params": params, "objective": value, "feasible": feas}
-             for label, (num, params, value, feas) in best.items()}, indent=1))
+        (store.dir / "best" / "best.json").write_text(
+            json.dumps(
+                {
+                    label: {"trial": num, "params": params, "objective": value, "feasible": feas}
+                    for label, (num, params, value, feas) in best.items()
+                },
+                indent=1,
+            )
+        )
         if tune["evaluate"]:
             ev_chunks = _evaluate_chunks(spec, {k: v[1] for k, v in best.items()})
             if any(k not in store.done("evaluate") for k, _ in ev_chunks):
@@ -357,7 +283,10 @@ def _evaluate_chunks(spec, best_params: dict) -> list:
     size = default_chunk(spec, n)
     out = []
     for k in range(0, n, size):
-        units = [("evaluate", 0, sid, label, -1, _params_to_gains(best_params.get(label, {})))
-                 for sid in range(k, min(n, k + size)) for label in spec.controllers]
+        units = [
+            ("evaluate", 0, sid, label, -1, _params_to_gains(best_params.get(label, {})))
+            for sid in range(k, min(n, k + size))
+            for label in spec.controllers
+        ]
         out.append((f"{k // size:06d}", units))
     return out

@@ -14,15 +14,22 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.model import dynamics, kinematics
 from par4.control import CONTROLLERS, make_controller
-from par4.plants.mujoco import MujocoOptions, MujocoPlant
+from par4.model import dynamics, kinematics
 from par4.model.robot import Robot
-from par4.simulation.scenario import Scenario
+from par4.plants.mujoco import MujocoOptions, MujocoPlant
 from par4.simulation import simulate
+from par4.simulation.scenario import Scenario
 
-__all__ = ["random_states", "acceleration_agreement", "open_loop_agreement", "closed_loop_agreement",
-           "validate", "REALISM_VARIANTS", "realism_study"]
+__all__ = [
+    "random_states",
+    "acceleration_agreement",
+    "open_loop_agreement",
+    "closed_loop_agreement",
+    "validate",
+    "REALISM_VARIANTS",
+    "realism_study",
+]
 
 
 def random_states(n: int, seed: int = 0, robot: Robot | None = None):
@@ -58,8 +65,7 @@ def _rk4_step(deriv, t, X, V, dt):
     k2x, k2v = deriv(t + dt / 2, X + dt / 2 * k1x, V + dt / 2 * k1v)
     k3x, k3v = deriv(t + dt / 2, X + dt / 2 * k2x, V + dt / 2 * k2v)
     k4x, k4v = deriv(t + dt, X + dt * k3x, V + dt * k3v)
-    return (X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
-            V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v))
+    return (X + dt / 6 * (k1x + 2 * k2x + 2 * k3x + k4x), V + dt / 6 * (k1v + 2 * k2v + 2 * k3v + k4v))
 
 
 def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | None = None) -> dict:
@@ -74,7 +80,7 @@ def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | 
     Xs_model = [X.copy()]
     for tau in taus[:-1]:
         # RK4 of the simplified model with the torque held over the step
-        X, V = _rk4_step(lambda t, x, v: (v, dynamics.forward_dynamics(robot, x, v, tau)), 0.0, X, V, dt)
+        X, V = _rk4_step(lambda t, x, v, tau=tau: (v, dynamics.forward_dynamics(robot, x, v, tau)), 0.0, X, V, dt)
         Xs_model.append(X.copy())
     plant = MujocoPlant(robot, dt=dt)
     plant.reset(ref.X[0], ref.V[0])
@@ -85,8 +91,14 @@ def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | 
         Xs_mj.append(plant.state()[0])
         viol.append(plant.violation())
     Xm, Xj = np.array(Xs_model), np.array(Xs_mj)
-    return {"t": ref.t, "X_model": Xm, "X_mujoco": Xj, "max_diff": float(np.max(np.abs(Xm - Xj))),
-            "travel": float(np.ptp(Xm[:, 0])), "max_violation": float(np.max(viol))}
+    return {
+        "t": ref.t,
+        "X_model": Xm,
+        "X_mujoco": Xj,
+        "max_diff": float(np.max(np.abs(Xm - Xj))),
+        "travel": float(np.ptp(Xm[:, 0])),
+        "max_violation": float(np.max(viol)),
+    }
 
 
 def closed_loop_agreement(controllers=tuple(CONTROLLERS), duration: float = 1.0) -> dict:
@@ -97,9 +109,14 @@ def closed_loop_agreement(controllers=tuple(CONTROLLERS), duration: float = 1.0)
         a = simulate(sc)
         b = simulate(sc, plant="mujoco")
         ma, mb = a.metrics(), b.metrics()
-        out[name] = {"model": ma.rmse, "mujoco": mb.rmse, "rel_diff": abs(mb.rmse - ma.rmse) / ma.rmse,
-                     "abs_diff": abs(mb.rmse - ma.rmse), "max_violation": float(np.max(b.constraint_violation)),
-                     "status": b.status}
+        out[name] = {
+            "model": ma.rmse,
+            "mujoco": mb.rmse,
+            "rel_diff": abs(mb.rmse - ma.rmse) / ma.rmse,
+            "abs_diff": abs(mb.rmse - ma.rmse),
+            "max_violation": float(np.max(b.constraint_violation)),
+            "status": b.status,
+        }
     return out
 
 
@@ -111,8 +128,9 @@ def _figure(acc, ol, cl, path: Path) -> None:
 
     fig, axs = plt.subplots(1, 3, figsize=(14, 4))
     axs[0].hist(np.log10(acc), bins=30)
-    axs[0].set(xlabel="log10 relative difference of X''", ylabel="states",
-               title=f"accelerations, {len(acc)} random states")
+    axs[0].set(
+        xlabel="log10 relative difference of X''", ylabel="states", title=f"accelerations, {len(acc)} random states"
+    )
     axs[1].semilogy(ol["t"], np.maximum(np.linalg.norm(ol["X_model"] - ol["X_mujoco"], axis=1), 1e-16))
     axs[1].set(xlabel="t [s]", ylabel="|X_mujoco - X_model| [m]", title="open loop, same torque profile")
     names = list(cl)
@@ -130,8 +148,9 @@ def _figure(acc, ol, cl, path: Path) -> None:
     plt.close(fig)
 
 
-def validate(out: str | Path = "validation", *, n_states: int = 200, realism: bool = False,
-             verbose: bool = True) -> dict:
+def validate(
+    out: str | Path = "validation", *, n_states: int = 200, realism: bool = False, verbose: bool = True
+) -> dict:
     """Run the three agreement checks, write ``validation.json`` and ``agreement.png``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -153,11 +172,15 @@ def validate(out: str | Path = "validation", *, n_states: int = 200, realism: bo
     (out / "validation.json").write_text(json.dumps(summary, indent=2))
     if verbose:
         print(f"accelerations: median {np.median(acc):.2e}, max {np.max(acc):.2e} relative ({len(acc)} states)")
-        print(f"open loop: max |dX| {ol['max_diff']:.3e} m over {ol['travel']:.3f} m of travel, "
-              f"loop violation <= {ol['max_violation']:.2e} m")
+        print(
+            f"open loop: max |dX| {ol['max_diff']:.3e} m over {ol['travel']:.3f} m of travel, "
+            f"loop violation <= {ol['max_violation']:.2e} m"
+        )
         for k, v in cl.items():
-            print(f"closed loop {k:<6} model {v['model']:.6e}  mujoco {v['mujoco']:.6e}  "
-                  f"rel {v['rel_diff']:.2e}  abs {v['abs_diff']:.2e} m  violation {v['max_violation']:.2e} m")
+            print(
+                f"closed loop {k:<6} model {v['model']:.6e}  mujoco {v['mujoco']:.6e}  "
+                f"rel {v['rel_diff']:.2e}  abs {v['abs_diff']:.2e} m  violation {v['max_violation']:.2e} m"
+            )
     return summary
 
 
@@ -177,19 +200,27 @@ REALISM_VARIANTS = [
 REALISM_VARIANTS.append(("all together", {k: v for _, ch in REALISM_VARIANTS for k, v in ch.items()}))
 
 
-def realism_study(controllers=("apd", "anpd", "nanpd", "napd", "ctc"), duration: float = 1.0,
-                  verbose: bool = False) -> list[dict]:
+def realism_study(
+    controllers=("apd", "anpd", "nanpd", "napd", "ctc"), duration: float = 1.0, verbose: bool = False
+) -> list[dict]:
     """RMSE and peak torque of each controller as each realism option is switched on."""
     rows = []
     for label, changes in REALISM_VARIANTS:
         row = {"variant": label, "options": changes}
         for name in controllers:
-            sc = replace(Scenario(controller=make_controller(name)).replace(duration=duration, plant="mujoco"),
-                         mujoco=MujocoOptions(**changes))
+            sc = replace(
+                Scenario(controller=make_controller(name)).replace(duration=duration, plant="mujoco"),
+                mujoco=MujocoOptions(**changes),
+            )
             res = simulate(sc)
             m = res.metrics()
-            row[name] = {"rmse": m.rmse, "rmse_xz": m.rmse_xz, "peak_torque": m.peak_torque,
-                         "status": res.status, "t_end": float(res.t[-1])}
+            row[name] = {
+                "rmse": m.rmse,
+                "rmse_xz": m.rmse_xz,
+                "peak_torque": m.peak_torque,
+                "status": res.status,
+                "t_end": float(res.t[-1]),
+            }
         rows.append(row)
         if verbose:
             print("  " + label + ": " + ", ".join(f"{n} {row[n]['rmse']:.2e}" for n in controllers))
@@ -198,8 +229,10 @@ def realism_study(controllers=("apd", "anpd", "nanpd", "napd", "ctc"), duration:
 
 def realism_markdown(rows: list[dict]) -> str:
     names = [k for k in rows[0] if k not in ("variant", "options")]
-    lines = ["| variant | " + " | ".join(f"{n.upper()} RMSE [m] / peak [N m]" for n in names) + " |",
-             "|---|" + "---|" * len(names)]
+    lines = [
+        "| variant | " + " | ".join(f"{n.upper()} RMSE [m] / peak [N m]" for n in names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for r in rows:
         cells = []
         for n in names:
@@ -211,6 +244,8 @@ def realism_markdown(rows: list[dict]) -> str:
     for r in rows:
         a, b = r["apd"]["rmse"], r["anpd"]["rmse"]
         c, d = r["nanpd"]["rmse_xz"], r["anpd"]["rmse_xz"]
-        claims.append(f"| {r['variant']} | {'yes' if b < a else 'no'} ({100 * (a - b) / a:.1f} %) | "
-                      f"{'yes' if d < c else 'no'} ({100 * (c - d) / c:.1f} %) |")
+        claims.append(
+            f"| {r['variant']} | {'yes' if b < a else 'no'} ({100 * (a - b) / a:.1f} %) | "
+            f"{'yes' if d < c else 'no'} ({100 * (c - d) / c:.1f} %) |"
+        )
     return "\n".join(lines + claims) + "\n"

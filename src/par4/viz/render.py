@@ -35,15 +35,17 @@ def dress(xml: str, robot: Robot, width: int = 1280, height: int = 960) -> str:
     """The plant's MJCF with a background, floor, lights and scale bar, for viewing only."""
     z = _floor_z(robot)
     reach = 1.6 * (robot.R_b + robot.l_A + robot.l_B)
-    visual = (f'<visual><global offwidth="{width}" offheight="{height}"/>'
-              '<headlight ambient="0.25 0.25 0.25" diffuse="0.3 0.3 0.3" specular="0.05 0.05 0.05"/>'
-              '<quality shadowsize="4096" offsamples="4"/><map znear="0.05" shadowclip="2.5"/></visual>'
-              '<asset><texture name="sky" type="skybox" builtin="gradient" rgb1="1 1 1" rgb2="0.82 0.86 0.92" '
-              'width="256" height="256"/>'
-              '<texture name="grid" type="2d" builtin="checker" rgb1="0.86 0.86 0.86" rgb2="0.7 0.7 0.73" '
-              'width="256" height="256"/>'
-              '<material name="floor" texture="grid" texrepeat="5 5" texuniform="true" reflectance="0.05"/>'
-              '</asset>')
+    visual = (
+        f'<visual><global offwidth="{width}" offheight="{height}"/>'
+        '<headlight ambient="0.25 0.25 0.25" diffuse="0.3 0.3 0.3" specular="0.05 0.05 0.05"/>'
+        '<quality shadowsize="4096" offsamples="4"/><map znear="0.05" shadowclip="2.5"/></visual>'
+        '<asset><texture name="sky" type="skybox" builtin="gradient" rgb1="1 1 1" rgb2="0.82 0.86 0.92" '
+        'width="256" height="256"/>'
+        '<texture name="grid" type="2d" builtin="checker" rgb1="0.86 0.86 0.86" rgb2="0.7 0.7 0.73" '
+        'width="256" height="256"/>'
+        '<material name="floor" texture="grid" texrepeat="5 5" texuniform="true" reflectance="0.05"/>'
+        "</asset>"
+    )
     xml = re.sub(r"<visual>.*?</visual>", visual, xml, count=1, flags=re.S)
     # the plant's own overhead light: no shadow (its coarse shadow map speckles the base's top)
     xml = re.sub(r"<light (?![^>]*castshadow)", '<light castshadow="false" ', xml)
@@ -54,14 +56,18 @@ def dress(xml: str, robot: Robot, width: int = 1280, height: int = 960) -> str:
     for i in range(5):
         c = "0.1 0.1 0.1 1" if i % 2 == 0 else "0.98 0.98 0.98 1"
         p = c0 + (0.1 * i - 0.2) * d
-        blocks.append(f'<geom type="box" pos="{float(p[0])!r} {float(p[1])!r} {z + 0.006!r}" size="0.05 0.02 0.006" '
-                      f'euler="0 0 {float(np.pi / 6)!r}" rgba="{c}" contype="0" conaffinity="0" mass="0"/>')
-    world = (f'<light name="key" pos="0.8 -1.0 1.6" dir="-0.4 0.5 -1" directional="false" castshadow="true" cutoff="70" '
-             f'diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>'
-             f'<light name="fill" pos="-1.2 1.0 0.8" dir="0.6 -0.5 -0.6" directional="true" castshadow="false" '
-             f'diffuse="0.15 0.15 0.17"/>'
-             f'<geom name="floor" type="plane" pos="0 0 {z!r}" size="{reach!r} {reach!r} 0.05" material="floor" '
-             f'contype="0" conaffinity="0" mass="0"/>' + "".join(blocks))
+        blocks.append(
+            f'<geom type="box" pos="{float(p[0])!r} {float(p[1])!r} {z + 0.006!r}" size="0.05 0.02 0.006" '
+            f'euler="0 0 {float(np.pi / 6)!r}" rgba="{c}" contype="0" conaffinity="0" mass="0"/>'
+        )
+    world = (
+        f'<light name="key" pos="0.8 -1.0 1.6" dir="-0.4 0.5 -1" directional="false" castshadow="true" cutoff="70" '
+        f'diffuse="0.35 0.35 0.35" specular="0.1 0.1 0.1"/>'
+        f'<light name="fill" pos="-1.2 1.0 0.8" dir="0.6 -0.5 -0.6" directional="true" castshadow="false" '
+        f'diffuse="0.15 0.15 0.17"/>'
+        f'<geom name="floor" type="plane" pos="0 0 {z!r}" size="{reach!r} {reach!r} 0.05" material="floor" '
+        f'contype="0" conaffinity="0" mass="0"/>' + "".join(blocks)
+    )
     return xml.replace("<worldbody>", "<worldbody>" + world, 1)
 
 
@@ -94,8 +100,9 @@ class Scene:
         self.mj = mujoco
         self.robot = robot or Robot()
         self.plant = MujocoPlant(self.robot)
-        self.model = mujoco.MjModel.from_xml_string(dress(self.plant.xml, self.robot, max(width, 640),
-                                                          max(height, 480)))
+        self.model = mujoco.MjModel.from_xml_string(
+            dress(self.plant.xml, self.robot, max(width, 640), max(height, 480))
+        )
         if self.model.nq != self.plant.model.nq:  # pragma: no cover - the dressing adds no joints
             raise RuntimeError("the dressed model's joints differ from the plant's")
         self.data = mujoco.MjData(self.model)
@@ -113,8 +120,11 @@ class Scene:
         img = self.renderer.render().copy()
         if not self.label:
             return img
-        text = (f"scale bar {SCALE_BAR:g} m (black and white blocks 10 cm); floor squares 10 cm"
-                if self.width >= 560 else f"bar {SCALE_BAR:g} m, squares 10 cm")
+        text = (
+            f"scale bar {SCALE_BAR:g} m (black and white blocks 10 cm); floor squares 10 cm"
+            if self.width >= 560
+            else f"bar {SCALE_BAR:g} m, squares 10 cm"
+        )
         return label_image(img, text)
 
     def close(self) -> None:
@@ -166,8 +176,9 @@ def _save_png(img: np.ndarray, path: Path) -> None:
     Image.fromarray(img).save(path)
 
 
-def render_still(path: str | Path, robot: Robot | None = None, X=(-0.15, 0.0, -0.53),
-                 width: int = 640, height: int = 480) -> Path:
+def render_still(
+    path: str | Path, robot: Robot | None = None, X=(-0.15, 0.0, -0.53), width: int = 640, height: int = 480
+) -> Path:
     """Write one PNG of the robot at plate position X, with floor, lights and scale bar."""
     with Scene(robot, width, height) as scene:
         img = scene.render(X)

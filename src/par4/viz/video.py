@@ -21,8 +21,16 @@ __all__ = ["write_video", "FORMATS"]
 FORMATS = (".mp4", ".gif")
 
 
-def write_video(result, path: str | Path, *, fps: int = 30, speed: float = 0.25, width: int = 640,
-                height: int = 480, max_frames: int = 600) -> Path:
+def write_video(
+    result,
+    path: str | Path,
+    *,
+    fps: int = 30,
+    speed: float = 0.25,
+    width: int = 640,
+    height: int = 480,
+    max_frames: int = 600,
+) -> Path:
     """Write a video of a run's plate motion.
 
     Parameters
@@ -70,8 +78,11 @@ def write_video(result, path: str | Path, *, fps: int = 30, speed: float = 0.25,
 
 def _stamp(img: np.ndarray, t: float, speed: float) -> np.ndarray:
     long = img.shape[1] >= 560
-    return label_image(img, f"t = {t:.3f} s ({speed:g}x)   " + ("scale bar 0.5 m, blocks and floor squares 10 cm"
-                                                          if long else "bar 0.5 m, squares 10 cm"))
+    return label_image(
+        img,
+        f"t = {t:.3f} s ({speed:g}x)   "
+        + ("scale bar 0.5 m, blocks and floor squares 10 cm" if long else "bar 0.5 m, squares 10 cm"),
+    )
 
 
 def _mp4(frames, path: Path, fps: int, width: int, height: int) -> None:
@@ -79,8 +90,16 @@ def _mp4(frames, path: Path, fps: int, width: int, height: int) -> None:
         import imageio_ffmpeg
     except ImportError:  # pragma: no cover - a dependency
         raise ImportError("MP4 needs imageio-ffmpeg: pip install imageio-ffmpeg") from None
-    w = imageio_ffmpeg.write_frames(str(path), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p",
-                                    quality=7, macro_block_size=2, ffmpeg_log_level="error")
+    w = imageio_ffmpeg.write_frames(
+        str(path),
+        (width, height),
+        fps=fps,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        quality=7,
+        macro_block_size=2,
+        ffmpeg_log_level="error",
+    )
     w.send(None)
     try:
         for f in frames:
@@ -93,5 +112,4 @@ def _gif(frames, path: Path, fps: int) -> None:
     from PIL import Image
 
     ims = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for f in frames]
-    ims[0].save(path, save_all=True, append_images=ims[1:], duration=int(round(1000 / fps)), loop=0,
-                optimize=True)
+    ims[0].save(path, save_all=True, append_images=ims[1:], duration=int(round(1000 / fps)), loop=0, optimize=True)
