@@ -101,8 +101,8 @@ def animation_data(runs: dict, robot, max_frames: int = MAX_FRAMES) -> dict:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if len(pts):
             lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
-        out["runs"].append(
-            {  # type: ignore[attr-defined]
+        out["runs"].append(  # type: ignore[attr-defined]
+            {
                 "name": str(name),
                 "t": _r(res.t[idx], 7),
                 "P_B": _r(P_B.reshape(len(idx), -1)),

@@ -167,12 +167,13 @@ def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
         key = None if tables is None else hash((robot, scenario.trajectory, s.dt, n))
     except TypeError:
         key = None
-    if key is not None and key in tables and tables[key][0] == (robot, scenario.trajectory, s.dt, n):
+    ident = (robot, scenario.trajectory, s.dt, n)
+    if tables is not None and key is not None and key in tables and tables[key][0] == ident:
         ref = tables[key][1]
     else:
         ref = reference_table(scenario.trajectory, s.dt, n)
         _check_table(scenario, ref, geo, consts)
-        if key is not None:
+        if tables is not None and key is not None:
             tables[key] = ((robot, scenario.trajectory, s.dt, n), ref)
     check_start(scenario)
     X0, V0 = initial_state(scenario)

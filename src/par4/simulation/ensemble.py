@@ -86,7 +86,9 @@ def run_group(
     s0 = p0.scenario.settings
     n, dt, m = s0.n_steps, s0.dt, p0.geo.shape[0]
     N = n + 1
-    refs, ref_index, seen = [], np.empty(B, dtype=np.int64), {}
+    refs: list = []
+    seen: dict = {}
+    ref_index = np.empty(B, dtype=np.int64)
     for b, p in enumerate(prepared):
         key = id(p.ref)  # samples prepared with shared tables share the very array
         if key in seen:

@@ -196,7 +196,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
             opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
             if fn.__name__ == "loop_body" and not nrt:
                 opts["_nrt"] = False
-            made[fn.__name__] = njit(**opts)(copy) if jit else copy
+            made[fn.__name__] = njit(**opts)(copy) if jit else copy  # type: ignore[call-overload]
         g.update(made)
         g["COMMAND"] = made["command"]
         for hname, h in hooks.items():

@@ -156,14 +156,13 @@ class SimulationResult:
     def write_files(self, d: Path) -> None:
         """Write the files of :meth:`save` into an existing directory ``d`` (not atomically)."""
         arrays = self.arrays()
-        np.savez_compressed(
-            d / "timeseries.npz",
-            **arrays,
-            status=self.status,
-            message=self.message,  # type: ignore[arg-type]
-            config=dumps(self.config),
-            summary=dumps(self.summary()),
-        )
+        extra = {
+            "status": self.status,
+            "message": self.message,
+            "config": dumps(self.config),
+            "summary": dumps(self.summary()),
+        }
+        np.savez_compressed(d / "timeseries.npz", **arrays, **extra)  # type: ignore[arg-type]
         cols, data = [], []
         for k, a in arrays.items():
             a2 = a.reshape(a.shape[0], int(np.prod(a.shape[1:])))

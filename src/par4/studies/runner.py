@@ -411,7 +411,7 @@ def run_chunks(
     """Run the chunks not yet stored, writing each as it finishes; returns {key: rows} of those run."""
     done = store.done(phase)
     todo = [(k, u) for k, u in chunks if k not in done]
-    out = {}
+    out: dict = {}
     if not todo:
         return out
     sj = spec.to_json()

@@ -540,7 +540,7 @@ def check_tune(spec) -> dict:
                 f"tune.space.{label}: missing; every controller of study.controllers needs a "
                 "search space (gain = {low = ..., high = ..., log = true|false})"
             )
-    norm_space = {}
+    norm_space: dict = {}
     for label, table in space.items():
         if label not in spec.controllers:
             raise ConfigError(

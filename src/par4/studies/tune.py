@@ -180,7 +180,7 @@ def run_tune(
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     tune = spec.tune
     storage = optuna.storages.JournalStorage(
-        optuna.storages.journal.JournalFileBackend(str(store.dir / "optuna.journal"))
+        optuna.storages.journal.JournalFileBackend(str(store.dir / "optuna.journal"))  # type: ignore[attr-defined]
     )
     studies = {
         label: optuna.create_study(
