@@ -38,7 +38,8 @@ def _same(a, b):
 @pytest.mark.parametrize("ctrl", ["apd", "anpd"])
 def test_each_sample_equals_its_single_run(ctrl):
     scs = _samples(ctrl)
-    assert len({ensemble_key(s) for s in scs}) == 1
+    # one kernel per distribution (the strategy is compiled into it); the rest varies per sample
+    assert len({ensemble_key(s) for s in scs}) == len({s.settings.distribution for s in scs})
     ens = run_ensemble(scs, keep_series=True)
     for sc, r in zip(scs, ens):
         s = run_arrays(sc)

@@ -234,6 +234,7 @@ def _base_scenario(spec_json: str, label: str):
 
 
 def build_scenario(tables: dict, label: str):
+    """The base scenario of one controller of a study, from the spec's ``[scenario]`` tables and its label."""
     from par4.control import make_controller
     from par4.model.robot import Robot
     from par4.plants.mujoco import MujocoOptions
