@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError, read_toml
+from par4.studies.batch import METRIC_COLUMNS
 from par4.studies.distributions import parse_distribution
 
 __all__ = [
@@ -73,29 +74,8 @@ __all__ = [
 
 #: Kinds of study.
 KINDS = ("grid", "ensemble", "tune")
-#: Metric columns of a study row (vectors split per axis / motor).
-METRICS = (
-    "rmse",
-    "rmse_xz",
-    "rmse_x",
-    "rmse_y",
-    "rmse_z",
-    "iae_x",
-    "iae_y",
-    "iae_z",
-    "ise_x",
-    "ise_y",
-    "ise_z",
-    "max_abs_error_x",
-    "max_abs_error_y",
-    "max_abs_error_z",
-    "peak_torque",
-    "rms_torque_1",
-    "rms_torque_2",
-    "rms_torque_3",
-    "rms_torque_4",
-    "saturated_fraction",
-)
+#: Metric columns of a study row (vectors split per axis / motor): those of a batch row.
+METRICS = METRIC_COLUMNS
 DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
 _STUDY_KEYS = {"kind", "name", "seed", "samples", "controllers", "metrics", "chunk_size", "bootstrap"}
