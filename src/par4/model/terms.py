@@ -34,6 +34,7 @@ __all__ = [
     "model_terms",
     "checked_model_terms",
     "solve3",
+    "cofactor_solve",
     "plate_acceleration",
     "pinv_torques",
     "first_unreachable",
@@ -218,10 +219,15 @@ def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def solve3(A, b, out):
-    """out = A^-1 b for a 3x3 matrix by cofactors (A is SPD wherever par4 calls it); one division, 1 / det."""
-    a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
-    a10, a11, a12 = A[1, 0], A[1, 1], A[1, 2]
-    a20, a21, a22 = A[2, 0], A[2, 1], A[2, 2]
+    """out = A^-1 b for a 3x3 matrix (A is SPD wherever par4 calls it), by :func:`cofactor_solve`."""
+    out[0], out[1], out[2] = cofactor_solve(
+        A[0, 0], A[0, 1], A[0, 2], A[1, 0], A[1, 1], A[1, 2], A[2, 0], A[2, 1], A[2, 2], b[0], b[1], b[2]
+    )
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def cofactor_solve(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
+    """(y0, y1, y2) = A^-1 b for a 3x3 matrix given by its entries, by cofactors; one division, 1 / det."""
     c00 = a11 * a22 - a12 * a21
     c01 = a12 * a20 - a10 * a22
     c02 = a10 * a21 - a11 * a20
@@ -232,11 +238,12 @@ def solve3(A, b, out):
     c20 = a01 * a12 - a02 * a11
     c21 = a02 * a10 - a00 * a12
     c22 = a00 * a11 - a01 * a10
-    b0, b1, b2 = b[0], b[1], b[2]
     idet = 1.0 / det
-    out[0] = (c00 * b0 + c10 * b1 + c20 * b2) * idet
-    out[1] = (c01 * b0 + c11 * b1 + c21 * b2) * idet
-    out[2] = (c02 * b0 + c12 * b1 + c22 * b2) * idet
+    return (
+        (c00 * b0 + c10 * b1 + c20 * b2) * idet,
+        (c01 * b0 + c11 * b1 + c21 * b2) * idet,
+        (c02 * b0 + c12 * b1 + c22 * b2) * idet,
+    )
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -257,7 +264,7 @@ def pinv_torques(J, F, tau):
 
     Eq (17) as printed, (J_m J_m^T)^-1 J_m, cannot be formed (J_m J_m^T is
     n x n of rank 3); this is the Moore-Penrose inverse of J_m^T.  G = J_m^T J_m
-    is solved by cofactors (:func:`solve3`'s arithmetic, on scalars).
+    is solved by :func:`cofactor_solve`.
     """
     n = J.shape[0]
     a00 = a01 = a02 = a11 = a12 = a22 = 0.0
@@ -268,22 +275,8 @@ def pinv_torques(J, F, tau):
         a11 += J[i, 1] * J[i, 1]
         a12 += J[i, 1] * J[i, 2]
         a22 += J[i, 2] * J[i, 2]
-    a10, a20, a21 = a01, a02, a12  # G is symmetric (and a b = b a exactly)
-    c00 = a11 * a22 - a12 * a21
-    c01 = a12 * a20 - a10 * a22
-    c02 = a10 * a21 - a11 * a20
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    c10 = a02 * a21 - a01 * a22
-    c11 = a00 * a22 - a02 * a20
-    c12 = a01 * a20 - a00 * a21
-    c20 = a01 * a12 - a02 * a11
-    c21 = a02 * a10 - a00 * a12
-    c22 = a00 * a11 - a01 * a10
-    b0, b1, b2 = F[0], F[1], F[2]
-    idet = 1.0 / det
-    y0 = (c00 * b0 + c10 * b1 + c20 * b2) * idet
-    y1 = (c01 * b0 + c11 * b1 + c21 * b2) * idet
-    y2 = (c02 * b0 + c12 * b1 + c22 * b2) * idet
+    # G is symmetric (and a b = b a exactly)
+    y0, y1, y2 = cofactor_solve(a00, a01, a02, a01, a11, a12, a02, a12, a22, F[0], F[1], F[2])
     for i in range(n):
         tau[i] = J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
 
