@@ -1,6 +1,7 @@
 """The ensemble kernel: each sample equals its single run, whatever the batch, chunking or threads."""
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -38,8 +39,9 @@ def _same(a, b):
 @pytest.mark.parametrize("ctrl", ["apd", "anpd"])
 def test_each_sample_equals_its_single_run(ctrl):
     scs = _samples(ctrl)
-    # one kernel per distribution (the strategy is compiled into it); the rest varies per sample
-    assert len({ensemble_key(s) for s in scs}) == len({s.settings.distribution for s in scs})
+    # one kernel call per distribution (the strategy is compiled into it) and hold; the rest varies per sample
+    groups = {(s.settings.distribution, s.settings.hold_steps) for s in scs}
+    assert len({ensemble_key(s) for s in scs}) == len(groups)
     ens = run_ensemble(scs, keep_series=True)
     for sc, r in zip(scs, ens):
         s = run_arrays(sc)
@@ -63,7 +65,8 @@ def test_bit_identical_for_any_batch_chunking_threads():
 def test_a_stopping_sample_keeps_its_status_the_others_go_on():
     sc = BASE.replace(controller=make_controller("apd"))
     diverging = replace(sc, controller=make_controller("apd", {"kd": 3e4})).replace(
-        control_dt=1e-3, saturation="none", max_speed=20.0)
+        control_dt=1e-3, saturation="none", max_speed=20.0
+    )
     slow = sc.replace(max_speed=1e-3, start=(-0.149, 0.0, -0.53))  # stops at once: speed limit
     scs = [sc, diverging, sc.replace(start=(-0.147, 0.0, -0.53)), slow, sc]
     ens = run_ensemble(scs, threads=2, chunk=1)
@@ -75,8 +78,13 @@ def test_a_stopping_sample_keeps_its_status_the_others_go_on():
 
 def test_groups_fallbacks_and_refusals():
     sc = BASE.replace(controller=make_controller("apd"))
-    scs = [sc, sc.replace(dt=5e-5), sc.replace(start=(0.0, 0.0, -0.2)), sc.replace(engine="reference", duration=5e-4),
-           sc]
+    scs = [
+        sc,
+        sc.replace(dt=5e-5),
+        sc.replace(start=(0.0, 0.0, -0.2)),
+        sc.replace(engine="reference", duration=5e-4),
+        sc,
+    ]
     assert ensemble_key(scs[0]) != ensemble_key(scs[1]) and ensemble_key(scs[3]) is None
     ens = run_ensemble(scs)
     assert isinstance(ens[2], UnreachablePoseError)
@@ -116,3 +124,76 @@ def test_a_law_that_allocates_runs_single_and_in_the_ensemble():
     ens = run_ensemble([sc, sc.replace(start=(-0.148, 0.0, -0.53))])
     _same(ens[0], single)
     assert ens[1].status == "completed"
+
+
+# ---- the lockstep kernel: samples advanced together, vectorised --------------------------------
+
+
+def _lockstep_vs_single(scs, **kw):
+    ens = run_ensemble(scs, kernel="lockstep", **kw)
+    for sc, r in zip(scs, ens):
+        assert r.arrays is None
+        _same(r, run_arrays(sc))
+    return ens
+
+
+@pytest.mark.parametrize("ctrl", ["apd", "anpd", "nanpd", "napd", "ctc"])
+def test_lockstep_equals_the_single_run_bit_for_bit(ctrl):
+    scs = [s for s in _samples(ctrl) if s.settings.hold_steps == 1]
+    _lockstep_vs_single(scs, threads=2, chunk=3)
+
+
+def test_lockstep_runs_a_users_controller_and_any_number_of_arms(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
+    from examples.custom_controller import SlidingPD
+
+    from par4.model.robot import load_robot
+
+    sc = BASE.replace(controller=SlidingPD())
+    _lockstep_vs_single([sc, sc.replace(start=(-0.148, 0.0, -0.53))])
+    for robot in (load_robot("delta3"), replace(BASE.robot, alpha=tuple(2 * np.pi * i / 5 for i in range(5)))):
+        r3 = replace(BASE, robot=robot)
+        _lockstep_vs_single([r3, r3.replace(start=(-0.149, 0.001, -0.53)), r3.replace(saturation="scale")], chunk=2)
+
+
+def test_lockstep_continuous_and_held_control():
+    for ctrl in ("apd", "anpd"):
+        sc = BASE.replace(controller=make_controller(ctrl))
+        for cdt in (0.0, 1e-3):
+            group = [sc.replace(control_dt=cdt), sc.replace(control_dt=cdt, start=(-0.147, 0.0, -0.53))]
+            _lockstep_vs_single(group)
+
+
+def test_lockstep_stops_each_sample_on_its_own_with_the_single_runs_words():
+    sc = BASE.replace(controller=make_controller("apd"), duration=0.05, saturation="none")
+    wild = replace(sc, controller=make_controller("apd", {"kp": 3e8, "kd": 10.0})).replace(start=(-0.149, 0.0, -0.53))
+    scs = [
+        sc,
+        wild.replace(max_speed=1e9),  # unstable: leaves the workspace
+        wild,  # unstable: too fast first
+        sc.replace(max_speed=1e-3, start=(-0.149, 0.0, -0.53)),  # too fast at once
+        sc.replace(start=(-0.146, 0.0, -0.53)),
+    ]
+    ens = _lockstep_vs_single(scs, chunk=8)
+    assert [r.status for r in ens] == ["completed", "left_workspace", "diverged", "diverged", "completed"]
+    assert ens[1].samples < ens[0].samples and "arm 1 cannot reach" in ens[1].message
+    assert ens[3].samples <= 1 and "max_speed" in ens[3].message
+
+
+def test_lockstep_bit_identical_for_any_chunking_and_threads():
+    base = BASE.replace(controller=make_controller("anpd"))
+    scs = [base.replace(start=(-0.15 + 4e-3 * i / 13, 1e-4 * (i % 3), -0.53)) for i in range(14)]
+    ref = run_ensemble(scs, kernel="lockstep", threads=1, chunk=14)
+    for threads, chunk in ((1, 1), (2, 5), (2, 64), (2, None)):
+        for a, b in zip(ref, run_ensemble(scs, kernel="lockstep", threads=threads, chunk=chunk)):
+            _same(a, b)
+    per_sample = run_ensemble(scs, kernel="per-sample")
+    for a, b in zip(ref, per_sample):
+        _same(a, b)
+
+
+def test_lockstep_refuses_what_it_cannot_run():
+    with pytest.raises(ValueError, match="lockstep"):
+        run_ensemble([BASE], kernel="lockstep", keep_series=True)
+    with pytest.raises(ValueError, match="kernel 'fast'"):
+        run_ensemble([BASE], kernel="fast")

@@ -29,6 +29,7 @@ __all__ = [
     "elbows_out_cs",
     "joint_angle",
     "arm_vectors",
+    "arm_row",
     "arm_terms",
     "mass_coriolis",
     "model_terms",
@@ -97,7 +98,9 @@ def elbows_out_cs(a, c, r, inv_rho):
     cos q = (a r - c s) / rho and sin q = (c r + a s) / rho.  One square root
     replaces atan2, acos, cos and sin; ``inv_rho`` = 1 / rho.
     """
-    s = math.sqrt(1.0 - r * r)
+    # max(., 0) changes nothing where the arm reaches (|r| <= 1 gives 1 - r^2 >= 0 exactly); it lets LLVM
+    # use the sqrt instruction (libm's sqrt may set errno) and vectorise the lockstep kernel's arm loop
+    s = math.sqrt(max(1.0 - r * r, 0.0))
     return (a * r - c * s) * inv_rho, (c * r + a * s) * inv_rho
 
 
@@ -114,28 +117,53 @@ def arm_vectors(ux, uy, l_A, cq, sq):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd):
-    """Row i of J_m and J_m' (eqs 4-6) at the joint angle with cosine cq and sine sq; returns (q_i', D_i).
+def arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, vx, vy, vz, cq, sq):
+    """Row i of J_m and J_m' (eqs 4-6) of one arm, as numbers: (J (3), J' (3), q_i', D_i).
 
-    With s = P_C - P_B and b = dP_B/dq, differentiating |s|^2 = l_B^2 gives
-    s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b (eq 5).
-    With ell = P_B - P_A, s' = X' - b q' and b' = -ell q', so
+    The arm's axis u = (ux, uy, uz) and shoulder P_A = (px, py, pz), the
+    plate state (x, y, z, vx, vy, vz), the joint angle's cosine cq and sine
+    sq.  With s = P_C - P_B and b = dP_B/dq, differentiating |s|^2 = l_B^2
+    gives s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b
+    (eq 5).  With ell = P_B - P_A, s' = X' - b q' and b' = -ell q', so
     D' = s' . b - (s . ell) q' and (s / D)' = s' / D - s D' / D^2.  One
     division, 1 / D, serves every quotient.
     """
-    ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
     ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, cq, sq)
-    sx = X[0] + R_tp * ux - (geo[i, 3] + ex)
-    sy = X[1] + R_tp * uy - (geo[i, 4] + ey)
-    sz = X[2] + R_tp * uz - (geo[i, 5] + ez)
+    sx = x + R_tp * ux - (px + ex)
+    sy = y + R_tp * uy - (py + ey)
+    sz = z + R_tp * uz - (pz + ez)
     D = sx * bx + sy * by + sz * bz
     iD = 1.0 / D
-    J[i, 0], J[i, 1], J[i, 2] = sx * iD, sy * iD, sz * iD
-    qdi = (sx * V[0] + sy * V[1] + sz * V[2]) * iD
-    sdx, sdy, sdz = V[0] - bx * qdi, V[1] - by * qdi, V[2] - bz * qdi
+    qdi = (sx * vx + sy * vy + sz * vz) * iD
+    sdx, sdy, sdz = vx - bx * qdi, vy - by * qdi, vz - bz * qdi
     Dd = sdx * bx + sdy * by + sdz * bz - (sx * ex + sy * ey + sz * ez) * qdi
     f = Dd * iD * iD
-    Jd[i, 0], Jd[i, 1], Jd[i, 2] = sdx * iD - sx * f, sdy * iD - sy * f, sdz * iD - sz * f
+    return sx * iD, sy * iD, sz * iD, sdx * iD - sx * f, sdy * iD - sy * f, sdz * iD - sz * f, qdi, D
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd):
+    """Row i of J_m and J_m' (:func:`arm_row`) written into J and Jd; returns (q_i', D_i)."""
+    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
+        geo[i, 0],
+        geo[i, 1],
+        geo[i, 2],
+        geo[i, 3],
+        geo[i, 4],
+        geo[i, 5],
+        R_tp,
+        l_A,
+        X[0],
+        X[1],
+        X[2],
+        V[0],
+        V[1],
+        V[2],
+        cq,
+        sq,
+    )
+    J[i, 0], J[i, 1], J[i, 2] = j0, j1, j2
+    Jd[i, 0], Jd[i, 1], Jd[i, 2] = d0, d1, d2
     return qdi, D
 
 

@@ -25,16 +25,23 @@ the number of threads.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numba
 import numpy as np
 from numba.core.errors import TypingError
 
 from par4.simulation.engine import RunOutput, finish, prepare, run_arrays
-from par4.simulation.kernels import ensemble_for
+from par4.simulation.kernels import ensemble_for, lockstep_for
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
 
-__all__ = ["run_ensemble", "ensemble_key", "run_group"]
+__all__ = ["run_ensemble", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK"]
+
+#: The ensemble kernels run_group can use ("auto": lockstep wherever it applies).
+KERNELS = ("auto", "lockstep", "per-sample")
+#: Samples a lockstep chunk advances together (its buffers stay in the L2 cache).
+LOCKSTEP_CHUNK = 64
 
 _SERIES = ("t", "X", "V", "A", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
 
@@ -43,7 +50,8 @@ def ensemble_key(scenario: Scenario):
     """The group a scenario runs in, or None when it must run alone.
 
     Samples of a group share the law (the controller class), the distribution,
-    dt, the number of steps and of arms; the plant is the compiled RK4 model.
+    dt, the number of steps, of arms and of steps per controller sample; the
+    plant is the compiled RK4 model.
     """
     s = scenario.settings
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
@@ -57,11 +65,22 @@ def ensemble_key(scenario: Scenario):
         int(s.n_steps),
         int(scenario.robot.n),
         scenario.controller.packed_gains().shape,
+        int(s.hold_steps),
     )
 
 
+def lockstep_applies(prepared: list, keep_series: bool = False) -> bool:
+    """Whether samples of one group can run in the lockstep kernel: metrics only, one hold, no delay."""
+    return not keep_series and len({p.hold for p in prepared}) == 1 and all(p.delay == 0 for p in prepared)
+
+
 def run_group(
-    prepared: list, *, keep_series: bool = False, threads: int | None = None, chunk: int | None = None
+    prepared: list,
+    *,
+    keep_series: bool = False,
+    threads: int | None = None,
+    chunk: int | None = None,
+    kernel: str = "auto",
 ) -> list[RunOutput]:
     """One ensemble kernel call for prepared samples of one group (:func:`ensemble_key`).
 
@@ -74,7 +93,13 @@ def run_group(
     threads : int, optional
         numba threads (default: numba's, all cores).
     chunk : int, optional
-        Samples per parallel task (default: about 4 tasks per thread).
+        Samples per parallel task (default: :data:`LOCKSTEP_CHUNK` lanes for
+        the lockstep kernel, about 4 tasks per thread for the other).
+    kernel : str
+        ``"lockstep"`` (:mod:`par4.simulation.lockstep`: samples in lockstep,
+        vectorised; metrics only, one hold, no delay), ``"per-sample"`` (each
+        sample through the single-run loop) or ``"auto"`` (lockstep where it
+        applies).  Both give the single run's numbers bit for bit.
 
     Returns
     -------
@@ -105,9 +130,20 @@ def run_group(
     delay = np.array([p.delay for p in prepared], dtype=np.int64)
     X0 = np.ascontiguousarray(np.stack([p.X0 for p in prepared]), dtype=float)
     V0 = np.ascontiguousarray(np.stack([p.V0 for p in prepared]), dtype=float)
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
+    lockstep = lockstep_applies(prepared, keep_series)
+    if kernel == "lockstep" and not lockstep:
+        raise ValueError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
+    lockstep = lockstep and kernel != "per-sample"
     nt = threads or numba.get_num_threads()
-    chunk = int(chunk or max(1, -(-B // (4 * nt))))
+    if lockstep:
+        chunk = int(chunk or min(LOCKSTEP_CHUNK, max(4, -(-B // nt))))
+    else:
+        chunk = int(chunk or max(1, -(-B // (4 * nt))))
     nt = max(1, min(nt, -(-B // chunk)))  # no more threads than chunks: idle ones would only wait
+    if lockstep:
+        return _run_lockstep(prepared, geo, consts, g, sat, int(hold[0]), refs, ref_index, X0, V0, nt, chunk)
     rows = B if keep_series else 0
     ser = {
         k: (
@@ -164,8 +200,35 @@ def run_group(
     return out
 
 
+def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, nt, chunk) -> list[RunOutput]:
+    p0 = prepared[0]
+    s0 = p0.scenario.settings
+    B, m = len(prepared), p0.geo.shape[0]
+    metrics = np.zeros((B, N_METRICS + 2 * m))
+    info = np.zeros((B, 6))
+    samples = np.zeros(B, dtype=np.int64)
+    codes = np.zeros(B, dtype=np.int64)
+    kernel = lockstep_for(p0.law, p0.distribution)
+    table = np.ascontiguousarray(np.stack(refs))
+    args = (geo, consts, g, sat, s0.dt, s0.n_steps, hold, table, ref_index, X0, V0)
+    bounds = [(lo, min(B, lo + chunk)) for lo in range(0, B, chunk)]
+    kernel(*args, 0, 0, metrics, info, samples, codes)  # no sample: compiles or loads it once, before the threads
+    if nt == 1 or len(bounds) == 1:
+        for lo, hi in bounds:
+            kernel(*args, lo, hi, metrics, info, samples, codes)
+    else:
+        with ThreadPoolExecutor(max_workers=nt) as pool:  # the kernel releases the GIL
+            list(pool.map(lambda lh: kernel(*args, lh[0], lh[1], metrics, info, samples, codes), bounds))
+    return [finish(p, None, None, samples[b], codes[b], metrics[b], info[b]) for b, p in enumerate(prepared)]
+
+
 def run_ensemble(
-    scenarios: list[Scenario], *, keep_series: bool = False, threads: int | None = None, chunk: int | None = None
+    scenarios: list[Scenario],
+    *,
+    keep_series: bool = False,
+    threads: int | None = None,
+    chunk: int | None = None,
+    kernel: str = "auto",
 ) -> list:
     """Run many scenarios: the ensemble kernel for each group that shares a law, dt and horizon.
 
@@ -175,6 +238,7 @@ def run_ensemble(
     keep_series : bool
         Also return each sample's series.
     threads, chunk : int, optional
+    kernel : str
         See :func:`run_group`.
 
     Returns
@@ -203,7 +267,9 @@ def run_ensemble(
         groups.setdefault(key, []).append((i, p))
     for members in groups.values():
         try:
-            results = run_group([p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk)
+            results = run_group(
+                [p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk, kernel=kernel
+            )
         except TypingError:  # a law or hook that allocates arrays cannot run without reference counting
             results = [_single(p.scenario, keep_series) for _, p in members]
         for (i, _), r in zip(members, results):

@@ -32,9 +32,10 @@ from numba.core.dispatcher import Dispatcher
 from numba.core.errors import TypingError
 
 from par4.control.distribution import DISTRIBUTIONS
+from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "ensemble_for", "interpreted", "MODES"]
+__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "MODES"]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -274,3 +275,37 @@ def ensemble_for(law, potential, plant, distribution=None):
     copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
     _ensembles[key] = njit(cache=True, error_model="numpy", parallel=True)(copy)
     return _ensembles[key]
+
+
+_locksteps: dict[tuple, object] = {}
+
+
+def lockstep_for(law, distribution=None):
+    """The lockstep ensemble kernel (:func:`par4.simulation.lockstep.lockstep_chunk`) for a law.
+
+    The law-dependent lockstep functions are copied with ``LAW`` and
+    ``DISTRIBUTE`` bound (inlined, as in :func:`loop_for`), and the loop's
+    :func:`~par4.simulation.loop.accumulate_metrics` compiled with them; they
+    run without reference counting, the chunk without the GIL (chunks run
+    on threads).  The model's lane functions are shared by every law.
+    """
+    if distribution is None:
+        distribution = DISTRIBUTIONS["pinv"]
+    key = (id(law), id(distribution))
+    if key in _locksteps:
+        return _locksteps[key]
+    tag = _fingerprint(law, distribution, _lockstep_module.lockstep_chunk)
+    g = dict(vars(_lockstep_module))
+    g["LAW"] = _inlined(law, tag + "_ls")
+    g["DISTRIBUTE"] = _inlined(distribution, tag + "_ls")
+    am = _loop_module.accumulate_metrics
+    g["accumulate_metrics"] = njit(cache=True, error_model="numpy", inline="always")(
+        _with_globals(am, vars(_loop_module), f"{am.__name__}__{tag}_ls")
+    )
+    lanes = {"cache": True, "error_model": "numpy", "_nrt": False, **_lockstep_module.noalias_option()}
+    for fn in _lockstep_module.LOCKSTEP_FUNCTIONS:
+        copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
+        opts = {"cache": True, "error_model": "numpy", "nogil": True} if fn.__name__ == "lockstep_chunk" else lanes
+        g[fn.__name__] = njit(**opts)(copy)  # type: ignore[call-overload]
+    _locksteps[key] = g["lockstep_chunk"]
+    return _locksteps[key]

@@ -32,6 +32,7 @@ __all__ = [
     "command",
     "lyapunov",
     "record",
+    "accumulate_metrics",
     "closed_loop",
     "loop_body",
     "ensemble_loop",
@@ -126,7 +127,7 @@ def record(
     metrics,
     prev,
 ):
-    """Write sample k and accumulate the metrics (trapezoidal IAE and ISE)."""
+    """Write sample k and accumulate its metrics (:func:`accumulate_metrics`)."""
     n = tau.shape[0]
     o_t[k] = t
     for i in range(3):
@@ -136,6 +137,17 @@ def record(
     for i in range(n):
         o_tc[k, i] = tau_cmd[i]
         o_tau[k, i] = tau[i]
+    o_lyap[k] = lyap
+    o_lyapd[k] = lyapd
+    accumulate_metrics(k, dt, consts[6], X, tau_cmd, tau, ref, row, metrics, prev)
+
+
+def accumulate_metrics(k, dt, tau_max, X, tau_cmd, tau, ref, row, metrics, prev):
+    """Add sample k to the metrics: sum e^2, trapezoidal IAE and ISE, max |e|, saturated samples, torques.
+
+    ``prev`` (6,) carries |e| and e^2 of the previous sample for the trapezoids.
+    """
+    n = tau.shape[0]
     for r in range(3):
         e = ref[row, r] - X[r]
         ae = abs(e)
@@ -147,9 +159,6 @@ def record(
         prev[3 + r] = e * e
         if ae > metrics[9 + r]:
             metrics[9 + r] = ae
-    o_lyap[k] = lyap
-    o_lyapd[k] = lyapd
-    tau_max = consts[6]
     satd = False
     for i in range(n):
         if abs(tau[i]) > metrics[13 + i]:
@@ -511,4 +520,4 @@ def nan_potential(e, ed, g):
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, record, loop_body, closed_loop)
+LOOP_FUNCTIONS = (command, lyapunov, accumulate_metrics, record, loop_body, closed_loop)
