@@ -157,11 +157,11 @@ def run_group(
     info = np.zeros((B, 6))
     samples = np.zeros(B, dtype=np.int64)
     codes = np.zeros(B, dtype=np.int64)
-    kernel = ensemble_for(p0.law, p0.potential, p0.kind, p0.distribution)
+    per_sample = ensemble_for(p0.law, p0.potential, p0.kind, p0.distribution)
     before = numba.get_num_threads()
     numba.set_num_threads(nt)
     try:
-        kernel(
+        per_sample(
             geo,
             consts,
             g,
