@@ -5,10 +5,16 @@
   reference computed inline);
 * ensemble: ``run_group`` on prepared samples (the kernel and its packing;
   metrics only, no series; the per-sample set-up, ``engine.prepare``, is
-  timed apart) for B samples (starts
-  spread over 1 mm) against B = 1, 8, 64, 256, 1024 and 1 or 2 numba
-  threads, beside a floor written here: the bench_step floor kernel for each
-  sample under the same ``prange`` over chunks;
+  timed apart) for B samples (starts spread over 1 mm) against
+  B = 1, 8, 64, 256, 1024 and 1 or 2 threads, with each kernel beside a
+  floor written here:
+
+  - the lockstep kernel (``kernel="lockstep"``: samples in lockstep, loops
+    over the samples vectorised) beside ``floor_lockstep``, the same loop in
+    the same layout with nothing recorded, no stop checks, one robot and one
+    gain set, the reference inline, on the same chunks and threads;
+  - the per-sample kernel (each sample through the single-run loop) beside
+    the bench_step floor kernel for each sample under the same ``prange``;
 * ``--compile``: the ensemble kernel's compile time, cold (empty
   NUMBA_CACHE_DIR) and cached, each in a fresh process.
 
@@ -25,6 +31,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numba
@@ -36,10 +43,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_step import floor_kernel  # noqa: E402
 
 from par4.control import make_controller  # noqa: E402
-from par4.model.terms import constants, geometry  # noqa: E402
-from par4.simulation.engine import run_arrays  # noqa: E402
-from par4.simulation.engine import prepare  # noqa: E402
-from par4.simulation.ensemble import run_ensemble, run_group  # noqa: E402
+from par4.control.laws import fal_scalar  # noqa: E402
+from par4.model.terms import arm_row, closure, cofactor_solve, constants, elbows_out_cs, geometry  # noqa: E402  # noqa: E402
+from par4.simulation.engine import (
+    prepare,  # noqa: E402
+    run_arrays,  # noqa: E402
+)
+from par4.simulation.ensemble import LOCKSTEP_CHUNK, run_ensemble, run_group  # noqa: E402
 from par4.simulation.scenario import Scenario  # noqa: E402
 
 BATCHES = (1, 8, 64, 256, 1024)
@@ -53,6 +63,135 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
     for c in prange(nchunks):
         for b in range(c * chunk, min(B, (c + 1) * chunk)):
             out[b] = floor_kernel(geo, consts, ctrl, gains, dt, n, X0[b], V0[b], amp, w, ph, cz)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, L):
+    """The model terms of L samples, samples innermost (the lockstep layout), no checks."""
+    m = geo.shape[0]
+    for i in range(m):
+        ux, uy, uz, px, py, pz = geo[i, 0], geo[i, 1], geo[i, 2], geo[i, 3], geo[i, 4], geo[i, 5]
+        for b in range(L):
+            x, y, z = X[0, b], X[1, b], X[2, b]
+            a, c, K, rho = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z)
+            inv_rho = 1.0 / rho
+            cq, sq = elbows_out_cs(a, c, K * inv_rho, inv_rho)
+            j0, j1, j2, d0, d1, d2, qdi, D = arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, V[0, b], V[1, b],
+                                                     V[2, b], cq, sq)
+            J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
+            Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b] = d0, d1, d2
+    for rr in range(3):
+        for cc in range(3):
+            for b in range(L):
+                M[rr, cc, b] = 0.0
+                C[rr, cc, b] = 0.0
+            for i in range(m):
+                for b in range(L):
+                    M[rr, cc, b] += J[i, rr, b] * J[i, cc, b]
+                    C[rr, cc, b] += J[i, rr, b] * Jd[i, cc, b]
+            for b in range(L):
+                M[rr, cc, b] = I_tot * M[rr, cc, b] + (M_tot if rr == cc else 0.0)
+                C[rr, cc, b] = I_tot * C[rr, cc, b]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _soa_accel(J, M, C, V, tau, acc, L):
+    m = J.shape[0]
+    for b in range(L):
+        f0 = f1 = f2 = 0.0
+        for i in range(m):
+            f0 += J[i, 0, b] * tau[i, b]
+            f1 += J[i, 1, b] * tau[i, b]
+            f2 += J[i, 2, b] * tau[i, b]
+        r0 = f0 - (C[0, 0, b] * V[0, b] + C[0, 1, b] * V[1, b] + C[0, 2, b] * V[2, b])
+        r1 = f1 - (C[1, 0, b] * V[0, b] + C[1, 1, b] * V[1, b] + C[1, 2, b] * V[2, b])
+        r2 = f2 - (C[2, 0, b] * V[0, b] + C[2, 1, b] * V[1, b] + C[2, 2, b] * V[2, b])
+        acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(M[0, 0, b], M[0, 1, b], M[0, 2, b], M[1, 0, b], M[1, 1, b],
+                                                         M[1, 2, b], M[2, 0, b], M[2, 1, b], M[2, 2, b], r0, r1, r2)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
+    """The lockstep floor: the same closed loop for the samples X0 (3, L) in the lockstep layout.
+
+    Model terms with the samples innermost, APD or ANPD, eq (18), clipping and
+    RK4 whose first stage reuses the sample's terms; nothing recorded, no stop
+    checks, one robot and one gain set for every sample, the sinusoid inline.
+    """
+    R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = (consts[0], consts[1], consts[2], consts[3], consts[4], consts[5],
+                                                   consts[6])
+    m = geo.shape[0]
+    L = X0.shape[1]
+    X, V = X0.copy(), V0.copy()
+    Xs, Vs = np.empty((3, L)), np.empty((3, L))
+    J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
+    tau, acc = np.zeros((m, L)), np.empty((3, L))
+    kx, kv = np.empty((4, 3, L)), np.empty((4, 3, L))
+    for k in range(n):
+        t = k * dt
+        th = w * t + ph
+        xr, zr = amp * math.sin(th), cz
+        vr = amp * w * math.cos(th)
+        ar = -amp * w * w * math.sin(th)
+        _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, L)
+        for b in range(L):
+            e0, e1, e2 = xr - X[0, b], 0.0 - X[1, b], zr - X[2, b]
+            d0, d1, d2 = vr - V[0, b], -V[1, b], -V[2, b]
+            if ctrl == 0:
+                F0 = gains[0, 0] * e0 + gains[1, 0] * d0
+                F1 = gains[0, 1] * e1 + gains[1, 1] * d1
+                F2 = gains[0, 2] * e2 + gains[1, 2] * d2
+            else:
+                F0 = gains[0, 0] * fal_scalar(e0, gains[2, 0], gains[4, 0]) + gains[1, 0] * fal_scalar(d0, gains[3, 0],
+                                                                                                       gains[5, 0])
+                F1 = gains[0, 1] * fal_scalar(e1, gains[2, 1], gains[4, 1]) + gains[1, 1] * fal_scalar(d1, gains[3, 1],
+                                                                                                       gains[5, 1])
+                F2 = gains[0, 2] * fal_scalar(e2, gains[2, 2], gains[4, 2]) + gains[1, 2] * fal_scalar(d2, gains[3, 2],
+                                                                                                       gains[5, 2])
+            F0 += M[0, 0, b] * ar + C[0, 0, b] * vr
+            F1 += M[1, 0, b] * ar + C[1, 0, b] * vr
+            F2 += M[2, 0, b] * ar + C[2, 0, b] * vr
+            a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+            for i in range(m):
+                a00 += J[i, 0, b] * J[i, 0, b]
+                a01 += J[i, 0, b] * J[i, 1, b]
+                a02 += J[i, 0, b] * J[i, 2, b]
+                a11 += J[i, 1, b] * J[i, 1, b]
+                a12 += J[i, 1, b] * J[i, 2, b]
+                a22 += J[i, 2, b] * J[i, 2, b]
+            y0, y1, y2 = cofactor_solve(a00, a01, a02, a01, a11, a12, a02, a12, a22, F0, F1, F2)
+            for i in range(m):
+                tau[i, b] = min(max(J[i, 0, b] * y0 + J[i, 1, b] * y1 + J[i, 2, b] * y2, -tau_max), tau_max)
+        _soa_accel(J, M, C, V, tau, acc, L)
+        for r in range(3):
+            for b in range(L):
+                kx[0, r, b] = V[r, b]
+                kv[0, r, b] = acc[r, b]
+        for s in range(1, 4):
+            h = 0.5 * dt if s < 3 else dt
+            for r in range(3):
+                for b in range(L):
+                    Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
+                    Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
+            _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, J, Jd, M, C, L)
+            _soa_accel(J, M, C, Vs, tau, acc, L)
+            for r in range(3):
+                for b in range(L):
+                    kx[s, r, b] = Vs[r, b]
+                    kv[s, r, b] = acc[r, b]
+        for r in range(3):
+            for b in range(L):
+                X[r, b] += dt / 6 * (kx[0, r, b] + 2 * kx[1, r, b] + 2 * kx[2, r, b] + kx[3, r, b])
+                V[r, b] += dt / 6 * (kv[0, r, b] + 2 * kv[1, r, b] + 2 * kv[2, r, b] + kv[3, r, b])
+    return X
+
+
+def floor_lockstep_threads(fargs, n, X0, tail, chunk, threads):
+    """The lockstep floor over chunks of samples on threads, as the ensemble runs its kernel."""
+    parts = [np.ascontiguousarray(X0[lo : lo + chunk].T) for lo in range(0, len(X0), chunk)]
+    zeros = [np.zeros_like(p) for p in parts]
+    with ThreadPoolExecutor(threads) as pool:
+        list(pool.map(lambda pv: floor_lockstep(*fargs, n, pv[0], pv[1], *tail), zip(parts, zeros)))
 
 
 def best_of(f, repeat):
@@ -100,20 +239,27 @@ def main():
         run_ensemble([sc.replace(duration=1e-3)], threads=1)
         print(f"  ensemble, {a.duration:g} s per sample ({n} steps), metrics only, us per sample-step "
               "(wall; CPU = all threads' CPU time per sample-step):")
-        print(f"  {'B':>6} {'threads':>7} {'ensemble':>9} {'floor':>9} {'ens/floor':>9} {'ens CPU':>9} "
-              f"{'floor CPU':>9} {'single/ens':>10}")
+        print(f"  {'B':>6} {'threads':>7} {'lockstep':>9} {'floor':>9} {'lock/flr':>9} {'per-smpl':>9} "
+              f"{'floor':>9} {'per/flr':>9} {'lock CPU':>9} {'single/lock':>11}")
         for B in BATCHES:
             scs = [sc.replace(start=st) for st in starts(B)]
             t0 = time.perf_counter()
-            prepared = [prepare(x) for x in scs]
+            tables: dict = {}
+            prepared = [prepare(x, tables) for x in scs]
             t_prep = (time.perf_counter() - t0) / B
             X0 = np.array(starts(B))
             V0 = np.zeros((B, 3))
             out = np.zeros(B, dtype=np.int64)
+            floor_lockstep(*fargs, 2, X0[:1].T.copy(), V0[:1].T.copy(), *tail)
             for threads in (1, 2):
+                ls_chunk = min(LOCKSTEP_CHUNK, max(4, -(-B // threads)))
+                t_l, c_l = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads,
+                                                                           kernel="lockstep"), a.repeat))
+                t_lf, _ = (v / (B * n) for v in best_of(lambda: floor_lockstep_threads(fargs, n, X0, tail, ls_chunk,
+                                                                                      threads), a.repeat))
                 chunk = max(1, -(-B // (4 * threads)))
-                t_e, c_e = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads),
-                                                         a.repeat))
+                t_e, c_e = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads,
+                                                                           kernel="per-sample"), a.repeat))
                 numba.set_num_threads(max(1, min(threads, -(-B // chunk))))  # as the ensemble does
                 floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out)
                 t_f, c_f = (v / (B * n) for v in best_of(lambda: floor_ensemble(*fargs, n, X0, V0, *tail, chunk, out),
@@ -121,8 +267,8 @@ def main():
                 numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
                 if threads == 1:
                     print(f"  {B:>6} set-up per sample (prepare: reference table, reach checks): {t_prep * 1e3:.2f} ms")
-                print(f"  {B:>6} {threads:>7} {t_e * 1e6:>9.3f} {t_f * 1e6:>9.3f} {t_e / t_f:>9.2f} "
-                      f"{c_e * 1e6:>9.3f} {c_f * 1e6:>9.3f} {t_single / t_e:>10.2f}")
+                print(f"  {B:>6} {threads:>7} {t_l * 1e6:>9.3f} {t_lf * 1e6:>9.3f} {t_l / t_lf:>9.2f} "
+                      f"{t_e * 1e6:>9.3f} {t_f * 1e6:>9.3f} {t_e / t_f:>9.2f} {c_l * 1e6:>9.3f} {t_single / t_l:>11.2f}")
         print()
     if a.compile:
         code = ("import time; t0 = time.perf_counter(); from par4.simulation.ensemble import run_ensemble; "

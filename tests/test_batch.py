@@ -2,11 +2,11 @@ import json
 
 import pytest
 
-from par4.studies.batch import apply_change, grid, run_batch
 from par4.cli import main
 from par4.errors import ConfigError
-from par4.simulation.scenario import Scenario
 from par4.simulation import simulate
+from par4.simulation.scenario import Scenario
+from par4.studies.batch import apply_change, grid, run_batch
 
 BASE = Scenario().replace(duration=0.05)
 AXES = {

@@ -4,10 +4,10 @@ import json
 
 import numpy as np
 import pytest
-from conftest import poses
 from hypothesis import given
 from hypothesis import strategies as st
 
+from conftest import poses
 from par4.analysis.arms import ArmSet, arm_set, resolve_robot
 from par4.analysis.capability import (
     capability,

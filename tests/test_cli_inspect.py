@@ -3,8 +3,8 @@ import json
 import numpy as np
 import pytest
 
-from par4.model import dynamics, kinematics
 from par4.cli import main
+from par4.model import dynamics, kinematics
 from par4.model.robot import Robot
 
 KEYS = {

@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from conftest import poses
 from hypothesis import given
 from hypothesis import strategies as st
 
+from conftest import poses
 from par4.analysis.arms import arm_set
 from par4.analysis.capability import max_force_lp
 from par4.control.distribution import (

@@ -5,11 +5,10 @@ import pytest
 from hypothesis import given
 from scipy.integrate import solve_ivp
 
+from conftest import poses, random_states, velocities
 from par4.model import dynamics as d
 from par4.model import kinematics as k
 from par4.model.robot import Robot
-
-from conftest import poses, random_states, velocities
 
 
 @given(poses())

@@ -6,16 +6,15 @@ import numpy as np
 import pytest
 from hypothesis import given
 
-from par4.model import kinematics as k
+from conftest import poses, random_states, velocities
 from par4.errors import (
     ForwardKinematicsError,
     SingularityWarning,
     SingularPoseError,
     UnreachablePoseError,
 )
+from par4.model import kinematics as k
 from par4.model.robot import Robot
-
-from conftest import poses, random_states, velocities
 
 
 @given(poses())

@@ -5,13 +5,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from par4.model import dynamics
 from par4.control import make_controller
 from par4.errors import ConfigError
-from par4.plants.mujoco import MujocoOptions, MujocoPlant, build_mjcf, options_from_pairs
+from par4.model import dynamics
 from par4.model.robot import Robot
-from par4.simulation.scenario import Scenario
+from par4.plants.mujoco import MujocoOptions, MujocoPlant, build_mjcf, options_from_pairs
 from par4.simulation import simulate
+from par4.simulation.scenario import Scenario
 from par4.studies.validation import open_loop_agreement, random_states
 
 mujoco = pytest.importorskip("mujoco")

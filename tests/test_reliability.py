@@ -14,8 +14,8 @@ from par4.cli import main
 from par4.errors import ConfigError
 from par4.io import OutputError, atomic_directory, dumps, output_lock
 from par4.plants.mujoco import MujocoOptions
-from par4.simulation.budget import check_budget, estimate_bytes
 from par4.simulation import simulate
+from par4.simulation.budget import check_budget, estimate_bytes
 from par4.simulation.results import Metrics, SimulationResult, compute_metrics
 from par4.simulation.scenario import Scenario, Settings, load_scenario_file
 from par4.studies.batch import grid, run_batch

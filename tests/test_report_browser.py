@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _cdp import Chromium, find_chromium
 
+from _cdp import Chromium, find_chromium
 from par4.control import make_controller
 from par4.report import write_report
 from par4.simulation import simulate

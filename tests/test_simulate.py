@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from par4.model import dynamics
-from par4.control import APD, NANPD, ANPD, make_controller
+from par4.control import ANPD, APD, NANPD, make_controller
 from par4.errors import ConfigError, UnreachablePoseError
-from par4.simulation.scenario import Scenario, Settings
+from par4.model import dynamics
 from par4.simulation import simulate
+from par4.simulation.scenario import Scenario, Settings
 from par4.trajectories import PointToPoint, Sinusoid
 
 

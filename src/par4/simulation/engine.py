@@ -35,6 +35,7 @@ __all__ = [
     "simulate",
     "run_arrays",
     "kernel_metrics",
+    "run_metrics",
     "reference_table",
     "initial_state",
     "check_reference",
@@ -298,6 +299,19 @@ def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:
     )
 
 
+def run_metrics(r: RunOutput, n_motors: int) -> Metrics:
+    """The metrics of a run, as its loop accumulated them step by step: the one computation of par4's metrics.
+
+    ``simulate``, ``compare``, ``batch``, the ensembles and the studies all
+    report these, so one scenario gives bit-identical figures whichever way it
+    runs (the lockstep ensemble's arithmetic is the single run's).  Fewer than
+    two samples give :meth:`~par4.simulation.results.Metrics.empty`.
+    """
+    if r.samples < 2:
+        return Metrics.empty(n_motors)
+    return kernel_metrics(r.metrics, r.samples)
+
+
 def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     """Run one closed loop.
 
@@ -328,7 +342,13 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     if changes:
         scenario = scenario.replace(**changes)
     r = run_arrays(scenario)
-    res = SimulationResult(**r.arrays, status=r.status, message=r.message, config=scenario.to_dict())
+    res = SimulationResult(
+        **r.arrays,
+        status=r.status,
+        message=r.message,
+        config=scenario.to_dict(),
+        full_metrics=run_metrics(r, scenario.robot.n),
+    )
     for k, v in r.extras.items():
         setattr(res, k, v)
     return res

@@ -65,7 +65,7 @@ class SimulationResult:
     message: str = ""
     config: dict = field(default_factory=dict)
     constraint_violation: np.ndarray | None = None
-    #: metrics of the full-resolution run, computed before any thinning
+    #: metrics of the full-resolution run (its loop's, or computed before any thinning)
     full_metrics: Metrics | None = field(default=None, repr=False)
     #: samples the run recorded and its last time, before any thinning
     run_samples: int | None = None
@@ -78,8 +78,10 @@ class SimulationResult:
             self.run_samples = int(len(self.t))
             self.run_final_time = float(self.t[-1]) if len(self.t) else 0.0
         k = (self.config.get("simulation") or {}).get("record_every", 1) if isinstance(self.config, dict) else 1
-        if k != 1 and self.full_metrics is None and len(self.t):
+        thin = k != 1 and len(self.t) and (self.run_samples == len(self.t))  # not yet thinned
+        if thin and self.full_metrics is None:
             self.full_metrics = compute_metrics(self, self.config.get("robot", {}).get("tau_max", 90.0))
+        if thin:
             n = len(self.t)
             idx = np.arange(0, n, k) if k else np.zeros(0, dtype=int)
             if k and idx[-1] != n - 1:
@@ -267,12 +269,13 @@ def _trapz(y, t):
 
 
 def compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
-    """Metrics of a run; a run that stopped early is measured over what it ran.
+    """Metrics of a run from its series; a run that stopped early is measured over what it ran.
 
-    The one computation of par4's metrics: ``simulate``, ``compare``,
-    ``batch`` (with or without series) and the Python API all call it on the
-    full-resolution series, so one scenario gives bit-identical figures
-    whichever way it runs.  Fewer than two samples give :meth:`Metrics.empty`.
+    A run's own figures are the ones its loop accumulated
+    (:func:`par4.simulation.engine.run_metrics`, kept in ``full_metrics``);
+    this recomputes them from the recorded series, for another torque limit
+    or for a result built by hand.  The two agree to rounding (the sums are
+    taken in another order).  Fewer than two samples give :meth:`Metrics.empty`.
     """
     with np.errstate(all="ignore"):  # overflow to inf is reported as null, not a warning
         return _compute_metrics(result, tau_max)

@@ -139,10 +139,11 @@ def _row_from_metrics(m) -> dict:
 def _run_one(item) -> tuple[dict, Any]:
     """One row (JSON-exact: what is written is what is kept) and, with ``keep``, the result.
 
-    Every path computes the metrics with :func:`~par4.simulation.results.compute_metrics`
-    on the full-resolution series, as ``par4 simulate`` does, so a row equals the
-    single run bit for bit with or without series.  With ``series_dir`` the
-    result is saved there by the worker and not sent back.
+    The metrics are the ones the run's loop accumulated
+    (:func:`~par4.simulation.engine.run_metrics`), as ``par4 simulate``
+    reports them, so a row equals the single run bit for bit with or without
+    series, alone or in the lockstep ensemble (:func:`_run_items`).  With
+    ``series_dir`` the result is saved there by the worker and not sent back.
     """
     index, changes, sc, keep, series_dir = item
     row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
@@ -160,19 +161,50 @@ def _run_one(item) -> tuple[dict, Any]:
         if keep and series_dir is not None:
             res.save(Path(series_dir) / f"run_{index:05d}", overwrite=True)
             res = None
-    except (ValueError, RuntimeError, ArithmeticError) as exc:
-        row.update(status="refused" if isinstance(exc, ValueError) else "error", message=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # noqa: BLE001 - a batch never loses a row
+        _failed(row, exc)
         res = None
-    except MemoryError:
+    return _exact(row), (res if keep else None)
+
+
+def _failed(row: dict, exc: BaseException) -> None:
+    """The status and message of a run that raised."""
+    if isinstance(exc, (ValueError, RuntimeError, ArithmeticError)):
+        row.update(status="refused" if isinstance(exc, ValueError) else "error", message=f"{type(exc).__name__}: {exc}")
+    elif isinstance(exc, MemoryError):
         row.update(
             status="error",
             message="MemoryError: the run did not fit in memory; lower simulation.memory_budget or shorten the run",
         )
-        res = None
-    except Exception as exc:  # noqa: BLE001 - a batch never loses a row
-        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})")
-        res = None
-    return _exact(row), (res if keep else None)
+    else:
+        tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__, limit=2))
+        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({tb})")
+
+
+def _run_items(items) -> list[tuple[dict, Any]]:
+    """Rows of several items, in order: those without series in the lockstep ensemble, the rest one by one."""
+    from par4.simulation.engine import run_metrics
+    from par4.simulation.ensemble import ensemble_key, run_ensemble
+
+    out: list = [None] * len(items)
+    group = [j for j, it in enumerate(items) if not it[3] and not isinstance(it[2], Exception) and ensemble_key(it[2])]
+    if len(group) > 1:
+        try:
+            runs = run_ensemble([items[j][2] for j in group], threads=1)
+        except Exception:  # noqa: BLE001 - the runs go one by one instead, each with its own words
+            runs = [None] * len(group)
+        for j, r in zip(group, runs):
+            if r is None:
+                continue
+            index, changes, sc = items[j][:3]
+            row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
+            if isinstance(r, BaseException):
+                _failed(row, r)
+            else:
+                metrics = _row_from_metrics(run_metrics(r, sc.robot.n))
+                row.update(status=r.status, message=r.message, samples=int(r.samples), **metrics)
+            out[j] = (_exact(row), None)
+    return [o if o is not None else _run_one(it) for o, it in zip(out, items)]
 
 
 def _exact(row: dict) -> dict:
@@ -192,7 +224,7 @@ def _chunk(items, size):
 
 
 def _run_chunk(chunk):
-    return [_run_one(it) for it in chunk]
+    return _run_items(chunk)
 
 
 def _worker_init():
@@ -459,7 +491,8 @@ def run_batch(
         Keep every run's time series (memory: about 3 MB per 10,000-step run;
         with ``out`` they are saved in ``out/series/`` by the workers instead).
     chunk_size : int, optional
-        Runs sent to a worker at a time (default: small, so that rows are saved often).
+        Runs sent to a worker at a time, run together in the lockstep ensemble
+        when they keep no series (default: up to 64, fewer for small batches).
     out : str or Path, optional
         Directory of the batch.  Each row is appended to ``rows.jsonl`` as its
         run finishes (a complete line or none); ``batch.csv`` and
@@ -516,11 +549,13 @@ def run_batch(
         todo = [it for it in items if it[0] not in done]
         try:
             n_workers = min(workers, max(len(todo), 1))
+            # runs without series go to the lockstep ensemble a chunk at a time; rows are saved per chunk
+            size = chunk_size or max(1, min(64, len(todo) // (4 * n_workers)))
             if n_workers == 1:
-                for it in todo:
-                    on_done(*_run_one(it))
+                for part in _chunk(todo, size):
+                    for row, res in _run_items(part):
+                        on_done(row, res)
             else:
-                size = chunk_size or max(1, min(8, len(todo) // (8 * n_workers)))
                 _run_pool(todo, n_workers, size, on_done)
         except KeyboardInterrupt:
             prev = signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -84,35 +84,26 @@ def _cell(v):
 
 
 def _simulate(sc) -> dict:
-    """status, message, samples and metrics of one run (the compiled kernel's own metrics where it can)."""
-    s = sc.settings
-    if s.engine == "compiled" and s.method == "rk4" and s.plant == "model" and s.record_every == 1:
-        from par4.simulation.engine import kernel_metrics, run_arrays
+    """status, message, samples and metrics of one run (the metrics its loop accumulated)."""
+    from par4.simulation.engine import run_arrays
 
-        r = run_arrays(sc)
-        return {
-            "status": r.status,
-            "message": r.message,
-            "samples": int(r.samples),
-            **_metric_columns(kernel_metrics(r.metrics, r.samples)),
-        }
-    from par4.simulation import simulate
-
-    res = simulate(sc)
-    return {"status": res.status, "message": res.message, "samples": int(len(res.t)), **_metric_columns(res.metrics())}
+    r = run_arrays(sc)
+    return _run_columns(r, sc)
 
 
-def run_unit(spec: StudySpec, unit: tuple) -> dict:
-    """One run of a study, as its row.
+def _run_columns(r, sc) -> dict:
+    from par4.simulation.engine import run_metrics
 
-    Parameters
-    ----------
-    spec : StudySpec
-    unit : tuple
-        ``(phase, cell, sample_id, label, trial, gains)``: the grid cell's
-        index, the sample id, the controller label, the tuning trial (-1 if
-        none) and gain overrides (a dict, or None).
-    """
+    return {
+        "status": r.status,
+        "message": r.message,
+        "samples": int(r.samples),
+        **_metric_columns(run_metrics(r, sc.robot.n)),
+    }
+
+
+def unit_scenario(spec: StudySpec, unit: tuple) -> tuple[dict, Any]:
+    """The row's inputs of one unit and its scenario (or the exception that refused it)."""
     phase, ci, sid, label, trial, gains = unit
     row: dict[str, Any] = {
         "phase": phase,
@@ -141,20 +132,76 @@ def run_unit(spec: StudySpec, unit: tuple) -> dict:
                 if applies:
                     sc = set_value(sc, d.key, value, label)
                 row[d.key] = _cell(value)
-        row.update(_simulate(sc))
-    except (ValueError, TypeError) as exc:  # an unreachable start, a bad value: a refused row
+    except Exception as exc:  # noqa: BLE001 - refused below, with its words
+        return row, exc
+    return row, sc
+
+
+def _failed(row: dict, exc: BaseException) -> dict:
+    if isinstance(exc, (ValueError, TypeError)):  # an unreachable start, a bad value: a refused row
         row.update(status="refused", message=f"{type(exc).__name__}: {exc}", samples=0)
-    except Exception as exc:  # noqa: BLE001 - a study never loses a row
-        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({traceback.format_exc(limit=2)})", samples=0)
+    else:  # a study never loses a row
+        tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__, limit=2))
+        row.update(status="error", message=f"{type(exc).__name__}: {exc} ({tb})", samples=0)
+    return row
+
+
+def _finish_row(row: dict) -> dict:
     for m in METRICS:
         row.setdefault(m, math.nan)
     return row
 
 
+def run_unit(spec: StudySpec, unit: tuple) -> dict:
+    """One run of a study, as its row.
+
+    Parameters
+    ----------
+    spec : StudySpec
+    unit : tuple
+        ``(phase, cell, sample_id, label, trial, gains)``: the grid cell's
+        index, the sample id, the controller label, the tuning trial (-1 if
+        none) and gain overrides (a dict, or None).
+    """
+    row, sc = unit_scenario(spec, unit)
+    if isinstance(sc, BaseException):
+        return _finish_row(_failed(row, sc))
+    try:
+        row.update(_simulate(sc))
+    except Exception as exc:  # noqa: BLE001 - a study never loses a row
+        _failed(row, exc)
+    return _finish_row(row)
+
+
+def run_units(spec: StudySpec, units: list) -> list[dict]:
+    """The rows of several units, in order: those that share a law, dt and horizon run in the lockstep ensemble.
+
+    A row equals :func:`run_unit`'s for the same unit bit for bit (the
+    ensemble's arithmetic is the single run's); a unit the ensemble cannot
+    take, or one it refuses, runs alone.
+    """
+    from par4.simulation.ensemble import ensemble_key, run_ensemble
+
+    built = [unit_scenario(spec, u) for u in units]
+    rows: list = [None] * len(units)
+    group = [j for j, (_, sc) in enumerate(built) if not isinstance(sc, BaseException) and ensemble_key(sc)]
+    if len(group) > 1:
+        try:
+            runs = run_ensemble([built[j][1] for j in group], threads=1)
+        except Exception:  # noqa: BLE001 - one by one instead, each with its own words
+            runs = [None] * len(group)
+        for j, r in zip(group, runs):
+            if r is not None and not isinstance(r, BaseException):
+                row = dict(built[j][0])
+                row.update(_run_columns(r, built[j][1]))
+                rows[j] = _finish_row(row)
+    return [r if r is not None else run_unit(spec, u) for r, u in zip(rows, units)]
+
+
 def evaluate_units(spec_json: str, units: list) -> list[dict]:
     """Run a chunk of units on a worker; returns their rows in order (the task every executor runs)."""
     spec = _spec_from_json(spec_json)
-    return [run_unit(spec, u) for u in units]
+    return run_units(spec, units)
 
 
 _SPECS: dict = {}
