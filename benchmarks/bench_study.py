@@ -6,8 +6,8 @@ Usage: python benchmarks/bench_study.py [--samples 10000] [--overhead-runs 1000]
 Every run: ANPD on the paper's sinusoid, 10,000 RK4 steps of 1e-4 s, started at
 rest 5 mm off the reference with its start nudged by up to 1 nm (saturated:
 the slowest case of the kernel's stop checks).  The floor printed beside
-each figure is the compiled kernel alone, timed in this run on one core:
-runs x (s/run) / cores.
+each figure is the lockstep ensemble kernel alone (64 runs through
+``run_units``), timed in this run on one core: runs x (s/run) / cores.
 """
 
 import argparse
@@ -33,16 +33,24 @@ def spec(samples: int) -> dict:
     }
 
 
-def kernel_seconds_per_run(n: int = 20) -> float:
-    from par4.studies.runner import run_unit
+def kernel_seconds_per_run(n: int = 64) -> tuple[float, float]:
+    """Seconds per one-second run on one core: (single runs one by one, n runs in the lockstep ensemble)."""
+    from par4.studies.runner import run_unit, run_units
     from par4.studies.spec import parse_study
 
     sp = parse_study(spec(n))
-    run_unit(sp, ("ensemble", 0, 0, "anpd", -1, None))  # load the cached kernel
+    units = [("ensemble", 0, i, "anpd", -1, None) for i in range(n)]
+    run_unit(sp, units[0])  # load the cached kernels
+    run_units(sp, units[:2])
     t0 = time.perf_counter()
-    for i in range(n):
-        run_unit(sp, ("ensemble", 0, i, "anpd", -1, None))
-    return (time.perf_counter() - t0) / n
+    for u in units[:8]:
+        run_unit(sp, u)
+    single = (time.perf_counter() - t0) / 8
+    t0 = time.perf_counter()
+    rows = run_units(sp, units)
+    lock = (time.perf_counter() - t0) / n
+    assert [r["rmse"] for r in rows[:8]] == [run_unit(sp, u)["rmse"] for u in units[:8]]
+    return single, lock
 
 
 def end_to_end(samples: int, tmp: Path) -> tuple[float, float]:
@@ -86,9 +94,10 @@ def main():
     from par4.studies.runner import available_cores
 
     cores = available_cores()
-    per = kernel_seconds_per_run()
-    print(f"{cores} cores; compiled kernel alone: {per * 1e3:.1f} ms per one-second run "
-          f"({per / 1e4 * 1e6:.2f} us/step), on one core\n")
+    single, per = kernel_seconds_per_run()
+    print(f"{cores} cores; on one core, per one-second run: single runs {single * 1e3:.1f} ms "
+          f"({single / 1e4 * 1e6:.2f} us/step), lockstep ensemble of 64 {per * 1e3:.1f} ms "
+          f"({per / 1e4 * 1e6:.3f} us per sample-step); the floors below use the lockstep figure\n")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         n = a.overhead_runs

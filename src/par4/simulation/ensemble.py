@@ -1,26 +1,33 @@
-"""The ensemble: many samples of one study advanced by one compiled, threaded kernel.
+"""The ensemble: many samples of one study advanced by compiled, threaded kernels.
 
 :func:`run_ensemble` takes a list of scenarios.  Those that share a
-controller law, dt, horizon, number of arms and the compiled RK4 model plant
-form a group; each group runs in one call of the ensemble kernel
-(:func:`par4.simulation.loop.ensemble_loop`, specialised by
-:func:`par4.simulation.kernels.ensemble_for`), threads over chunks of
-samples; every other scenario runs alone (:func:`~par4.simulation.engine.run_arrays`).
+controller law, distribution, dt, horizon, number of arms, hold and the
+compiled RK4 model plant form a group; each group runs in one kernel call;
+every other scenario runs alone (:func:`~par4.simulation.engine.run_arrays`).
+
+Two kernels, the same numbers:
+
+* **lockstep** (:mod:`par4.simulation.lockstep`, the default wherever it
+  applies: metrics only, no delay): the samples of a chunk advance together,
+  their state held as arrays over the samples, the loops over the samples
+  vectorised by LLVM; chunks run on threads;
+* **per-sample** (:func:`par4.simulation.loop.ensemble_loop`): each sample
+  through the very loop a single run uses, series recorded with
+  ``keep_series``; chunks of samples over numba's threads.
 
 Per sample: the robot, the gains, the start, the reference (samples with
 equal robot, trajectory, dt and horizon share one table, tabulated and
-checked for reachability once), the saturation, the
-distribution, the zero-order hold and the speed limit.  Each sample keeps
-its own status (a sample that diverges, leaves the workspace or reaches a
-singularity stops; the others go on) and its metrics vector (the layout of
-:data:`par4.simulation.loop.N_METRICS` + 2n); its series only with
-``keep_series``.
+checked for reachability once), the saturation, the distribution's setting
+and the speed limit.  Each sample keeps its own status (a sample that
+diverges, leaves the workspace or reaches a singularity stops; the others go
+on) and its metrics vector (the layout of
+:data:`par4.simulation.loop.N_METRICS` + 2n).
 
-The kernel runs each sample through the very loop a single run uses (the
-law, the model terms and the recording are the same compiled functions), so
-a sample's numbers equal those of :func:`~par4.simulation.engine.simulate`
-on the same scenario bit for bit, whatever the batch size, the chunking or
-the number of threads.
+Both kernels compute each sample with the single run's arithmetic, operation
+for operation, so a sample's numbers equal those of
+:func:`~par4.simulation.engine.simulate` on the same scenario bit for bit,
+whatever the kernel, the batch size, the chunking or the number of threads
+(``tests/test_ensemble.py``).
 """
 
 from __future__ import annotations
@@ -36,12 +43,15 @@ from par4.simulation.kernels import ensemble_for, lockstep_for
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
 
-__all__ = ["run_ensemble", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK"]
+__all__ = ["run_ensemble", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK", "LOCKSTEP_MIN"]
 
 #: The ensemble kernels run_group can use ("auto": lockstep wherever it applies).
 KERNELS = ("auto", "lockstep", "per-sample")
 #: Samples a lockstep chunk advances together (its buffers stay in the L2 cache).
 LOCKSTEP_CHUNK = 64
+#: Fewest samples of a group for which "auto" picks the lockstep kernel: with one sample its vector
+#: loops cost 1.8 us a step against 0.8 for the per-sample kernel; from 8 samples they cost half of it.
+LOCKSTEP_MIN = 4
 
 _SERIES = ("t", "X", "V", "A", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
 
@@ -99,7 +109,8 @@ def run_group(
         ``"lockstep"`` (:mod:`par4.simulation.lockstep`: samples in lockstep,
         vectorised; metrics only, one hold, no delay), ``"per-sample"`` (each
         sample through the single-run loop) or ``"auto"`` (lockstep where it
-        applies).  Both give the single run's numbers bit for bit.
+        applies, for :data:`LOCKSTEP_MIN` samples or more).  Both give the
+        single run's numbers bit for bit.
 
     Returns
     -------
@@ -135,7 +146,7 @@ def run_group(
     lockstep = lockstep_applies(prepared, keep_series)
     if kernel == "lockstep" and not lockstep:
         raise ValueError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
-    lockstep = lockstep and kernel != "per-sample"
+    lockstep = lockstep and (kernel == "lockstep" or (kernel == "auto" and B >= LOCKSTEP_MIN))
     nt = threads or numba.get_num_threads()
     if lockstep:
         chunk = int(chunk or min(LOCKSTEP_CHUNK, max(4, -(-B // nt))))
