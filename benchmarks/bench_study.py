@@ -41,7 +41,7 @@ def kernel_seconds_per_run(n: int = 64) -> tuple[float, float]:
     sp = parse_study(spec(n))
     units = [("ensemble", 0, i, "anpd", -1, None) for i in range(n)]
     run_unit(sp, units[0])  # load the cached kernels
-    run_units(sp, units[:2])
+    run_units(sp, units[:8])  # load the lockstep kernel (groups of 4 or more)
     t0 = time.perf_counter()
     for u in units[:8]:
         run_unit(sp, u)

@@ -350,16 +350,18 @@ def loop_body(
             if code > 0:
                 info[0] = t
                 return k, code
-            if code < 0:  # the controller sees the true state: reuse its terms
-                command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau_new)
-            else:
+            # the controller sees the true state (code < 0: its terms are reused) or a measured one
+            Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
+            if code == 0:
                 code = checked_model_terms(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
                     info[0] = t
                     info[1], info[2], info[3] = Xm[0], Xm[1], Xm[2]
                     info[4], info[5] = sinfo[0], sinfo[1]
                     return k, code
-                command(consts, g, sat, t, Xm, Vm, ref, row, Jm, Mm, Cm, G, y, F, tau_cmd, tau_new)
+                Xc, Vc, Jc, Mc, Cc = Xm, Vm, Jm, Mm, Cm
+            # one call site: each inlined copy of the law is compiled again (cold compilation time)
+            command(consts, g, sat, t, Xc, Vc, ref, row, Jc, Mc, Cc, G, y, F, tau_cmd, tau_new)
             # delay line: the torque applied now is the one computed `delay` samples ago
             w = samples % (delay + 1)
             for i in range(m):
