@@ -197,3 +197,66 @@ def test_lockstep_refuses_what_it_cannot_run():
         run_ensemble([BASE], kernel="lockstep", keep_series=True)
     with pytest.raises(ValueError, match="kernel 'fast'"):
         run_ensemble([BASE], kernel="fast")
+
+
+def _edge_state(robot, angle):
+    """The last reachable pose on a horizontal ray from the axis (z = -0.53): an arm there is stretched (singular)."""
+    from par4.model.terms import closure, geometry
+
+    geo = geometry(robot)
+    d = np.array([np.cos(angle), np.sin(angle)])
+
+    def reachable(s):
+        for u in geo[:, :3]:
+            a, c, K, rho = closure(*u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, s * d[0], s * d[1], -0.53)
+            if not abs(K / rho) < 1.0:
+                return False
+        return True
+
+    lo, hi = 0.0, 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if reachable(mid) else (lo, mid)
+    return np.array([lo * d[0], lo * d[1], -0.53])
+
+
+def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
+    """The lockstep model terms against terms.checked_model_terms, state by state: values, codes, arms, values."""
+    from par4.model.terms import checked_model_terms, constants, geometry
+    from par4.simulation.lockstep import lane_terms
+
+    rng = np.random.default_rng(7)
+    for robot in (BASE.robot, replace(BASE.robot, alpha=tuple(2 * np.pi * i / 3 for i in range(3)))):
+        m = robot.n
+        consts = np.append(constants(robot, 2.0), [0.0, 0.0])
+        states = [np.r_[rng.uniform(-0.3, 0.3, 2), rng.uniform(-0.7, -0.4), rng.normal(0, 1.0, 3)] for _ in range(40)]
+        states += [np.r_[_edge_state(robot, a), 0.0, 0.0, 0.0] for a in np.linspace(0, 2 * np.pi, 7)]  # singular
+        states += [np.r_[0.0, 0.0, -0.2, 0.0, 0.0, 0.0], np.r_[np.nan, 0.0, -0.53, 0.0, 0.0, 0.0]]  # unreachable, NaN
+        states += [np.r_[-0.15, 0.0, -0.53, 3.0, 0.0, 0.0]]  # too fast
+        L = len(states)
+        S = np.array(states).T.copy()
+        X, V = np.ascontiguousarray(S[:3]), np.ascontiguousarray(S[3:])
+        geo = np.ascontiguousarray(np.repeat(geometry(robot)[:, :, None], L, 2))
+        cs = np.empty((11, L))
+        cs[:10] = consts[:, None]
+        cs[10] = 1.0 / (robot.l_A * robot.l_B)
+        J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
+        jqn, rat, wv, wi = np.empty((m, L)), np.empty((m, L)), np.empty(L), np.empty(L)
+        code, arm, val = np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)
+        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
+        codes = set()
+        for b in range(L):
+            q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
+            Mb, Cb, jq, info = np.empty((3, 3)), np.empty((3, 3)), np.empty(m), np.zeros(2)
+            c = checked_model_terms(geometry(robot), consts, X[:, b].copy(), V[:, b].copy(), q, qd, Jb, Jdb, Mb, Cb,
+                                    jq, info)
+            assert code[b] == c, b
+            codes.add(c)
+            if c == 0:
+                np.testing.assert_array_equal(J[:, :, b], Jb)
+                np.testing.assert_array_equal(Jd[:, :, b], Jdb)
+                np.testing.assert_array_equal(M[:, :, b], Mb)
+                np.testing.assert_array_equal(C[:, :, b], Cb)
+            else:
+                assert (arm[b], val[b]) == (info[0], info[1]), b
+        assert codes == {0, 1, 2, 3}
