@@ -2,6 +2,7 @@
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,3 +163,27 @@ def test_reproduce_end_to_end(tmp_path, capsys):
         assert float(row.group(2)) == pytest.approx(js["metrics"]["rmse_xz"], rel=1e-9)
     t3 = (out / "table3.md").read_text()
     assert "0.0068" in t3 and "0.0013" in t3
+
+
+def test_reproduce_study_runs_the_variants_as_ensembles(tmp_path, monkeypatch, capsys):
+    """`par4 reproduce --study` runs the one-realisation study, then every variant as an ensemble of nudged starts."""
+    import par4.studies.reproduce as rp
+
+    calls = []
+    monkeypatch.setattr(rp, "assumption_study", lambda **kw: "# assumptions\n")
+    monkeypatch.setattr(rp, "ensemble_study", lambda out, **kw: calls.append((Path(out).name, kw)) or "")
+    assert main(["reproduce", "--out", str(tmp_path / "r"), "--quiet", "--study", "--samples", "7"]) == 0
+    assert calls == [("ensembles", {"samples": 7, "quiet": True})]
+    assert main(["reproduce", "--out", str(tmp_path / "r0"), "--quiet", "--study", "--samples", "0"]) == 0
+    assert len(calls) == 1
+    assert main(["reproduce", "--out", str(tmp_path / "r1"), "--study", "--samples", "-1"]) == 2
+    assert "--samples = -1: expected an integer >= 0" in capsys.readouterr().err
+
+
+def test_ensemble_study_gives_intervals_and_verdicts(tmp_path):
+    from par4.studies.reproduce import ASSUMPTIONS, ensemble_study
+
+    md = ensemble_study(tmp_path / "ens", samples=4, workers=1, variants=[ASSUMPTIONS[0], ASSUMPTIONS[2]])
+    assert (tmp_path / "ens" / "ensembles.md").read_text() == md
+    assert ASSUMPTIONS[0] in md and ASSUMPTIONS[2] in md and ASSUMPTIONS[1] not in md
+    assert "95 %" in md or "[" in md

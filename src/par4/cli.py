@@ -353,11 +353,16 @@ def _render(args) -> int:
 
 
 def _reproduce(args) -> int:
+    from par4.errors import ConfigError
     from par4.io import atomic_directory
     from par4.studies.reproduce import reproduce
 
+    if args.samples < 0:
+        raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
-        reproduce(tmp, engine=args.engine, study=args.study, verbose=not args.quiet, report=args.report)
+        reproduce(
+            tmp, engine=args.engine, study=args.study, samples=args.samples, verbose=not args.quiet, report=args.report
+        )
     print(f"wrote {args.out}/report.md" + (f" and {args.report}" if args.report else ""))
     return 0
 
@@ -515,7 +520,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
     sp.add_argument("--engine", default="compiled", help="compiled | reference")
     sp.add_argument(
-        "--study", action="store_true", help="also run the assumption study of docs/reproduction.md (about a minute)"
+        "--study",
+        action="store_true",
+        help="also run the assumption study of docs/reproduction.md: one run per variant, then every variant as an "
+        "ensemble of --samples nudged starts (intervals, paired win rates; a few minutes)",
+    )
+    sp.add_argument(
+        "--samples", type=int, default=100, help="nudged starts per variant with --study (100; 0: no ensembles)"
     )
     sp.add_argument("--quiet", action="store_true")
     sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")

@@ -178,6 +178,7 @@ def reproduce(
     *,
     engine: str = "compiled",
     study: bool = False,
+    samples: int = 100,
     verbose: bool = True,
     report: str | Path | None = None,
 ) -> Path:
@@ -187,7 +188,10 @@ def reproduce(
     configuration), ``fig04_fal.png``, ``fig08_reference.png``,
     ``fig09_errors_apd_anpd.png``, ``fig10_torques_apd_anpd.png``,
     ``fig11_errors_nanpd_anpd.png``, ``fig12_torques_nanpd_anpd.png``,
-    ``lyapunov.png``, ``offset_errors.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``.
+    ``lyapunov.png``, ``offset_errors.png``, ``report.md`` and, with ``study=True``, ``assumptions.md``
+    (one realisation per variant) and, with ``samples`` > 0, ``ensembles/ensembles.md``: every variant
+    as an ensemble of ``samples`` nudged starts (:func:`ensemble_study`), the intervals and paired win
+    rates that decide the claims.
     With ``report`` (a path ending in .html), also the self-contained HTML
     report of the runs (:func:`par4.report.write_report`).
     """
@@ -257,6 +261,10 @@ def reproduce(
     if study:
         study_md = assumption_study(engine=engine, verbose=verbose)
         (out / "assumptions.md").write_text(study_md)
+        if samples > 0:
+            if verbose:
+                print(f"  every variant as an ensemble of {samples} nudged starts -> ensembles/ensembles.md")
+            ensemble_study(out / "ensembles", samples=samples, quiet=not verbose)
     s = Scenario().settings
     rows = [
         [
