@@ -67,6 +67,11 @@ class PlantType:
         ``new(X0, V0, n) -> plant``: the plant's state built inside compiled
         code; a plant that has one runs in the ensemble kernel
         (:mod:`par4.simulation.ensemble`).
+    measures : bool
+        Whether the ``measure`` hook may give the controller a state other
+        than the true one (sensor noise, encoders).  False (its ``measure``
+        always returns -1) lets the compiled loop leave out the model terms
+        at a measured state.
     """
 
     name: str
@@ -80,6 +85,7 @@ class PlantType:
     extras: Callable = field(default=lambda plant, samples: {})
     completed: Callable = field(default=lambda scenario: "completed")
     new: Any = None
+    measures: bool = True
 
     def __post_init__(self) -> None:
         missing = [h for h in HOOKS if h not in self.hooks]

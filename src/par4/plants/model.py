@@ -160,6 +160,7 @@ MODEL = PlantType(
     compiled=True,
     completed=_completed,
     new=new_model_state,
+    measures=False,
 )
 
 

@@ -185,6 +185,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         g["LAW"] = _inlined(law, tag + suffix) if jit_all else prepare(law)
         g["POTENTIAL"] = _inlined(potential, tag + suffix) if jit_all else prepare(potential)
         g["DISTRIBUTE"] = _inlined(distribution, tag + suffix) if jit_all else prepare(distribution)
+        g["PLANT_MEASURES"] = bool(plant.measures)
         made = {}
         for fn in _loop_module.LOOP_FUNCTIONS:
             name = f"{fn.__name__}__{tag}{suffix}"

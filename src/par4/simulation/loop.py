@@ -62,6 +62,7 @@ LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PL
     None
 )
 PLANT_NEW = None
+PLANT_MEASURES = True  # PlantType.measures, bound per plant
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -352,7 +353,7 @@ def loop_body(
                 return k, code
             # the controller sees the true state (code < 0: its terms are reused) or a measured one
             Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
-            if code == 0:
+            if PLANT_MEASURES and code == 0:  # a constant per plant: numba drops the branch for the model
                 code = checked_model_terms(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
                     info[0] = t
