@@ -224,6 +224,44 @@ def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp
     frames_equal(df, ref)
 
 
+def test_a_ctrl_c_that_python_swallows_still_stops_the_study(tmp_path):
+    """A KeyboardInterrupt raised where Python ignores exceptions (a GC callback) is not lost."""
+    import gc
+
+    spec = parse_study(small_ensemble(samples=6, duration=0.01))
+
+    class Swallowing:
+        """An executor whose first chunk is followed by a Ctrl-C that lands in a garbage-collector callback."""
+
+        def map_unordered(self, fn, args_list):
+            def callback(phase, info):
+                os.kill(os.getpid(), signal.SIGINT)  # raised here, in the callback: Python prints and ignores it
+
+            for i, a in enumerate(args_list):
+                yield i, fn(*a)
+                if i == 0:
+                    gc.callbacks.append(callback)
+                    try:
+                        gc.collect()
+                    finally:
+                        gc.callbacks.remove(callback)
+
+        def close(self):
+            pass
+
+    from par4.studies.runner import run_chunks
+    from par4.studies.storage import StudyStore
+
+    store = StudyStore(tmp_path / "s")
+    store.open(spec, resume=False)
+    chunks = [(k, u[:2]) for k, u in plan_chunks(spec)][:3]
+    assert len(chunks) == 3
+    with pytest.raises(KeyboardInterrupt):
+        run_chunks(Swallowing(), store, spec, "ensemble", chunks)
+    # the Ctrl-C was swallowed while the second chunk ran: that chunk is kept, and the study stops before the third
+    assert len(store.done("ensemble")) == 2
+
+
 # ---- Dask -------------------------------------------------------------------------
 
 

@@ -462,15 +462,54 @@ def run_chunks(
     if not todo:
         return out
     sj = spec.to_json()
-    for i, rows in executor.map_unordered(evaluate_units, [(sj, u) for _, u in todo]):
-        key = todo[i][0]
-        store.write_chunk(phase, key, rows)
-        out[key] = rows
-        if progress is not None:
-            progress.update(r["status"] for r in rows)
-        if on_chunk is not None:
-            on_chunk(phase, key, rows)
+    with _InterruptLatch() as latch:
+        for i, rows in executor.map_unordered(evaluate_units, [(sj, u) for _, u in todo]):
+            key = todo[i][0]
+            store.write_chunk(phase, key, rows)
+            out[key] = rows
+            if progress is not None:
+                progress.update(r["status"] for r in rows)
+            if on_chunk is not None:
+                on_chunk(phase, key, rows)
+            latch.check()
+        latch.check()  # a Ctrl-C during the last chunk still ends the study as interrupted
     return out
+
+
+class _InterruptLatch:
+    """Ctrl-C raises KeyboardInterrupt as usual and is also remembered (main thread only).
+
+    Python swallows an exception raised where it cannot propagate (a garbage
+    collector callback, such as distributed's, or a ``__del__``: "Exception
+    ignored in ..."); a Ctrl-C that lands there would be lost and the study
+    would run to its end.  :meth:`check`, after each stored chunk, raises it
+    again.
+    """
+
+    def __enter__(self):
+        import signal
+
+        self.hit = False
+        try:
+            self.old = signal.signal(signal.SIGINT, self._handler)
+        except ValueError:  # not the main thread: nothing to latch
+            self.old = None
+        return self
+
+    def _handler(self, signum, frame):
+        self.hit = True
+        raise KeyboardInterrupt
+
+    def check(self) -> None:
+        if self.hit:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
 
 
 # ---- the study -------------------------------------------------------------
