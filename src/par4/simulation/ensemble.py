@@ -228,8 +228,17 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
         for lo, hi in bounds:
             kernel(*args, lo, hi, metrics, info, samples, codes)
     else:
-        with ThreadPoolExecutor(max_workers=nt) as pool:  # the kernel releases the GIL
-            list(pool.map(lambda lh: kernel(*args, lh[0], lh[1], metrics, info, samples, codes), bounds))
+        pool = ThreadPoolExecutor(max_workers=nt)  # the kernel releases the GIL
+        try:
+
+            def chunk_run(lo: int, hi: int) -> None:
+                kernel(*args, lo, hi, metrics, info, samples, codes)
+
+            futures = [pool.submit(chunk_run, lo, hi) for lo, hi in bounds]
+            for f in futures:
+                f.result()
+        finally:  # on Ctrl-C the chunks running finish, the others never start
+            pool.shutdown(wait=True, cancel_futures=True)
     return [finish(p, None, None, samples[b], codes[b], metrics[b], info[b]) for b, p in enumerate(prepared)]
 
 

@@ -303,7 +303,7 @@ def lockstep_for(law, distribution=None):
     g["accumulate_metrics"] = njit(cache=True, error_model="numpy", inline="always")(
         _with_globals(am, vars(_loop_module), f"{am.__name__}__{tag}_ls")
     )
-    lanes = {"cache": True, "error_model": "numpy", "_nrt": False, **_lockstep_module.noalias_option()}
+    lanes = _lockstep_module.LANE_OPTIONS
     for fn in _lockstep_module.LOCKSTEP_FUNCTIONS:
         copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
         opts = {"cache": True, "error_model": "numpy", "nogil": True} if fn.__name__ == "lockstep_chunk" else lanes

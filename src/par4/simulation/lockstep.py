@@ -44,6 +44,8 @@ __all__ = [
     "lockstep_body",
     "lockstep_chunk",
     "noalias_option",
+    "stop_lanes",
+    "LANE_OPTIONS",
     "LOCKSTEP_FUNCTIONS",
 ]
 
@@ -74,10 +76,10 @@ def noalias_option() -> dict:
 #: How the loops over the samples compile: no reference counting, arrays that do not overlap.  They
 #: are called, not inlined: a call serves a whole chunk of samples, and the law-independent ones
 #: compile once for every controller.
-_LANES = {"cache": True, "error_model": "numpy", "_nrt": False, **noalias_option()}
+LANE_OPTIONS = {"cache": True, "error_model": "numpy", "_nrt": False, **noalias_option()}
 
 
-@njit(**_LANES)
+@njit(**LANE_OPTIONS)
 def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L):
     """The model terms of :func:`par4.model.terms.checked_model_terms` for L samples; code[b] 0 or a stop.
 
@@ -173,7 +175,7 @@ def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L):
                 C[row, col, b] = cs[4, b] * C[row, col, b]
 
 
-@njit(**_LANES)
+@njit(**LANE_OPTIONS)
 def lane_accel(J, M, C, V, tau, rhs, acc, L):
     """X'' = M^-1 (J_m^T tau - C X') (eq 14) for L samples, as :func:`par4.model.terms.plate_acceleration`."""
     m = J.shape[0]
@@ -200,6 +202,22 @@ def lane_accel(J, M, C, V, tau, rhs, acc, L):
             rhs[1, b],
             rhs[2, b],
         )
+
+
+@njit(**LANE_OPTIONS)
+def stop_lanes(live, code, arm, val, kept, t, X, samples, codes, info, L):
+    """Stop each running sample whose code is not 0 (``kept`` samples; info: t, X, arm, value); returns how many run."""
+    running = 0
+    for b in range(L):
+        if live[b] != 0 and code[b] != 0:
+            live[b] = 0
+            samples[b] = kept
+            codes[b] = code[b]
+            info[0, b] = t
+            info[1, b], info[2, b], info[3, b] = X[0, b], X[1, b], X[2, b]
+            info[4, b], info[5, b] = arm[b], val[b]
+        running += live[b]
+    return running
 
 
 def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L):
@@ -235,17 +253,7 @@ def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metr
         t = k * dt
         row = 2 * k
         lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
-        running = 0
-        for b in range(L):
-            if live[b] != 0 and code[b] != 0:
-                live[b] = 0
-                samples[b] = k
-                codes[b] = code[b]
-                info[0, b] = t
-                info[1, b], info[2, b], info[3, b] = X[0, b], X[1, b], X[2, b]
-                info[4, b], info[5, b] = arm[b], val[b]
-            running += live[b]
-        if running == 0:
+        if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
         if hold == 0 or k % hold == 0:
             lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L)
@@ -274,14 +282,7 @@ def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metr
                     Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
                     Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
             lane_terms(geo, cs, Xs, Vs, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
-            for b in range(L):
-                if live[b] != 0 and code[b] != 0:
-                    live[b] = 0
-                    samples[b] = k + 1
-                    codes[b] = code[b]
-                    info[0, b] = t + h
-                    info[1, b], info[2, b], info[3, b] = Xs[0, b], Xs[1, b], Xs[2, b]
-                    info[4, b], info[5, b] = arm[b], val[b]
+            stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
             if hold == 0:
                 lane_command(
                     cs, g, sat, t + h, Xs, Vs, refs, ri, row + (1 if s < 3 else 2), J, M, C, F, tau_cmd, tau, L
