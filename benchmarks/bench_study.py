@@ -67,7 +67,7 @@ def end_to_end(samples: int, tmp: Path) -> tuple[float, float]:
     return t_run, t_rep
 
 
-def overhead(runs: int, tmp: Path, reps: int = 2) -> dict:
+def overhead(runs: int, tmp: Path, reps: int = 3) -> dict:
     from par4.studies import load, run_study
 
     best = {}
@@ -103,7 +103,7 @@ def main():
         n = a.overhead_runs
         b = overhead(n, tmp)
         floor = n * per / cores
-        print(f"{n} runs, best of 2, cluster or pool start included:")
+        print(f"{n} runs, best of 3 (interleaved), cluster or pool start included:")
         print(f"  plain process pool  {b['processes']:8.2f} s")
         print(f"  Dask local cluster  {b['dask']:8.2f} s   overhead {100 * (b['dask'] / b['processes'] - 1):+.1f} % "
               f"(target <= 10 %)")

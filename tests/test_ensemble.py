@@ -243,7 +243,7 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
         jqn, rat, wv, wi = np.empty((m, L)), np.empty((m, L)), np.empty(L), np.empty(L)
         code, arm, val = np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)
-        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
+        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, (0,) * m, L)
         codes = set()
         for b in range(L):
             q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))

@@ -222,17 +222,18 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
     kernel = lockstep_for(p0.law, p0.distribution)
     table = np.ascontiguousarray(np.stack(refs))
     args = (geo, consts, g, sat, s0.dt, s0.n_steps, hold, table, ref_index, X0, V0)
+    arms = (0,) * m  # its length specialises the compiled kernel (lockstep.lane_mass_coriolis)
     bounds = [(lo, min(B, lo + chunk)) for lo in range(0, B, chunk)]
-    kernel(*args, 0, 0, metrics, info, samples, codes)  # no sample: compiles or loads it once, before the threads
+    kernel(*args, 0, 0, metrics, info, samples, codes, arms)  # no sample: compiles or loads it once, before the threads
     if nt == 1 or len(bounds) == 1:
         for lo, hi in bounds:
-            kernel(*args, lo, hi, metrics, info, samples, codes)
+            kernel(*args, lo, hi, metrics, info, samples, codes, arms)
     else:
         pool = ThreadPoolExecutor(max_workers=nt)  # the kernel releases the GIL
         try:
 
             def chunk_run(lo: int, hi: int) -> None:
-                kernel(*args, lo, hi, metrics, info, samples, codes)
+                kernel(*args, lo, hi, metrics, info, samples, codes, arms)
 
             futures = [pool.submit(chunk_run, lo, hi) for lo, hi in bounds]
             for f in futures:

@@ -40,6 +40,7 @@ from par4.simulation.loop import accumulate_metrics
 __all__ = [
     "lane_terms",
     "lane_accel",
+    "lane_mass_coriolis",
     "lane_command",
     "lockstep_body",
     "lockstep_chunk",
@@ -80,7 +81,7 @@ LANE_OPTIONS = {"cache": True, "error_model": "numpy", "_nrt": False, **noalias_
 
 
 @njit(**LANE_OPTIONS)
-def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L):
+def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L):
     """The model terms of :func:`par4.model.terms.checked_model_terms` for L samples; code[b] 0 or a stop.
 
     geo (m, 6, L) and cs (11, L) are the samples' robots (the loop's consts and 1 / (l_A l_B)); X, V (3, L); J, Jd
@@ -159,20 +160,57 @@ def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L):
         code[b] = 1 if fast else code[b]
         arm[b] = -1.0 if fast else arm[b]
         val[b] = sp if fast else val[b]
-    # M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15), summed over the arms in order
-    # (no name of the arm loop is reused below: a value live after a loop keeps LLVM from vectorising it)
-    for row in range(3):
-        for col in range(3):
-            for b in range(L):
-                M[row, col, b] = 0.0
-                C[row, col, b] = 0.0
-            for i in range(m):
-                for b in range(L):
-                    M[row, col, b] += J[i, row, b] * J[i, col, b]
-                    C[row, col, b] += J[i, row, b] * Jd[i, col, b]
-            for b in range(L):
-                M[row, col, b] = cs[4, b] * M[row, col, b] + (cs[5, b] if row == col else 0.0)
-                C[row, col, b] = cs[4, b] * C[row, col, b]
+    lane_mass_coriolis(J, Jd, cs, M, C, arms, L)
+
+
+@njit(**LANE_OPTIONS)
+def lane_mass_coriolis(J, Jd, cs, M, C, arms, L):
+    """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15) for L samples, as ``terms.mass_coriolis``.
+
+    ``arms`` is a tuple with one entry per arm: its length is a constant of
+    the compiled code, so LLVM unrolls the sum over the arms and vectorises
+    the loop over the samples with the 15 sums in registers (a runtime arm
+    count leaves the sums in memory, three times slower).  Each sum starts at
+    0 and adds the arms in order, the single run's arithmetic; M is symmetric
+    there too (J_ir J_ic = J_ic J_ir exactly).
+    """
+    for b in range(L):
+        m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+        c00 = c01 = c02 = c10 = c11 = c12 = c20 = c21 = c22 = 0.0
+        for i in range(len(arms)):
+            j0, j1, j2 = J[i, 0, b], J[i, 1, b], J[i, 2, b]
+            d0, d1, d2 = Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b]
+            m00 += j0 * j0
+            m01 += j0 * j1
+            m02 += j0 * j2
+            m11 += j1 * j1
+            m12 += j1 * j2
+            m22 += j2 * j2
+            c00 += j0 * d0
+            c01 += j0 * d1
+            c02 += j0 * d2
+            c10 += j1 * d0
+            c11 += j1 * d1
+            c12 += j1 * d2
+            c20 += j2 * d0
+            c21 += j2 * d1
+            c22 += j2 * d2
+        inertia, mass = cs[4, b], cs[5, b]
+        M[0, 0, b] = inertia * m00 + mass
+        M[1, 1, b] = inertia * m11 + mass
+        M[2, 2, b] = inertia * m22 + mass
+        M[0, 1, b] = M[1, 0, b] = inertia * m01 + 0.0
+        M[0, 2, b] = M[2, 0, b] = inertia * m02 + 0.0
+        M[1, 2, b] = M[2, 1, b] = inertia * m12 + 0.0
+        C[0, 0, b] = inertia * c00
+        C[0, 1, b] = inertia * c01
+        C[0, 2, b] = inertia * c02
+        C[1, 0, b] = inertia * c10
+        C[1, 1, b] = inertia * c11
+        C[1, 2, b] = inertia * c12
+        C[2, 0, b] = inertia * c20
+        C[2, 1, b] = inertia * c21
+        C[2, 2, b] = inertia * c22
 
 
 @njit(**LANE_OPTIONS)
@@ -240,7 +278,9 @@ def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L
         saturate_torques(sat[b], cs[6, b], tau_cmd[:, b], tau[:, b])
 
 
-def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metrics, prev, info, samples, codes, L):
+def lockstep_body(
+    work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metrics, prev, info, samples, codes, arms, L
+):
     """n + 1 samples of L lanes in lockstep, on preallocated buffers; returns the number of steps taken.
 
     ``live`` (L,) is 1 for a running sample; a stop sets it to 0 and writes
@@ -252,7 +292,7 @@ def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metr
     while k <= n:
         t = k * dt
         row = 2 * k
-        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
+        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L)
         if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
         if hold == 0 or k % hold == 0:
@@ -281,7 +321,7 @@ def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metr
                 for b in range(L):
                     Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
                     Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
-            lane_terms(geo, cs, Xs, Vs, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, L)
+            lane_terms(geo, cs, Xs, Vs, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L)
             stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
             if hold == 0:
                 lane_command(
@@ -302,14 +342,15 @@ def lockstep_body(work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metr
     return k
 
 
-def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, metrics, info, samples, codes):
+def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, metrics, info, samples, codes, arms):
     """Samples lo..hi - 1 in lockstep; sample-major inputs and outputs (rows lo..hi - 1 written).
 
     geo (B, m, 6), consts (B, 10), g (B, k, 3), sat (B,), refs (R, rows, 9)
     and ri (B,) the sample's table; X0, V0 (B, 3).  metrics (B, N_METRICS + 2m),
     info (B, 6), samples and codes (B,) receive each sample's figures and stop.
-    Compiled without the GIL: :mod:`par4.simulation.ensemble` runs chunks on
-    threads.
+    ``arms`` is a tuple of one entry per arm (its length specialises the
+    compiled kernel: :func:`lane_mass_coriolis`).  Compiled without the GIL:
+    :mod:`par4.simulation.ensemble` runs chunks on threads.
     """
     m = geo.shape[1]
     nm = metrics.shape[1]
@@ -360,7 +401,9 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     inf = np.zeros((6, L))
     smp = np.zeros(L, dtype=np.int64)
     cod = np.zeros(L, dtype=np.int64)
-    lockstep_body(work, gs, cs, gg, sat[lo:hi], dt, n, hold, refs, ri[lo:hi], X, V, live, met, prev, inf, smp, cod, L)
+    lockstep_body(
+        work, gs, cs, gg, sat[lo:hi], dt, n, hold, refs, ri[lo:hi], X, V, live, met, prev, inf, smp, cod, arms, L
+    )
     for b in range(L):
         for j in range(nm):
             metrics[lo + b, j] = met[j, b]

@@ -217,11 +217,19 @@ def _spec_from_json(spec_json: str) -> StudySpec:
 # ---- chunks ----------------------------------------------------------------
 
 
+#: Fewest samples a task gets by default: the lockstep kernel's chunk (a task's runs of one law step
+#: together, and a smaller group vectorises less), and few enough tasks that the scheduler's cost per
+#: task (a few ms on Dask) stays far below the task's.
+MIN_CHUNK = 64
+#: Most samples a task gets by default (progress and Ctrl-C act between tasks).
+MAX_CHUNK = 256
+
+
 def default_chunk(spec: StudySpec, n_items: int) -> int:
-    """Samples per task: the spec's ``chunk_size``, else about 64 tasks of at most 100 samples."""
+    """Samples per task: the spec's ``chunk_size``, else about 64 tasks of 64 to 256 samples."""
     if spec.chunk_size:
         return spec.chunk_size
-    return max(1, min(100, math.ceil(n_items / 64)))
+    return max(MIN_CHUNK, min(MAX_CHUNK, math.ceil(n_items / 64)))
 
 
 def plan_chunks(spec: StudySpec, done: set | None = None) -> list[tuple[str, list]]:
