@@ -66,7 +66,7 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, L):
+def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, L):
     """The model terms of L samples, samples innermost (the lockstep layout), no checks."""
     m = geo.shape[0]
     for i in range(m):
@@ -80,18 +80,33 @@ def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, L):
                                                      V[2, b], cq, sq)
             J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
             Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b] = d0, d1, d2
-    for rr in range(3):
-        for cc in range(3):
-            for b in range(L):
-                M[rr, cc, b] = 0.0
-                C[rr, cc, b] = 0.0
-            for i in range(m):
-                for b in range(L):
-                    M[rr, cc, b] += J[i, rr, b] * J[i, cc, b]
-                    C[rr, cc, b] += J[i, rr, b] * Jd[i, cc, b]
-            for b in range(L):
-                M[rr, cc, b] = I_tot * M[rr, cc, b] + (M_tot if rr == cc else 0.0)
-                C[rr, cc, b] = I_tot * C[rr, cc, b]
+    for b in range(L):  # eq (15) in registers over a compile-time arm count (as lockstep.lane_mass_coriolis)
+        m00 = m01 = m02 = m11 = m12 = m22 = 0.0
+        c00 = c01 = c02 = c10 = c11 = c12 = c20 = c21 = c22 = 0.0
+        for i in range(len(arms)):
+            j0, j1, j2, d0, d1, d2 = J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b]
+            m00 += j0 * j0
+            m01 += j0 * j1
+            m02 += j0 * j2
+            m11 += j1 * j1
+            m12 += j1 * j2
+            m22 += j2 * j2
+            c00 += j0 * d0
+            c01 += j0 * d1
+            c02 += j0 * d2
+            c10 += j1 * d0
+            c11 += j1 * d1
+            c12 += j1 * d2
+            c20 += j2 * d0
+            c21 += j2 * d1
+            c22 += j2 * d2
+        M[0, 0, b], M[1, 1, b], M[2, 2, b] = I_tot * m00 + M_tot, I_tot * m11 + M_tot, I_tot * m22 + M_tot
+        M[0, 1, b] = M[1, 0, b] = I_tot * m01
+        M[0, 2, b] = M[2, 0, b] = I_tot * m02
+        M[1, 2, b] = M[2, 1, b] = I_tot * m12
+        C[0, 0, b], C[0, 1, b], C[0, 2, b] = I_tot * c00, I_tot * c01, I_tot * c02
+        C[1, 0, b], C[1, 1, b], C[1, 2, b] = I_tot * c10, I_tot * c11, I_tot * c12
+        C[2, 0, b], C[2, 1, b], C[2, 2, b] = I_tot * c20, I_tot * c21, I_tot * c22
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -111,7 +126,7 @@ def _soa_accel(J, M, C, V, tau, acc, L):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
+def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms):
     """The lockstep floor: the same closed loop for the samples X0 (3, L) in the lockstep layout.
 
     Model terms with the samples innermost, APD or ANPD, eq (18), clipping and
@@ -133,7 +148,7 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
         xr, zr = amp * math.sin(th), cz
         vr = amp * w * math.cos(th)
         ar = -amp * w * w * math.sin(th)
-        _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, L)
+        _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, L)
         for b in range(L):
             e0, e1, e2 = xr - X[0, b], 0.0 - X[1, b], zr - X[2, b]
             d0, d1, d2 = vr - V[0, b], -V[1, b], -V[2, b]
@@ -173,7 +188,7 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
                 for b in range(L):
                     Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
                     Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
-            _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, J, Jd, M, C, L)
+            _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, J, Jd, M, C, arms, L)
             _soa_accel(J, M, C, Vs, tau, acc, L)
             for r in range(3):
                 for b in range(L):
@@ -191,7 +206,7 @@ def floor_lockstep_threads(fargs, n, X0, tail, chunk, threads):
     parts = [np.ascontiguousarray(X0[lo : lo + chunk].T) for lo in range(0, len(X0), chunk)]
     zeros = [np.zeros_like(p) for p in parts]
     with ThreadPoolExecutor(threads) as pool:
-        list(pool.map(lambda pv: floor_lockstep(*fargs, n, pv[0], pv[1], *tail), zip(parts, zeros)))
+        list(pool.map(lambda pv: floor_lockstep(*fargs, n, pv[0], pv[1], *tail, (0,) * fargs[0].shape[0]), zip(parts, zeros)))
 
 
 def best_of(f, repeat):
@@ -250,7 +265,7 @@ def main():
             X0 = np.array(starts(B))
             V0 = np.zeros((B, 3))
             out = np.zeros(B, dtype=np.int64)
-            floor_lockstep(*fargs, 2, X0[:1].T.copy(), V0[:1].T.copy(), *tail)
+            floor_lockstep(*fargs, 2, X0[:1].T.copy(), V0[:1].T.copy(), *tail, (0,) * fargs[0].shape[0])
             for threads in (1, 2):
                 ls_chunk = min(LOCKSTEP_CHUNK, max(4, -(-B // threads)))
                 t_l, c_l = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads,

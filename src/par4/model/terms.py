@@ -19,6 +19,10 @@ import math
 import numpy as np
 from numba import njit
 
+from par4.compiling import install as _install_compile_fixes
+
+_install_compile_fixes()  # before anything here compiles (par4.compiling: numba's inliner, faster)
+
 __all__ = [
     "SINGULAR_JQ",
     "NONFINITE",
