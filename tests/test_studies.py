@@ -384,6 +384,36 @@ def test_tune_resume_after_an_interrupt_equals_an_uninterrupted_campaign(tmp_pat
             == json.loads((tmp_path / "full" / "best" / "best.json").read_text()))
 
 
+def test_tune_evaluate_resumed_under_another_chunk_size_neither_redoes_nor_skips_a_sample(tmp_path, monkeypatch):
+    """A study interrupted in its evaluate phase and resumed by a par4 whose default chunk size differs."""
+    import par4.studies.runner as runner
+
+    spec = load_study(EXAMPLES / "tune.toml")
+    spec = replace(spec, controllers=("apd",),
+                   scenario={**spec.scenario, "simulation": {**spec.scenario["simulation"], "duration": 0.02}},
+                   tune={**spec.tune, "trials": 2, "ensemble": 1, "evaluate": 7, "batch": 2, "sampler": "tpe",
+                         "space": {"apd": spec.tune["space"]["apd"]}})
+    full = load(run_study(spec, tmp_path / "full", executor="inline"))
+    monkeypatch.setattr(runner, "MIN_CHUNK", 2)
+    monkeypatch.setattr(runner, "MAX_CHUNK", 2)
+
+    def stop(phase, key, rows):
+        if phase == "evaluate":
+            raise KeyboardInterrupt  # after the first evaluate chunk (samples 0-1) is stored
+
+    with pytest.raises(StudyInterrupted):
+        run_study(spec, tmp_path / "cut", executor="inline", on_chunk=stop)
+    monkeypatch.setattr(runner, "MIN_CHUNK", 3)
+    monkeypatch.setattr(runner, "MAX_CHUNK", 3)
+    ran = []
+    run_study(spec, tmp_path / "cut", executor="inline", resume=True,
+              on_chunk=lambda p, k, rows: ran.extend(r["sample_id"] for r in rows if p == "evaluate"))
+    assert sorted(ran) == [2, 3, 4, 5, 6]  # the stored samples 0-1 are not run again
+    cut = load(tmp_path / "cut")
+    assert sorted(cut[cut.phase == "evaluate"].sample_id) == list(range(7))  # none twice, none missing
+    frames_equal(cut, full)
+
+
 def test_progress_plain_lines_and_quiet():
     s = StringIO()
     p = Progress(10, label="x", stream=s, interval=0.0)

@@ -191,9 +191,8 @@ def run_tune(
     n_ctrl, T, E = len(spec.controllers), tune["trials"], tune["ensemble"]
     total = n_ctrl * T * E + n_ctrl * tune["evaluate"]
     done_keys = store.done("tune")
-    ev_chunks = _evaluate_chunks(spec, {}) if tune["evaluate"] else []
-    ev_done = store.done("evaluate")
-    already = len(done_keys) * E + sum(len(u) for k, u in ev_chunks if k in ev_done)
+    ev_done = _evaluate_done(store, spec) if tune["evaluate"] else set()
+    already = len(done_keys) * E + len(ev_done) * n_ctrl
     progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
     ex = None
 
@@ -254,15 +253,15 @@ def run_tune(
             )
         )
         if tune["evaluate"]:
-            ev_chunks = _evaluate_chunks(spec, {k: v[1] for k, v in best.items()})
-            if any(k not in store.done("evaluate") for k, _ in ev_chunks):
+            ev_chunks = _evaluate_chunks(spec, {k: v[1] for k, v in best.items()}, _evaluate_done(store, spec))
+            if ev_chunks:
                 run_chunks(executor_(), store, spec, "evaluate", ev_chunks, progress, on_chunk)
     except KeyboardInterrupt:
         progress.close()
         if ex is not None:
             ex.close()
             ex = None
-        stored = len(store.done("tune")) * E + len(store.done("evaluate"))
+        stored = len(store.done("tune")) * E + len(_evaluate_done(store, spec)) * n_ctrl
         raise StudyInterrupted(stored, total, store.dir) from None
     finally:
         if ex is not None:
@@ -276,17 +275,34 @@ def _set_attr(storage, study, number, key, value):
     storage.set_trial_user_attr(trial_id, key, value)
 
 
-def _evaluate_chunks(spec, best_params: dict) -> list:
+def _evaluate_done(store, spec) -> set[int]:
+    """Sample ids of the evaluate phase whose rows are stored for every controller."""
+    df = store.read_phase("evaluate")
+    if not len(df):
+        return set()
+    n = df.groupby("sample_id").size()
+    return {int(s) for s, k in n.items() if k >= len(spec.controllers)}
+
+
+def _evaluate_chunks(spec, best_params: dict, done: set[int] | frozenset = frozenset()) -> list:
+    """The evaluate phase's chunks of the sample ids not ``done``; a chunk's key names its first sample id.
+
+    Cut from the ids still missing (as :func:`par4.studies.runner.plan_chunks`
+    does), so a study resumed under another chunk size neither redoes nor
+    skips a sample.
+    """
     from par4.studies.runner import default_chunk
 
     n = spec.tune["evaluate"]
     size = default_chunk(spec, n)
+    ids = [sid for sid in range(n) if sid not in done]
     out = []
-    for k in range(0, n, size):
+    for k in range(0, len(ids), size):
+        part = ids[k : k + size]
         units = [
             ("evaluate", 0, sid, label, -1, _params_to_gains(best_params.get(label, {})))
-            for sid in range(k, min(n, k + size))
+            for sid in part
             for label in spec.controllers
         ]
-        out.append((f"{k // size:06d}", units))
+        out.append((f"{part[0]:06d}", units))
     return out
