@@ -414,6 +414,20 @@ def test_tune_evaluate_resumed_under_another_chunk_size_neither_redoes_nor_skips
     frames_equal(cut, full)
 
 
+def test_default_chunks_hold_a_lockstep_chunk_and_give_every_worker_tasks():
+    from par4.studies.runner import TASKS_PER_WORKER, default_chunk
+
+    spec = replace(parse_study(small_ensemble(samples=3, duration=0.02)), chunk_size=None)
+    assert default_chunk(spec, 1000) == 64 and default_chunk(spec, 10_000) == 157 and default_chunk(spec, 10**6) == 256
+    assert default_chunk(spec, 1000, workers=2) == 64  # 16 tasks: 8 a worker
+    assert default_chunk(spec, 100, workers=2) == 13  # 8 tasks of 13, not 2 of 64
+    assert default_chunk(spec, 1000, workers=32) == 8  # 125 tasks: about 4 a worker
+    assert default_chunk(spec, 10, workers=32) == 4  # never below the lockstep kernel's smallest group
+    for n, w in ((100, 2), (1000, 32), (5000, 8), (777, 5)):
+        assert -(-n // default_chunk(spec, n, workers=w)) >= (TASKS_PER_WORKER - 1) * w
+    assert default_chunk(replace(spec, chunk_size=7), 1000, workers=32) == 7  # the spec's own size wins
+
+
 def test_progress_plain_lines_and_quiet():
     s = StringIO()
     p = Progress(10, label="x", stream=s, interval=0.0)

@@ -15,13 +15,17 @@ of a cold compilation on two things that do not depend on the code inlined:
   ``InlineWorker.inline_function`` compiles the callee's bytecode to IR
   again for each site (the model terms are inlined at three sites, the law
   at up to five).  :func:`install` keeps the IR of each (function, compiler
-  flags) pair for the next site; ``inline_ir`` copies it before it changes
-  anything, as it always did.
+  flags) pair for the next site, until the outermost compilation under
+  way ends (numba's ``numba:compile`` events): a later compilation builds
+  the IR afresh and reads the globals afresh, as numba does, and nothing
+  is held between compilations.  ``inline_ir`` copies the IR before it
+  changes anything, as it always did; the cache is installed only where
+  numba's source shows that copy.
 
 The compiled code is the same (the tests hold every kernel bit for bit to
 the interpreted engine and to each other); only the compiler's own work
-shrinks: a cold ``par4 simulate`` 13.1 s -> 9.8 s on this machine
-(``docs/performance.md``).  Each fix is applied only if numba's function has
+shrinks: a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
+interleaved, in ``docs/performance.md``).  Each fix is applied only if numba's function has
 exactly the source par4 knows (that of numba 0.68); with a numba whose source
 differs, par4 compiles the same kernels as slowly as before.
 :mod:`par4.model.terms` installs them when it is imported, before anything
@@ -30,11 +34,9 @@ compiles.
 
 from __future__ import annotations
 
-import copy
 import inspect
 import os
 import textwrap
-from collections import OrderedDict
 
 __all__ = ["install", "installed"]
 
@@ -52,8 +54,8 @@ return self.inline_ir(caller_ir, block, i, callee_ir, freevars,
 arg_typs=arg_typs)
 """
 
-#: Untyped IR kept per (function, flags, target): enough for the callees of the kernels compiled at a time.
-_IR_CACHE_SIZE = 256
+#: The statement of ``inline_ir`` the IR cache relies on: the callee's IR is copied before it is changed.
+_COPIES_ITS_INPUT = "callee_ir = copy_ir(callee_ir)"
 
 _installed: list[str] = []
 
@@ -76,16 +78,20 @@ def install() -> tuple[str, ...]:
         return installed()
     worker = icc.InlineWorker
     try:
-        src = textwrap.dedent(inspect.getsource(worker.inline_ir))
+        lines, first = inspect.getsourcelines(worker.inline_ir)
+        src = textwrap.dedent("".join(lines))
     except (OSError, TypeError):  # pragma: no cover - no source (frozen numba)
-        src = ""
+        src, first = "", 1
+    copies_input = _COPIES_ITS_INPUT in src
     if _BLOCKWISE_COPY in src:
         namespace: dict = {}
-        code = compile(src.replace(_BLOCKWISE_COPY, _ONE_COPY), icc.__file__, "exec")
+        # the same number of lines, placed at numba's own line numbers (tracebacks and getsource read right)
+        fixed = "\n" * (first - 1) + src.replace(_BLOCKWISE_COPY, _ONE_COPY + "\n\n")
+        code = compile(fixed, icc.__file__, "exec")
         exec(code, vars(icc), namespace)  # noqa: S102 - numba's own function, one statement changed
         worker.inline_ir = namespace["inline_ir"]  # type: ignore[method-assign]
         _installed.append("one_copy")
-    if _body(worker.inline_function) == _INLINE_FUNCTION_BODY:
+    if copies_input and _body(worker.inline_function) == _INLINE_FUNCTION_BODY and _clear_after_compiling():
         worker.inline_function = _caching_inline_function  # type: ignore[method-assign]
         _installed.append("ir_cache")
     return installed()
@@ -109,20 +115,39 @@ def _body(f) -> str:
     return "\n".join(body) + "\n"
 
 
-_ir_cache: OrderedDict = OrderedDict()
+#: (function, flags, pipeline) -> the callee's untyped IR, for the compilation under way.
+_ir_cache: dict = {}
 
 
 def _caching_inline_function(self, caller_ir, block, i, function, arg_typs=None):
-    """numba's ``InlineWorker.inline_function``, the callee's untyped IR computed once per function and flags."""
-    key = (function, self.flags.get_mangle_string(), id(self.targetctx), self._compiler_pipeline)
+    """numba's ``InlineWorker.inline_function``, the callee's untyped IR computed once per function in a compilation."""
+    self.flags.enable_ssa = False  # what run_untyped_passes sets anyway (so the first site's key is the others')
+    key = (function, self.flags.get_mangle_string(), self._compiler_pipeline)
     callee_ir = _ir_cache.get(key)
     if callee_ir is None:
-        callee_ir = self.run_untyped_passes(function)
-        _ir_cache[key] = callee_ir
-        if len(_ir_cache) > _IR_CACHE_SIZE:
-            _ir_cache.popitem(last=False)
-    else:
-        _ir_cache.move_to_end(key)
-    # inline_ir copies the callee's IR before it changes anything
+        callee_ir = _ir_cache[key] = self.run_untyped_passes(function)
+    # inline_ir copies the callee's IR before it changes anything (checked by install)
     freevars = function.__code__.co_freevars
-    return self.inline_ir(caller_ir, block, i, copy.copy(callee_ir), freevars, arg_typs=arg_typs)
+    return self.inline_ir(caller_ir, block, i, callee_ir, freevars, arg_typs=arg_typs)
+
+
+def _clear_after_compiling() -> bool:
+    """Empty the IR cache when the outermost compilation under way ends; False where numba has no such events."""
+    try:
+        from numba.core import event
+    except ImportError:  # pragma: no cover
+        return False
+
+    class _ClearWhenDone(event.Listener):
+        depth = 0
+
+        def on_start(self, ev):
+            self.depth += 1
+
+        def on_end(self, ev):
+            self.depth = max(0, self.depth - 1)
+            if self.depth == 0:
+                _ir_cache.clear()
+
+    event.register("numba:compile", _ClearWhenDone())
+    return True

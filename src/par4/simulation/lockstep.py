@@ -353,6 +353,8 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     :mod:`par4.simulation.ensemble` runs chunks on threads.
     """
     m = geo.shape[1]
+    if len(arms) != m:
+        raise ValueError("arms: one entry per arm of the robot")
     nm = metrics.shape[1]
     L = hi - lo
     gs = np.empty((m, 6, L))

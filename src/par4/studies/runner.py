@@ -4,10 +4,12 @@
 >>> run_study("examples/studies/ensemble.toml", "out/", samples=20)   # doctest: +SKIP
 >>> load("out/").groupby("controller").rmse.median()                 # doctest: +SKIP
 
-The study is cut into chunks of samples, from the spec and what is already
-stored (never from the number of workers); each chunk's runs go to a worker
-as one task, and its rows are written to the Parquet dataset as soon as it
-finishes.  Every run is
+The study is cut into chunks of samples, from the spec, what is already
+stored and the number of workers (enough tasks for every worker, as few as
+that allows); each chunk's runs go to a worker as one task, and its rows are
+written to the Parquet dataset as soon as it finishes.  The chunking never
+changes a row: a run's arithmetic is the same alone or in the lockstep
+ensemble.  Every run is
 a pure function of the spec and its sample id (its draws come from
 ``SeedSequence(seed, spawn_key=(stream, sample_id))``), so the rows are
 bit-identical whatever the cluster's shape, the order the chunks finish in,
@@ -217,33 +219,47 @@ def _spec_from_json(spec_json: str) -> StudySpec:
 # ---- chunks ----------------------------------------------------------------
 
 
-#: Fewest samples a task gets by default: the lockstep kernel's chunk (a task's runs of one law step
-#: together, and a smaller group vectorises less), and few enough tasks that the scheduler's cost per
-#: task (a few ms on Dask) stays far below the task's.
+#: Samples a task gets by default when the workers allow it: the lockstep kernel's chunk (a task's runs of
+#: one law step together, and a smaller group vectorises less), and few enough tasks that the scheduler's
+#: cost per task (a few ms on Dask) stays far below the task's.
 MIN_CHUNK = 64
 #: Most samples a task gets by default (progress and Ctrl-C act between tasks).
 MAX_CHUNK = 256
+#: Tasks each worker gets at least, where the study is large enough (the last ones balance the load).
+TASKS_PER_WORKER = 4
+#: Fewest samples a task gets: the lockstep ensemble's smallest group.
+SMALLEST_CHUNK = 4
 
 
-def default_chunk(spec: StudySpec, n_items: int) -> int:
-    """Samples per task: the spec's ``chunk_size``, else about 64 tasks of 64 to 256 samples."""
+def default_chunk(spec: StudySpec, n_items: int, workers: int | None = None) -> int:
+    """Samples per task: the spec's ``chunk_size``, else about 64 tasks of 64 to 256 samples.
+
+    With ``workers`` given, a task gets fewer samples (down to
+    :data:`SMALLEST_CHUNK`) where that is needed for every worker to get
+    about :data:`TASKS_PER_WORKER` tasks: 100 samples on 2 workers are 8
+    tasks of 13, 1,000 samples on 32 workers 125 tasks of 8.
+    """
     if spec.chunk_size:
         return spec.chunk_size
-    return max(MIN_CHUNK, min(MAX_CHUNK, math.ceil(n_items / 64)))
+    size = max(MIN_CHUNK, min(MAX_CHUNK, math.ceil(n_items / 64)))
+    if workers:
+        size = min(size, max(SMALLEST_CHUNK, math.ceil(n_items / (TASKS_PER_WORKER * workers))))
+    return size
 
 
-def plan_chunks(spec: StudySpec, done: set | None = None) -> list[tuple[str, list]]:
+def plan_chunks(spec: StudySpec, done: set | None = None, workers: int | None = None) -> list[tuple[str, list]]:
     """The chunks of a grid or ensemble study's runs not yet ``done``: (key, units).
 
-    Chunks are cut from the spec alone (``chunk_size``, or from the study's
-    size); ``done`` is a set of finished (cell, sample id) pairs, left out.  A
-    chunk's key names its first pair, so the chunks of a resumed or grown
-    study never collide with the stored ones.
+    Chunks are cut from the spec (``chunk_size``, or from the study's size
+    and the number of ``workers``: :func:`default_chunk`); ``done`` is a set
+    of finished (cell, sample id) pairs, left out.  A chunk's key names its
+    first pair, so the chunks of a resumed or grown study never collide with
+    the stored ones, whatever the chunk size then and now.
     """
     phase = "grid" if spec.kind == "grid" else "ensemble"
     done = done or set()
     n_cells = len(spec.grid_cells())
-    size = default_chunk(spec, n_cells * spec.samples)
+    size = default_chunk(spec, n_cells * spec.samples, workers)
     pairs = [(ci, sid) for ci in range(n_cells) for sid in range(spec.samples) if (ci, sid) not in done]
     out = []
     for k in range(0, len(pairs), size):
@@ -312,6 +328,7 @@ class _Inline:
     """Runs each task when its result is asked for, in this process."""
 
     name = "inline"
+    workers = 1
 
     def map_unordered(self, fn, args_list):
         for i, args in enumerate(args_list):
@@ -334,6 +351,7 @@ class _Pool:
         if ctx is not None:
             _warm()
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+        self.workers = workers
         self.futures = []
 
     def map_unordered(self, fn, args_list):
@@ -365,12 +383,14 @@ class _Dask:
             except OSError as exc:
                 raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
             _check_workers(self.client, scheduler)
+            self.workers = max(1, sum(self.client.nthreads().values()))
         else:
             import multiprocessing as mp
 
             import dask
 
             n = workers or available_cores()
+            self.workers = n
             # forking is fast (workers inherit the loaded kernel) but safe only from a process whose
             # threads hold no lock a child needs: par4's own command line; spawn elsewhere
             method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"

@@ -9,7 +9,7 @@ A study is a pure function of its spec and seed.  A spec file looks like::
     samples = 100                     # ensemble size (par4 study run --samples overrides)
     controllers = ["apd", "anpd", "nanpd"]   # every controller runs on the same samples (paired)
     metrics = ["rmse", "rmse_xz", "peak_torque", "saturated_fraction"]   # what the report shows
-    chunk_size = 20                   # samples per task (default: about 64 tasks, at most 100 samples)
+    chunk_size = 20                   # samples per task (default: 64-256, fewer where the workers need tasks)
 
     [scenario]                        # the base scenario: the tables of a scenario file
     file = "base.toml"                # optional, relative to the spec; the tables below override it

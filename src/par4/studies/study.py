@@ -92,13 +92,15 @@ def run_study(
         )
     phase = "grid" if spec.kind == "grid" else "ensemble"
     total = len(spec.grid_cells()) * spec.samples * len(spec.controllers)
-    chunks = plan_chunks(spec, done_pairs(store, spec))
-    already = total - sum(len(u) for _, u in chunks)
+    done = done_pairs(store, spec)
+    pending = plan_chunks(spec, done)
+    already = total - sum(len(u) for _, u in pending)
     progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
     ex = None
     try:
-        if chunks:
+        if pending:
             ex = make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
+            chunks = plan_chunks(spec, done, ex.workers)  # enough tasks for every worker
             run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
         progress.close()

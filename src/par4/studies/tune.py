@@ -253,9 +253,11 @@ def run_tune(
             )
         )
         if tune["evaluate"]:
-            ev_chunks = _evaluate_chunks(spec, {k: v[1] for k, v in best.items()}, _evaluate_done(store, spec))
-            if ev_chunks:
-                run_chunks(executor_(), store, spec, "evaluate", ev_chunks, progress, on_chunk)
+            ev_done = _evaluate_done(store, spec)
+            if len(ev_done) < tune["evaluate"]:
+                ev = executor_()
+                ev_chunks = _evaluate_chunks(spec, {k: v[1] for k, v in best.items()}, ev_done, ev.workers)
+                run_chunks(ev, store, spec, "evaluate", ev_chunks, progress, on_chunk)
     except KeyboardInterrupt:
         progress.close()
         if ex is not None:
@@ -284,7 +286,7 @@ def _evaluate_done(store, spec) -> set[int]:
     return {int(s) for s, k in n.items() if k >= len(spec.controllers)}
 
 
-def _evaluate_chunks(spec, best_params: dict, done: set[int] | frozenset = frozenset()) -> list:
+def _evaluate_chunks(spec, best_params: dict, done: set[int] | frozenset = frozenset(), workers=None) -> list:
     """The evaluate phase's chunks of the sample ids not ``done``; a chunk's key names its first sample id.
 
     Cut from the ids still missing (as :func:`par4.studies.runner.plan_chunks`
@@ -294,7 +296,7 @@ def _evaluate_chunks(spec, best_params: dict, done: set[int] | frozenset = froze
     from par4.studies.runner import default_chunk
 
     n = spec.tune["evaluate"]
-    size = default_chunk(spec, n)
+    size = default_chunk(spec, n, workers)
     ids = [sid for sid in range(n) if sid not in done]
     out = []
     for k in range(0, len(ids), size):
