@@ -44,7 +44,17 @@ from bench_step import floor_kernel  # noqa: E402
 
 from par4.control import make_controller  # noqa: E402
 from par4.control.laws import fal_scalar  # noqa: E402
-from par4.model.terms import arm_row, closure, cofactor_solve, constants, elbows_out_cs, geometry  # noqa: E402  # noqa: E402
+from par4.model.terms import (  # noqa: E402
+    EQ15_ZERO,
+    arm_row,
+    closure,
+    cofactor_solve,
+    constants,
+    elbows_out_cs,
+    geometry,
+    mass_coriolis_add,
+    mass_coriolis_entries,
+)
 from par4.simulation.engine import (
     prepare,  # noqa: E402
     run_arrays,  # noqa: E402
@@ -81,32 +91,15 @@ def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, 
             J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
             Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b] = d0, d1, d2
     for b in range(L):  # eq (15) in registers over a compile-time arm count (as lockstep.lane_mass_coriolis)
-        m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-        c00 = c01 = c02 = c10 = c11 = c12 = c20 = c21 = c22 = 0.0
+        e = EQ15_ZERO
         for i in range(len(arms)):
-            j0, j1, j2, d0, d1, d2 = J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b]
-            m00 += j0 * j0
-            m01 += j0 * j1
-            m02 += j0 * j2
-            m11 += j1 * j1
-            m12 += j1 * j2
-            m22 += j2 * j2
-            c00 += j0 * d0
-            c01 += j0 * d1
-            c02 += j0 * d2
-            c10 += j1 * d0
-            c11 += j1 * d1
-            c12 += j1 * d2
-            c20 += j2 * d0
-            c21 += j2 * d1
-            c22 += j2 * d2
-        M[0, 0, b], M[1, 1, b], M[2, 2, b] = I_tot * m00 + M_tot, I_tot * m11 + M_tot, I_tot * m22 + M_tot
-        M[0, 1, b] = M[1, 0, b] = I_tot * m01
-        M[0, 2, b] = M[2, 0, b] = I_tot * m02
-        M[1, 2, b] = M[2, 1, b] = I_tot * m12
-        C[0, 0, b], C[0, 1, b], C[0, 2, b] = I_tot * c00, I_tot * c01, I_tot * c02
-        C[1, 0, b], C[1, 1, b], C[1, 2, b] = I_tot * c10, I_tot * c11, I_tot * c12
-        C[2, 0, b], C[2, 1, b], C[2, 2, b] = I_tot * c20, I_tot * c21, I_tot * c22
+            e = mass_coriolis_add(e, J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b])
+        e = mass_coriolis_entries(e, I_tot, M_tot)
+        M[0, 0, b], M[0, 1, b], M[0, 2, b], M[1, 1, b], M[1, 2, b], M[2, 2, b] = e[0], e[1], e[2], e[3], e[4], e[5]
+        M[1, 0, b], M[2, 0, b], M[2, 1, b] = e[1], e[2], e[4]
+        C[0, 0, b], C[0, 1, b], C[0, 2, b] = e[6], e[7], e[8]
+        C[1, 0, b], C[1, 1, b], C[1, 2, b] = e[9], e[10], e[11]
+        C[2, 0, b], C[2, 1, b], C[2, 2, b] = e[12], e[13], e[14]
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -260,3 +260,19 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
             else:
                 assert (arm[b], val[b]) == (info[0], info[1]), b
         assert codes == {0, 1, 2, 3}
+
+
+def test_the_lockstep_kernel_refuses_an_arm_count_that_is_not_the_robots():
+    from par4.control.distribution import DISTRIBUTIONS
+    from par4.simulation.engine import prepare
+    from par4.simulation.kernels import lockstep_for
+
+    p = prepare(BASE)
+    kernel = lockstep_for(p.law, DISTRIBUTIONS["pinv"])
+    m = p.geo.shape[0]
+    args = (p.geo[None], p.consts[None], p.gains[None], np.array([p.sat]), 1e-4, 2, 1, p.ref[None],
+            np.zeros(1, dtype=np.int64), p.X0[None], p.V0[None], 0, 1, np.zeros((1, 13 + 2 * m)), np.zeros((1, 6)),
+            np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+    with pytest.raises(ValueError, match="one entry per arm"):
+        kernel(*args, (0,) * (m - 1))
+    kernel(*args, (0,) * m)  # the right count runs

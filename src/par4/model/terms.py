@@ -36,6 +36,9 @@ __all__ = [
     "arm_row",
     "arm_terms",
     "mass_coriolis",
+    "mass_coriolis_add",
+    "mass_coriolis_entries",
+    "EQ15_ZERO",
     "model_terms",
     "checked_model_terms",
     "solve3",
@@ -219,19 +222,70 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
     return 0
 
 
+#: The 15 sums of eq (15) before any arm: J^T J (upper triangle: 00 01 02 11 12 22), then J^T J' (row-major).
+EQ15_ZERO = (0.0,) * 15
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def mass_coriolis_add(s, j0, j1, j2, d0, d1, d2):
+    """The sums of eq (15) (a 15-tuple, :data:`EQ15_ZERO` to start) with one arm's row of J_m (j) and J_m' (d) added."""
+    return (
+        s[0] + j0 * j0,
+        s[1] + j0 * j1,
+        s[2] + j0 * j2,
+        s[3] + j1 * j1,
+        s[4] + j1 * j2,
+        s[5] + j2 * j2,
+        s[6] + j0 * d0,
+        s[7] + j0 * d1,
+        s[8] + j0 * d2,
+        s[9] + j1 * d0,
+        s[10] + j1 * d1,
+        s[11] + j1 * d2,
+        s[12] + j2 * d0,
+        s[13] + j2 * d1,
+        s[14] + j2 * d2,
+    )
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def mass_coriolis_entries(s, I_tot, M_tot):
+    """M = M_tot I + I_tot J_m^T J_m (its upper triangle, 6) and C = I_tot J_m^T J_m' (9, row-major), eq (15).
+
+    M is symmetric exactly (J_ir J_ic = J_ic J_ir in floating point too), so
+    its lower triangle is the upper one.
+    """
+    return (
+        I_tot * s[0] + M_tot,
+        I_tot * s[1] + 0.0,
+        I_tot * s[2] + 0.0,
+        I_tot * s[3] + M_tot,
+        I_tot * s[4] + 0.0,
+        I_tot * s[5] + M_tot,
+        I_tot * s[6],
+        I_tot * s[7],
+        I_tot * s[8],
+        I_tot * s[9],
+        I_tot * s[10],
+        I_tot * s[11],
+        I_tot * s[12],
+        I_tot * s[13],
+        I_tot * s[14],
+    )
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
-    """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15)."""
-    n = J.shape[0]
-    for r in range(3):
-        for col in range(3):
-            m = 0.0
-            cc = 0.0
-            for i in range(n):
-                m += J[i, r] * J[i, col]
-                cc += J[i, r] * Jd[i, col]
-            M[r, col] = I_tot * m + (M_tot if r == col else 0.0)
-            C[r, col] = I_tot * cc
+    """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15), summed over the arms in order."""
+    s = EQ15_ZERO
+    for i in range(J.shape[0]):
+        s = mass_coriolis_add(s, J[i, 0], J[i, 1], J[i, 2], Jd[i, 0], Jd[i, 1], Jd[i, 2])
+    e = mass_coriolis_entries(s, I_tot, M_tot)
+    M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2] = e[0], e[1], e[2], e[3], e[4], e[5]
+    M[1, 0], M[2, 0], M[2, 1] = e[1], e[2], e[4]
+    C[0, 0], C[0, 1], C[0, 2] = e[6], e[7], e[8]
+    C[1, 0], C[1, 1], C[1, 2] = e[9], e[10], e[11]
+    C[2, 0], C[2, 1], C[2, 2] = e[12], e[13], e[14]
 
 
 @njit(cache=True, inline="always", error_model="numpy")

@@ -43,7 +43,7 @@ from par4.simulation.kernels import ensemble_for, lockstep_for
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
 
-__all__ = ["run_ensemble", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK", "LOCKSTEP_MIN"]
+__all__ = ["run_ensemble", "run_together", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK", "LOCKSTEP_MIN"]
 
 #: The ensemble kernels run_group can use ("auto": lockstep wherever it applies).
 KERNELS = ("auto", "lockstep", "per-sample")
@@ -295,6 +295,30 @@ def run_ensemble(
             results = [_single(p.scenario, keep_series) for _, p in members]
         for (i, _), r in zip(members, results):
             out[i] = r
+    return out
+
+
+def run_together(scenarios: list) -> list:
+    """Metrics-only runs of the scenarios that can share an ensemble kernel, on this thread; None for the others.
+
+    ``scenarios`` may hold None or exceptions (items that are not runs); they,
+    the scenarios that must run alone (:func:`ensemble_key`), all of them when
+    fewer than two could share, and all of them when the ensemble itself
+    fails, get None, for the caller to run one by one with its own words.
+    The others get :func:`run_ensemble`'s entry (a RunOutput or the exception
+    that refused the sample), bit-identical to the run alone.  The one way
+    ``par4 batch`` and the studies send a chunk's runs to the ensemble.
+    """
+    out: list = [None] * len(scenarios)
+    group = [j for j, sc in enumerate(scenarios) if isinstance(sc, Scenario) and ensemble_key(sc)]
+    if len(group) < 2:
+        return out
+    try:
+        runs = run_ensemble([scenarios[j] for j in group], threads=1)
+    except Exception:  # noqa: BLE001 - one by one instead
+        return out
+    for j, r in zip(group, runs):
+        out[j] = r
     return out
 
 

@@ -34,7 +34,17 @@ import numpy as np
 from numba import njit
 
 from par4.control.saturation import saturate_torques
-from par4.model.terms import NONFINITE, SINGULAR_JQ, arm_row, closure, cofactor_solve, elbows_out_cs
+from par4.model.terms import (
+    EQ15_ZERO,
+    NONFINITE,
+    SINGULAR_JQ,
+    arm_row,
+    closure,
+    cofactor_solve,
+    elbows_out_cs,
+    mass_coriolis_add,
+    mass_coriolis_entries,
+)
 from par4.simulation.loop import accumulate_metrics
 
 __all__ = [
@@ -165,52 +175,23 @@ def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arm
 
 @njit(**LANE_OPTIONS)
 def lane_mass_coriolis(J, Jd, cs, M, C, arms, L):
-    """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15) for L samples, as ``terms.mass_coriolis``.
+    """M and C of eq (15) for L samples, by the single run's ``terms.mass_coriolis_add`` / ``_entries``.
 
     ``arms`` is a tuple with one entry per arm: its length is a constant of
     the compiled code, so LLVM unrolls the sum over the arms and vectorises
     the loop over the samples with the 15 sums in registers (a runtime arm
-    count leaves the sums in memory, three times slower).  Each sum starts at
-    0 and adds the arms in order, the single run's arithmetic; M is symmetric
-    there too (J_ir J_ic = J_ic J_ir exactly).
+    count leaves the sums in memory, three times slower).
     """
     for b in range(L):
-        m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-        c00 = c01 = c02 = c10 = c11 = c12 = c20 = c21 = c22 = 0.0
+        s = EQ15_ZERO
         for i in range(len(arms)):
-            j0, j1, j2 = J[i, 0, b], J[i, 1, b], J[i, 2, b]
-            d0, d1, d2 = Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b]
-            m00 += j0 * j0
-            m01 += j0 * j1
-            m02 += j0 * j2
-            m11 += j1 * j1
-            m12 += j1 * j2
-            m22 += j2 * j2
-            c00 += j0 * d0
-            c01 += j0 * d1
-            c02 += j0 * d2
-            c10 += j1 * d0
-            c11 += j1 * d1
-            c12 += j1 * d2
-            c20 += j2 * d0
-            c21 += j2 * d1
-            c22 += j2 * d2
-        inertia, mass = cs[4, b], cs[5, b]
-        M[0, 0, b] = inertia * m00 + mass
-        M[1, 1, b] = inertia * m11 + mass
-        M[2, 2, b] = inertia * m22 + mass
-        M[0, 1, b] = M[1, 0, b] = inertia * m01 + 0.0
-        M[0, 2, b] = M[2, 0, b] = inertia * m02 + 0.0
-        M[1, 2, b] = M[2, 1, b] = inertia * m12 + 0.0
-        C[0, 0, b] = inertia * c00
-        C[0, 1, b] = inertia * c01
-        C[0, 2, b] = inertia * c02
-        C[1, 0, b] = inertia * c10
-        C[1, 1, b] = inertia * c11
-        C[1, 2, b] = inertia * c12
-        C[2, 0, b] = inertia * c20
-        C[2, 1, b] = inertia * c21
-        C[2, 2, b] = inertia * c22
+            s = mass_coriolis_add(s, J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b])
+        e = mass_coriolis_entries(s, cs[4, b], cs[5, b])
+        M[0, 0, b], M[0, 1, b], M[0, 2, b], M[1, 1, b], M[1, 2, b], M[2, 2, b] = e[0], e[1], e[2], e[3], e[4], e[5]
+        M[1, 0, b], M[2, 0, b], M[2, 1, b] = e[1], e[2], e[4]
+        C[0, 0, b], C[0, 1, b], C[0, 2, b] = e[6], e[7], e[8]
+        C[1, 0, b], C[1, 1, b], C[1, 2, b] = e[9], e[10], e[11]
+        C[2, 0, b], C[2, 1, b], C[2, 2, b] = e[12], e[13], e[14]
 
 
 @njit(**LANE_OPTIONS)

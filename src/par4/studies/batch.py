@@ -184,26 +184,21 @@ def _failed(row: dict, exc: BaseException) -> None:
 def _run_items(items) -> list[tuple[dict, Any]]:
     """Rows of several items, in order: those without series in the lockstep ensemble, the rest one by one."""
     from par4.simulation.engine import run_metrics
-    from par4.simulation.ensemble import ensemble_key, run_ensemble
+    from par4.simulation.ensemble import run_together
 
     out: list = [None] * len(items)
-    group = [j for j, it in enumerate(items) if not it[3] and not isinstance(it[2], Exception) and ensemble_key(it[2])]
-    if len(group) > 1:
-        try:
-            runs = run_ensemble([items[j][2] for j in group], threads=1)
-        except Exception:  # noqa: BLE001 - the runs go one by one instead, each with its own words
-            runs = [None] * len(group)
-        for j, r in zip(group, runs):
-            if r is None:
-                continue
-            index, changes, sc = items[j][:3]
-            row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
-            if isinstance(r, BaseException):
-                _failed(row, r)
-            else:
-                metrics = _row_from_metrics(run_metrics(r, sc.robot.n))
-                row.update(status=r.status, message=r.message, samples=int(r.samples), **metrics)
-            out[j] = (_exact(row), None)
+    runs = run_together([None if it[3] else it[2] for it in items])  # items that keep series run alone
+    for j, r in enumerate(runs):
+        if r is None:
+            continue
+        index, changes, sc = items[j][:3]
+        row: dict[str, Any] = {"index": index, **{k: _cell(v) for k, v in changes.items()}}
+        if isinstance(r, BaseException):
+            _failed(row, r)
+        else:
+            metrics = _row_from_metrics(run_metrics(r, sc.robot.n))
+            row.update(status=r.status, message=r.message, samples=int(r.samples), **metrics)
+        out[j] = (_exact(row), None)
     return [o if o is not None else _run_one(it) for o, it in zip(out, items)]
 
 

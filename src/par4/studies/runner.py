@@ -182,21 +182,15 @@ def run_units(spec: StudySpec, units: list) -> list[dict]:
     ensemble's arithmetic is the single run's); a unit the ensemble cannot
     take, or one it refuses, runs alone.
     """
-    from par4.simulation.ensemble import ensemble_key, run_ensemble
+    from par4.simulation.ensemble import run_together
 
     built = [unit_scenario(spec, u) for u in units]
     rows: list = [None] * len(units)
-    group = [j for j, (_, sc) in enumerate(built) if not isinstance(sc, BaseException) and ensemble_key(sc)]
-    if len(group) > 1:
-        try:
-            runs = run_ensemble([built[j][1] for j in group], threads=1)
-        except Exception:  # noqa: BLE001 - one by one instead, each with its own words
-            runs = [None] * len(group)
-        for j, r in zip(group, runs):
-            if r is not None and not isinstance(r, BaseException):
-                row = dict(built[j][0])
-                row.update(_run_columns(r, built[j][1]))
-                rows[j] = _finish_row(row)
+    for j, r in enumerate(run_together([sc for _, sc in built])):
+        if r is not None and not isinstance(r, BaseException):  # a refused sample runs alone, for its words
+            row = dict(built[j][0])
+            row.update(_run_columns(r, built[j][1]))
+            rows[j] = _finish_row(row)
     return [r if r is not None else run_unit(spec, u) for r, u in zip(rows, units)]
 
 
