@@ -103,8 +103,9 @@ def test_resume_refuses_another_batch(tmp_path):
 
 def test_ctrl_c_of_a_single_run_leaves_no_directory(tmp_path):
     out = tmp_path / "run"
-    # the NumPy engine: a long Python loop that Ctrl-C reaches at once
-    proc = subprocess.Popen(_par4("simulate", "--controller", "apd", "--engine", "reference", "--duration", "0.5",
+    # the NumPy engine: a long Python loop that Ctrl-C reaches at once (3 s of it: about 10 s of loop, so the
+    # Ctrl-C at 2 s lands in it and not in the saving or the exit of a run that already finished)
+    proc = subprocess.Popen(_par4("simulate", "--controller", "apd", "--engine", "reference", "--duration", "3.0",
                                   "--out", str(out)),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     time.sleep(2.0)
