@@ -79,13 +79,13 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
 def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, L):
     """The model terms of L samples, samples innermost (the lockstep layout), no checks."""
     m = geo.shape[0]
+    inv_2lA = 0.5 / l_A
     for i in range(m):
         ux, uy, uz, px, py, pz = geo[i, 0], geo[i, 1], geo[i, 2], geo[i, 3], geo[i, 4], geo[i, 5]
         for b in range(L):
             x, y, z = X[0, b], X[1, b], X[2, b]
-            a, c, K, rho = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z)
-            inv_rho = 1.0 / rho
-            cq, sq = elbows_out_cs(a, c, K * inv_rho, inv_rho)
+            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
+            cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, rho2 - K * K)
             j0, j1, j2, d0, d1, d2, qdi, D = arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, V[0, b], V[1, b],
                                                      V[2, b], cq, sq)
             J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2

@@ -246,3 +246,39 @@ def test_every_builtin_is_registered_like_a_users():
         assert issubclass(cls, Controller) and cls.key() == name
         law, pot = cls.laws()
         assert law is not None and pot is not None
+
+
+def test_reference_tables_of_builtin_trajectories_are_reused_and_bounded():
+    from par4.errors import UnreachablePoseError
+    from par4.simulation.engine import REFERENCE_CACHE, ReferenceCache, prepare
+
+    REFERENCE_CACHE.clear()
+    sc = Scenario(controller=make_controller("apd")).replace(duration=0.01)
+    first = simulate(sc)
+    p = prepare(sc)
+    assert REFERENCE_CACHE.get(ReferenceCache.key(sc)) is p.ref  # the checked table, kept
+    again = simulate(sc)
+    assert np.array_equal(first.X, again.X) and first.full_metrics == again.full_metrics
+    assert again.X_ref.base is None or again.X_ref.base is not p.ref  # a result owns copies of its rows
+    # another robot, dt or horizon is another table
+    assert ReferenceCache.key(sc.replace(dt=5e-5)) != ReferenceCache.key(sc)
+    # a user's trajectory object is tabulated afresh every time (its functions may change)
+    custom = Custom(
+        lambda t: np.stack([np.zeros_like(t), np.zeros_like(t), -0.53 + 0 * t], axis=-1),
+        lambda t: np.zeros(np.shape(t) + (3,)),
+        lambda t: np.zeros(np.shape(t) + (3,)),
+    )
+    assert ReferenceCache.key(sc.replace(trajectory=custom)) is None
+    # an unreachable reference is refused every time, never kept
+    far = sc.replace(trajectory=make_trajectory("sinusoid", {"amplitude": 2.0}))
+    for _ in range(2):
+        with pytest.raises(UnreachablePoseError):
+            simulate(far)
+    assert REFERENCE_CACHE.get(ReferenceCache.key(far)) is None
+    # least recently used tables go first, beyond the byte budget
+    small = ReferenceCache(max_bytes=4000)
+    for i in range(6):
+        small.put(("k", i), np.zeros(100))  # 800 bytes each: the sixth is over the budget
+    assert small.get(("k", 0)) is None and small.get(("k", 1)) is not None and small.get(("k", 5)) is not None
+    small.put(("big", 0), np.zeros(1000))  # over a quarter of the budget: not kept
+    assert small.get(("big", 0)) is None

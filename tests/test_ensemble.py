@@ -208,8 +208,9 @@ def _edge_state(robot, angle):
 
     def reachable(s):
         for u in geo[:, :3]:
-            a, c, K, rho = closure(*u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, s * d[0], s * d[1], -0.53)
-            if not abs(K / rho) < 1.0:
+            a, c, K, rho2 = closure(*u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, 0.5 / robot.l_A, s * d[0], s * d[1],
+                                    -0.53)
+            if not K * K < rho2:
                 return False
         return True
 
@@ -237,9 +238,10 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         S = np.array(states).T.copy()
         X, V = np.ascontiguousarray(S[:3]), np.ascontiguousarray(S[3:])
         geo = np.ascontiguousarray(np.repeat(geometry(robot)[:, :, None], L, 2))
-        cs = np.empty((11, L))
+        cs = np.empty((12, L))
         cs[:10] = consts[:, None]
         cs[10] = 1.0 / (robot.l_A * robot.l_B)
+        cs[11] = 0.5 / robot.l_A
         J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
         jqn, rat, wv, wi = np.empty((m, L)), np.empty((m, L)), np.empty(L), np.empty(L)
         code, arm, val = np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)

@@ -470,6 +470,19 @@ def test_the_realism_example_draws_a_noise_seed_per_sample():
     assert rows[0]["mujoco.seed"] != rows[1]["mujoco.seed"] and rows[0]["status"] == "completed"
 
 
+def test_the_delay_example_nudges_each_start_and_delays_the_torque():
+    from par4.studies.runner import run_unit, unit_scenario
+
+    spec = load_study(EXAMPLES / "delay.toml")
+    base = spec.base_scenario("anpd")
+    assert base.settings.plant == "mujoco" and base.mujoco.delay == 2
+    scs = [unit_scenario(spec, ("ensemble", 0, i, "anpd", -1, None))[1] for i in (0, 1)]
+    d = [abs(sc.settings.start[k] - base.settings.start[k]) for sc in scs for k in (0, 1)]
+    assert 0 < max(d) <= 1e-9 and scs[0].settings.start != scs[1].settings.start
+    short = replace(spec, scenario={**spec.scenario, "simulation": {**spec.scenario["simulation"], "duration": 0.002}})
+    assert run_unit(short, ("ensemble", 0, 0, "apd", -1, None))["status"] == "completed"
+
+
 def test_progress_bar_on_a_terminal():
     class Terminal(StringIO):
         def isatty(self):

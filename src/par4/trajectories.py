@@ -89,9 +89,10 @@ class Sinusoid(_Trajectory):
         cx, cy, cz = self.centre
         a = self.amplitude
         zero = np.zeros_like(t)
-        X = _stack(t, cx + a * np.sin(th), cy + zero, cz + zero)
+        sin = np.sin(th)  # once, for X and A
+        X = _stack(t, cx + a * sin, cy + zero, cz + zero)
         V = _stack(t, a * w * np.cos(th), zero, zero)
-        A = _stack(t, -a * w * w * np.sin(th), zero, zero)
+        A = _stack(t, -a * w * w * sin, zero, zero)
         return X, V, A
 
 

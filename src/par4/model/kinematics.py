@@ -66,10 +66,20 @@ def _closure_batch(geo, consts, X):
     out = np.empty((4, P, n))
     for p in range(P):
         for i in range(n):
-            a, c, K, rho = terms.closure(
-                geo[i, 0], geo[i, 1], geo[i, 2], consts[0], consts[1], consts[2], consts[3], X[p, 0], X[p, 1], X[p, 2]
+            a, c, K, rho2 = terms.closure(
+                geo[i, 0],
+                geo[i, 1],
+                geo[i, 2],
+                consts[0],
+                consts[1],
+                consts[2],
+                consts[3],
+                0.5 / consts[2],
+                X[p, 0],
+                X[p, 1],
+                X[p, 2],
             )
-            out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, rho
+            out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, math.sqrt(rho2)
     return out
 
 

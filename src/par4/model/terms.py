@@ -70,20 +70,21 @@ def constants(robot, max_speed: float = math.inf) -> np.ndarray:
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z):
-    """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (a, c, K, rho).
+def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
+    """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (a, c, K, rho^2).
 
     d = P_C - P_A = X + (R_tp - R_b) u; a = d . u, c = d_z; expanding
     |d - l_A (cos q u + sin q e_z)|^2 = l_B^2 gives K = (|d|^2 + l_A^2 - l_B^2) / (2 l_A);
-    rho = |(a, c)| (a square root: hypot's overflow guard is a libm call and
-    |d| is of the order of the links).  The arm reaches the pose when |K| <= rho.
+    rho^2 = a^2 + c^2.  The arm reaches the pose when K^2 <= rho^2 (and rho > 0).
+    ``inv_2lA`` = 0.5 / l_A (the same for every arm and step: a product, where
+    a division would cost as much as the rest of the closure).
     """
     dx = x + (R_tp - R_b) * ux
     dy = y + (R_tp - R_b) * uy
     dz = z + (R_tp - R_b) * uz
     a = dx * ux + dy * uy + dz * uz
-    K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) / (2.0 * l_A)
-    return a, dz, K, math.sqrt(a * a + dz * dz)
+    K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) * inv_2lA
+    return a, dz, K, a * a + dz * dz
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -97,18 +98,18 @@ def elbows_out(a, c, ratio):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def elbows_out_cs(a, c, r, inv_rho):
-    """cos q and sin q of the elbows-outward branch without trigonometric functions.
+def elbows_out_cs(a, c, K, inv_rho2, disc):
+    """cos q and sin q of the elbows-outward branch without trigonometric functions, from one square root.
 
-    With q = phi + beta, phi = atan2(c, a), cos beta = r = K / rho and
-    sin beta = s = sqrt(1 - r^2) >= 0 (the + branch of :func:`elbows_out`):
-    cos q = (a r - c s) / rho and sin q = (c r + a s) / rho.  One square root
-    replaces atan2, acos, cos and sin; ``inv_rho`` = 1 / rho.
+    With q = phi + beta, phi = atan2(c, a), cos beta = K / rho and
+    sin beta = w / rho >= 0, w = sqrt(rho^2 - K^2) (the + branch of
+    :func:`elbows_out`): cos q = (a K - c w) / rho^2 and sin q = (c K + a w) / rho^2.
+    ``inv_rho2`` = 1 / rho^2 and ``disc`` = rho^2 - K^2 (>= 0 where the arm reaches).
     """
-    # max(., 0) changes nothing where the arm reaches (|r| <= 1 gives 1 - r^2 >= 0 exactly); it lets LLVM
-    # use the sqrt instruction (libm's sqrt may set errno) and vectorise the lockstep kernel's arm loop
-    s = math.sqrt(max(1.0 - r * r, 0.0))
-    return (a * r - c * s) * inv_rho, (c * r + a * s) * inv_rho
+    # max(., 0) changes nothing where the arm reaches; it lets LLVM use the sqrt instruction (libm's sqrt
+    # may set errno) and vectorise the lockstep kernel's arm loop, which runs on unreachable lanes too
+    w = math.sqrt(max(disc, 0.0))
+    return (a * K - c * w) * inv_rho2, (c * K + a * w) * inv_rho2
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -179,32 +180,33 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
     """cos q, sin q, q', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
 
     Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho),
-    solved trig-free (:func:`elbows_out_cs`): ``q`` (2, n) receives cos q (row 0)
+    solved trig-free from one square root (:func:`elbows_out_cs`): ``q`` (2, n) receives cos q (row 0)
     and sin q (row 1); :func:`joint_angle` gives q where it is recorded;
     then M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15).
-    Codes: 1 the state is not finite, 2 an arm cannot reach X, 3 an arm is
-    singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`); ``info`` gets
-    (arm, value) on a stop.
+    Codes: 1 the state is not finite, 2 an arm cannot reach X (value
+    (K / rho)^2 > 1), 3 an arm is singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`);
+    ``info`` gets (arm, value) on a stop.
 
     Inlined at numba's IR level: called as a function, its 17 array arguments
     cost about 0.1 us a call, a quarter of a step.
     """
     n = geo.shape[0]
     inv_lab = 1.0 / (l_A * l_B)
+    inv_2lA = 0.5 / l_A
     for i in range(3):
         if not (math.isfinite(X[i]) and math.isfinite(V[i])):
             info[0] = NONFINITE
             info[1] = 0.0
             return 1
     for i in range(n):
-        a, c, K, rho = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, X[0], X[1], X[2])
-        inv_rho = 1.0 / rho
-        ratio = K * inv_rho
-        if not (abs(ratio) <= 1.0):
+        a, c, K, rho2 = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, inv_2lA, X[0], X[1], X[2])
+        inv_rho2 = 1.0 / rho2
+        disc = rho2 - K * K
+        if not (disc >= 0.0 and rho2 > 0.0):
             info[0] = i + 1
-            info[1] = ratio
+            info[1] = K * K * inv_rho2
             return 2
-        cq, sq = elbows_out_cs(a, c, ratio, inv_rho)
+        cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
         q[0, i] = cq
         q[1, i] = sq
         qdi, D = arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd)
@@ -377,6 +379,7 @@ def first_unreachable(geo, consts, ref, n):
     authority, det(S^T S) / (trace / 3)^3 < 1e-12.
     """
     R_tp, R_b, l_A, l_B = consts[0], consts[1], consts[2], consts[3]
+    inv_2lA = 0.5 / l_A
     m = geo.shape[0]
     for k in range(n + 1):
         x, y, z = ref[2 * k, 0], ref[2 * k, 1], ref[2 * k, 2]
@@ -385,10 +388,11 @@ def first_unreachable(geo, consts, ref, n):
         g00 = g01 = g02 = g11 = g12 = g22 = 0.0
         for i in range(m):
             ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
-            a, c, K, rho = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z)
-            if not (rho > 0 and abs(K) / rho < 1.0):
+            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
+            disc = rho2 - K * K
+            if not (rho2 > 0.0 and disc > 0.0):
                 return k
-            cq, sq = elbows_out_cs(a, c, K / rho, 1.0 / rho)
+            cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, disc)
             ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, cq, sq)
             sx = x + R_tp * ux - (geo[i, 3] + ex)
             sy = y + R_tp * uy - (geo[i, 4] + ey)

@@ -44,6 +44,8 @@ __all__ = [
     "STATUS_CODES",
     "RunOutput",
     "Prepared",
+    "ReferenceCache",
+    "REFERENCE_CACHE",
     "prepare",
     "finish",
     "new_outputs",
@@ -61,6 +63,66 @@ def reference_table(trajectory, dt: float, n: int) -> np.ndarray:
     t[1::2] = k[:-1] * dt + dt / 2
     X, V, A = trajectory.evaluate(t)
     return np.ascontiguousarray(np.hstack([X, V, A]))
+
+
+class ReferenceCache:
+    """The last checked reference tables of this process, by (robot, trajectory, dt, steps), up to ``max_bytes``.
+
+    A table and its reach check cost about 2 ms for a one-second run at
+    1e-4 s (a fifth of the run); scripts, ``compare``, grids and tuning run
+    one trajectory many times.  Only par4's own trajectories are kept (pure
+    functions of their fields); a user's trajectory object is tabulated
+    afresh every time.  The tables are shared with the loop, read-only by
+    use: a result gets copies of its rows.
+    """
+
+    def __init__(self, max_bytes: int = 64 * 2**20):
+        from collections import OrderedDict
+
+        self.max_bytes = max_bytes
+        self._tables: OrderedDict = OrderedDict()
+        self._bytes = 0
+
+    @staticmethod
+    def key(scenario: Scenario):
+        """The table's key, or None where it must not be kept."""
+        from par4.trajectories import TRAJECTORIES
+
+        tr = scenario.trajectory
+        if type(tr) not in TRAJECTORIES.values():
+            return None
+        key = (scenario.robot, tr, scenario.settings.dt, scenario.settings.n_steps)
+        try:
+            hash(key)
+        except TypeError:
+            return None
+        return key
+
+    def get(self, key):
+        """The table, most recently used first; None if it is not kept."""
+        ref = self._tables.get(key)
+        if ref is not None:
+            self._tables.move_to_end(key)
+        return ref
+
+    def put(self, key, ref: np.ndarray) -> None:
+        """Keep a checked table, dropping the least recently used beyond ``max_bytes``."""
+        if ref.nbytes > self.max_bytes // 4 or key in self._tables:
+            return
+        self._tables[key] = ref
+        self._bytes += ref.nbytes
+        while self._bytes > self.max_bytes:
+            _, old = self._tables.popitem(last=False)
+            self._bytes -= old.nbytes
+
+    def clear(self) -> None:
+        """Forget every table."""
+        self._tables.clear()
+        self._bytes = 0
+
+
+#: The process's reference tables (:class:`ReferenceCache`), used by :func:`prepare`.
+REFERENCE_CACHE = ReferenceCache()
 
 
 def initial_state(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -154,7 +216,8 @@ def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
     ``tables``, when given, memoises the reference table and its
     reachability check by (robot, trajectory, dt, steps), for many samples
     that share them (:func:`par4.simulation.ensemble.run_ensemble`); the
-    table is then shared, read-only.
+    table is then shared, read-only.  Without it, tables of par4's own
+    trajectories come from :data:`REFERENCE_CACHE`.
     """
     s = scenario.settings
     robot = scenario.robot
@@ -169,13 +232,18 @@ def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
     except TypeError:
         key = None
     ident = (robot, scenario.trajectory, s.dt, n)
+    cached = REFERENCE_CACHE.key(scenario) if tables is None else None
     if tables is not None and key is not None and key in tables and tables[key][0] == ident:
         ref = tables[key][1]
+    elif cached is not None and (hit := REFERENCE_CACHE.get(cached)) is not None:
+        ref = hit
     else:
         ref = reference_table(scenario.trajectory, s.dt, n)
         _check_table(scenario, ref, geo, consts)
         if tables is not None and key is not None:
             tables[key] = ((robot, scenario.trajectory, s.dt, n), ref)
+        elif cached is not None:
+            REFERENCE_CACHE.put(cached, ref)
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller

@@ -94,8 +94,8 @@ LANE_OPTIONS = {"cache": True, "error_model": "numpy", "_nrt": False, **noalias_
 def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L):
     """The model terms of :func:`par4.model.terms.checked_model_terms` for L samples; code[b] 0 or a stop.
 
-    geo (m, 6, L) and cs (11, L) are the samples' robots (the loop's consts and 1 / (l_A l_B)); X, V (3, L); J, Jd
-    (m, 3, L); M, C (3, 3, L); jqn, rat (m, L), wv, wi (L,) work arrays.  code, arm and val
+    geo (m, 6, L) and cs (12, L) are the samples' robots (the loop's consts, 1 / (l_A l_B), 0.5 / l_A);
+    X, V (3, L); J, Jd (m, 3, L); M, C (3, 3, L); jqn, rat (m, L), wv, wi (L,) work arrays.  code, arm and val
     get, per sample, the status code and (arm, value) of the first failed
     check in the single run's order: not finite, an arm that cannot reach
     (the first), singular (the worst arm, the first of equals), too fast.
@@ -120,10 +120,10 @@ def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arm
             R_tp, R_b, l_A, l_B = cs[0, b], cs[1, b], cs[2, b], cs[3, b]
             ux, uy, uz = geo[i, 0, b], geo[i, 1, b], geo[i, 2, b]
             x, y, z = X[0, b], X[1, b], X[2, b]
-            a, c, K, rho = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, x, y, z)
-            inv_rho = 1.0 / rho
-            ratio = K * inv_rho
-            cq, sq = elbows_out_cs(a, c, ratio, inv_rho)
+            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, cs[11, b], x, y, z)  # cs[11] = 0.5 / l_A
+            inv_rho2 = 1.0 / rho2
+            disc = rho2 - K * K
+            cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
             j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
                 ux,
                 uy,
@@ -149,11 +149,12 @@ def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arm
             Jd[i, 1, b] = d1
             Jd[i, 2, b] = d2
             jqn[i, b] = abs(D) * cs[10, b]  # cs[10] = 1 / (l_A l_B)
-            rat[i, b] = ratio
+            # -1 where the arm reaches, else the single run's value (K / rho)^2 (NaN for rho = 0)
+            rat[i, b] = -1.0 if (disc >= 0.0) & (rho2 > 0.0) else K * K * inv_rho2
     # the checks in a loop of their own: with them, LLVM leaves the loop above scalar
     for i in range(m):
         for b in range(L):
-            first = (not (abs(rat[i, b]) <= 1.0)) & (code[b] == 0)
+            first = (not (rat[i, b] < 0.0)) & (code[b] == 0)
             code[b] = 2 if first else code[b]
             arm[b] = i + 1.0 if first else arm[b]
             val[b] = rat[i, b] if first else val[b]
@@ -339,7 +340,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     nm = metrics.shape[1]
     L = hi - lo
     gs = np.empty((m, 6, L))
-    cs = np.empty((consts.shape[1] + 1, L))
+    cs = np.empty((consts.shape[1] + 2, L))
     gg = np.empty((g.shape[1], g.shape[2], L))
     X = np.empty((3, L))
     V = np.empty((3, L))
@@ -350,6 +351,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         for j in range(consts.shape[1]):
             cs[j, b] = consts[lo + b, j]
         cs[consts.shape[1], b] = 1.0 / (consts[lo + b, 2] * consts[lo + b, 3])
+        cs[consts.shape[1] + 1, b] = 0.5 / consts[lo + b, 2]
         for i in range(g.shape[1]):
             for j in range(g.shape[2]):
                 gg[i, j, b] = g[lo + b, i, j]

@@ -397,7 +397,9 @@ class _Dask:
                     threads_per_worker=1,
                     processes=True,
                     dashboard_address=":0",
-                    silence_logs=logging.ERROR,
+                    # CRITICAL: a worker's heartbeat racing the scheduler's shutdown logs an ERROR with a
+                    # traceback at the end of a study; a task's own failure reaches the client as its exception
+                    silence_logs=logging.CRITICAL,
                 )
             self.client = Client(self.cluster)
         self.futures = []
