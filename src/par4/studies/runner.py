@@ -407,7 +407,10 @@ class _Dask:
     def map_unordered(self, fn, args_list):
         from dask.distributed import as_completed
 
-        futs = [self.client.submit(fn, *a, pure=False) for a in args_list]
+        if not args_list:
+            return
+        # one map (one message to the scheduler) rather than a submit per task: 2-3 ms a task less
+        futs = self.client.map(fn, *zip(*args_list), pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         self.futures = futs
         for f in as_completed(futs):
