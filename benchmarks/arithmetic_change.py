@@ -11,13 +11,18 @@ then runs each again from its start nudged by 1e-12 m and by 1e-9 m in x.
 ``compare`` classifies each run by how it answers the nudges:
 
 * **linear**: the metrics move in proportion to the nudge (1000x the nudge
-  moves them 300x to 3000x, and the 1e-12 m nudge less than 1e-6 relative):
-  perturbations neither grow nor saturate, so a last-bit change of the
-  arithmetic must move every metric by at most ``rtol`` (1e-12) relative (a
-  per-axis metric, such as the IAE of x, y and z, relative to its largest axis);
-* **chaotic**: a 1e-12 m nudge already moves a metric by more than 1e-6
-  relative, or the response is not proportional: such runs are compared
-  statistically, over ensembles of nudged starts (``par4 reproduce --study``).
+  moves them 300x to 3000x, or neither nudge moves them): perturbations
+  neither grow nor saturate, so a last-bit change of the arithmetic must
+  move every metric by at most ``rtol`` (1e-12) relative (a per-axis metric,
+  such as the IAE of x, y and z, relative to its largest axis);
+* **nonlinear**: the response is not proportional: the run is chaotic (a
+  1e-12 m nudge moves it by up to tens of percent) or its metrics sit at the
+  level of rounding (continuous control's 1e-13 m errors); such runs are
+  compared statistically, over ensembles of nudged starts (``par4
+  reproduce --study``, the ``ensembles`` command).
+
+The unnudged run of a variant that starts on the reference starts there
+(X' = the reference's, -5e-16 m/s at t = 0); its nudged runs start at rest.
 
 It prints every run's change beside its sensitivity and exits non-zero when a
 linear run moved by more than ``rtol``.  ``ensembles`` compares the
@@ -71,12 +76,13 @@ def dump(path: str) -> None:
 def _rel(a, b) -> float:
     """Relative difference of two numbers, or of two vectors (per-axis metrics) in the max norm."""
     a, b = (list(a), list(b)) if isinstance(a, list) else ([a], [b])
-    if a == b or all(math.isnan(x) and math.isnan(y) for x, y in zip(a, b)):
-        return 0.0
     if any(math.isnan(x) != math.isnan(y) for x, y in zip(a, b)):
         return math.inf
-    scale = max(max(abs(x) for x in a), max(abs(y) for y in b), 1e-300)
-    return max(abs(x - y) for x, y in zip(a, b)) / scale
+    pairs = [(x, y) for x, y in zip(a, b) if not math.isnan(x)]  # NaN in both: equal
+    if all(x == y for x, y in pairs):
+        return 0.0
+    scale = max(max(abs(x) for x, _ in pairs), max(abs(y) for _, y in pairs), 1e-300)
+    return max(abs(x - y) for x, y in pairs) / scale
 
 
 def _worst(a: dict, b: dict) -> float:
@@ -86,11 +92,11 @@ def _worst(a: dict, b: dict) -> float:
 
 
 def classify(row: dict) -> tuple[str, float, float]:
-    """("linear" or "chaotic", the relative change under the 1e-12 m nudge, under the 1e-9 m nudge)."""
+    """("linear" or "nonlinear", the relative change under the 1e-12 m nudge, under the 1e-9 m nudge)."""
     s12 = _worst(row["run"], row["nudge_1e-12"])
     s9 = _worst(row["run"], row["nudge_1e-9"])
-    proportional = (s12 == 0.0 and s9 < 1e-6) or (s12 > 0.0 and 300 <= s9 / s12 <= 3000)
-    return ("linear" if s12 < 1e-6 and proportional else "chaotic"), s12, s9
+    proportional = (s12 == 0.0 and s9 == 0.0) or (0.0 < s12 < math.inf and 300 <= s9 / s12 <= 3000)
+    return ("linear" if proportional else "nonlinear"), s12, s9
 
 
 def compare(before: str, after: str, rtol: float) -> int:
@@ -98,7 +104,7 @@ def compare(before: str, after: str, rtol: float) -> int:
     B = {(r["variant"], r["controller"]): r for r in json.load(open(after))["rows"]}
     bad = n_lin = 0
     lin_worst = 0.0
-    print(f"{'variant':<46} {'ctrl':<6} {'class':<8} {'change':>9} {'nudge 1e-12':>11} {'nudge 1e-9':>10}")
+    print(f"{'variant':<46} {'ctrl':<6} {'class':<9} {'change':>9} {'nudge 1e-12':>11} {'nudge 1e-9':>10}")
     for key, a in A.items():
         b = B[key]
         change = _worst(a["run"], b["run"])
@@ -110,7 +116,7 @@ def compare(before: str, after: str, rtol: float) -> int:
             if change > rtol:
                 bad += 1
                 flag = "  <- moved more than rtol"
-        print(f"{key[0][:46]:<46} {key[1]:<6} {cls:<8} {change:>9.2e} {s12:>11.2e} {s9:>10.2e}{flag}")
+        print(f"{key[0][:46]:<46} {key[1]:<6} {cls:<9} {change:>9.2e} {s12:>11.2e} {s9:>10.2e}{flag}")
     print(f"\n{n_lin} linear runs of {len(A)}: largest change {lin_worst:.2e} (rtol {rtol:g}); {bad} above it")
     return 1 if bad else 0
 

@@ -181,3 +181,31 @@ def test_check_trajectory_names_first_failure(robot):
     X[4:, 2] = 0.0
     with pytest.raises(UnreachablePoseError, match=r"t = 0.4 s: pose \(0, 0, 0\) m is unreachable by arm 1"):
         k.check_trajectory(robot, t, X)
+
+
+def test_numpy_reach_test_is_the_engines_at_the_boundary():
+    """is_reachable, reach_margin's sign and inverse_kinematics accept exactly the poses the engine accepts."""
+    from par4.model.robot import Robot
+    from par4.model.terms import constants, first_unreachable, geometry
+
+    for robot in (Robot(), Robot(alpha=(0.0, 2.0943951023931953, 4.1887902047863905))):
+        geo, cs = geometry(robot), constants(robot)
+
+        def engine_ok(X):
+            table = np.zeros((3, 9))
+            table[0, :3] = X
+            return first_unreachable(geo, cs, table, 0) < 0
+
+        for ang in np.linspace(0.1, 2 * np.pi, 5):
+            d = np.array([np.cos(ang), np.sin(ang), 0.0])
+            lo, hi = 0.0, 2.0
+            for _ in range(80):  # bisect the engine's boundary along the ray
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if engine_ok(mid * d + [0, 0, -0.53]) else (lo, mid)
+            for s in lo + np.arange(-60, 60) * 1e-16:
+                X = s * d + [0, 0, -0.53]
+                ok = engine_ok(X)
+                assert bool(k.is_reachable(robot, X)) == ok
+                assert (np.min(k.reach_margin(robot, X)) > 0) == ok
+                if ok:
+                    assert np.all(np.isfinite(k.inverse_kinematics(robot, X)))

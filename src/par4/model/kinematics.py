@@ -61,9 +61,9 @@ COND_WARN = 100.0
 
 @njit(cache=True, error_model="numpy")
 def _closure_batch(geo, consts, X):
-    """a, c, K, rho of every arm at every pose: X (P, 3) -> 4 arrays (P, n)."""
+    """a, c, K, rho, rho^2 of every arm at every pose: X (P, 3) -> 5 arrays (P, n)."""
     P, n = X.shape[0], geo.shape[0]
-    out = np.empty((4, P, n))
+    out = np.empty((5, P, n))
     for p in range(P):
         for i in range(n):
             a, c, K, rho2 = terms.closure(
@@ -80,6 +80,7 @@ def _closure_batch(geo, consts, X):
                 X[p, 2],
             )
             out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, math.sqrt(rho2)
+            out[4, p, i] = rho2
     return out
 
 
@@ -88,7 +89,8 @@ def _angles_batch(a, c, ratio):
     q = np.empty(a.shape)
     for p in range(a.shape[0]):
         for i in range(a.shape[1]):
-            q[p, i] = terms.elbows_out(a[p, i], c[p, i], ratio[p, i])
+            # clipped: where rho^2 - K^2 >= 0 (the engine's test) K / rho may round to 1 + 1 ulp
+            q[p, i] = terms.elbows_out(a[p, i], c[p, i], min(max(ratio[p, i], -1.0), 1.0))
     return q
 
 
@@ -120,7 +122,7 @@ def _elbows(geo, l_A, q):
 def _closure_terms(robot: Robot, X: np.ndarray):
     """Loop closure a_i cos q_i + c_i sin q_i = K_i with rho_i = |(a_i, c_i)| (:func:`terms.closure`).
 
-    X may have leading batch dimensions: (..., 3) -> four arrays (..., n).
+    X may have leading batch dimensions: (..., 3) -> five arrays (..., n): a, c, K, rho, rho^2.
     """
     X = np.asarray(X, dtype=float)
     flat = np.ascontiguousarray(X.reshape(-1, 3))
@@ -129,16 +131,26 @@ def _closure_terms(robot: Robot, X: np.ndarray):
     return tuple(o.reshape(shape) for o in out)
 
 
+def _reaches(K, rho2):
+    """The engine's test of the reference (:func:`par4.model.terms.first_unreachable`): rho^2 - K^2 > 0, rho > 0."""
+    return (rho2 - K * K > 0.0) & (rho2 > 0.0)
+
+
 def reach_margin(robot: Robot, X) -> np.ndarray:
     """How far inside its reach each arm is: 1 - |K_i| / rho_i, shape (..., n).
 
     Positive: reachable; 0: the arm is stretched or folded along the forearm
-    (a singularity); negative: unreachable.
+    (a singularity); negative: unreachable.  Its sign is the engine's test
+    (rho^2 - K^2 > 0): within a rounding of the boundary the value is
+    nudged to the side that test gives.
     """
     X = np.asarray(X, dtype=float)
-    _, _, K, rho = _closure_terms(robot, X)
+    _, _, K, rho, rho2 = _closure_terms(robot, X)
     with np.errstate(divide="ignore", invalid="ignore"):
         m = 1.0 - np.abs(K) / rho
+    ok = _reaches(K, rho2)
+    tiny = np.finfo(float).tiny
+    m = np.where(ok, np.maximum(m, tiny), np.minimum(m, 0.0))
     return np.where(rho > 0, m, -np.inf)
 
 
@@ -180,10 +192,10 @@ def inverse_kinematics(robot: Robot, X) -> np.ndarray:
         If an arm cannot reach a pose; names the first such pose and arm.
     """
     X = _check_pose(X)
-    a, c, K, rho = _closure_terms(robot, X)
+    a, c, K, rho, rho2 = _closure_terms(robot, X)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = K / rho
-    bad = ~(np.abs(ratio) <= 1.0)
+    bad = ~((rho2 - K * K >= 0.0) & (rho2 > 0.0))  # the loop's test (terms.model_terms)
     if np.any(bad):
         idx = np.argwhere(bad)[0]
         pose = X[tuple(idx[:-1])]

@@ -184,8 +184,9 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
     and sin q (row 1); :func:`joint_angle` gives q where it is recorded;
     then M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15).
     Codes: 1 the state is not finite, 2 an arm cannot reach X (value
-    (K / rho)^2 > 1), 3 an arm is singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`);
-    ``info`` gets (arm, value) on a stop.
+    (K / rho)^2: at least 1 up to rounding, inf or NaN for rho = 0), 3 an
+    arm is singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`); ``info``
+    gets (arm, value) on a stop.
 
     Inlined at numba's IR level: called as a function, its 17 array arguments
     cost about 0.1 us a call, a quarter of a step.

@@ -72,16 +72,19 @@ class ReferenceCache:
     1e-4 s (a fifth of the run); scripts, ``compare``, grids and tuning run
     one trajectory many times.  Only par4's own trajectories are kept (pure
     functions of their fields); a user's trajectory object is tabulated
-    afresh every time.  The tables are shared with the loop, read-only by
-    use: a result gets copies of its rows.
+    afresh every time.  The tables are shared with every later run of the
+    same key (``Prepared.ref``): nothing may write into them (a result gets
+    copies of its rows).  ``REFERENCE_CACHE.max_bytes = 0`` keeps none.
     """
 
-    def __init__(self, max_bytes: int = 64 * 2**20):
+    def __init__(self, max_bytes: int = 32 * 2**20):
+        import threading
         from collections import OrderedDict
 
         self.max_bytes = max_bytes
         self._tables: OrderedDict = OrderedDict()
         self._bytes = 0
+        self._lock = threading.Lock()
 
     @staticmethod
     def key(scenario: Scenario):
@@ -100,25 +103,28 @@ class ReferenceCache:
 
     def get(self, key):
         """The table, most recently used first; None if it is not kept."""
-        ref = self._tables.get(key)
-        if ref is not None:
-            self._tables.move_to_end(key)
-        return ref
+        with self._lock:
+            ref = self._tables.get(key)
+            if ref is not None:
+                self._tables.move_to_end(key)
+            return ref
 
     def put(self, key, ref: np.ndarray) -> None:
         """Keep a checked table, dropping the least recently used beyond ``max_bytes``."""
-        if ref.nbytes > self.max_bytes // 4 or key in self._tables:
-            return
-        self._tables[key] = ref
-        self._bytes += ref.nbytes
-        while self._bytes > self.max_bytes:
-            _, old = self._tables.popitem(last=False)
-            self._bytes -= old.nbytes
+        with self._lock:
+            if ref.nbytes > self.max_bytes // 4 or key in self._tables:
+                return
+            self._tables[key] = ref
+            self._bytes += ref.nbytes
+            while self._bytes > self.max_bytes:
+                _, old = self._tables.popitem(last=False)
+                self._bytes -= old.nbytes
 
     def clear(self) -> None:
         """Forget every table."""
-        self._tables.clear()
-        self._bytes = 0
+        with self._lock:
+            self._tables.clear()
+            self._bytes = 0
 
 
 #: The process's reference tables (:class:`ReferenceCache`), used by :func:`prepare`.

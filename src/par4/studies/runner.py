@@ -397,9 +397,7 @@ class _Dask:
                     threads_per_worker=1,
                     processes=True,
                     dashboard_address=":0",
-                    # CRITICAL: a worker's heartbeat racing the scheduler's shutdown logs an ERROR with a
-                    # traceback at the end of a study; a task's own failure reaches the client as its exception
-                    silence_logs=logging.CRITICAL,
+                    silence_logs=logging.ERROR,
                 )
             self.client = Client(self.cluster)
         self.futures = []
@@ -422,11 +420,20 @@ class _Dask:
         try:
             if self.futures:
                 self.client.cancel(self.futures)
+            if self.cluster is not None:
+                # the local workers' heartbeats race the scheduler's shutdown and log an ERROR with a
+                # traceback; quiet them now that no task is left (errors during the study stay visible)
+                self.client.run(_quiet_logs)
         except Exception:  # noqa: BLE001 - closing anyway
             pass
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+def _quiet_logs() -> None:
+    """Log only CRITICAL from dask's loggers in this process (a local worker about to be stopped)."""
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
 
 
 def _par4_version() -> str:
