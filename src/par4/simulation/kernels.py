@@ -138,6 +138,11 @@ def _nan_potential():
     return njit(cache=True)(_loop_module.nan_potential)
 
 
+@cache
+def _unmeasured():
+    return njit(cache=True, error_model="numpy", inline="always")(_loop_module.unmeasured_terms)
+
+
 _globals: dict[tuple, dict] = {}
 
 
@@ -186,6 +191,8 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         g["POTENTIAL"] = _inlined(potential, tag + suffix) if jit_all else prepare(potential)
         g["DISTRIBUTE"] = _inlined(distribution, tag + suffix) if jit_all else prepare(distribution)
         g["PLANT_MEASURES"] = bool(plant.measures)
+        measured = _loop_module.checked_model_terms if plant.measures else _unmeasured()
+        g["MEASURED_TERMS"] = prepare(measured) if mode == "interpreted" else measured
         made = {}
         for fn in _loop_module.LOOP_FUNCTIONS:
             name = f"{fn.__name__}__{tag}{suffix}"
@@ -200,7 +207,14 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
                 opts["_nrt"] = False
             made[fn.__name__] = njit(**opts)(copy) if jit else copy  # type: ignore[call-overload]
         g.update(made)
-        g["COMMAND"] = made["command"]
+        if jit_all:
+            # the plant's RK4 stages command the motors only under continuous control: there the command is
+            # called, not inlined, so the kernel holds one copy of the law, not two (cold compilation
+            # 0.4-0.5 s faster; a continuous-control step 6-8 % slower, a sampled one unchanged)
+            stage = _with_globals(_loop_module.command, g, f"command_stage__{tag}{suffix}")
+            g["COMMAND"] = njit(cache=True, error_model="numpy", inline="never", _nrt=nrt)(stage)  # type: ignore[call-overload]
+        else:
+            g["COMMAND"] = made["command"]
         for hname, h in hooks.items():
             name = f"{h.__name__}__{tag}{suffix}"
             copy = _with_globals(h, g, name)

@@ -37,6 +37,7 @@ __all__ = [
     "loop_body",
     "ensemble_loop",
     "nan_potential",
+    "unmeasured_terms",
     "N_METRICS",
     "STOP_CODES",
     "LOOP_FUNCTIONS",
@@ -63,6 +64,7 @@ LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PL
 )
 PLANT_NEW = None
 PLANT_MEASURES = True  # PlantType.measures, bound per plant
+MEASURED_TERMS = None  # the model terms at a measured state: terms.checked_model_terms, or unmeasured_terms
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -354,7 +356,7 @@ def loop_body(
             # the controller sees the true state (code < 0: its terms are reused) or a measured one
             Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
             if PLANT_MEASURES and code == 0:  # a constant per plant: numba drops the branch for the model
-                code = checked_model_terms(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
+                code = MEASURED_TERMS(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
                     info[0] = t
                     info[1], info[2], info[3] = Xm[0], Xm[1], Xm[2]
@@ -515,6 +517,16 @@ def ensemble_loop(
                 )
             samples[b] = k
             codes[b] = code
+
+
+def unmeasured_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
+    """Bound as ``MEASURED_TERMS`` for plants whose controller sees the true state; never called.
+
+    numba inlines a kernel's callees before it drops the branch that would
+    call it, so binding the full model terms there would inline a third copy
+    of them for nothing (cold compilation time).
+    """
+    return 0
 
 
 def nan_potential(e, ed, g):
