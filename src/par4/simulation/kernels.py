@@ -197,7 +197,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         for fn in _loop_module.LOOP_FUNCTIONS:
             name = f"{fn.__name__}__{tag}{suffix}"
             copy = _with_globals(fn, g, name)
-            outer = fn.__name__ in ("closed_loop", "loop_body")
+            outer = fn.__name__ in ("closed_loop", "loop_body")  # compiled alone (closed_loop only on use)
             jit = jit_all or (jit_helpers and not outer)
             # compiled as one kernel, every callee of loop_body is inlined at numba's IR level (a call
             # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
@@ -221,7 +221,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
             g[f"PLANT_{hname.upper()}"] = (
                 njit(cache=True, error_model="numpy", inline="always")(copy) if jit_all else copy
             )
-        return made["closed_loop"], g
+        return _Entry(made["loop_body"]), g
 
     run, g = make(False, "")
     if jit_all:
@@ -229,6 +229,31 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
     _loops[key] = run
     _globals[key] = g
     return run
+
+
+class _Entry:
+    """:func:`~par4.simulation.loop.closed_loop` of a single run: its work buffers allocated by NumPy.
+
+    ``loop_body`` is then the whole kernel of a run; ``closed_loop``, which
+    allocates the same buffers (:func:`~par4.simulation.loop.work_buffers`)
+    inside numba, is compiled only where the per-sample ensemble kernel
+    calls it: about 1 s less of a cold compilation.  The buffers are the
+    same arrays either way (C-contiguous float64), so are the results.
+    """
+
+    def __init__(self, body):
+        self.body = body
+
+    def __call__(self, plant, geo, consts, g, sat, dt, n, hold, delay, ref, *rest):
+        work = _loop_module.work_buffers(geo.shape[0], delay)
+        return self.body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, *rest)
+
+    def __getattr__(self, name):
+        # the numba dispatcher's attributes (stats, signatures, ...)
+        d = self.__dict__
+        if "body" not in d:
+            raise AttributeError(name)
+        return getattr(d["body"], name)
 
 
 class _WithFallback:

@@ -35,6 +35,7 @@ __all__ = [
     "accumulate_metrics",
     "closed_loop",
     "loop_body",
+    "work_buffers",
     "ensemble_loop",
     "nan_potential",
     "unmeasured_terms",
@@ -173,6 +174,49 @@ def accumulate_metrics(k, dt, tau_max, X, tau_cmd, tau, ref, row, metrics, prev)
         metrics[12] += 1.0
 
 
+def work_buffers(m, delay):
+    """The work buffers of :func:`loop_body` for an m-armed robot and a delay line of ``delay`` samples.
+
+    NumPy code that numba compiles too: :func:`closed_loop` allocates them
+    inside the kernel (the per-sample ensemble), a single run allocates them
+    with NumPy (:mod:`par4.simulation.kernels`), so its kernel is
+    :func:`loop_body` alone.
+    """
+    return (
+        np.empty((2, m)),
+        np.empty(m),
+        np.empty(m),
+        np.empty((m, 3)),
+        np.empty((m, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.zeros(6),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty(3),
+        np.empty((m, 3)),
+        np.empty((m, 3)),
+        np.empty((3, 3)),
+        np.empty((3, 3)),
+        np.empty((2, m)),
+        np.empty(m),
+        np.empty(m),
+        np.zeros(m),
+        np.zeros(m),
+        np.zeros(m),
+        np.zeros((delay + 1, m)),
+        np.zeros(2),
+    )
+
+
 def closed_loop(
     plant,
     geo,
@@ -206,45 +250,11 @@ def closed_loop(
     torque's delay in controller samples.  ``info`` on a stop: time, X (3),
     arm, value.
 
-    Allocates the loop's work buffers and runs :func:`loop_body` on them.
+    Allocates the loop's work buffers (:func:`work_buffers`) and runs :func:`loop_body` on them.
     """
-    m = geo.shape[0]
-    work = (
-        np.empty((2, m)),
-        np.empty(m),
-        np.empty(m),
-        np.empty((m, 3)),
-        np.empty((m, 3)),
-        np.empty((3, 3)),
-        np.empty((3, 3)),
-        np.empty((3, 3)),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.zeros(6),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.empty(3),
-        np.empty((m, 3)),
-        np.empty((m, 3)),
-        np.empty((3, 3)),
-        np.empty((3, 3)),
-        np.empty((2, m)),
-        np.empty(m),
-        np.empty(m),
-        np.zeros(m),
-        np.zeros(m),
-        np.zeros(m),
-        np.zeros((delay + 1, m)),
-        np.zeros(2),
-    )
     return loop_body(
         plant,
-        work,
+        work_buffers(geo.shape[0], delay),
         geo,
         consts,
         g,
@@ -535,4 +545,4 @@ def nan_potential(e, ed, g):
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, accumulate_metrics, record, loop_body, closed_loop)
+LOOP_FUNCTIONS = (command, lyapunov, accumulate_metrics, record, work_buffers, loop_body, closed_loop)
