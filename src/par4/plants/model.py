@@ -27,8 +27,9 @@ COMMAND = None  # bound to the loop's command function by par4.simulation.kernel
 
 
 def build_model_plant(scenario, X0, V0):
-    """(P, work buffers) at (X0, V0)."""
-    return new_model_state(
+    """(P, work buffers) at (X0, V0), allocated by NumPy (the same code the ensemble kernel compiles)."""
+    # new_model_state's Python source: a single run then compiles no constructor (0.3-0.5 s of a cold run)
+    return new_model_state.py_func(
         np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(V0, dtype=float), scenario.robot.n
     )
 
