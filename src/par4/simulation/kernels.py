@@ -326,8 +326,10 @@ def lockstep_for(law, distribution=None):
     The law-dependent lockstep functions are copied with ``LAW`` and
     ``DISTRIBUTE`` bound (inlined, as in :func:`loop_for`), and the loop's
     :func:`~par4.simulation.loop.accumulate_metrics` compiled with them; they
-    run without reference counting, the chunk without the GIL (chunks run
-    on threads).  The model's lane functions are shared by every law.
+    run without reference counting, ``lockstep_body`` without the GIL
+    (chunks run on threads); ``lockstep_chunk``, which packs a chunk into
+    the lanes' layout, runs as NumPy.  The model's lane functions are shared
+    by every law.
     """
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
@@ -345,7 +347,10 @@ def lockstep_for(law, distribution=None):
     lanes = _lockstep_module.LANE_OPTIONS
     for fn in _lockstep_module.LOCKSTEP_FUNCTIONS:
         copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
-        opts = {"cache": True, "error_model": "numpy", "nogil": True} if fn.__name__ == "lockstep_chunk" else lanes
+        if fn.__name__ == "lockstep_chunk":  # NumPy packing around the compiled body, which runs without the GIL
+            g[fn.__name__] = copy
+            continue
+        opts = {**lanes, "nogil": True} if fn.__name__ == "lockstep_body" else lanes
         g[fn.__name__] = njit(**opts)(copy)  # type: ignore[call-overload]
     _locksteps[key] = g["lockstep_chunk"]
     return _locksteps[key]

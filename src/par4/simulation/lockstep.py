@@ -331,33 +331,28 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     and ri (B,) the sample's table; X0, V0 (B, 3).  metrics (B, N_METRICS + 2m),
     info (B, 6), samples and codes (B,) receive each sample's figures and stop.
     ``arms`` is a tuple of one entry per arm (its length specialises the
-    compiled kernel: :func:`lane_mass_coriolis`).  Compiled without the GIL:
-    :mod:`par4.simulation.ensemble` runs chunks on threads.
+    compiled kernel: :func:`lane_mass_coriolis`).
+
+    NumPy packs the chunk into the lanes' layout (samples innermost) and
+    unpacks the figures; :func:`lockstep_body`, compiled without the GIL, runs
+    it (:mod:`par4.simulation.ensemble` runs chunks on threads).  Packing in
+    NumPy rather than in numba saves compiling it (about 1.5 s of a cold
+    lockstep kernel); the values are the same copies.
     """
     m = geo.shape[1]
     if len(arms) != m:
         raise ValueError("arms: one entry per arm of the robot")
     nm = metrics.shape[1]
     L = hi - lo
-    gs = np.empty((m, 6, L))
+    c = consts[lo:hi]
+    gs = np.ascontiguousarray(geo[lo:hi].transpose(1, 2, 0), dtype=float)
     cs = np.empty((consts.shape[1] + 2, L))
-    gg = np.empty((g.shape[1], g.shape[2], L))
-    X = np.empty((3, L))
-    V = np.empty((3, L))
-    for b in range(L):
-        for i in range(m):
-            for j in range(6):
-                gs[i, j, b] = geo[lo + b, i, j]
-        for j in range(consts.shape[1]):
-            cs[j, b] = consts[lo + b, j]
-        cs[consts.shape[1], b] = 1.0 / (consts[lo + b, 2] * consts[lo + b, 3])
-        cs[consts.shape[1] + 1, b] = 0.5 / consts[lo + b, 2]
-        for i in range(g.shape[1]):
-            for j in range(g.shape[2]):
-                gg[i, j, b] = g[lo + b, i, j]
-        for r in range(3):
-            X[r, b] = X0[lo + b, r]
-            V[r, b] = V0[lo + b, r]
+    cs[: consts.shape[1]] = c.T
+    cs[consts.shape[1]] = 1.0 / (c[:, 2] * c[:, 3])
+    cs[consts.shape[1] + 1] = 0.5 / c[:, 2]
+    gg = np.ascontiguousarray(g[lo:hi].transpose(1, 2, 0), dtype=float)
+    X = np.ascontiguousarray(X0[lo:hi].T, dtype=float)
+    V = np.ascontiguousarray(V0[lo:hi].T, dtype=float)
     work = (
         np.empty((3, L)),
         np.empty((3, L)),
@@ -387,15 +382,31 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     smp = np.zeros(L, dtype=np.int64)
     cod = np.zeros(L, dtype=np.int64)
     lockstep_body(
-        work, gs, cs, gg, sat[lo:hi], dt, n, hold, refs, ri[lo:hi], X, V, live, met, prev, inf, smp, cod, arms, L
+        work,
+        gs,
+        cs,
+        gg,
+        np.ascontiguousarray(sat[lo:hi]),
+        dt,
+        n,
+        hold,
+        refs,
+        np.ascontiguousarray(ri[lo:hi]),
+        X,
+        V,
+        live,
+        met,
+        prev,
+        inf,
+        smp,
+        cod,
+        arms,
+        L,
     )
-    for b in range(L):
-        for j in range(nm):
-            metrics[lo + b, j] = met[j, b]
-        for j in range(6):
-            info[lo + b, j] = inf[j, b]
-        samples[lo + b] = smp[b]
-        codes[lo + b] = cod[b]
+    metrics[lo:hi] = met.T
+    info[lo:hi] = inf.T
+    samples[lo:hi] = smp
+    codes[lo:hi] = cod
 
 
 #: The functions specialised together per controller (:func:`par4.simulation.kernels.lockstep_for`).
