@@ -56,6 +56,7 @@ from par4.model.terms import (  # noqa: E402
     mass_coriolis_entries,
 )
 from par4.simulation.engine import (
+    ReferenceCache,  # noqa: E402
     prepare,  # noqa: E402
     run_arrays,  # noqa: E402
 )
@@ -252,7 +253,7 @@ def main():
         for B in BATCHES:
             scs = [sc.replace(start=st) for st in starts(B)]
             t0 = time.perf_counter()
-            tables: dict = {}
+            tables = ReferenceCache(2**62, any_trajectory=True)
             prepared = [prepare(x, tables) for x in scs]
             t_prep = (time.perf_counter() - t0) / B
             X0 = np.array(starts(B))

@@ -131,9 +131,11 @@ def _closure_terms(robot: Robot, X: np.ndarray):
     return tuple(o.reshape(shape) for o in out)
 
 
-def _reaches(K, rho2):
-    """The engine's test of the reference (:func:`par4.model.terms.first_unreachable`): rho^2 - K^2 > 0, rho > 0."""
-    return (rho2 - K * K > 0.0) & (rho2 > 0.0)
+def _reaches(K, rho2, strict: bool = True):
+    """The engine's reach tests: rho^2 - K^2 > 0 (the reference, :func:`par4.model.terms.first_unreachable`)
+    or >= 0 (``strict=False``: the loop, :func:`par4.model.terms.model_terms`), and rho > 0."""
+    disc = rho2 - K * K
+    return ((disc > 0.0) if strict else (disc >= 0.0)) & (rho2 > 0.0)
 
 
 def reach_margin(robot: Robot, X) -> np.ndarray:
@@ -195,7 +197,7 @@ def inverse_kinematics(robot: Robot, X) -> np.ndarray:
     a, c, K, rho, rho2 = _closure_terms(robot, X)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = K / rho
-    bad = ~((rho2 - K * K >= 0.0) & (rho2 > 0.0))  # the loop's test (terms.model_terms)
+    bad = ~_reaches(K, rho2, strict=False)
     if np.any(bad):
         idx = np.argwhere(bad)[0]
         pose = X[tuple(idx[:-1])]

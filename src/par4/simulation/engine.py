@@ -75,24 +75,29 @@ class ReferenceCache:
     afresh every time.  The tables are shared with every later run of the
     same key (``Prepared.ref``): nothing may write into them (a result gets
     copies of its rows).  ``REFERENCE_CACHE.max_bytes = 0`` keeps none.
+
+    ``any_trajectory=True`` keeps user trajectories too: for the samples of
+    one ensemble call, which share one trajectory object while it runs
+    (:func:`par4.simulation.ensemble.run_ensemble`).
     """
 
-    def __init__(self, max_bytes: int = 32 * 2**20):
+    def __init__(self, max_bytes: int = 32 * 2**20, *, any_trajectory: bool = False):
         import threading
         from collections import OrderedDict
 
         self.max_bytes = max_bytes
+        self.any_trajectory = any_trajectory
         self._tables: OrderedDict = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
 
     @staticmethod
-    def key(scenario: Scenario):
-        """The table's key, or None where it must not be kept."""
+    def key(scenario: Scenario, any_trajectory: bool = False):
+        """The table's key, or None where it must not be kept (a user's trajectory, unless ``any_trajectory``)."""
         from par4.trajectories import TRAJECTORIES
 
         tr = scenario.trajectory
-        if type(tr) not in TRAJECTORIES.values():
+        if not any_trajectory and type(tr) not in TRAJECTORIES.values():
             return None
         key = (scenario.robot, tr, scenario.settings.dt, scenario.settings.n_steps)
         try:
@@ -216,14 +221,13 @@ class Prepared:
         self.distribution = distribution if distribution is not None else DISTRIBUTIONS["pinv"]
 
 
-def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
+def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepared:
     """Check a scenario (reachable reference and start, distribution, plant) and pack it for the loop.
 
-    ``tables``, when given, memoises the reference table and its
-    reachability check by (robot, trajectory, dt, steps), for many samples
-    that share them (:func:`par4.simulation.ensemble.run_ensemble`); the
-    table is then shared, read-only.  Without it, tables of par4's own
-    trajectories come from :data:`REFERENCE_CACHE`.
+    The reference table and its reachability check are memoised by (robot,
+    trajectory, dt, steps) in ``tables`` (a :class:`ReferenceCache`; the
+    samples of :func:`par4.simulation.ensemble.run_ensemble` share one), by
+    default :data:`REFERENCE_CACHE`; the table is then shared, read-only.
     """
     s = scenario.settings
     robot = scenario.robot
@@ -233,23 +237,14 @@ def prepare(scenario: Scenario, tables: dict | None = None) -> Prepared:
     geo = geometry(robot)
     check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
     consts = np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload])
-    try:
-        key = None if tables is None else hash((robot, scenario.trajectory, s.dt, n))
-    except TypeError:
-        key = None
-    ident = (robot, scenario.trajectory, s.dt, n)
-    cached = REFERENCE_CACHE.key(scenario) if tables is None else None
-    if tables is not None and key is not None and key in tables and tables[key][0] == ident:
-        ref = tables[key][1]
-    elif cached is not None and (hit := REFERENCE_CACHE.get(cached)) is not None:
-        ref = hit
-    else:
+    memo = REFERENCE_CACHE if tables is None else tables
+    key = memo.key(scenario, memo.any_trajectory)
+    ref = None if key is None else memo.get(key)
+    if ref is None:
         ref = reference_table(scenario.trajectory, s.dt, n)
         _check_table(scenario, ref, geo, consts)
-        if tables is not None and key is not None:
-            tables[key] = ((robot, scenario.trajectory, s.dt, n), ref)
-        elif cached is not None:
-            REFERENCE_CACHE.put(cached, ref)
+        if key is not None:
+            memo.put(key, ref)
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller

@@ -38,7 +38,7 @@ import numba
 import numpy as np
 from numba.core.errors import TypingError
 
-from par4.simulation.engine import RunOutput, finish, prepare, run_arrays
+from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import ensemble_for, lockstep_for
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
@@ -271,7 +271,7 @@ def run_ensemble(
     """
     out: list = [None] * len(scenarios)
     groups: dict = {}
-    tables: dict = {}  # reference tables checked once per (robot, trajectory, dt, steps)
+    tables = ReferenceCache(2**62, any_trajectory=True)  # tables checked once per (robot, trajectory, dt, steps)
     for i, sc in enumerate(scenarios):
         key = ensemble_key(sc)
         if key is None:
