@@ -42,8 +42,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_step import floor_kernel  # noqa: E402
 
+from par4.compiling import unrolling  # noqa: E402
 from par4.control import make_controller  # noqa: E402
-from par4.control.laws import fal_scalar  # noqa: E402
+from par4.control.laws import fal_sloped  # noqa: E402
 from par4.model.terms import (  # noqa: E402
     EQ15_ZERO,
     arm_row,
@@ -77,30 +78,55 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, L):
-    """The model terms of L samples, samples innermost (the lockstep layout), no checks."""
-    m = geo.shape[0]
+def _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz):
+    """Arm i's rows of J_m and J_m' at one sample's state (the model's laws, no checks)."""
+    ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
+    a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
+    cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, rho2 - K * K)
+    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(ux, uy, uz, geo[i, 3], geo[i, 4], geo[i, 5], R_tp, l_A, x, y, z, vx, vy,
+                                             vz, cq, sq)
+    return j0, j1, j2, d0, d1, d2
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, M, C, arms, L):
+    """J_m, M and C of L samples in one pass over the samples (the lockstep layout), no checks."""
     inv_2lA = 0.5 / l_A
-    for i in range(m):
-        ux, uy, uz, px, py, pz = geo[i, 0], geo[i, 1], geo[i, 2], geo[i, 3], geo[i, 4], geo[i, 5]
-        for b in range(L):
-            x, y, z = X[0, b], X[1, b], X[2, b]
-            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
-            cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, rho2 - K * K)
-            j0, j1, j2, d0, d1, d2, qdi, D = arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, V[0, b], V[1, b],
-                                                     V[2, b], cq, sq)
-            J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
-            Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b] = d0, d1, d2
-    for b in range(L):  # eq (15) in registers over a compile-time arm count (as lockstep.lane_mass_coriolis)
+    for b in range(L):
+        x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
         e = EQ15_ZERO
-        for i in range(len(arms)):
-            e = mass_coriolis_add(e, J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b])
+        for i in range(len(arms)):  # a compile-time arm count (as lockstep.lane_terms)
+            j0, j1, j2, d0, d1, d2 = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
+            e = mass_coriolis_add(e, j0, j1, j2, d0, d1, d2)
+            J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
         e = mass_coriolis_entries(e, I_tot, M_tot)
         M[0, 0, b], M[0, 1, b], M[0, 2, b], M[1, 1, b], M[1, 2, b], M[2, 2, b] = e[0], e[1], e[2], e[3], e[4], e[5]
         M[1, 0, b], M[2, 0, b], M[2, 1, b] = e[1], e[2], e[4]
         C[0, 0, b], C[0, 1, b], C[0, 2, b] = e[6], e[7], e[8]
         C[1, 0, b], C[1, 1, b], C[1, 2, b] = e[9], e[10], e[11]
         C[2, 0, b], C[2, 1, b], C[2, 2, b] = e[12], e[13], e[14]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _soa_stage(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, tau, acc, arms, L):
+    """An RK4 stage under a held command for L samples, in one pass, nothing stored (as lockstep.lane_stage)."""
+    inv_2lA = 0.5 / l_A
+    for b in range(L):
+        x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
+        e = EQ15_ZERO
+        f0 = f1 = f2 = 0.0
+        for i in range(len(arms)):
+            j0, j1, j2, d0, d1, d2 = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
+            e = mass_coriolis_add(e, j0, j1, j2, d0, d1, d2)
+            f0 += j0 * tau[i, b]
+            f1 += j1 * tau[i, b]
+            f2 += j2 * tau[i, b]
+        e = mass_coriolis_entries(e, I_tot, M_tot)
+        r0 = f0 - (e[6] * vx + e[7] * vy + e[8] * vz)
+        r1 = f1 - (e[9] * vx + e[10] * vy + e[11] * vz)
+        r2 = f2 - (e[12] * vx + e[13] * vy + e[14] * vz)
+        acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5],
+                                                         r0, r1, r2)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -124,7 +150,8 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms
     """The lockstep floor: the same closed loop for the samples X0 (3, L) in the lockstep layout.
 
     Model terms with the samples innermost, APD or ANPD, eq (18), clipping and
-    RK4 whose first stage reuses the sample's terms; nothing recorded, no stop
+    RK4 whose first stage reuses the sample's terms and whose other stages are
+    one pass over the samples each (terms and X'' in registers); nothing recorded, no stop
     checks, one robot and one gain set for every sample, the sinusoid inline.
     """
     R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = (consts[0], consts[1], consts[2], consts[3], consts[4], consts[5],
@@ -133,7 +160,7 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms
     L = X0.shape[1]
     X, V = X0.copy(), V0.copy()
     Xs, Vs = np.empty((3, L)), np.empty((3, L))
-    J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
+    J, M, C = np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
     tau, acc = np.zeros((m, L)), np.empty((3, L))
     kx, kv = np.empty((4, 3, L)), np.empty((4, 3, L))
     for k in range(n):
@@ -142,7 +169,7 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms
         xr, zr = amp * math.sin(th), cz
         vr = amp * w * math.cos(th)
         ar = -amp * w * w * math.sin(th)
-        _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, Jd, M, C, arms, L)
+        _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, M, C, arms, L)
         for b in range(L):
             e0, e1, e2 = xr - X[0, b], 0.0 - X[1, b], zr - X[2, b]
             d0, d1, d2 = vr - V[0, b], -V[1, b], -V[2, b]
@@ -151,12 +178,12 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms
                 F1 = gains[0, 1] * e1 + gains[1, 1] * d1
                 F2 = gains[0, 2] * e2 + gains[1, 2] * d2
             else:
-                F0 = gains[0, 0] * fal_scalar(e0, gains[2, 0], gains[4, 0]) + gains[1, 0] * fal_scalar(d0, gains[3, 0],
-                                                                                                       gains[5, 0])
-                F1 = gains[0, 1] * fal_scalar(e1, gains[2, 1], gains[4, 1]) + gains[1, 1] * fal_scalar(d1, gains[3, 1],
-                                                                                                       gains[5, 1])
-                F2 = gains[0, 2] * fal_scalar(e2, gains[2, 2], gains[4, 2]) + gains[1, 2] * fal_scalar(d2, gains[3, 2],
-                                                                                                       gains[5, 2])
+                F0 = (gains[0, 0] * fal_sloped(e0, gains[2, 0], gains[4, 0], gains[6, 0])
+                      + gains[1, 0] * fal_sloped(d0, gains[3, 0], gains[5, 0], gains[7, 0]))
+                F1 = (gains[0, 1] * fal_sloped(e1, gains[2, 1], gains[4, 1], gains[6, 1])
+                      + gains[1, 1] * fal_sloped(d1, gains[3, 1], gains[5, 1], gains[7, 1]))
+                F2 = (gains[0, 2] * fal_sloped(e2, gains[2, 2], gains[4, 2], gains[6, 2])
+                      + gains[1, 2] * fal_sloped(d2, gains[3, 2], gains[5, 2], gains[7, 2]))
             F0 += M[0, 0, b] * ar + C[0, 0, b] * vr
             F1 += M[1, 0, b] * ar + C[1, 0, b] * vr
             F2 += M[2, 0, b] * ar + C[2, 0, b] * vr
@@ -182,8 +209,7 @@ def floor_lockstep(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, arms
                 for b in range(L):
                     Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
                     Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
-            _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, J, Jd, M, C, arms, L)
-            _soa_accel(J, M, C, Vs, tau, acc, L)
+            _soa_stage(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, tau, acc, arms, L)
             for r in range(3):
                 for b in range(L):
                     kx[s, r, b] = Vs[r, b]
@@ -259,7 +285,8 @@ def main():
             X0 = np.array(starts(B))
             V0 = np.zeros((B, 3))
             out = np.zeros(B, dtype=np.int64)
-            floor_lockstep(*fargs, 2, X0[:1].T.copy(), V0[:1].T.copy(), *tail, (0,) * fargs[0].shape[0])
+            with unrolling():  # as the lockstep kernel compiles (its arm loops unrolled)
+                floor_lockstep(*fargs, 2, X0[:1].T.copy(), V0[:1].T.copy(), *tail, (0,) * fargs[0].shape[0])
             for threads in (1, 2):
                 ls_chunk = min(LOCKSTEP_CHUNK, max(4, -(-B // threads)))
                 t_l, c_l = (v / (B * n) for v in best_of(lambda: run_group(prepared, threads=threads,

@@ -13,12 +13,14 @@ from par4.control import (
     NANPD,
     LinearGains,
     ModelTerms,
+    NonlinearGains,
     fal,
     fal_integral,
     make_controller,
     nonlinear_gain,
     saturate,
 )
+from par4.control import laws
 from par4.errors import ConfigError
 
 alphas = st.floats(0.05, 2.0)
@@ -79,6 +81,29 @@ def test_fal_integral_derivative_is_fal(x, a, d):
     fd = (fal_integral(x + h, a, d) - fal_integral(x - h, a, d)) / (2 * h)
     assert fd == pytest.approx(fal(x, a, d), rel=1e-5, abs=1e-6)
     assert fal_integral(x, a, d) >= 0
+
+
+@given(xs, alphas, deltas)
+def test_fal_with_packed_slopes_is_fal_bit_for_bit(x, a, d):
+    # the laws read fal's slope and Phi's corner from the packed gains: the same numbers as computing them
+    slope, corner = laws.fal_slope(a, d), laws.fal_corner(a, d)
+    assert laws.fal_sloped(x, a, d, slope) == laws.fal_scalar(x, a, d) == fal(x, a, d)
+    assert laws.fal_integral_sloped(x, a, d, slope, corner) == laws.fal_integral_scalar(x, a, d)
+    if d > 0:  # computed in numba and in Python (both libm's pow): equal
+        assert slope == d ** (a - 1.0) and corner == d ** (a + 1.0)
+
+
+@given(st.tuples(alphas, alphas, alphas), st.tuples(deltas, deltas, deltas))
+def test_nonlinear_gains_pack_their_slopes_after_the_fields(a, d):
+    g = NonlinearGains(alpha1=a, alpha2=a[::-1], delta1=d, delta2=d[::-1])
+    p = g.packed()
+    assert p.shape == (9, 3)
+    np.testing.assert_array_equal(p[:6], [g.kp, g.kd, g.alpha1, g.alpha2, g.delta1, g.delta2])
+    for i in range(3):
+        assert p[6, i] == laws.fal_slope(a[i], d[i])
+        assert p[7, i] == laws.fal_slope(a[2 - i], d[2 - i])
+        assert p[8, i] == laws.fal_corner(a[i], d[i])
+    assert LinearGains().packed().shape == (2, 3)  # no derived rows unless a gains class defines them
 
 
 def test_registry_and_defaults():

@@ -222,9 +222,10 @@ def _edge_state(robot, angle):
 
 
 def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
-    """The lockstep model terms against terms.checked_model_terms, state by state: values, codes, arms, values."""
-    from par4.model.terms import checked_model_terms, constants, geometry
-    from par4.simulation.lockstep import lane_terms
+    """The lockstep model terms and held stages against the single run's, state by state: values, codes, arms."""
+    from par4.compiling import unrolling
+    from par4.model.terms import checked_model_terms, constants, geometry, plate_acceleration
+    from par4.simulation.lockstep import lane_stage, lane_terms
 
     rng = np.random.default_rng(7)
     for robot in (BASE.robot, replace(BASE.robot, alpha=tuple(2 * np.pi * i / 3 for i in range(3)))):
@@ -237,15 +238,19 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         L = len(states)
         S = np.array(states).T.copy()
         X, V = np.ascontiguousarray(S[:3]), np.ascontiguousarray(S[3:])
+        tau = rng.normal(0.0, 20.0, (m, L))
         geo = np.ascontiguousarray(np.repeat(geometry(robot)[:, :, None], L, 2))
         cs = np.empty((12, L))
         cs[:10] = consts[:, None]
         cs[10] = 1.0 / (robot.l_A * robot.l_B)
         cs[11] = 0.5 / robot.l_A
-        J, Jd, M, C = np.empty((m, 3, L)), np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
-        jqn, rat, wv, wi = np.empty((m, L)), np.empty((m, L)), np.empty(L), np.empty(L)
+        J, M, C = np.empty((m, 3, L)), np.empty((3, 3, L)), np.empty((3, 3, L))
         code, arm, val = np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)
-        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, (0,) * m, L)
+        acc, scode, sarm, sval = np.empty((3, L)), np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)
+        with unrolling():  # as the kernel compiles them (vectorised)
+            lane_terms(geo, cs, X, V, J, M, C, code, arm, val, (0,) * m, L)
+            lane_stage(geo, cs, X, V, tau, acc, scode, sarm, sval, (0,) * m, L)
+        np.testing.assert_array_equal(scode, code)
         codes = set()
         for b in range(L):
             q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
@@ -256,11 +261,14 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
             codes.add(c)
             if c == 0:
                 np.testing.assert_array_equal(J[:, :, b], Jb)
-                np.testing.assert_array_equal(Jd[:, :, b], Jdb)
                 np.testing.assert_array_equal(M[:, :, b], Mb)
                 np.testing.assert_array_equal(C[:, :, b], Cb)
+                ab = np.empty(3)
+                plate_acceleration(Jb, Mb, Cb, V[:, b].copy(), tau[:, b].copy(), np.empty(3), ab)
+                np.testing.assert_array_equal(acc[:, b], ab)  # a held stage's X'' (eq 14), in one pass
             else:
                 assert (arm[b], val[b]) == (info[0], info[1]), b
+                assert (sarm[b], sval[b]) == (info[0], info[1]), b
         assert codes == {0, 1, 2, 3}
 
 

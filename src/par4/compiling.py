@@ -30,6 +30,11 @@ exactly the source par4 knows (that of numba 0.68); with a numba whose source
 differs, par4 compiles the same kernels as slowly as before.
 :mod:`par4.model.terms` installs them when it is imported, before anything
 compiles.
+
+:func:`unrolling` is the third thing here: a block in which LLVM's limits on
+unrolling and on run-time overlap checks are raised, so that the lockstep
+ensemble kernel's loops over the samples vectorise (its arm loops, of a
+compile-time length, unroll first).
 """
 
 from __future__ import annotations
@@ -37,8 +42,10 @@ from __future__ import annotations
 import inspect
 import os
 import textwrap
+import threading
+from contextlib import contextmanager
 
-__all__ = ["install", "installed"]
+__all__ = ["install", "installed", "unrolling"]
 
 _BLOCKWISE_COPY = """\
         for block_label, block in the_ir.blocks.items():
@@ -151,3 +158,45 @@ def _clear_after_compiling() -> bool:
 
     event.register("numba:compile", _ClearWhenDone())
     return True
+
+
+def _llvm_defaults(o3: bool) -> dict[str, int]:
+    """LLVM's own values of the options :func:`unrolling` raises, to put back: the full-unroll threshold at
+    numba's optimisation level (UnrollThresholdAggressive at -O3, else UnrollThresholdDefault) and the
+    loop vectoriser's limit on run-time overlap checks."""
+    return {"unroll-threshold": 300 if o3 else 150, "vectorize-memory-check-threshold": 128}
+
+
+_unroll_lock = threading.Lock()
+
+
+@contextmanager
+def unrolling(threshold: int = 20000, memory_checks: int = 100000):
+    """LLVM's loop unrolling and vectorisation limits raised for the code numba generates inside the block.
+
+    The lockstep kernel's loops over the samples vectorise only if their
+    loop over the arms (a constant trip count: one entry per arm of a tuple)
+    is unrolled first, and its body, the model terms of an arm, is ten
+    times larger than what LLVM fully unrolls by default (``threshold``).
+    The loop that stores J_m, M and C then writes 30 rows of three arrays
+    whose distance LLVM cannot prove, so it checks at run time, once per
+    loop, that they do not overlap: more checks than the vectoriser allows
+    by default (``memory_checks``).  These limits are process-wide LLVM
+    options: they are raised under a lock for the block and then set back to
+    LLVM's values at numba's optimisation level, so code compiled afterwards
+    is optimised as it would have been.  The values computed do not change
+    (neither unrolling nor vectorising reorders an operation here: no
+    reduction runs across the samples).
+    """
+    import llvmlite.binding as llvm
+    from numba.core import config
+
+    o3 = int(getattr(config, "OPT", 3)) > 2
+    with _unroll_lock:
+        llvm.set_option("par4", f"-unroll-threshold={int(threshold)}")
+        llvm.set_option("par4", f"-vectorize-memory-check-threshold={int(memory_checks)}")
+        try:
+            yield
+        finally:
+            for name, value in _llvm_defaults(o3).items():
+                llvm.set_option("par4", f"-{name}={value}")

@@ -94,9 +94,14 @@ class Gains:
         """One field as a (3,) array."""
         return np.array(getattr(self, name))
 
+    def derived(self) -> list[tuple[float, float, float]]:
+        """Rows the law reads after the fields: constants of the gains, computed once, not per sample (none here)."""
+        return []
+
     def packed(self) -> np.ndarray:
-        """(k, 3) float array: row j is field j (declaration order), column i axis i."""
-        return np.array([getattr(self, f.name) for f in fields(self)], dtype=float).reshape(-1, 3)
+        """(k, 3) float array: row j is field j (declaration order), then the :meth:`derived` rows; column i axis i."""
+        rows = [getattr(self, f.name) for f in fields(self)] + list(self.derived())
+        return np.array(rows, dtype=float).reshape(-1, 3)
 
     def to_dict(self) -> dict[str, list[float]]:
         """Plain dict, field -> [x, y, z]."""
@@ -154,6 +159,19 @@ class NonlinearGains(Gains):
         "delta1": {"nonneg": True},
         "delta2": {"nonneg": True},
     }
+
+    def derived(self) -> list[tuple[float, float, float]]:
+        """fal's slopes inside the linear regions and Phi's corner (``laws.fal_slope``, ``laws.fal_corner``).
+
+        Computed by the same compiled functions the laws would call (the same
+        ``pow``, so the same bits), once per gains instead of at every sample.
+        """
+        a1, a2, d1, d2 = self.alpha1, self.alpha2, self.delta1, self.delta2
+        return [
+            tuple(laws.fal_slope(a, d) for a, d in zip(a1, d1)),
+            tuple(laws.fal_slope(a, d) for a, d in zip(a2, d2)),
+            tuple(laws.fal_corner(a, d) for a, d in zip(a1, d1)),
+        ]
 
     @classmethod
     def paper_literal(cls) -> NonlinearGains:

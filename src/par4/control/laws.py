@@ -12,7 +12,8 @@ A controller law has the signature (see ``docs/architecture.md``)::
 t [s]; X, V the measured plate position and velocity (3,); Xr, Vr, Ar the
 reference position, velocity and acceleration at t (3,); M, C the model's
 mass and Coriolis matrices at (X, V) (3, 3); g the gains, one row per field
-of the gains dataclass and one column per axis (k, 3); F (3,) receives the
+of the gains dataclass (then its derived rows, constants of the gains such
+as :func:`fal_slope`) and one column per axis (k, 3); F (3,) receives the
 plate force [N].  A potential, for V(t) of eq (39), is::
 
     potential(e, ed, g) -> (P, dP/dt)
@@ -30,7 +31,11 @@ __all__ = [
     "fal_integral",
     "nonlinear_gain",
     "fal_scalar",
+    "fal_sloped",
+    "fal_slope",
+    "fal_corner",
     "fal_integral_scalar",
+    "fal_integral_sloped",
     "nonlinear_gain_scalar",
     "apd_law",
     "napd_law",
@@ -43,27 +48,59 @@ __all__ = [
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def fal_scalar(x, alpha, delta):
-    """Han's fal of one number, eq (20) (the law the compiled code calls; :func:`fal` is its ufunc)."""
+def fal_slope(alpha, delta):
+    """delta^(alpha - 1), the slope of fal inside its linear region (0 for delta = 0): a constant of the gains.
+
+    :class:`par4.control.NonlinearGains` packs it (and :func:`fal_corner`)
+    with the gains, so the compiled laws do not raise delta to a power at
+    every sample: the laws call :func:`fal_sloped` with it.
+    """
+    return delta ** (alpha - 1.0) if delta > 0 else 0.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_corner(alpha, delta):
+    """delta^(alpha + 1), twice the potential Phi at the edge of the linear region (0 for delta = 0)."""
+    return delta ** (alpha + 1.0) if delta > 0 else 0.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_sloped(x, alpha, delta, slope):
+    """Han's fal of one number, eq (20), with the linear region's slope ``slope`` = :func:`fal_slope` given."""
     # |x|^alpha sign(x) outside the linear region, x delta^(alpha-1) inside
     ax = abs(x)
     if ax > delta:
         return ax**alpha * (1.0 if x > 0 else -1.0)
     if delta > 0:
-        return x * delta ** (alpha - 1.0)
+        return x * slope
+    return 0.0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_scalar(x, alpha, delta):
+    """Han's fal of one number, eq (20) (:func:`fal_sloped`, the slope computed where it is needed)."""
+    return fal_sloped(x, alpha, delta, fal_slope(alpha, delta) if abs(x) <= delta else 0.0)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def fal_integral_sloped(x, alpha, delta, slope, corner):
+    """integral_0^x fal(s) ds of one number, eq (38), given :func:`fal_slope` and :func:`fal_corner`.
+
+    Inside delta: x^2 delta^(alpha-1) / 2; outside:
+    delta^(alpha+1)/2 + (|x|^(alpha+1) - delta^(alpha+1)) / (alpha+1).
+    """
+    ax = abs(x)
+    if ax > delta:
+        return 0.5 * corner + (ax ** (alpha + 1.0) - corner) / (alpha + 1.0)
+    if delta > 0:
+        return 0.5 * ax * ax * slope
     return 0.0
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def fal_integral_scalar(x, alpha, delta):
-    """integral_0^x fal(s) ds of one number, the potential of eq (38)."""
-    ax = abs(x)
-    if ax > delta:
-        d1 = delta ** (alpha + 1.0) if delta > 0 else 0.0
-        return 0.5 * d1 + (ax ** (alpha + 1.0) - d1) / (alpha + 1.0)
-    if delta > 0:
-        return 0.5 * ax * ax * delta ** (alpha - 1.0)
-    return 0.0
+    """integral_0^x fal(s) ds of one number, the potential of eq (38) (:func:`fal_integral_sloped`)."""
+    return fal_integral_sloped(x, alpha, delta, fal_slope(alpha, delta), fal_corner(alpha, delta))
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -124,7 +161,8 @@ def nonlinear_gain(x, k, alpha, delta):
 
 
 # ---- controller laws: gains rows are the fields of the gains dataclass -----
-# LinearGains: kp, kd.  NonlinearGains: kp, kd, alpha1, alpha2, delta1, delta2.
+# LinearGains: kp, kd.  NonlinearGains: kp, kd, alpha1, alpha2, delta1, delta2, then its
+# derived rows: fal_slope(alpha1, delta1), fal_slope(alpha2, delta2), fal_corner(alpha1, delta1).
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -138,8 +176,8 @@ def _pd(X, V, Xr, Vr, g, F):
 def _nonlinear_pd(X, V, Xr, Vr, g, F):
     # F = k_p fal(e, alpha1, delta1) + k_d fal(e', alpha2, delta2), eq (50)
     for i in range(3):
-        F[i] = g[0, i] * fal_scalar(Xr[i] - X[i], g[2, i], g[4, i]) + g[1, i] * fal_scalar(
-            Vr[i] - V[i], g[3, i], g[5, i]
+        F[i] = g[0, i] * fal_sloped(Xr[i] - X[i], g[2, i], g[4, i], g[6, i]) + g[1, i] * fal_sloped(
+            Vr[i] - V[i], g[3, i], g[5, i], g[7, i]
         )
 
 
@@ -209,6 +247,6 @@ def fal_potential(e, ed, g):
     P = 0.0
     Pd = 0.0
     for r in range(3):
-        P += g[0, r] * fal_integral_scalar(e[r], g[2, r], g[4, r])
-        Pd += g[0, r] * fal_scalar(e[r], g[2, r], g[4, r]) * ed[r]
+        P += g[0, r] * fal_integral_sloped(e[r], g[2, r], g[4, r], g[6, r], g[8, r])
+        Pd += g[0, r] * fal_sloped(e[r], g[2, r], g[4, r], g[6, r]) * ed[r]
     return P, Pd

@@ -222,7 +222,7 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
     kernel = lockstep_for(p0.law, p0.distribution)
     table = np.ascontiguousarray(np.stack(refs))
     args = (geo, consts, g, sat, s0.dt, s0.n_steps, hold, table, ref_index, X0, V0)
-    arms = (0,) * m  # its length specialises the compiled kernel (lockstep.lane_mass_coriolis)
+    arms = (0,) * m  # its length specialises the compiled kernel (lockstep.lane_terms)
     bounds = [(lo, min(B, lo + chunk)) for lo in range(0, B, chunk)]
     kernel(*args, 0, 0, metrics, info, samples, codes, arms)  # no sample: compiles or loads it once, before the threads
     if nt == 1 or len(bounds) == 1:

@@ -31,6 +31,7 @@ from numba import njit
 from numba.core.dispatcher import Dispatcher
 from numba.core.errors import TypingError
 
+from par4.compiling import unrolling
 from par4.control.distribution import DISTRIBUTIONS
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
@@ -324,12 +325,12 @@ def lockstep_for(law, distribution=None):
     """The lockstep ensemble kernel (:func:`par4.simulation.lockstep.lockstep_chunk`) for a law.
 
     The law-dependent lockstep functions are copied with ``LAW`` and
-    ``DISTRIBUTE`` bound (inlined, as in :func:`loop_for`), and the loop's
-    :func:`~par4.simulation.loop.accumulate_metrics` compiled with them; they
-    run without reference counting, ``lockstep_body`` without the GIL
-    (chunks run on threads); ``lockstep_chunk``, which packs a chunk into
-    the lanes' layout, runs as NumPy.  The model's lane functions are shared
-    by every law.
+    ``DISTRIBUTE`` bound (inlined, as in :func:`loop_for`); they run without
+    reference counting, ``lockstep_body`` without the GIL (chunks run on
+    threads) and compiled under :func:`par4.compiling.unrolling`
+    (:class:`_Unrolled`); ``lockstep_chunk``, which packs a chunk into the
+    lanes' layout, runs as NumPy.  The model's and the metrics' lane
+    functions are shared by every law.
     """
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
@@ -340,10 +341,6 @@ def lockstep_for(law, distribution=None):
     g = dict(vars(_lockstep_module))
     g["LAW"] = _inlined(law, tag + "_ls")
     g["DISTRIBUTE"] = _inlined(distribution, tag + "_ls")
-    am = _loop_module.accumulate_metrics
-    g["accumulate_metrics"] = njit(cache=True, error_model="numpy", inline="always")(
-        _with_globals(am, vars(_loop_module), f"{am.__name__}__{tag}_ls")
-    )
     lanes = _lockstep_module.LANE_OPTIONS
     for fn in _lockstep_module.LOCKSTEP_FUNCTIONS:
         copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
@@ -352,5 +349,34 @@ def lockstep_for(law, distribution=None):
             continue
         opts = {**lanes, "nogil": True} if fn.__name__ == "lockstep_body" else lanes
         g[fn.__name__] = njit(**opts)(copy)  # type: ignore[call-overload]
+    g["lockstep_body"] = _Unrolled(g["lockstep_body"])
     _locksteps[key] = g["lockstep_chunk"]
     return _locksteps[key]
+
+
+class _Unrolled:
+    """The lockstep body, compiled (or loaded) for each arm count under :func:`par4.compiling.unrolling`.
+
+    ``lane_stage``'s loop over the samples vectorises only with its arm loop
+    unrolled (:func:`par4.compiling.unrolling`); the body and the lane
+    functions it calls are compiled at the first call for an arm count
+    (the ``arms`` tuple, the last argument but one), inside that block.
+    """
+
+    def __init__(self, body):
+        self.body, self.ready = body, set()
+
+    def __call__(self, *args):
+        m = len(args[-2])
+        if m not in self.ready:
+            with unrolling():
+                out = self.body(*args)
+            self.ready.add(m)
+            return out
+        return self.body(*args)
+
+    def __getattr__(self, name):
+        d = self.__dict__
+        if "body" not in d:
+            raise AttributeError(name)
+        return getattr(d["body"], name)

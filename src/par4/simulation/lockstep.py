@@ -6,9 +6,15 @@ a loop over the samples whose body composes the model's scalar laws
 (:func:`par4.model.terms.closure`, :func:`~par4.model.terms.elbows_out_cs`,
 :func:`~par4.model.terms.arm_row`, :func:`~par4.model.terms.cofactor_solve`)
 without a branch or a call, so LLVM vectorises it: four (AVX2) samples per
-instruction.  The controller's law, the distribution, the saturation and
-the metrics are the functions the single run calls, called for each sample
-on its columns (``X[:, b]``, ``J[:, :, b]``).
+instruction.  Under a held command an RK4 stage is one such loop
+(:func:`lane_stage`: the terms, their checks and X'' of a sample in
+registers); at a controller sample the terms are stored for the law
+(:func:`lane_terms`).  The metrics are the single run's per-axis and
+per-motor updates in loops over the samples (:func:`lane_metrics`).  The
+controller's law, the distribution and the saturation are the functions
+the single run calls, called for each sample on its columns (``X[:, b]``,
+``J[:, :, b]``): their loops over a run-time arm count and ``pow`` keep
+them scalar.
 
 A sample's arithmetic is the single run's operation for operation (the
 same formulas in the same order, IEEE arithmetic without contraction), so
@@ -45,17 +51,22 @@ from par4.model.terms import (
     mass_coriolis_add,
     mass_coriolis_entries,
 )
-from par4.simulation.loop import accumulate_metrics
+from par4.simulation.loop import error_metrics, torque_metrics
 
 __all__ = [
+    "lane_arm",
     "lane_terms",
+    "lane_stage",
     "lane_accel",
-    "lane_mass_coriolis",
     "lane_command",
+    "lane_metrics",
     "lockstep_body",
     "lockstep_chunk",
     "noalias_option",
     "stop_lanes",
+    "state_check",
+    "arm_checks",
+    "sample_checks",
     "LANE_OPTIONS",
     "LOCKSTEP_FUNCTIONS",
 ]
@@ -90,109 +101,136 @@ def noalias_option() -> dict:
 LANE_OPTIONS = {"cache": True, "error_model": "numpy", "_nrt": False, **noalias_option()}
 
 
-@njit(**LANE_OPTIONS)
-def lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L):
-    """The model terms of :func:`par4.model.terms.checked_model_terms` for L samples; code[b] 0 or a stop.
+@njit(cache=True, inline="always", error_model="numpy")
+def state_check(x, y, z, vx, vy, vz):
+    """The first check of :func:`par4.model.terms.model_terms`, branch-free: (code, arm, value) 0 or not finite."""
+    fin = (
+        math.isfinite(x)
+        & math.isfinite(y)
+        & math.isfinite(z)
+        & math.isfinite(vx)
+        & math.isfinite(vy)
+        & math.isfinite(vz)
+    )
+    return (0 if fin else 1), (0.0 if fin else NONFINITE), 0.0
 
-    geo (m, 6, L) and cs (12, L) are the samples' robots (the loop's consts, 1 / (l_A l_B), 0.5 / l_A);
-    X, V (3, L); J, Jd (m, 3, L); M, C (3, 3, L); jqn, rat (m, L), wv, wi (L,) work arrays.  code, arm and val
-    get, per sample, the status code and (arm, value) of the first failed
-    check in the single run's order: not finite, an arm that cannot reach
-    (the first), singular (the worst arm, the first of equals), too fast.
+
+@njit(cache=True, inline="always", error_model="numpy")
+def arm_checks(code, arm, val, wv, wi, i, reaches, ratio, jq):
+    """Arm i's checks folded into a sample's, branch-free: the first arm that cannot reach, the worst |J_q,ii|.
+
+    (code, arm, val) is the sample's stop so far, (wv, wi) its smallest
+    |J_q,ii| / (l_A l_B) and the arm of it (the first of equals), ``ratio``
+    the single run's value for an unreachable arm, (K / rho)^2.
     """
-    m = geo.shape[0]
+    first = (not reaches) & (code == 0)
+    lower = jq < wv
+    return (
+        2 if first else code,
+        i + 1.0 if first else arm,
+        ratio if first else val,
+        jq if lower else wv,
+        i + 0.0 if lower else wi,
+    )
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def sample_checks(code, arm, val, wv, wi, vx, vy, vz, max_speed):
+    """The last checks of a sample after its arms (:func:`arm_checks`): singular (the worst arm), then too fast."""
+    sing = (code == 0) & (wv < SINGULAR_JQ)
+    code, arm, val = (3 if sing else code), (wi + 1.0 if sing else arm), (wv if sing else val)
+    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
+    fast = (code == 0) & (sp > max_speed)
+    return (1 if fast else code), (-1.0 if fast else arm), (sp if fast else val)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz):
+    """Arm i of sample b at its state: its rows of J_m and J_m' and its checks' inputs.
+
+    Returns (J (3), J' (3), reaches, (K / rho)^2, |J_q,ii| / (l_A l_B)):
+    the model's laws (:func:`par4.model.terms.closure`,
+    :func:`~par4.model.terms.elbows_out_cs`, :func:`~par4.model.terms.arm_row`)
+    on the sample's robot, ``cs[:, b]``.
+    """
+    R_tp, R_b, l_A, l_B = cs[0, b], cs[1, b], cs[2, b], cs[3, b]
+    ux, uy, uz = geo[i, 0, b], geo[i, 1, b], geo[i, 2, b]
+    a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, cs[11, b], x, y, z)  # cs[11] = 0.5 / l_A
+    inv_rho2 = 1.0 / rho2
+    disc = rho2 - K * K
+    cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
+    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
+        ux, uy, uz, geo[i, 3, b], geo[i, 4, b], geo[i, 5, b], R_tp, l_A, x, y, z, vx, vy, vz, cq, sq
+    )
+    # cs[10] = 1 / (l_A l_B)
+    return j0, j1, j2, d0, d1, d2, (disc >= 0.0) & (rho2 > 0.0), K * K * inv_rho2, abs(D) * cs[10, b]
+
+
+@njit(**LANE_OPTIONS)
+def lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L):
+    """J_m, M and C of :func:`par4.model.terms.checked_model_terms` for L samples; code[b] 0 or a stop.
+
+    geo (m, 6, L) and cs (12, L) are the samples' robots (the loop's consts,
+    1 / (l_A l_B), 0.5 / l_A); X, V (3, L); J (m, 3, L) and M, C (3, 3, L)
+    are written.  code, arm and val get, per sample, the status code and
+    (arm, value) of the first failed check in the single run's order: not
+    finite, an arm that cannot reach (the first), singular (the worst arm,
+    the first of equals), too fast.  One pass over the samples: eq (15)'s
+    sums stay in registers (``arms``, one entry per arm, makes the arm loop
+    unroll so the sample loop vectorises: :func:`par4.compiling.unrolling`).
+    """
     for b in range(L):
-        fin = (
-            math.isfinite(X[0, b])
-            & math.isfinite(X[1, b])
-            & math.isfinite(X[2, b])
-            & math.isfinite(V[0, b])
-            & math.isfinite(V[1, b])
-            & math.isfinite(V[2, b])
-        )
-        code[b] = 0 if fin else 1
-        arm[b] = 0.0 if fin else NONFINITE
-        val[b] = 0.0
-        wv[b] = math.inf
-        wi[b] = 0.0
-    for i in range(m):
-        for b in range(L):
-            R_tp, R_b, l_A, l_B = cs[0, b], cs[1, b], cs[2, b], cs[3, b]
-            ux, uy, uz = geo[i, 0, b], geo[i, 1, b], geo[i, 2, b]
-            x, y, z = X[0, b], X[1, b], X[2, b]
-            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, cs[11, b], x, y, z)  # cs[11] = 0.5 / l_A
-            inv_rho2 = 1.0 / rho2
-            disc = rho2 - K * K
-            cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
-            j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
-                ux,
-                uy,
-                uz,
-                geo[i, 3, b],
-                geo[i, 4, b],
-                geo[i, 5, b],
-                R_tp,
-                l_A,
-                x,
-                y,
-                z,
-                V[0, b],
-                V[1, b],
-                V[2, b],
-                cq,
-                sq,
-            )
+        x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
+        cd, ar, vl = state_check(x, y, z, vx, vy, vz)
+        wv, wi = math.inf, 0.0
+        s = EQ15_ZERO
+        for i in range(len(arms)):
+            j0, j1, j2, d0, d1, d2, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
+            cd, ar, vl, wv, wi = arm_checks(cd, ar, vl, wv, wi, i, reaches, ratio, jq)
+            s = mass_coriolis_add(s, j0, j1, j2, d0, d1, d2)
             J[i, 0, b] = j0
             J[i, 1, b] = j1
             J[i, 2, b] = j2
-            Jd[i, 0, b] = d0
-            Jd[i, 1, b] = d1
-            Jd[i, 2, b] = d2
-            jqn[i, b] = abs(D) * cs[10, b]  # cs[10] = 1 / (l_A l_B)
-            # -1 where the arm reaches, else the single run's value (K / rho)^2 (NaN for rho = 0)
-            rat[i, b] = -1.0 if (disc >= 0.0) & (rho2 > 0.0) else K * K * inv_rho2
-    # the checks in a loop of their own: with them, LLVM leaves the loop above scalar
-    for i in range(m):
-        for b in range(L):
-            first = (not (rat[i, b] < 0.0)) & (code[b] == 0)
-            code[b] = 2 if first else code[b]
-            arm[b] = i + 1.0 if first else arm[b]
-            val[b] = rat[i, b] if first else val[b]
-            lower = jqn[i, b] < wv[b]
-            wv[b] = jqn[i, b] if lower else wv[b]
-            wi[b] = i + 0.0 if lower else wi[b]
-    for b in range(L):
-        sing = (code[b] == 0) & (wv[b] < SINGULAR_JQ)
-        code[b] = 3 if sing else code[b]
-        arm[b] = wi[b] + 1.0 if sing else arm[b]
-        val[b] = wv[b] if sing else val[b]
-        sp = math.sqrt(V[0, b] * V[0, b] + V[1, b] * V[1, b] + V[2, b] * V[2, b])
-        fast = (code[b] == 0) & (sp > cs[7, b])
-        code[b] = 1 if fast else code[b]
-        arm[b] = -1.0 if fast else arm[b]
-        val[b] = sp if fast else val[b]
-    lane_mass_coriolis(J, Jd, cs, M, C, arms, L)
-
-
-@njit(**LANE_OPTIONS)
-def lane_mass_coriolis(J, Jd, cs, M, C, arms, L):
-    """M and C of eq (15) for L samples, by the single run's ``terms.mass_coriolis_add`` / ``_entries``.
-
-    ``arms`` is a tuple with one entry per arm: its length is a constant of
-    the compiled code, so LLVM unrolls the sum over the arms and vectorises
-    the loop over the samples with the 15 sums in registers (a runtime arm
-    count leaves the sums in memory, three times slower).
-    """
-    for b in range(L):
-        s = EQ15_ZERO
-        for i in range(len(arms)):
-            s = mass_coriolis_add(s, J[i, 0, b], J[i, 1, b], J[i, 2, b], Jd[i, 0, b], Jd[i, 1, b], Jd[i, 2, b])
+        code[b], arm[b], val[b] = sample_checks(cd, ar, vl, wv, wi, vx, vy, vz, cs[7, b])
         e = mass_coriolis_entries(s, cs[4, b], cs[5, b])
         M[0, 0, b], M[0, 1, b], M[0, 2, b], M[1, 1, b], M[1, 2, b], M[2, 2, b] = e[0], e[1], e[2], e[3], e[4], e[5]
         M[1, 0, b], M[2, 0, b], M[2, 1, b] = e[1], e[2], e[4]
         C[0, 0, b], C[0, 1, b], C[0, 2, b] = e[6], e[7], e[8]
         C[1, 0, b], C[1, 1, b], C[1, 2, b] = e[9], e[10], e[11]
         C[2, 0, b], C[2, 1, b], C[2, 2, b] = e[12], e[13], e[14]
+
+
+@njit(**LANE_OPTIONS)
+def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
+    """One RK4 stage under a held command for L samples: the checks of :func:`lane_terms` and X'' (eq 14).
+
+    The model terms, eq (15) and X'' = M^-1 (J_m^T tau - C X') of each
+    sample in one pass over the samples, every term in registers (nothing
+    of J_m, M or C is stored): the single run's operations in its order
+    (the values of :func:`lane_terms` then :func:`lane_accel`).
+    """
+    for b in range(L):
+        x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
+        cd, ar, vl = state_check(x, y, z, vx, vy, vz)
+        wv, wi = math.inf, 0.0
+        s = EQ15_ZERO
+        f0 = f1 = f2 = 0.0
+        for i in range(len(arms)):
+            j0, j1, j2, d0, d1, d2, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
+            cd, ar, vl, wv, wi = arm_checks(cd, ar, vl, wv, wi, i, reaches, ratio, jq)
+            s = mass_coriolis_add(s, j0, j1, j2, d0, d1, d2)
+            ti = tau[i, b]
+            f0 += j0 * ti
+            f1 += j1 * ti
+            f2 += j2 * ti
+        code[b], arm[b], val[b] = sample_checks(cd, ar, vl, wv, wi, vx, vy, vz, cs[7, b])
+        e = mass_coriolis_entries(s, cs[4, b], cs[5, b])
+        r0 = f0 - (e[6] * vx + e[7] * vy + e[8] * vz)
+        r1 = f1 - (e[9] * vx + e[10] * vy + e[11] * vz)
+        r2 = f2 - (e[12] * vx + e[13] * vy + e[14] * vz)
+        acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(
+            e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], r0, r1, r2
+        )
 
 
 @njit(**LANE_OPTIONS)
@@ -222,6 +260,50 @@ def lane_accel(J, M, C, V, tau, rhs, acc, L):
             rhs[1, b],
             rhs[2, b],
         )
+
+
+@njit(**LANE_OPTIONS)
+def lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L):
+    """Sample k added to the metrics of each running sample, as ``loop.accumulate_metrics`` (its laws).
+
+    The same per-axis and per-motor updates (:func:`par4.simulation.loop.error_metrics`,
+    :func:`~par4.simulation.loop.torque_metrics`) in loops over the samples,
+    a stopped sample's metrics kept; ``satd`` (L,) is work.
+    """
+    m = tau.shape[0]
+    for r in range(3):
+        for b in range(L):
+            s2, iae, ise, emax, ae, e2 = error_metrics(
+                k,
+                dt,
+                refs[ri[b], row, r] - X[r, b],
+                metrics[r, b],
+                metrics[3 + r, b],
+                metrics[6 + r, b],
+                metrics[9 + r, b],
+                prev[r, b],
+                prev[3 + r, b],
+            )
+            on = live[b] != 0
+            metrics[r, b] = s2 if on else metrics[r, b]
+            metrics[3 + r, b] = iae if on else metrics[3 + r, b]
+            metrics[6 + r, b] = ise if on else metrics[6 + r, b]
+            metrics[9 + r, b] = emax if on else metrics[9 + r, b]
+            prev[r, b] = ae if on else prev[r, b]
+            prev[3 + r, b] = e2 if on else prev[3 + r, b]
+    for b in range(L):
+        satd[b] = 0.0
+    for i in range(m):
+        for b in range(L):
+            peak, sq, sat = torque_metrics(
+                cs[6, b], tau_cmd[i, b], tau[i, b], metrics[13 + i, b], metrics[13 + m + i, b], satd[b] != 0.0
+            )
+            on = live[b] != 0
+            metrics[13 + i, b] = peak if on else metrics[13 + i, b]
+            metrics[13 + m + i, b] = sq if on else metrics[13 + m + i, b]
+            satd[b] = 1.0 if sat else 0.0
+    for b in range(L):
+        metrics[12, b] = metrics[12, b] + 1.0 if (live[b] != 0) & (satd[b] != 0.0) else metrics[12, b]
 
 
 @njit(**LANE_OPTIONS)
@@ -269,22 +351,22 @@ def lockstep_body(
     samples[b], codes[b] and info[:, b] (t, X (3), arm, value) as the single
     run does.  ``metrics`` (N_METRICS + 2m, L) and ``prev`` (6, L) accumulate.
     """
-    Xs, Vs, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, F, tau_cmd, tau, rhs, acc, kx, kv = work
+    Xs, Vs, J, M, C, code, arm, val, satd, F, tau_cmd, tau, rhs, acc, kx, kv = work
     k = n * 0
     while k <= n:
         t = k * dt
         row = 2 * k
-        lane_terms(geo, cs, X, V, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L)
+        sampled = hold == 0 or k % hold == 0
+        if sampled:  # the law needs J_m, M and C
+            lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L)
+        else:
+            lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L)
         if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
-        if hold == 0 or k % hold == 0:
+        if sampled:
             lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L)
-        lane_accel(J, M, C, V, tau, rhs, acc, L)
-        for b in range(L):
-            if live[b] != 0:
-                accumulate_metrics(
-                    k, dt, cs[6, b], X[:, b], tau_cmd[:, b], tau[:, b], refs[ri[b]], row, metrics[:, b], prev[:, b]
-                )
+            lane_accel(J, M, C, V, tau, rhs, acc, L)
+        lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L)
         if k == n:
             for b in range(L):
                 if live[b] != 0:
@@ -303,13 +385,16 @@ def lockstep_body(
                 for b in range(L):
                     Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
                     Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
-            lane_terms(geo, cs, Xs, Vs, J, Jd, M, C, jqn, rat, wv, wi, code, arm, val, arms, L)
-            stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
-            if hold == 0:
+            if hold == 0:  # continuous control: the law at every stage
+                lane_terms(geo, cs, Xs, Vs, J, M, C, code, arm, val, arms, L)
+                stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
                 lane_command(
                     cs, g, sat, t + h, Xs, Vs, refs, ri, row + (1 if s < 3 else 2), J, M, C, F, tau_cmd, tau, L
                 )
-            lane_accel(J, M, C, Vs, tau, rhs, acc, L)
+                lane_accel(J, M, C, Vs, tau, rhs, acc, L)
+            else:  # the command held: terms and X'' in one pass, nothing stored
+                lane_stage(geo, cs, Xs, Vs, tau, acc, code, arm, val, arms, L)
+                stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
             for r in range(3):
                 for b in range(L):
                     kx[s, r, b] = Vs[r, b]
@@ -331,7 +416,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     and ri (B,) the sample's table; X0, V0 (B, 3).  metrics (B, N_METRICS + 2m),
     info (B, 6), samples and codes (B,) receive each sample's figures and stop.
     ``arms`` is a tuple of one entry per arm (its length specialises the
-    compiled kernel: :func:`lane_mass_coriolis`).
+    compiled kernel: :func:`lane_terms`).
 
     NumPy packs the chunk into the lanes' layout (samples innermost) and
     unpacks the figures; :func:`lockstep_body`, compiled without the GIL, runs
@@ -357,14 +442,10 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         np.empty((3, L)),
         np.empty((3, L)),
         np.empty((m, 3, L)),
-        np.empty((m, 3, L)),
         np.empty((3, 3, L)),
         np.empty((3, 3, L)),
-        np.empty((m, L)),
-        np.empty((m, L)),
-        np.empty(L),
-        np.empty(L),
         np.zeros(L, dtype=np.int64),
+        np.empty(L),
         np.empty(L),
         np.empty(L),
         np.empty((3, L)),

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import prange
+from numba import njit, prange
 
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
@@ -33,6 +33,8 @@ __all__ = [
     "lyapunov",
     "record",
     "accumulate_metrics",
+    "error_metrics",
+    "torque_metrics",
     "closed_loop",
     "loop_body",
     "work_buffers",
@@ -146,30 +148,53 @@ def record(
     accumulate_metrics(k, dt, consts[6], X, tau_cmd, tau, ref, row, metrics, prev)
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def error_metrics(k, dt, e, s2, iae, ise, emax, prev_ae, prev_e2):
+    """One axis's error metrics with sample k's error e added; returns (s2, iae, ise, emax, |e|, e^2).
+
+    s2 = sum e^2, iae and ise the trapezoidal integrals of |e| and e^2 (from
+    the previous sample's |e| and e^2, none before sample 1), emax = max |e|.
+    """
+    ae = abs(e)
+    e2 = e * e
+    later = k > 0
+    return (
+        s2 + e2,
+        iae + 0.5 * (ae + prev_ae) * dt if later else iae,
+        ise + 0.5 * (e2 + prev_e2) * dt if later else ise,
+        ae if ae > emax else emax,
+        ae,
+        e2,
+    )
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def torque_metrics(tau_max, tau_cmd, tau, peak, sum_sq, saturated):
+    """One motor's torque metrics with a sample added: (peak |tau|, sum tau^2, saturated so far or now).
+
+    A sample is saturated when a commanded torque exceeds the limit (by more
+    than 1e-12 relative: a torque at the limit is not).
+    """
+    at = abs(tau)
+    return (at if at > peak else peak), sum_sq + tau * tau, saturated | (abs(tau_cmd) > tau_max * (1 + 1e-12))
+
+
 def accumulate_metrics(k, dt, tau_max, X, tau_cmd, tau, ref, row, metrics, prev):
     """Add sample k to the metrics: sum e^2, trapezoidal IAE and ISE, max |e|, saturated samples, torques.
 
-    ``prev`` (6,) carries |e| and e^2 of the previous sample for the trapezoids.
+    ``prev`` (6,) carries |e| and e^2 of the previous sample for the trapezoids
+    (:func:`error_metrics`, :func:`torque_metrics`).
     """
     n = tau.shape[0]
     for r in range(3):
-        e = ref[row, r] - X[r]
-        ae = abs(e)
-        metrics[r] += e * e
-        if k > 0:
-            metrics[3 + r] += 0.5 * (ae + prev[r]) * dt
-            metrics[6 + r] += 0.5 * (e * e + prev[3 + r]) * dt
-        prev[r] = ae
-        prev[3 + r] = e * e
-        if ae > metrics[9 + r]:
-            metrics[9 + r] = ae
+        metrics[r], metrics[3 + r], metrics[6 + r], metrics[9 + r], prev[r], prev[3 + r] = error_metrics(
+            k, dt, ref[row, r] - X[r], metrics[r], metrics[3 + r], metrics[6 + r], metrics[9 + r], prev[r], prev[3 + r]
+        )
     satd = False
     for i in range(n):
-        if abs(tau[i]) > metrics[13 + i]:
-            metrics[13 + i] = abs(tau[i])
-        metrics[13 + n + i] += tau[i] * tau[i]
-        if abs(tau_cmd[i]) > tau_max * (1 + 1e-12):
-            satd = True
+        metrics[13 + i], metrics[13 + n + i], satd = torque_metrics(
+            tau_max, tau_cmd[i], tau[i], metrics[13 + i], metrics[13 + n + i], satd
+        )
     if satd:
         metrics[12] += 1.0
 
