@@ -62,6 +62,7 @@ from par4.simulation.engine import (
     run_arrays,  # noqa: E402
 )
 from par4.simulation.ensemble import LOCKSTEP_CHUNK, run_ensemble, run_group  # noqa: E402
+from par4.simulation.lockstep import LANE_OPTIONS  # noqa: E402
 from par4.simulation.scenario import Scenario  # noqa: E402
 
 BATCHES = (1, 8, 64, 256, 1024)
@@ -88,7 +89,7 @@ def _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz):
     return j0, j1, j2, d0, d1, d2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(**LANE_OPTIONS)
 def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, M, C, arms, L):
     """J_m, M and C of L samples in one pass over the samples (the lockstep layout), no checks."""
     inv_2lA = 0.5 / l_A
@@ -107,7 +108,7 @@ def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, M, C, arms, L):
         C[2, 0, b], C[2, 1, b], C[2, 2, b] = e[12], e[13], e[14]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(**LANE_OPTIONS)
 def _soa_stage(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, tau, acc, arms, L):
     """An RK4 stage under a held command for L samples, in one pass, nothing stored (as lockstep.lane_stage)."""
     inv_2lA = 0.5 / l_A
@@ -129,7 +130,7 @@ def _soa_stage(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, tau, acc, arms, L):
                                                          r0, r1, r2)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(**LANE_OPTIONS)
 def _soa_accel(J, M, C, V, tau, acc, L):
     m = J.shape[0]
     for b in range(L):

@@ -355,12 +355,14 @@ def lockstep_for(law, distribution=None):
 
 
 class _Unrolled:
-    """The lockstep body, compiled (or loaded) for each arm count under :func:`par4.compiling.unrolling`.
+    """The lockstep body, its vectorised lane functions compiled first for each arm count, loops unrolled.
 
-    ``lane_stage``'s loop over the samples vectorises only with its arm loop
-    unrolled (:func:`par4.compiling.unrolling`); the body and the lane
-    functions it calls are compiled at the first call for an arm count
-    (the ``arms`` tuple, the last argument but one), inside that block.
+    ``lane_terms`` and ``lane_stage`` vectorise only with their arm loops
+    unrolled: they are compiled (or loaded) under
+    :func:`par4.compiling.unrolling` for the arm count of the first call
+    (the ``arms`` tuple, the last argument but one,
+    :func:`par4.simulation.lockstep.compile_lanes`); the body itself
+    compiles with LLVM's usual limits.
     """
 
     def __init__(self, body):
@@ -370,9 +372,8 @@ class _Unrolled:
         m = len(args[-2])
         if m not in self.ready:
             with unrolling():
-                out = self.body(*args)
+                _lockstep_module.compile_lanes(m)
             self.ready.add(m)
-            return out
         return self.body(*args)
 
     def __getattr__(self, name):

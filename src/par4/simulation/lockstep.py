@@ -54,6 +54,7 @@ from par4.model.terms import (
 from par4.simulation.loop import error_metrics, torque_metrics
 
 __all__ = [
+    "compile_lanes",
     "lane_arm",
     "lane_terms",
     "lane_stage",
@@ -231,6 +232,22 @@ def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
         acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(
             e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], r0, r1, r2
         )
+
+
+def compile_lanes(m: int) -> None:
+    """Compile (or load) :func:`lane_terms` and :func:`lane_stage` for m arms now, by calling them on no sample.
+
+    Their loops over the samples vectorise only with the arm loop unrolled,
+    so they are compiled inside :func:`par4.compiling.unrolling`; the rest
+    of the kernel, the user's law included, compiles outside it, with
+    LLVM's usual limits.  The arrays have the kernel's types, so the kernel
+    then finds these compilations.
+    """
+    X = np.zeros((3, 0))
+    geo, cs, J, M = np.zeros((m, 6, 0)), np.zeros((12, 0)), np.zeros((m, 3, 0)), np.zeros((3, 3, 0))
+    code, arm, tau = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((m, 0))
+    lane_terms(geo, cs, X, X, J, M, M, code, arm, arm, (0,) * m, 0)
+    lane_stage(geo, cs, X, X, tau, X, code, arm, arm, (0,) * m, 0)
 
 
 @njit(**LANE_OPTIONS)
