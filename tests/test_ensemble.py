@@ -156,6 +156,23 @@ def test_lockstep_runs_a_users_controller_and_any_number_of_arms(monkeypatch):
         _lockstep_vs_single([r3, r3.replace(start=(-0.149, 0.001, -0.53)), r3.replace(saturation="scale")], chunk=2)
 
 
+def test_the_kernel_uses_the_lane_functions_compiled_under_unrolling():
+    """compile_lanes builds lane_terms and lane_stage with the kernel's own types: one compilation per arm count.
+
+    A type the kernel passes and compile_lanes does not would make numba
+    compile a second version inside the kernel, outside the raised LLVM
+    limits: correct, but scalar.
+    """
+    from par4.simulation.lockstep import lane_stage, lane_terms
+
+    for robot in (BASE.robot, replace(BASE.robot, alpha=tuple(2 * np.pi * i / 3 for i in range(3)))):
+        sc = replace(BASE, robot=robot)
+        run_ensemble([sc.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
+    for f in (lane_terms, lane_stage):
+        arm_counts = [next(a.count for a in sig if getattr(a, "count", None)) for sig in f.signatures]
+        assert len(arm_counts) == len(set(arm_counts)) and {3, 4} <= set(arm_counts), (f.__name__, f.signatures)
+
+
 def test_lockstep_continuous_and_held_control():
     for ctrl in ("apd", "anpd"):
         sc = BASE.replace(controller=make_controller(ctrl))
