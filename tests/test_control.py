@@ -1,5 +1,8 @@
 """fal, the nonlinear gains, the controllers' validation and the saturation modes."""
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -83,12 +86,27 @@ def test_fal_integral_derivative_is_fal(x, a, d):
     assert fal_integral(x, a, d) >= 0
 
 
+def _fal_before(x, a, d):
+    # eq (20) as the laws computed it before the slopes were packed (Python's ** is libm's pow, as numba's)
+    if abs(x) > d:
+        return abs(x) ** a * (1.0 if x > 0 else -1.0)
+    return x * d ** (a - 1.0) if d > 0 else 0.0
+
+
+def _fal_integral_before(x, a, d):
+    ax = abs(x)
+    if ax > d:
+        d1 = d ** (a + 1.0) if d > 0 else 0.0
+        return 0.5 * d1 + (ax ** (a + 1.0) - d1) / (a + 1.0)
+    return 0.5 * ax * ax * d ** (a - 1.0) if d > 0 else 0.0
+
+
 @given(xs, alphas, deltas)
 def test_fal_with_packed_slopes_is_fal_bit_for_bit(x, a, d):
     # the laws read fal's slope and Phi's corner from the packed gains: the same numbers as computing them
     slope, corner = laws.fal_slope(a, d), laws.fal_corner(a, d)
-    assert laws.fal_sloped(x, a, d, slope) == laws.fal_scalar(x, a, d) == fal(x, a, d)
-    assert laws.fal_integral_sloped(x, a, d, slope, corner) == laws.fal_integral_scalar(x, a, d)
+    assert laws.fal_sloped(x, a, d, slope) == _fal_before(x, a, d) == fal(x, a, d)
+    assert laws.fal_integral_sloped(x, a, d, slope, corner) == _fal_integral_before(x, a, d)
     if d > 0:  # computed in numba and in Python (both libm's pow): equal
         assert slope == d ** (a - 1.0) and corner == d ** (a + 1.0)
 
@@ -104,6 +122,14 @@ def test_nonlinear_gains_pack_their_slopes_after_the_fields(a, d):
         assert p[7, i] == laws.fal_slope(a[2 - i], d[2 - i])
         assert p[8, i] == laws.fal_corner(a[i], d[i])
     assert LinearGains().packed().shape == (2, 3)  # no derived rows unless a gains class defines them
+
+    @dataclass(frozen=True)
+    class MoreGains(NonlinearGains):  # a subclass's field comes after the rows the built-in laws read
+        kx: Any = 7.0
+
+    np.testing.assert_array_equal(
+        MoreGains(alpha1=a, delta1=d).packed(), np.vstack([NonlinearGains(alpha1=a, delta1=d).packed(), [7.0] * 3])
+    )
 
 
 def test_registry_and_defaults():

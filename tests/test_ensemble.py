@@ -156,21 +156,38 @@ def test_lockstep_runs_a_users_controller_and_any_number_of_arms(monkeypatch):
         _lockstep_vs_single([r3, r3.replace(start=(-0.149, 0.001, -0.53)), r3.replace(saturation="scale")], chunk=2)
 
 
-def test_the_kernel_uses_the_lane_functions_compiled_under_unrolling():
-    """compile_lanes builds lane_terms and lane_stage with the kernel's own types: one compilation per arm count.
+_VECTORISED = """
+import re
+from par4.simulation.ensemble import run_ensemble
+from par4.simulation.lockstep import lane_pinv, lane_stage, lane_terms
+from par4.simulation.scenario import Scenario
 
-    A type the kernel passes and compile_lanes does not would make numba
-    compile a second version inside the kernel, outside the raised LLVM
-    limits: correct, but scalar.
+s = Scenario().replace(duration=1e-3)
+run_ensemble([s.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
+for f in (lane_terms, lane_stage, lane_pinv):
+    print(f.__name__, [len(re.findall(r"vdivpd\\s+%ymm", a)) for a in f.inspect_asm().values()])
+"""
+
+
+def test_the_kernel_runs_the_vectorised_lane_functions(tmp_path):
+    """A first lockstep run (cold cache) compiles lane_terms, lane_stage and lane_pinv once each, vectorised.
+
+    They vectorise only under par4.compiling.unrolling (their arm loops
+    unrolled), which the kernel enters before its first call for an arm
+    count: 256-bit divisions in each one's assembly (none when compiled
+    outside it), and no second compilation for another argument type.
     """
-    from par4.simulation.lockstep import lane_stage, lane_terms
+    import ast
+    import os
+    import subprocess
+    import sys
 
-    for robot in (BASE.robot, replace(BASE.robot, alpha=tuple(2 * np.pi * i / 3 for i in range(3)))):
-        sc = replace(BASE, robot=robot)
-        run_ensemble([sc.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
-    for f in (lane_terms, lane_stage):
-        arm_counts = [next(a.count for a in sig if getattr(a, "count", None)) for sig in f.signatures]
-        assert len(arm_counts) == len(set(arm_counts)) and {3, 4} <= set(arm_counts), (f.__name__, f.signatures)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", _VECTORISED], env=env, capture_output=True, text=True, check=True)
+    counts = {line.split()[0]: ast.literal_eval(line.split(" ", 1)[1]) for line in out.stdout.splitlines()}
+    assert set(counts) == {"lane_terms", "lane_stage", "lane_pinv"}, out.stdout
+    for name, per_signature in counts.items():
+        assert len(per_signature) == 1 and per_signature[0] > 0, (name, per_signature)
 
 
 def test_lockstep_continuous_and_held_control():
@@ -225,8 +242,9 @@ def _edge_state(robot, angle):
 
     def reachable(s):
         for u in geo[:, :3]:
-            a, c, K, rho2 = closure(*u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, 0.5 / robot.l_A, s * d[0], s * d[1],
-                                    -0.53)
+            a, c, K, rho2 = closure(
+                *u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, 0.5 / robot.l_A, s * d[0], s * d[1], -0.53
+            )
             if not K * K < rho2:
                 return False
         return True
@@ -272,8 +290,9 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         for b in range(L):
             q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
             Mb, Cb, jq, info = np.empty((3, 3)), np.empty((3, 3)), np.empty(m), np.zeros(2)
-            c = checked_model_terms(geometry(robot), consts, X[:, b].copy(), V[:, b].copy(), q, qd, Jb, Jdb, Mb, Cb,
-                                    jq, info)
+            c = checked_model_terms(
+                geometry(robot), consts, X[:, b].copy(), V[:, b].copy(), q, qd, Jb, Jdb, Mb, Cb, jq, info
+            )
             assert code[b] == c, b
             codes.add(c)
             if c == 0:
@@ -297,9 +316,25 @@ def test_the_lockstep_kernel_refuses_an_arm_count_that_is_not_the_robots():
     p = prepare(BASE)
     kernel = lockstep_for(p.law, DISTRIBUTIONS["pinv"])
     m = p.geo.shape[0]
-    args = (p.geo[None], p.consts[None], p.gains[None], np.array([p.sat]), 1e-4, 2, 1, p.ref[None],
-            np.zeros(1, dtype=np.int64), p.X0[None], p.V0[None], 0, 1, np.zeros((1, 13 + 2 * m)), np.zeros((1, 6)),
-            np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+    args = (
+        p.geo[None],
+        p.consts[None],
+        p.gains[None],
+        np.array([p.sat]),
+        1e-4,
+        2,
+        1,
+        p.ref[None],
+        np.zeros(1, dtype=np.int64),
+        p.X0[None],
+        p.V0[None],
+        0,
+        1,
+        np.zeros((1, 13 + 2 * m)),
+        np.zeros((1, 6)),
+        np.zeros(1, dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
+    )
     with pytest.raises(ValueError, match="one entry per arm"):
         kernel(*args, (0,) * (m - 1))
     kernel(*args, (0,) * m)  # the right count runs

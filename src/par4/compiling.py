@@ -42,7 +42,6 @@ from __future__ import annotations
 import inspect
 import os
 import textwrap
-import threading
 from contextlib import contextmanager
 
 __all__ = ["install", "installed", "unrolling"]
@@ -160,14 +159,16 @@ def _clear_after_compiling() -> bool:
     return True
 
 
-def _llvm_defaults(o3: bool) -> dict[str, int]:
-    """LLVM's own values of the options :func:`unrolling` raises, to put back: the full-unroll threshold at
-    numba's optimisation level (UnrollThresholdAggressive at -O3, else UnrollThresholdDefault) and the
-    loop vectoriser's limit on run-time overlap checks."""
-    return {"unroll-threshold": 300 if o3 else 150, "vectorize-memory-check-threshold": 128}
-
-
-_unroll_lock = threading.Lock()
+#: The LLVM options :func:`unrolling` raises, with LLVM's own defaults, which it puts back.  Each is read by
+#: value wherever LLVM uses it (``-unroll-threshold`` is not: once given, it overrides the target's and the
+#: optimisation level's choice for the rest of the process), so putting the default back is the same as
+#: never having set it.  The full-unroll threshold at -O3 (``aggressive``) and below (``default``), and the
+#: loop vectoriser's limit on run-time overlap checks.
+_LLVM_DEFAULTS = {
+    "unroll-threshold-aggressive": 300,
+    "unroll-threshold-default": 150,
+    "vectorize-memory-check-threshold": 128,
+}
 
 
 @contextmanager
@@ -182,21 +183,27 @@ def unrolling(threshold: int = 20000, memory_checks: int = 100000):
     whose distance LLVM cannot prove, so it checks at run time, once per
     loop, that they do not overlap: more checks than the vectoriser allows
     by default (``memory_checks``).  These limits are process-wide LLVM
-    options: they are raised under a lock for the block and then set back to
-    LLVM's values at numba's optimisation level, so code compiled afterwards
-    is optimised as it would have been.  The values computed do not change
-    (neither unrolling nor vectorising reorders an operation here: no
-    reduction runs across the samples).
+    options: they are raised for the block while it holds numba's compiler
+    lock (reentrant: no other thread compiles meanwhile, and a compilation
+    inside the block may start another), then LLVM's defaults are put back
+    (:data:`_LLVM_DEFAULTS`), so code compiled afterwards is optimised as it
+    would have been.  The values computed do not change (neither unrolling
+    nor vectorising reorders an operation here: no reduction runs across
+    the samples).
     """
     import llvmlite.binding as llvm
-    from numba.core import config
+    from numba.core.compiler_lock import global_compiler_lock
 
-    o3 = int(getattr(config, "OPT", 3)) > 2
-    with _unroll_lock:
-        llvm.set_option("par4", f"-unroll-threshold={int(threshold)}")
-        llvm.set_option("par4", f"-vectorize-memory-check-threshold={int(memory_checks)}")
+    raised = {
+        "unroll-threshold-aggressive": int(threshold),
+        "unroll-threshold-default": int(threshold),
+        "vectorize-memory-check-threshold": int(memory_checks),
+    }
+    with global_compiler_lock:
+        for name, value in raised.items():
+            llvm.set_option("par4", f"-{name}={value}")
         try:
             yield
         finally:
-            for name, value in _llvm_defaults(o3).items():
+            for name, value in _LLVM_DEFAULTS.items():
                 llvm.set_option("par4", f"-{name}={value}")

@@ -79,7 +79,8 @@ class Gains:
     may give per-field checks, ``{"kp": {"positive": True}, "alpha": {"upper": 2.0}}``
     (keys ``positive``, ``nonneg``, ``upper``).  Every field must be finite.
     The compiled law sees the gains as :meth:`packed`: one row per field, in
-    declaration order, one column per axis.
+    declaration order, then the rows of :meth:`derived` (constants of the
+    gains), one column per axis.
     """
 
     limits: ClassVar[dict[str, dict]] = {}
@@ -172,6 +173,19 @@ class NonlinearGains(Gains):
             tuple(laws.fal_slope(a, d) for a, d in zip(a2, d2)),
             tuple(laws.fal_corner(a, d) for a, d in zip(a1, d1)),
         ]
+
+    def packed(self) -> np.ndarray:
+        """Rows 0-5 the fields above, 6-8 :meth:`derived` (where the nonlinear laws read them), then a subclass's.
+
+        A subclass's own fields follow row 8, then the rows its
+        :meth:`derived` adds after this class's three (``super().derived() +
+        [...]``), so the built-in laws read the same rows in any subclass.
+        """
+        own = [f.name for f in fields(NonlinearGains)]
+        derived = list(self.derived())
+        rows = [getattr(self, n) for n in own] + derived[:3]
+        rows += [getattr(self, f.name) for f in fields(self) if f.name not in own] + derived[3:]
+        return np.array(rows, dtype=float).reshape(-1, 3)
 
     @classmethod
     def paper_literal(cls) -> NonlinearGains:

@@ -7,7 +7,7 @@ from numba import njit
 
 from par4.errors import ConfigError
 
-__all__ = ["SATURATION_MODES", "saturation_code", "saturate_torques", "saturate"]
+__all__ = ["SATURATION_MODES", "saturation_code", "limited_torque", "saturate_torques", "saturate"]
 
 #: How commanded torques are limited to tau_max (the kernel's integer code is the index).
 SATURATION_MODES = ("clip", "scale", "none")
@@ -21,26 +21,31 @@ def saturation_code(mode: str) -> int:
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def saturate_torques(code, tau_max, tau_cmd, tau):
-    """tau = the limited tau_cmd; returns max |tau_cmd|.
+def limited_torque(code, tau_max, peak, tau_cmd):
+    """One motor's torque under saturation mode ``code``, given the largest |tau_cmd| of all motors, ``peak``.
 
-    ``clip`` (0): each motor clipped to [-tau_max, tau_max] (a saturation
-    block per motor; the direction of the plate force may change).
-    ``scale`` (1): all motors scaled by one factor so the largest hits the
-    limit (the force direction is kept).  ``none`` (2): unchanged.
+    ``clip`` (0): clipped to [-tau_max, tau_max] (a saturation block per
+    motor; the direction of the plate force may change).  ``scale`` (1):
+    scaled by tau_max / peak when peak > tau_max, the same factor for every
+    motor (the force direction is kept).  ``none`` (2): unchanged.
     """
+    if code == 0:
+        return min(max(tau_cmd, -tau_max), tau_max)
+    if code == 1 and peak > tau_max:
+        return tau_cmd * (tau_max / peak)
+    return tau_cmd
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def saturate_torques(code, tau_max, tau_cmd, tau):
+    """tau = the limited tau_cmd (:func:`limited_torque` per motor); returns max |tau_cmd|."""
     n = tau_cmd.shape[0]
     peak = 0.0
     for i in range(n):
         if abs(tau_cmd[i]) > peak:
             peak = abs(tau_cmd[i])
     for i in range(n):
-        if code == 0:
-            tau[i] = min(max(tau_cmd[i], -tau_max), tau_max)
-        elif code == 1 and peak > tau_max:
-            tau[i] = tau_cmd[i] * (tau_max / peak)
-        else:
-            tau[i] = tau_cmd[i]
+        tau[i] = limited_torque(code, tau_max, peak, tau_cmd[i])
     return peak
 
 

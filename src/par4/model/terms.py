@@ -45,6 +45,9 @@ __all__ = [
     "cofactor_solve",
     "plate_acceleration",
     "pinv_torques",
+    "gram_add",
+    "gram_solve",
+    "GRAM_ZERO",
     "first_unreachable",
 ]
 
@@ -347,25 +350,35 @@ def plate_acceleration(J, M, C, V, tau, rhs, out):
     solve3(M, rhs, out)
 
 
+#: The sums of G = J_m^T J_m before any arm (upper triangle: 00 01 02 11 12 22).
+GRAM_ZERO = (0.0,) * 6
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def gram_add(a, j0, j1, j2):
+    """G = J_m^T J_m's upper triangle (a 6-tuple, :data:`GRAM_ZERO` to start) with one arm's row j added."""
+    return (a[0] + j0 * j0, a[1] + j0 * j1, a[2] + j0 * j2, a[3] + j1 * j1, a[4] + j1 * j2, a[5] + j2 * j2)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def gram_solve(a, f0, f1, f2):
+    """y = G^-1 F for G given by :func:`gram_add`'s sums (G is symmetric, and a b = b a exactly)."""
+    return cofactor_solve(a[0], a[1], a[2], a[1], a[3], a[4], a[2], a[4], a[5], f0, f1, f2)
+
+
 @njit(cache=True, inline="always", error_model="numpy")
 def pinv_torques(J, F, tau):
     """tau = H^T F = J_m (J_m^T J_m)^-1 F, eq (18): the smallest-norm torques with J_m^T tau = F.
 
     Eq (17) as printed, (J_m J_m^T)^-1 J_m, cannot be formed (J_m J_m^T is
     n x n of rank 3); this is the Moore-Penrose inverse of J_m^T.  G = J_m^T J_m
-    is solved by :func:`cofactor_solve`.
+    (:func:`gram_add`) is solved by :func:`gram_solve`.
     """
     n = J.shape[0]
-    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    a = GRAM_ZERO
     for i in range(n):
-        a00 += J[i, 0] * J[i, 0]
-        a01 += J[i, 0] * J[i, 1]
-        a02 += J[i, 0] * J[i, 2]
-        a11 += J[i, 1] * J[i, 1]
-        a12 += J[i, 1] * J[i, 2]
-        a22 += J[i, 2] * J[i, 2]
-    # G is symmetric (and a b = b a exactly)
-    y0, y1, y2 = cofactor_solve(a00, a01, a02, a01, a11, a12, a02, a12, a22, F[0], F[1], F[2])
+        a = gram_add(a, J[i, 0], J[i, 1], J[i, 2])
+    y0, y1, y2 = gram_solve(a, F[0], F[1], F[2])
     for i in range(n):
         tau[i] = J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
 

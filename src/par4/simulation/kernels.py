@@ -341,6 +341,7 @@ def lockstep_for(law, distribution=None):
     g = dict(vars(_lockstep_module))
     g["LAW"] = _inlined(law, tag + "_ls")
     g["DISTRIBUTE"] = _inlined(distribution, tag + "_ls")
+    g["PINV"] = distribution is DISTRIBUTIONS["pinv"]  # eq (18) runs over the samples (lockstep.lane_pinv)
     lanes = _lockstep_module.LANE_OPTIONS
     for fn in _lockstep_module.LOCKSTEP_FUNCTIONS:
         copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")

@@ -10,11 +10,12 @@ instruction.  Under a held command an RK4 stage is one such loop
 (:func:`lane_stage`: the terms, their checks and X'' of a sample in
 registers); at a controller sample the terms are stored for the law
 (:func:`lane_terms`).  The metrics are the single run's per-axis and
-per-motor updates in loops over the samples (:func:`lane_metrics`).  The
-controller's law, the distribution and the saturation are the functions
-the single run calls, called for each sample on its columns (``X[:, b]``,
-``J[:, :, b]``): their loops over a run-time arm count and ``pow`` keep
-them scalar.
+per-motor updates in loops over the samples (:func:`lane_metrics`), and so
+are eq (18) and the saturation (:func:`lane_pinv`, :func:`lane_saturate`).
+The controller's law (and a distribution other than eq (18)) is the
+function the single run calls, called for each sample on its columns
+(``X[:, b]``, ``J[:, :, b]``): a user's law is any code, and ANPD's ``pow``
+has no vector version here.
 
 A sample's arithmetic is the single run's operation for operation (the
 same formulas in the same order, IEEE arithmetic without contraction), so
@@ -39,15 +40,18 @@ from functools import cache
 import numpy as np
 from numba import njit
 
-from par4.control.saturation import saturate_torques
+from par4.control.saturation import limited_torque
 from par4.model.terms import (
     EQ15_ZERO,
+    GRAM_ZERO,
     NONFINITE,
     SINGULAR_JQ,
     arm_row,
     closure,
     cofactor_solve,
     elbows_out_cs,
+    gram_add,
+    gram_solve,
     mass_coriolis_add,
     mass_coriolis_entries,
 )
@@ -60,6 +64,8 @@ __all__ = [
     "lane_stage",
     "lane_accel",
     "lane_command",
+    "lane_pinv",
+    "lane_saturate",
     "lane_metrics",
     "lockstep_body",
     "lockstep_chunk",
@@ -73,6 +79,7 @@ __all__ = [
 ]
 
 LAW = DISTRIBUTE = None  # bound per controller by par4.simulation.kernels
+PINV = False  # whether DISTRIBUTE is eq (18), par4.control.distribution.pinv (bound with it)
 
 
 @cache
@@ -125,7 +132,7 @@ def arm_checks(code, arm, val, wv, wi, i, reaches, ratio, jq):
     the single run's value for an unreachable arm, (K / rho)^2.
     """
     first = (not reaches) & (code == 0)
-    lower = jq < wv
+    lower = (jq < wv) | (i == 0)  # from arm 0 on, as model_terms (a NaN at arm 0 stays the worst)
     return (
         2 if first else code,
         i + 1.0 if first else arm,
@@ -235,10 +242,12 @@ def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
 
 
 def compile_lanes(m: int) -> None:
-    """Compile (or load) :func:`lane_terms` and :func:`lane_stage` for m arms now, by calling them on no sample.
+    """Compile (or load) :func:`lane_terms`, :func:`lane_stage` and :func:`lane_pinv` for m arms now, on no sample.
 
     Their loops over the samples vectorise only with the arm loop unrolled,
-    so they are compiled inside :func:`par4.compiling.unrolling`; the rest
+    so they are compiled inside :func:`par4.compiling.unrolling` (a call of
+    one of them outside it, from a user's script, would compile and cache a
+    scalar version, which later kernels would load: correct, slower); the rest
     of the kernel, the user's law included, compiles outside it, with
     LLVM's usual limits.  The arrays have the kernel's types, so the kernel
     then finds these compilations.
@@ -248,6 +257,7 @@ def compile_lanes(m: int) -> None:
     code, arm, tau = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((m, 0))
     lane_terms(geo, cs, X, X, J, M, M, code, arm, arm, (0,) * m, 0)
     lane_stage(geo, cs, X, X, tau, X, code, arm, arm, (0,) * m, 0)
+    lane_pinv(J, X, tau, (0,) * m, 0)
 
 
 @njit(**LANE_OPTIONS)
@@ -339,8 +349,46 @@ def stop_lanes(live, code, arm, val, kept, t, X, samples, codes, info, L):
     return running
 
 
-def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L):
-    """The law, the distribution and the saturation of each sample, on its columns (as ``loop.command``)."""
+@njit(**LANE_OPTIONS)
+def lane_pinv(J, F, tau_cmd, arms, L):
+    """Eq (18), tau = J_m (J_m^T J_m)^-1 F, for L samples, as :func:`par4.model.terms.pinv_torques` (its laws).
+
+    The Gram sums and the torques over a compile-time arm count (``arms``):
+    one vectorised loop over the samples (compiled under
+    :func:`par4.compiling.unrolling`, :func:`compile_lanes`).
+    """
+    for b in range(L):
+        a = GRAM_ZERO
+        for i in range(len(arms)):
+            a = gram_add(a, J[i, 0, b], J[i, 1, b], J[i, 2, b])
+        y0, y1, y2 = gram_solve(a, F[0, b], F[1, b], F[2, b])
+        for i in range(len(arms)):
+            tau_cmd[i, b] = J[i, 0, b] * y0 + J[i, 1, b] * y1 + J[i, 2, b] * y2
+
+
+@njit(**LANE_OPTIONS)
+def lane_saturate(sat, cs, tau_cmd, tau, peak, L):
+    """Each sample's torques limited in its mode ``sat[b]``, as ``saturate_torques`` (its law, ``limited_torque``)."""
+    m = tau_cmd.shape[0]
+    for b in range(L):
+        peak[b] = 0.0
+    for i in range(m):
+        for b in range(L):
+            at = abs(tau_cmd[i, b])
+            peak[b] = at if at > peak[b] else peak[b]
+    for i in range(m):
+        for b in range(L):
+            tau[i, b] = limited_torque(sat[b], cs[6, b], peak[b], tau_cmd[i, b])
+
+
+def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, peak, arms, L):
+    """The law, the distribution and the saturation of each sample (as ``loop.command``).
+
+    The law runs per sample on its columns (``X[:, b]``, ...); eq (18), the
+    default distribution, and the saturation run over the samples
+    (:func:`lane_pinv`, :func:`lane_saturate`); another distribution runs
+    per sample.  ``PINV`` (bound per kernel) says which.
+    """
     for b in range(L):
         ref = refs[ri[b]]
         LAW(
@@ -355,8 +403,11 @@ def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L
             g[:, :, b],
             F[:, b],
         )
-        DISTRIBUTE(J[:, :, b], F[:, b], cs[6, b], cs[9, b], tau_cmd[:, b])
-        saturate_torques(sat[b], cs[6, b], tau_cmd[:, b], tau[:, b])
+        if not PINV:
+            DISTRIBUTE(J[:, :, b], F[:, b], cs[6, b], cs[9, b], tau_cmd[:, b])
+    if PINV:
+        lane_pinv(J, F, tau_cmd, arms, L)
+    lane_saturate(sat, cs, tau_cmd, tau, peak, L)
 
 
 def lockstep_body(
@@ -368,7 +419,7 @@ def lockstep_body(
     samples[b], codes[b] and info[:, b] (t, X (3), arm, value) as the single
     run does.  ``metrics`` (N_METRICS + 2m, L) and ``prev`` (6, L) accumulate.
     """
-    Xs, Vs, J, M, C, code, arm, val, satd, F, tau_cmd, tau, rhs, acc, kx, kv = work
+    Xs, Vs, J, M, C, code, arm, val, satd, peak, F, tau_cmd, tau, rhs, acc, kx, kv = work
     k = n * 0
     while k <= n:
         t = k * dt
@@ -381,7 +432,7 @@ def lockstep_body(
         if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
         if sampled:
-            lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, L)
+            lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, peak, arms, L)
             lane_accel(J, M, C, V, tau, rhs, acc, L)
         lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L)
         if k == n:
@@ -405,9 +456,8 @@ def lockstep_body(
             if hold == 0:  # continuous control: the law at every stage
                 lane_terms(geo, cs, Xs, Vs, J, M, C, code, arm, val, arms, L)
                 stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
-                lane_command(
-                    cs, g, sat, t + h, Xs, Vs, refs, ri, row + (1 if s < 3 else 2), J, M, C, F, tau_cmd, tau, L
-                )
+                srow = row + (1 if s < 3 else 2)
+                lane_command(cs, g, sat, t + h, Xs, Vs, refs, ri, srow, J, M, C, F, tau_cmd, tau, peak, arms, L)
                 lane_accel(J, M, C, Vs, tau, rhs, acc, L)
             else:  # the command held: terms and X'' in one pass, nothing stored
                 lane_stage(geo, cs, Xs, Vs, tau, acc, code, arm, val, arms, L)
@@ -462,6 +512,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         np.empty((3, 3, L)),
         np.empty((3, 3, L)),
         np.zeros(L, dtype=np.int64),
+        np.empty(L),
         np.empty(L),
         np.empty(L),
         np.empty(L),
