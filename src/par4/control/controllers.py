@@ -100,9 +100,20 @@ class Gains:
         return []
 
     def packed(self) -> np.ndarray:
-        """(k, 3) float array: row j is field j (declaration order), then the :meth:`derived` rows; column i axis i."""
-        rows = [getattr(self, f.name) for f in fields(self)] + list(self.derived())
-        return np.array(rows, dtype=float).reshape(-1, 3)
+        """(k, 3) float array: row j is field j (declaration order), then the :meth:`derived` rows; column i axis i.
+
+        Built once per gains object (they are frozen; a run's set-up asks
+        for them more than once) and returned as a fresh copy.
+        """
+        rows = self.__dict__.get("_packed")
+        if rows is None:
+            rows = np.array(self._rows(), dtype=float).reshape(-1, 3)
+            object.__setattr__(self, "_packed", rows)
+        return rows.copy()
+
+    def _rows(self) -> list:
+        # the rows of packed, in order
+        return [getattr(self, f.name) for f in fields(self)] + list(self.derived())
 
     def to_dict(self) -> dict[str, list[float]]:
         """Plain dict, field -> [x, y, z]."""
@@ -174,18 +185,14 @@ class NonlinearGains(Gains):
             tuple(laws.fal_corner(a, d) for a, d in zip(a1, d1)),
         ]
 
-    def packed(self) -> np.ndarray:
-        """Rows 0-5 the fields above, 6-8 :meth:`derived` (where the nonlinear laws read them), then a subclass's.
-
-        A subclass's own fields follow row 8, then the rows its
-        :meth:`derived` adds after this class's three (``super().derived() +
-        [...]``), so the built-in laws read the same rows in any subclass.
-        """
+    def _rows(self) -> list:
+        # packed(): rows 0-5 the fields above, 6-8 derived() (where the nonlinear laws read them), then a
+        # subclass's own fields and the rows its derived() adds after these three (super().derived() + [...]),
+        # so the built-in laws read the same rows in any subclass
         own = [f.name for f in fields(NonlinearGains)]
         derived = list(self.derived())
         rows = [getattr(self, n) for n in own] + derived[:3]
-        rows += [getattr(self, f.name) for f in fields(self) if f.name not in own] + derived[3:]
-        return np.array(rows, dtype=float).reshape(-1, 3)
+        return rows + [getattr(self, f.name) for f in fields(self) if f.name not in own] + derived[3:]
 
     @classmethod
     def paper_literal(cls) -> NonlinearGains:
