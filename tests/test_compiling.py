@@ -6,7 +6,10 @@ import subprocess
 import sys
 
 import numba
+import numpy as np
 import pytest
+
+from par4.compiling import scalar_law
 
 SCRIPT = r"""
 import json, sys
@@ -76,3 +79,91 @@ def test_a_function_inlined_at_several_sites_stays_correct(sites):
 
         expect = caller.py_func(2.5)
     assert caller(2.5) == expect
+
+
+
+@scalar_law
+def _users_gain(e, ed, kp, kd):
+    return kp * e + kd * ed
+
+
+def _users_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = _users_gain(Xr[i] - X[i], Vr[i] - V[i], g[0, i], g[1, i])
+
+
+def _helper_pd():
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from par4.control import Controller, LinearGains
+
+    @dataclass(frozen=True)
+    class HelperPD(Controller):
+        gains: LinearGains = field(default_factory=LinearGains)
+        name: ClassVar[str] = "helper_pd"
+        law: ClassVar = _users_law
+
+    return HelperPD()
+
+
+TWINS = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import test_compiling as t
+from par4.control import laws, make_controller
+from par4.model import terms
+from par4.simulation import kernels, simulate
+from par4.simulation.scenario import Scenario
+for c in (make_controller("apd"), t._helper_pd()):
+    simulate(Scenario(controller=c), duration=3e-4)
+print(json.dumps({f.py_func.__name__: len(kernels._called(f).signatures)
+                  for f in (terms.closure, terms.arm_row, terms.gram_solve, laws.fal_sloped, t._users_gain)}))
+"""
+
+
+def test_the_single_run_kernel_calls_each_scalar_law_compiled_once(tmp_path):
+    """Compiled cold, two kernels call one compilation of each scalar law they use, a user's included.
+
+    The compiled loop calls twins of the scalar laws, each compiled on its
+    own, shared by every controller's kernel; numbers are the same either way
+    (every kernel is held bit for bit to the interpreted engine elsewhere).
+    """
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    here = os.path.dirname(os.path.abspath(__file__))
+    out = subprocess.run([sys.executable, "-c", TWINS, here], env=env, capture_output=True, text=True, check=True)
+    counts = json.loads(out.stdout.strip().splitlines()[-1])
+    # APD's law calls no fal: its twin is never compiled
+    assert counts == {"closure": 1, "arm_row": 1, "gram_solve": 1, "fal_sloped": 0, "_users_gain": 1}, counts
+
+
+def test_the_twins_of_a_module_name_each_other():
+    """An inlined function that calls scalar laws is an inlined copy naming their twins; others are themselves."""
+    from numba.core.dispatcher import Dispatcher
+
+    from par4.compiling import is_scalar_law
+    from par4.model import terms
+    from par4.simulation import kernels, lockstep
+
+    closure = kernels._called(terms.closure)
+    assert is_scalar_law(terms.closure) and closure is not terms.closure and not is_scalar_law(closure)
+    assert closure.targetoptions.get("inline") != "always"  # compiled on its own, called
+    model_terms = kernels._called(terms.model_terms)
+    assert model_terms.targetoptions["inline"] == "always" and not is_scalar_law(terms.model_terms)
+    g = model_terms.py_func.__globals__
+    assert g["closure"] is closure and g["arm_terms"] is kernels._called(terms.arm_terms)
+    assert kernels._called(terms.arm_terms).py_func.__globals__["arm_row"] is kernels._called(terms.arm_row)
+    assert kernels._called(terms.first_unreachable) is terms.first_unreachable  # not inlined: itself
+    # the lockstep kernel's lane functions keep the originals
+    assert lockstep.closure is terms.closure and isinstance(lockstep.lane_stage, Dispatcher)
+
+
+def test_a_users_scalar_law_gives_the_same_numbers():
+    from par4.control import make_controller
+    from par4.simulation import simulate
+    from par4.simulation.scenario import Scenario
+
+    sc = Scenario(controller=_helper_pd()).replace(duration=0.01)
+    a = simulate(sc)
+    np.testing.assert_array_equal(a.X, simulate(sc.replace(controller=make_controller("napd"))).X)  # NAPD's law
+    np.testing.assert_array_equal(a.X, simulate(sc, engine="reference").X)

@@ -35,6 +35,16 @@ compiles.
 unrolling and on run-time overlap checks are raised, so that the lockstep
 ensemble kernel's loops over the samples vectorise (its arm loops, of a
 compile-time length, unroll first).
+
+:func:`scalar_law` marks the laws of numbers (floats in, a float or a tuple
+of floats out) that the kernels compose: the closure of an arm, its row of
+J_m, a term of eq (15), fal, a metric's update.  They are inlined at numba's
+IR level wherever they are called, which the lockstep kernel needs (its
+loops over the samples vectorise only when LLVM sees them whole), and the
+single-run kernels call a twin of each compiled on its own instead
+(:func:`par4.simulation.kernels.loop_for`), which LLVM inlines: the same
+instructions, and numba types and lowers each law once instead of at every
+call site.
 """
 
 from __future__ import annotations
@@ -44,7 +54,7 @@ import os
 import textwrap
 from contextlib import contextmanager
 
-__all__ = ["install", "installed", "unrolling"]
+__all__ = ["install", "installed", "unrolling", "scalar_law", "is_scalar_law"]
 
 _BLOCKWISE_COPY = """\
         for block_label, block in the_ir.blocks.items():
@@ -64,6 +74,29 @@ arg_typs=arg_typs)
 _COPIES_ITS_INPUT = "callee_ir = copy_ir(callee_ir)"
 
 _installed: list[str] = []
+
+
+_SCALAR_LAWS: set[int] = set()
+
+
+def scalar_law(fn):
+    """numba-compile a law of numbers, inlined at numba's IR level where it is called (see the module's notes).
+
+    Returns ``njit(cache=True, inline="always", error_model="numpy")(fn)``,
+    remembered as a scalar law (:func:`is_scalar_law`).  A scalar law takes
+    and returns numbers (or tuples of numbers), never arrays, so a compiled
+    call to it costs no more than its arguments in registers.
+    """
+    from numba import njit
+
+    d = njit(cache=True, inline="always", error_model="numpy")(fn)
+    _SCALAR_LAWS.add(id(d))
+    return d
+
+
+def is_scalar_law(d) -> bool:
+    """Whether a numba function was made by :func:`scalar_law`."""
+    return id(d) in _SCALAR_LAWS
 
 
 def installed() -> tuple[str, ...]:

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from numba import njit, vectorize
 
+from par4.compiling import scalar_law
+
 __all__ = [
     "fal",
     "fal_integral",
@@ -47,7 +49,7 @@ __all__ = [
 ]
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_slope(alpha, delta):
     """delta^(alpha - 1), the slope of fal inside its linear region (0 for delta = 0): a constant of the gains.
 
@@ -58,13 +60,13 @@ def fal_slope(alpha, delta):
     return delta ** (alpha - 1.0) if delta > 0 else 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_corner(alpha, delta):
     """delta^(alpha + 1), twice the potential Phi at the edge of the linear region (0 for delta = 0)."""
     return delta ** (alpha + 1.0) if delta > 0 else 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_sloped(x, alpha, delta, slope):
     """Han's fal of one number, eq (20), with the linear region's slope ``slope`` = :func:`fal_slope` given."""
     # |x|^alpha sign(x) outside the linear region, x delta^(alpha-1) inside
@@ -76,13 +78,13 @@ def fal_sloped(x, alpha, delta, slope):
     return 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_scalar(x, alpha, delta):
     """Han's fal of one number, eq (20) (:func:`fal_sloped`, the slope computed where it is needed)."""
     return fal_sloped(x, alpha, delta, fal_slope(alpha, delta) if abs(x) <= delta else 0.0)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_integral_sloped(x, alpha, delta, slope, corner):
     """integral_0^x fal(s) ds of one number, eq (38), given :func:`fal_slope` and :func:`fal_corner`.
 
@@ -97,13 +99,13 @@ def fal_integral_sloped(x, alpha, delta, slope, corner):
     return 0.0
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def fal_integral_scalar(x, alpha, delta):
     """integral_0^x fal(s) ds of one number, the potential of eq (38) (:func:`fal_integral_sloped`)."""
     return fal_integral_sloped(x, alpha, delta, fal_slope(alpha, delta), fal_corner(alpha, delta))
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def nonlinear_gain_scalar(x, k, alpha, delta):
     """K(x) of eqs (26)-(27) of one number: K(x) x = k fal(x); 0 at x = 0 when delta = 0."""
     ax = abs(x)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from par4.compiling import scalar_law
 from par4.errors import ConfigError
 
 __all__ = ["SATURATION_MODES", "saturation_code", "limited_torque", "saturate_torques", "saturate"]
@@ -20,7 +21,7 @@ def saturation_code(mode: str) -> int:
     return SATURATION_MODES.index(mode)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def limited_torque(code, tau_max, peak, tau_cmd):
     """One motor's torque under saturation mode ``code``, given the largest |tau_cmd| of all motors, ``peak``.
 

@@ -20,6 +20,7 @@ import numpy as np
 from numba import njit
 
 from par4.compiling import install as _install_compile_fixes
+from par4.compiling import scalar_law
 
 _install_compile_fixes()  # before anything here compiles (par4.compiling: numba's inliner, faster)
 
@@ -72,7 +73,7 @@ def constants(robot, max_speed: float = math.inf) -> np.ndarray:
     return np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot, robot.tau_max, max_speed])
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
     """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (a, c, K, rho^2).
 
@@ -90,7 +91,7 @@ def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
     return a, dz, K, a * a + dz * dz
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def elbows_out(a, c, ratio):
     """The joint angle of the elbows-outward branch: q = atan2(c, a) + acos(K / rho).
 
@@ -100,7 +101,7 @@ def elbows_out(a, c, ratio):
     return math.atan2(c, a) + math.acos(ratio)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def elbows_out_cs(a, c, K, inv_rho2, disc):
     """cos q and sin q of the elbows-outward branch without trigonometric functions, from one square root.
 
@@ -115,19 +116,19 @@ def elbows_out_cs(a, c, K, inv_rho2, disc):
     return (a * K - c * w) * inv_rho2, (c * K + a * w) * inv_rho2
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def joint_angle(cq, sq):
     """q from its cosine and sine: atan2(sin q, cos q), in (-pi, pi] (only where q is recorded)."""
     return math.atan2(sq, cq)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def arm_vectors(ux, uy, l_A, cq, sq):
     """ell = P_B - P_A = l_A (cos q u + sin q e_z) (eq 1) and b = dP_B/dq = l_A (-sin q u + cos q e_z)."""
     return l_A * cq * ux, l_A * cq * uy, l_A * sq, -l_A * sq * ux, -l_A * sq * uy, l_A * cq
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, vx, vy, vz, cq, sq):
     """Row i of J_m and J_m' (eqs 4-6) of one arm, as numbers: (J (3), J' (3), q_i', D_i).
 
@@ -232,7 +233,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
 EQ15_ZERO = (0.0,) * 15
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def mass_coriolis_add(s, j0, j1, j2, d0, d1, d2):
     """The sums of eq (15) (a 15-tuple, :data:`EQ15_ZERO` to start) with one arm's row of J_m (j) and J_m' (d) added."""
     return (
@@ -254,7 +255,7 @@ def mass_coriolis_add(s, j0, j1, j2, d0, d1, d2):
     )
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def mass_coriolis_entries(s, I_tot, M_tot):
     """M = M_tot I + I_tot J_m^T J_m (its upper triangle, 6) and C = I_tot J_m^T J_m' (9, row-major), eq (15).
 
@@ -317,7 +318,7 @@ def solve3(A, b, out):
     )
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def cofactor_solve(a00, a01, a02, a10, a11, a12, a20, a21, a22, b0, b1, b2):
     """(y0, y1, y2) = A^-1 b for a 3x3 matrix given by its entries, by cofactors; one division, 1 / det."""
     c00 = a11 * a22 - a12 * a21
@@ -354,13 +355,13 @@ def plate_acceleration(J, M, C, V, tau, rhs, out):
 GRAM_ZERO = (0.0,) * 6
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def gram_add(a, j0, j1, j2):
     """G = J_m^T J_m's upper triangle (a 6-tuple, :data:`GRAM_ZERO` to start) with one arm's row j added."""
     return (a[0] + j0 * j0, a[1] + j0 * j1, a[2] + j0 * j2, a[3] + j1 * j1, a[4] + j1 * j2, a[5] + j2 * j2)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def gram_solve(a, f0, f1, f2):
     """y = G^-1 F for G given by :func:`gram_add`'s sums (G is symmetric, and a b = b a exactly)."""
     return cofactor_solve(a[0], a[1], a[2], a[1], a[3], a[4], a[2], a[4], a[5], f0, f1, f2)

@@ -31,7 +31,7 @@ from numba import njit
 from numba.core.dispatcher import Dispatcher
 from numba.core.errors import TypingError
 
-from par4.compiling import unrolling
+from par4.compiling import is_scalar_law, unrolling
 from par4.control.distribution import DISTRIBUTIONS
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
@@ -125,12 +125,67 @@ def _fingerprint(*funcs) -> str:
 _loops: dict[tuple, object] = {}
 
 
-def _inlined(f, tag: str):
-    """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept)."""
+def _inlined(f, tag: str, called: bool = False):
+    """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept).
+
+    With ``called``, the scalar laws it calls are their compiled twins (:func:`_called`).
+    """
     py = getattr(f, "py_func", f)
-    return njit(cache=True, error_model="numpy", inline="always")(
-        _with_globals(py, py.__globals__, f"{py.__name__}__{tag}")
-    )
+    g = _rebound(py.__globals__) if called else py.__globals__
+    return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, g, f"{py.__name__}__{tag}"))
+
+
+_twins: dict[int, object] = {}
+_rebound_modules: dict[int, tuple[dict, dict]] = {}
+
+
+def _is_inlined(v) -> bool:
+    return isinstance(v, Dispatcher) and v.targetoptions.get("inline") == "always"
+
+
+def _called(d):
+    """The twin of an inlined numba function, in whose callees the scalar laws are called rather than inlined.
+
+    A scalar law (:func:`par4.compiling.scalar_law`) becomes a copy compiled
+    on its own (``<name>__called``): LLVM inlines it where it is called, so
+    the instructions are the same, and numba types and lowers it once rather
+    than at every call site (a cold single-run kernel about 1 s faster).
+    Another inlined function becomes a copy, still inlined, whose globals
+    name the twins (:func:`_rebound`); any other function is itself.
+    """
+    if not _is_inlined(d):
+        return d
+    twin = _twins.get(id(d))
+    if twin is None:
+        _rebound(d.py_func.__globals__)  # twins every inlined function of d's module
+        twin = _twins.get(id(d), d)
+    return twin
+
+
+def _rebound(g: dict) -> dict:
+    """A module's globals with each inlined numba function replaced by its twin (made here for those defined here).
+
+    The twins of a module's functions share this one dict, so the functions
+    of a module that call each other call each other's twins.
+    """
+    entry = _rebound_modules.get(id(g))
+    if entry is not None:
+        return entry[1]
+    out = dict(g)
+    _rebound_modules[id(g)] = (g, out)  # g kept alive: its id stays its own
+    inlined = [(k, v) for k, v in g.items() if _is_inlined(v)]
+    for _, v in inlined:
+        py = v.py_func
+        if py.__globals__ is g and id(v) not in _twins:
+            copy = _with_globals(py, out, f"{py.__name__}__called")
+            if is_scalar_law(v):
+                _twins[id(v)] = njit(cache=True, error_model="numpy")(copy)
+            else:
+                opts = {k: o for k, o in v.targetoptions.items() if k != "nopython"}
+                _twins[id(v)] = njit(cache=True, **opts)(copy)
+    for k, v in inlined:
+        out[k] = _called(v)  # one imported from another module is twinned there
+    return out
 
 
 @cache
@@ -188,11 +243,15 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         for h in hooks.values():
             g.update(_interpreted_globals(h.__globals__) if mode == "interpreted" else h.__globals__)
         g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
-        g["LAW"] = _inlined(law, tag + suffix) if jit_all else prepare(law)
-        g["POTENTIAL"] = _inlined(potential, tag + suffix) if jit_all else prepare(potential)
-        g["DISTRIBUTE"] = _inlined(distribution, tag + suffix) if jit_all else prepare(distribution)
+        if jit_all:  # one kernel: the scalar laws compiled once each and called (LLVM inlines them)
+            g = {k: _called(v) for k, v in g.items()}
+        g["LAW"] = _inlined(law, tag + suffix, called=True) if jit_all else prepare(law)
+        g["POTENTIAL"] = _inlined(potential, tag + suffix, called=True) if jit_all else prepare(potential)
+        g["DISTRIBUTE"] = _inlined(distribution, tag + suffix, called=True) if jit_all else prepare(distribution)
         g["PLANT_MEASURES"] = bool(plant.measures)
         measured = _loop_module.checked_model_terms if plant.measures else _unmeasured()
+        if jit_all:
+            measured = _called(measured)
         g["MEASURED_TERMS"] = prepare(measured) if mode == "interpreted" else measured
         made = {}
         for fn in _loop_module.LOOP_FUNCTIONS:

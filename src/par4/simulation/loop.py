@@ -23,8 +23,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import prange
 
+from par4.compiling import scalar_law
 from par4.control.saturation import saturate_torques
 from par4.model.terms import checked_model_terms
 
@@ -148,7 +149,7 @@ def record(
     accumulate_metrics(k, dt, consts[6], X, tau_cmd, tau, ref, row, metrics, prev)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def error_metrics(k, dt, e, s2, iae, ise, emax, prev_ae, prev_e2):
     """One axis's error metrics with sample k's error e added; returns (s2, iae, ise, emax, |e|, e^2).
 
@@ -168,7 +169,7 @@ def error_metrics(k, dt, e, s2, iae, ise, emax, prev_ae, prev_e2):
     )
 
 
-@njit(cache=True, inline="always", error_model="numpy")
+@scalar_law
 def torque_metrics(tau_max, tau_cmd, tau, peak, sum_sq, saturated):
     """One motor's torque metrics with a sample added: (peak |tau|, sum tau^2, saturated so far or now).
 
