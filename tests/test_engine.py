@@ -282,3 +282,45 @@ def test_reference_tables_of_builtin_trajectories_are_reused_and_bounded():
     assert small.get(("k", 0)) is None and small.get(("k", 1)) is not None and small.get(("k", 5)) is not None
     small.put(("big", 0), np.zeros(1000))  # over a quarter of the budget: not kept
     assert small.get(("big", 0)) is None
+
+
+@pytest.mark.parametrize("m", [0.0, 5e-324, 1e-3, 0.1, 2.0, 100.0, 3.7e153, 1.4e154, 1e300, 1.7976931348623157e308])
+def test_the_squared_speed_limit_stops_where_the_speed_would(m):
+    """sqrt(v2) > max_speed exactly when v2 > squared_speed_limit(max_speed), at and around the bound."""
+    import math
+
+    from par4.model.terms import squared_speed_limit
+
+    s2 = squared_speed_limit(m)
+    assert math.sqrt(s2) <= m < math.sqrt(math.nextafter(s2, math.inf))
+    near = [s2, m * m, min(m * m * (1 + 2**-52), 1.7976931348623157e308)]
+    for v in list(near):
+        x = v
+        for _ in range(4):
+            x = math.nextafter(x, math.inf)
+            near.append(x)
+        x = v
+        for _ in range(4):
+            x = math.nextafter(x, -math.inf)
+            near.append(x)
+    for v2 in near + [0.0, math.inf]:
+        if v2 >= 0:
+            assert (math.sqrt(v2) > m) == (v2 > s2), (m, v2)
+    assert squared_speed_limit(math.inf) == math.inf
+
+
+def test_a_speed_stop_reports_the_speed():
+    """The stop's value is |X'| where the limit broke (an RK4 stage here), the same on the single run and in lockstep."""
+    import re
+
+    from par4.simulation.ensemble import run_ensemble
+
+    sc = Scenario().replace(start=(-0.149, 0.0, -0.53), max_speed=0.05, duration=0.05)
+    res = simulate(sc)
+    found = re.search(r"plate speed ([0-9.e+-]+) m/s exceeded max_speed = 0.05 m/s at t = ([0-9.e+-]+) s", res.message)
+    assert found, res.message
+    speed, t = float(found.group(1)), float(found.group(2))
+    assert speed > 0.05 and res.t[-1] < t <= res.t[-1] + sc.settings.dt
+    assert np.sqrt(np.sum(res.V[-1] ** 2)) <= 0.05  # the last sample kept was within the limit
+    ens = run_ensemble([sc] * 4, kernel="lockstep")
+    assert all(e.message == res.message and e.samples == len(res.t) for e in ens)

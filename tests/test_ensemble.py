@@ -286,7 +286,7 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
             lane_terms(geo, cs, X, V, J, M, C, code, arm, val, (0,) * m, L)
             lane_stage(geo, cs, X, V, tau, acc, scode, sarm, sval, (0,) * m, L)
         np.testing.assert_array_equal(scode, code)
-        codes = set()
+        codes, speed_stops = set(), 0
         for b in range(L):
             q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
             Mb, Cb, jq, info = np.empty((3, 3)), np.empty((3, 3)), np.empty(m), np.zeros(2)
@@ -302,10 +302,13 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
                 ab = np.empty(3)
                 plate_acceleration(Jb, Mb, Cb, V[:, b].copy(), tau[:, b].copy(), np.empty(3), ab)
                 np.testing.assert_array_equal(acc[:, b], ab)  # a held stage's X'' (eq 14), in one pass
-            else:
-                assert (arm[b], val[b]) == (info[0], info[1]), b
-                assert (sarm[b], sval[b]) == (info[0], info[1]), b
-        assert codes == {0, 1, 2, 3}
+            else:  # a speed stop (arm -1) holds the squared speed: stop_lanes reports its square root
+                reported = np.sqrt(val[b]) if arm[b] == -1.0 else val[b]
+                assert (arm[b], reported) == (info[0], info[1]), b
+                reported = np.sqrt(sval[b]) if sarm[b] == -1.0 else sval[b]
+                assert (sarm[b], reported) == (info[0], info[1]), b
+                speed_stops += arm[b] == -1.0
+        assert codes == {0, 1, 2, 3} and speed_stops > 0
 
 
 def test_the_lockstep_kernel_refuses_an_arm_count_that_is_not_the_robots():

@@ -9,7 +9,8 @@ of arms n >= 3), so a step allocates nothing; each is also plain Python
 
 The geometry of a robot is packed once into ``geo`` (n, 6): u_i (3) and
 P_Ai (3) per arm, and ``consts``: R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max,
-max_speed (:func:`constants`).
+and the speed limit as a bound on the squared speed (:func:`constants`,
+:func:`squared_speed_limit`).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ __all__ = [
     "SINGULAR_JQ",
     "NONFINITE",
     "geometry",
+    "squared_speed_limit",
     "constants",
     "closure",
     "elbows_out",
@@ -69,8 +71,41 @@ def geometry(robot) -> np.ndarray:
 
 
 def constants(robot, max_speed: float = math.inf) -> np.ndarray:
-    """(8,): R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed."""
-    return np.array([robot.R_tp, robot.R_b, robot.l_A, robot.l_B, robot.I_tot, robot.M_tot, robot.tau_max, max_speed])
+    """(8,): R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, :func:`squared_speed_limit` (max_speed)."""
+    return np.array(
+        [
+            robot.R_tp,
+            robot.R_b,
+            robot.l_A,
+            robot.l_B,
+            robot.I_tot,
+            robot.M_tot,
+            robot.tau_max,
+            squared_speed_limit(max_speed),
+        ]
+    )
+
+
+def squared_speed_limit(max_speed: float) -> float:
+    """The largest double s2 with sqrt(s2) <= max_speed: then |X'| > max_speed exactly when |X'|^2 > s2.
+
+    The square root is correctly rounded and never decreases, so the loop's
+    speed check compares the squared speed with this bound and stops a run
+    at the very step, and with the very value, that comparing sqrt(|X'|^2)
+    with max_speed would: without a square root per check (one per RK4 stage
+    and sample).  inf gives inf (no limit).
+    """
+    m = float(max_speed)
+    if math.isnan(m) or m == math.inf:
+        return m
+    if m < 0.0:
+        return -math.inf  # sqrt(s2) > m for every s2 >= 0
+    s2 = m * m
+    while math.sqrt(s2) > m:
+        s2 = math.nextafter(s2, -math.inf)
+    while math.sqrt(math.nextafter(s2, math.inf)) <= m:
+        s2 = math.nextafter(s2, math.inf)
+    return s2
 
 
 @scalar_law
@@ -297,15 +332,15 @@ def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
-    """:func:`model_terms` plus the speed limit consts[7]: 0 or a status code (info: arm or -1, value)."""
+    """:func:`model_terms` plus the speed limit (consts[7], squared): 0 or a status code (info: arm or -1, value)."""
     code = model_terms(
         geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C, jqn, info
     )
     if code == 0:
-        sp = math.sqrt(V[0] * V[0] + V[1] * V[1] + V[2] * V[2])
-        if sp > consts[7]:
+        sp2 = V[0] * V[0] + V[1] * V[1] + V[2] * V[2]
+        if sp2 > consts[7]:  # |X'| > max_speed (squared_speed_limit)
             info[0] = -1.0
-            info[1] = sp
+            info[1] = math.sqrt(sp2)
             return 1
     return code
 

@@ -143,13 +143,18 @@ def arm_checks(code, arm, val, wv, wi, i, reaches, ratio, jq):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def sample_checks(code, arm, val, wv, wi, vx, vy, vz, max_speed):
-    """The last checks of a sample after its arms (:func:`arm_checks`): singular (the worst arm), then too fast."""
+def sample_checks(code, arm, val, wv, wi, vx, vy, vz, speed2_limit):
+    """The last checks of a sample after its arms (:func:`arm_checks`): singular (the worst arm), then too fast.
+
+    Too fast compares the squared speed with ``speed2_limit``
+    (:func:`par4.model.terms.squared_speed_limit`) and keeps it as the
+    value: :func:`stop_lanes` takes the square root of a stop's (arm -1).
+    """
     sing = (code == 0) & (wv < SINGULAR_JQ)
     code, arm, val = (3 if sing else code), (wi + 1.0 if sing else arm), (wv if sing else val)
-    sp = math.sqrt(vx * vx + vy * vy + vz * vz)
-    fast = (code == 0) & (sp > max_speed)
-    return (1 if fast else code), (-1.0 if fast else arm), (sp if fast else val)
+    sp2 = vx * vx + vy * vy + vz * vz
+    fast = (code == 0) & (sp2 > speed2_limit)
+    return (1 if fast else code), (-1.0 if fast else arm), (sp2 if fast else val)
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -335,7 +340,10 @@ def lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev,
 
 @njit(**LANE_OPTIONS)
 def stop_lanes(live, code, arm, val, kept, t, X, samples, codes, info, L):
-    """Stop each running sample whose code is not 0 (``kept`` samples; info: t, X, arm, value); returns how many run."""
+    """Stop each running sample whose code is not 0 (``kept`` samples; info: t, X, arm, value); returns how many run.
+
+    A speed stop (arm -1) holds the squared speed (:func:`sample_checks`): its value is the square root.
+    """
     running = 0
     for b in range(L):
         if live[b] != 0 and code[b] != 0:
@@ -344,7 +352,7 @@ def stop_lanes(live, code, arm, val, kept, t, X, samples, codes, info, L):
             codes[b] = code[b]
             info[0, b] = t
             info[1, b], info[2, b], info[3, b] = X[0, b], X[1, b], X[2, b]
-            info[4, b], info[5, b] = arm[b], val[b]
+            info[4, b], info[5, b] = arm[b], (math.sqrt(val[b]) if arm[b] == -1.0 else val[b])
         running += live[b]
     return running
 

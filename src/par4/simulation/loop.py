@@ -269,7 +269,7 @@ def closed_loop(
 ):
     """Run the loop for n steps of dt.  Returns (samples recorded, status code).
 
-    consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, max_speed, distribution code,
+    consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, squared speed limit, distribution code,
     distribution setting); ``g``
     the packed gains; ``sat`` the saturation code; ``ref`` the reference
     table (rows 2k at t_k, 2k + 1 at t_k + dt/2); ``delay`` the applied
