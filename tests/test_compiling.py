@@ -42,7 +42,7 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
     fixed, plain = _run(tmp_path, "1"), _run(tmp_path, "0")
     assert plain["installed"] == []
     if numba.__version__.startswith("0.68."):
-        assert fixed["installed"] == ["one_copy", "ir_cache"]  # the numba whose source par4 knows
+        assert fixed["installed"] == ["one_copy", "ir_cache", "flag_values"]  # the numba whose source par4 knows
     assert fixed["values"] == plain["values"]  # bit for bit, cold compilations in fresh processes
 
 
@@ -167,3 +167,23 @@ def test_a_users_scalar_law_gives_the_same_numbers():
     a = simulate(sc)
     np.testing.assert_array_equal(a.X, simulate(sc.replace(controller=make_controller("napd"))).X)  # NAPD's law
     np.testing.assert_array_equal(a.X, simulate(sc, engine="reference").X)
+
+
+def test_the_flags_fix_keeps_numbas_values_hash_and_equality():
+    """Flags hashed and compared as numba does: the same dict of values, the same hash, the same equality."""
+    from numba.core.compiler import Flags
+
+    import par4.model.terms  # noqa: F401 - installs the fixes
+
+    a, b, c = Flags(), Flags(), Flags()
+    b.nrt = True
+    b.error_model = "numpy"
+    c.nrt = True
+    c.error_model = "numpy"
+    for f in (a, b, c):
+        through_properties = {k: getattr(f, k) for k in f.options}  # numba's own values()
+        assert f.values() == through_properties
+        assert hash(f) == hash(tuple(sorted(through_properties)))
+    assert b == c and a != b and len({a, b, c}) == 2
+    c.inline = "always"
+    assert b != c

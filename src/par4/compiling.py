@@ -1,9 +1,9 @@
-"""Faster compilation of par4's kernels: two fixes to numba's inliner, applied where numba's source is the one known.
+"""Faster compilation of par4's kernels: three fixes to numba, applied where numba's source is the one known.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
-array as a 7-word struct, a quarter of a step).  numba's inliner spends most
-of a cold compilation on two things that do not depend on the code inlined:
+array as a 7-word struct, a quarter of a step).  numba spends much of a
+cold compilation on things that do not depend on the code compiled:
 
 * **Copying the callee's IR block by block.**  ``InlineWorker.inline_ir``
   deep-copies each block on its own, and each block refers to the function's
@@ -21,6 +21,13 @@ of a cold compilation on two things that do not depend on the code inlined:
   is held between compilations.  ``inline_ir`` copies the IR before it
   changes anything, as it always did; the cache is installed only where
   numba's source shows that copy.
+
+* **Hashing and comparing the compiler's flags.**  Typing looks up each
+  call's implementation in a cache keyed by the flags; each lookup builds a
+  dict of all their options through the options' properties, three times
+  (about 2 million property calls for a cold single-run kernel).
+  :func:`install` builds the same dict from the options' storage and keeps
+  the hash (numba's own value) per class.
 
 The compiled code is the same (the tests hold every kernel bit for bit to
 the interpreted engine and to each other); only the compiler's own work
@@ -53,6 +60,7 @@ import inspect
 import os
 import textwrap
 from contextlib import contextmanager
+from typing import Any
 
 __all__ = ["install", "installed", "unrolling", "scalar_law", "is_scalar_law"]
 
@@ -100,7 +108,7 @@ def is_scalar_law(d) -> bool:
 
 
 def installed() -> tuple[str, ...]:
-    """The fixes in place: ``"one_copy"``, ``"ir_cache"`` (none with a numba whose source differs)."""
+    """The fixes in place: ``"one_copy"``, ``"ir_cache"``, ``"flag_values"`` (none where numba's source differs)."""
     return tuple(_installed)
 
 
@@ -133,7 +141,60 @@ def install() -> tuple[str, ...]:
     if copies_input and _body(worker.inline_function) == _INLINE_FUNCTION_BODY and _clear_after_compiling():
         worker.inline_function = _caching_inline_function  # type: ignore[method-assign]
         _installed.append("ir_cache")
+    if _install_flag_values():
+        _installed.append("flag_values")
     return installed()
+
+
+_VALUES_BODY = "return {k: getattr(self, k) for k in self.options}\n"
+_HASH_BODY = "return hash(tuple(sorted(self.values())))\n"
+_GETTER_BODY = "return self._values.get(name, option.default)\n"
+
+
+def _install_flag_values() -> bool:
+    """numba's compiler flags, hashed and compared without reading each option through its property.
+
+    Typing looks up each call's implementation in a cache keyed by the
+    compiler flags (``templates._get_impl``); every lookup hashes the flags
+    and compares them with a stored key, and each of those builds a dict of
+    all 50-odd options through their properties: about 2 million property
+    calls for one cold single-run kernel.  The values are the same dict
+    built from the options' storage directly, and the hash is the one numba
+    computes (of the sorted option names: ``sorted`` of a dict sorts its
+    keys), kept per class.  Installed only where numba's three functions
+    have the source par4 knows and every option's property is numba's own.
+    """
+    try:
+        from numba.core import targetconfig as tc
+    except ImportError:  # pragma: no cover
+        return False
+    cls = tc.TargetConfig
+    if _body(cls.values) != _VALUES_BODY or _body(cls.__hash__) != _HASH_BODY:
+        return False
+    subclasses: list[Any] = [cls, *cls.__subclasses__()]
+    for sub in subclasses:
+        if sub is not cls and any(k in vars(sub) for k in ("values", "__hash__", "__eq__")):
+            return False
+        for name in sub.options:
+            prop = getattr(sub, name, None)
+            if not isinstance(prop, property) or prop.fget is None or _body(prop.fget) != _GETTER_BODY:
+                return False
+    hashes: dict = {}
+
+    def values(self):
+        """Returns a dict of all the values (par4: read from the options' storage, as their properties do)."""
+        stored = self._values
+        return {k: stored.get(k, o.default) for k, o in self.options.items()}
+
+    def __hash__(self):
+        h = hashes.get(type(self))
+        if h is None:
+            h = hashes[type(self)] = hash(tuple(sorted(self.options)))
+        return h
+
+    cls.values = values  # type: ignore[method-assign]
+    cls.__hash__ = __hash__  # type: ignore[method-assign]
+    return True
 
 
 def _body(f) -> str:
