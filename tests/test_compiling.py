@@ -187,3 +187,6 @@ def test_the_flags_fix_keeps_numbas_values_hash_and_equality():
     assert b == c and a != b and len({a, b, c}) == 2
     c.inline = "always"
     assert b != c
+    d = Flags()
+    d.nrt = False  # stored, equal to the default: equal to a flags that stores nothing, as in numba
+    assert d == a and d.values() == a.values()

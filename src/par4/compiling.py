@@ -149,6 +149,7 @@ def install() -> tuple[str, ...]:
 _VALUES_BODY = "return {k: getattr(self, k) for k in self.options}\n"
 _HASH_BODY = "return hash(tuple(sorted(self.values())))\n"
 _GETTER_BODY = "return self._values.get(name, option.default)\n"
+_EQ_BODY = "if isinstance(other, TargetConfig):\nreturn self.values() == other.values()\nelse:\nreturn NotImplemented\n"
 
 
 def _install_flag_values() -> bool:
@@ -161,15 +162,17 @@ def _install_flag_values() -> bool:
     calls for one cold single-run kernel.  The values are the same dict
     built from the options' storage directly, and the hash is the one numba
     computes (of the sorted option names: ``sorted`` of a dict sorts its
-    keys), kept per class.  Installed only where numba's three functions
-    have the source par4 knows and every option's property is numba's own.
+    keys), kept per class; two flags of one class that store the same
+    options are equal without building either.  Installed only where
+    numba's ``values``, ``__hash__`` and ``__eq__`` have the source par4
+    knows and every option's property is numba's own.
     """
     try:
         from numba.core import targetconfig as tc
     except ImportError:  # pragma: no cover
         return False
     cls = tc.TargetConfig
-    if _body(cls.values) != _VALUES_BODY or _body(cls.__hash__) != _HASH_BODY:
+    if _body(cls.values) != _VALUES_BODY or _body(cls.__hash__) != _HASH_BODY or _body(cls.__eq__) != _EQ_BODY:
         return False
     subclasses: list[Any] = [cls, *cls.__subclasses__()]
     for sub in subclasses:
@@ -192,8 +195,16 @@ def _install_flag_values() -> bool:
             h = hashes[type(self)] = hash(tuple(sorted(self.options)))
         return h
 
+    def __eq__(self, other):
+        if isinstance(other, tc.TargetConfig):
+            if type(self) is type(other) and self._values == other._values:
+                return True  # the same options stored: the same values
+            return self.values() == other.values()
+        return NotImplemented
+
     cls.values = values  # type: ignore[method-assign]
     cls.__hash__ = __hash__  # type: ignore[method-assign]
+    cls.__eq__ = __eq__  # type: ignore[method-assign]
     return True
 
 
