@@ -136,6 +136,9 @@ def _inlined(f, tag: str, called: bool = False):
 
 
 _twins: dict[int, object] = {}
+#: Options of a function called only from compiled code: numba builds no CPython or C entry point for it (it
+#: would unbox every argument; a twin's compilation 0.03-0.09 s instead of 0.05-0.15).
+_CALLED_ONLY = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 _rebound_modules: dict[int, tuple[dict, dict]] = {}
 
 
@@ -178,8 +181,8 @@ def _rebound(g: dict) -> dict:
         py = v.py_func
         if py.__globals__ is g and id(v) not in _twins:
             copy = _with_globals(py, out, f"{py.__name__}__called")
-            if is_scalar_law(v):
-                _twins[id(v)] = njit(cache=True, error_model="numpy")(copy)
+            if is_scalar_law(v):  # called only from compiled code: no CPython or C entry point
+                _twins[id(v)] = njit(cache=True, error_model="numpy", **_CALLED_ONLY)(copy)  # type: ignore[call-overload]
             else:
                 opts = {k: o for k, o in v.targetoptions.items() if k != "nopython"}
                 _twins[id(v)] = njit(cache=True, **opts)(copy)
@@ -272,7 +275,8 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
             # called, not inlined, so the kernel holds one copy of the law, not two (cold compilation
             # 0.4-0.5 s faster; a continuous-control step 6-8 % slower, a sampled one unchanged)
             stage = _with_globals(_loop_module.command, g, f"command_stage__{tag}{suffix}")
-            g["COMMAND"] = njit(cache=True, error_model="numpy", inline="never", _nrt=nrt)(stage)  # type: ignore[call-overload]
+            opts = {"cache": True, "error_model": "numpy", "inline": "never", "_nrt": nrt, **_CALLED_ONLY}
+            g["COMMAND"] = njit(**opts)(stage)  # type: ignore[call-overload]
         else:
             g["COMMAND"] = made["command"]
         for hname, h in hooks.items():
