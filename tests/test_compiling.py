@@ -123,7 +123,7 @@ print(json.dumps({f.py_func.__name__: len(kernels._called(f).signatures)
 
 
 def test_the_single_run_kernel_calls_each_scalar_law_compiled_once(tmp_path):
-    """Compiled cold, two kernels call one compilation of each scalar law they use, a user's included.
+    """Compiled cold, two kernels call one compilation of each of par4's scalar laws they use.
 
     The compiled loop calls twins of the scalar laws, each compiled on its
     own, shared by every controller's kernel; numbers are the same either way
@@ -133,8 +133,8 @@ def test_the_single_run_kernel_calls_each_scalar_law_compiled_once(tmp_path):
     here = os.path.dirname(os.path.abspath(__file__))
     out = subprocess.run([sys.executable, "-c", TWINS, here], env=env, capture_output=True, text=True, check=True)
     counts = json.loads(out.stdout.strip().splitlines()[-1])
-    # APD's law calls no fal: its twin is never compiled
-    assert counts == {"closure": 1, "arm_row": 1, "gram_solve": 1, "fal_sloped": 0, "_users_gain": 1}, counts
+    # APD's law calls no fal: its twin is never compiled; a user's module keeps its live globals (no twins)
+    assert counts == {"closure": 1, "arm_row": 1, "gram_solve": 1, "fal_sloped": 0, "_users_gain": 0}, counts
 
 
 def test_the_twins_of_a_module_name_each_other():
@@ -190,3 +190,33 @@ def test_the_flags_fix_keeps_numbas_values_hash_and_equality():
     d = Flags()
     d.nrt = False  # stored, equal to the default: equal to a flags that stores nothing, as in numba
     assert d == a and d.values() == a.values()
+
+
+def _late_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = _LATE_SCALE * _users_gain(Xr[i] - X[i], Vr[i] - V[i], g[0, i], g[1, i])  # noqa: F821 - set by the test
+
+
+def test_a_law_compiled_later_reads_its_modules_globals_as_they_are_then():
+    """A user's module may define names after a first compilation; a law compiled later sees them (no snapshot)."""
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from par4.control import Controller, LinearGains
+    from par4.simulation import simulate
+    from par4.simulation.scenario import Scenario
+
+    simulate(Scenario(controller=_helper_pd()), duration=2e-3)  # the module's first kernel
+
+    @dataclass(frozen=True)
+    class LatePD(Controller):
+        gains: LinearGains = field(default_factory=LinearGains)
+        name: ClassVar[str] = "late_pd"
+        law: ClassVar = _late_law
+
+    globals()["_LATE_SCALE"] = 0.5  # defined after the first compilation
+    try:
+        sc = Scenario(controller=LatePD()).replace(duration=0.01)
+        np.testing.assert_array_equal(simulate(sc).X, simulate(sc, engine="reference").X)
+    finally:
+        del globals()["_LATE_SCALE"]

@@ -48,10 +48,10 @@ of floats out) that the kernels compose: the closure of an arm, its row of
 J_m, a term of eq (15), fal, a metric's update.  They are inlined at numba's
 IR level wherever they are called, which the lockstep kernel needs (its
 loops over the samples vectorise only when LLVM sees them whole), and the
-single-run kernels call a twin of each compiled on its own instead
-(:func:`par4.simulation.kernels.loop_for`), which LLVM inlines: the same
-instructions, and numba types and lowers each law once instead of at every
-call site.
+single-run kernels call a twin of each of par4's own compiled on its own
+instead (:func:`par4.simulation.kernels.loop_for`), which LLVM inlines: the
+same instructions, and numba types and lowers each law once instead of at
+every call site.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ _COPIES_ITS_INPUT = "callee_ir = copy_ir(callee_ir)"
 _installed: list[str] = []
 
 
-_SCALAR_LAWS: set[int] = set()
+_SCALAR_LAWS: dict[int, object] = {}  # id -> the dispatcher, kept alive so that its id stays its own
 
 
 def scalar_law(fn):
@@ -98,7 +98,7 @@ def scalar_law(fn):
     from numba import njit
 
     d = njit(cache=True, inline="always", error_model="numpy")(fn)
-    _SCALAR_LAWS.add(id(d))
+    _SCALAR_LAWS[id(d)] = d
     return d
 
 

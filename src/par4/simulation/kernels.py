@@ -128,10 +128,11 @@ _loops: dict[tuple, object] = {}
 def _inlined(f, tag: str, called: bool = False):
     """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept).
 
-    With ``called``, the scalar laws it calls are their compiled twins (:func:`_called`).
+    With ``called``, the scalar laws a law of par4 calls are their compiled twins (:func:`_called`);
+    a user's law keeps its module's live globals.
     """
     py = getattr(f, "py_func", f)
-    g = _rebound(py.__globals__) if called else py.__globals__
+    g = _rebound(py.__globals__) if called and _is_par4(py.__globals__) else py.__globals__
     return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, g, f"{py.__name__}__{tag}"))
 
 
@@ -146,17 +147,27 @@ def _is_inlined(v) -> bool:
     return isinstance(v, Dispatcher) and v.targetoptions.get("inline") == "always"
 
 
+def _is_par4(g: dict) -> bool:
+    """Whether globals ``g`` are those of one of par4's own modules (whose names do not change after import)."""
+    name = g.get("__name__")
+    return isinstance(name, str) and (name == "par4" or name.startswith("par4."))
+
+
 def _called(d):
-    """The twin of an inlined numba function, in whose callees the scalar laws are called rather than inlined.
+    """The twin of an inlined numba function of par4, in whose callees the scalar laws are called, not inlined.
 
     A scalar law (:func:`par4.compiling.scalar_law`) becomes a copy compiled
     on its own (``<name>__called``): LLVM inlines it where it is called, so
     the instructions are the same, and numba types and lowers it once rather
-    than at every call site (a cold single-run kernel about 1 s faster).
-    Another inlined function becomes a copy, still inlined, whose globals
-    name the twins (:func:`_rebound`); any other function is itself.
+    than at every call site (a cold single-run kernel about 1 s faster).  A
+    twin has no Python entry point (``_CALLED_ONLY``): call it only from
+    compiled code.  Another inlined function becomes a copy, still inlined,
+    whose globals name the twins (:func:`_rebound`); any other function,
+    and any function of a module outside par4 (a user's module, whose
+    globals may change between two compilations: its laws keep reading them
+    live), is itself.
     """
-    if not _is_inlined(d):
+    if not _is_inlined(d) or not _is_par4(d.py_func.__globals__):
         return d
     twin = _twins.get(id(d))
     if twin is None:
@@ -169,8 +180,11 @@ def _rebound(g: dict) -> dict:
     """A module's globals with each inlined numba function replaced by its twin (made here for those defined here).
 
     The twins of a module's functions share this one dict, so the functions
-    of a module that call each other call each other's twins.
+    of a module that call each other call each other's twins.  Only for
+    par4's modules (:func:`_is_par4`): a copy of the globals is fixed.
     """
+    if not _is_par4(g):
+        raise ValueError(f"{g.get('__name__')!r}: only par4's modules have twins")
     entry = _rebound_modules.get(id(g))
     if entry is not None:
         return entry[1]
