@@ -30,6 +30,7 @@ __all__ = [
     "NONFINITE",
     "geometry",
     "squared_speed_limit",
+    "too_fast",
     "constants",
     "closure",
     "elbows_out",
@@ -337,12 +338,19 @@ def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
         geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C, jqn, info
     )
     if code == 0:
-        sp2 = V[0] * V[0] + V[1] * V[1] + V[2] * V[2]
-        if sp2 > consts[7]:  # |X'| > max_speed (squared_speed_limit)
+        fast, sp2 = too_fast(V[0], V[1], V[2], consts[7])
+        if fast:
             info[0] = -1.0
             info[1] = math.sqrt(sp2)
             return 1
     return code
+
+
+@scalar_law
+def too_fast(vx, vy, vz, speed2_limit):
+    """The speed check: (|X'| > max_speed, |X'|^2), with ``speed2_limit`` = :func:`squared_speed_limit` (max_speed)."""
+    sp2 = vx * vx + vy * vy + vz * vz
+    return sp2 > speed2_limit, sp2
 
 
 @njit(cache=True, inline="always", error_model="numpy")

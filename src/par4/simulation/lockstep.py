@@ -54,6 +54,7 @@ from par4.model.terms import (
     gram_solve,
     mass_coriolis_add,
     mass_coriolis_entries,
+    too_fast,
 )
 from par4.simulation.loop import error_metrics, torque_metrics
 
@@ -152,8 +153,8 @@ def sample_checks(code, arm, val, wv, wi, vx, vy, vz, speed2_limit):
     """
     sing = (code == 0) & (wv < SINGULAR_JQ)
     code, arm, val = (3 if sing else code), (wi + 1.0 if sing else arm), (wv if sing else val)
-    sp2 = vx * vx + vy * vy + vz * vz
-    fast = (code == 0) & (sp2 > speed2_limit)
+    over, sp2 = too_fast(vx, vy, vz, speed2_limit)
+    fast = (code == 0) & over
     return (1 if fast else code), (-1.0 if fast else arm), (sp2 if fast else val)
 
 
