@@ -22,6 +22,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +36,7 @@ from par4.studies.storage import StudyStore
 __all__ = [
     "StudyInterrupted",
     "evaluate_units",
+    "unpack_rows",
     "plan_chunks",
     "done_pairs",
     "make_executor",
@@ -104,9 +106,15 @@ def _run_columns(r, sc) -> dict:
     }
 
 
-def unit_scenario(spec: StudySpec, unit: tuple) -> tuple[dict, Any]:
-    """The row's inputs of one unit and its scenario (or the exception that refused it)."""
+def unit_scenario(spec: StudySpec, unit: tuple, shared: dict | None = None) -> tuple[dict, Any]:
+    """The row's inputs of one unit and its scenario (or the exception that refused it).
+
+    ``shared`` (a dict the caller keeps for the units of one spec) holds what
+    the units have in common, the base scenario of each controller and the
+    grid's cells, so that a chunk builds them once.
+    """
     phase, ci, sid, label, trial, gains = unit
+    shared = {} if shared is None else shared
     row: dict[str, Any] = {
         "phase": phase,
         "cell": int(ci),
@@ -115,8 +123,12 @@ def unit_scenario(spec: StudySpec, unit: tuple) -> tuple[dict, Any]:
         "trial": int(trial),
     }
     try:
-        sc = spec.base_scenario(label)
-        cell = spec.grid_cells()[ci]
+        if ("base", label) not in shared:
+            shared["base", label] = spec.base_scenario(label)
+        if "cells" not in shared:
+            shared["cells"] = spec.grid_cells()
+        sc = shared["base", label]
+        cell = shared["cells"][ci]
         for k, v in cell.items():
             v = tuple(v) if isinstance(v, list) else v
             sc = set_value(sc, k, v, label)
@@ -184,7 +196,8 @@ def run_units(spec: StudySpec, units: list) -> list[dict]:
     """
     from par4.simulation.ensemble import run_together
 
-    built = [unit_scenario(spec, u) for u in units]
+    shared: dict = {}
+    built = [unit_scenario(spec, u, shared) for u in units]
     rows: list = [None] * len(units)
     for j, r in enumerate(run_together([sc for _, sc in built])):
         if r is not None and not isinstance(r, BaseException):  # a refused sample runs alone, for its words
@@ -194,10 +207,25 @@ def run_units(spec: StudySpec, units: list) -> list[dict]:
     return [r if r is not None else run_unit(spec, u) for r, u in zip(rows, units)]
 
 
-def evaluate_units(spec_json: str, units: list) -> list[dict]:
-    """Run a chunk of units on a worker; returns their rows in order (the task every executor runs)."""
+def evaluate_units(spec_json: str, units_json: str) -> bytes:
+    """Run a chunk of units on a worker; returns their rows in order, pickled (the task every executor runs).
+
+    What goes in and out is opaque to the executor: the spec and the units
+    as JSON text, the rows as one pickle (:func:`unpack_rows`).  Dask walks a
+    task's list arguments element by element looking for futures, and sends
+    a list of dicts as one message frame per dict; two strings and one bytes
+    object cost it nothing of the sort (on 2 cores, 4,000 runs: about a
+    third less CPU in the process that holds the scheduler and collects the
+    rows, CPU the runs need).
+    """
     spec = _spec_from_json(spec_json)
-    return run_units(spec, units)
+    rows = run_units(spec, [tuple(u) for u in json.loads(units_json)])
+    return pickle.dumps(rows, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def unpack_rows(payload: bytes) -> list[dict]:
+    """The rows of a chunk from what :func:`evaluate_units` returned."""
+    return pickle.loads(payload)
 
 
 _SPECS: dict = {}
@@ -362,6 +390,21 @@ class _Pool:
         self.ex.shutdown(wait=True, cancel_futures=True)
 
 
+#: Dask settings of the local cluster par4 starts (a cluster given by ``--scheduler`` keeps its own): its
+#: processes share the machine's cores with the runs, and nobody looks at this cluster's dashboard, so the
+#: dashboard's bookkeeping is sparse.  The workers' statistical profiler (a stack sample every 10 ms) is off;
+#: the system monitors (CPU and memory of each process, every 0.5 s; the nannies' memory check, every
+#: 0.1 s) and the event loops' health checks (every 20 ms) run every second or few.  Measured on 2 cores,
+#: 4,000 runs, three interleaved repetitions: 4.86-5.01 s against 5.03-5.15 s with Dask's defaults
+#: (a process pool: 4.47-4.54 s).  The memory limit and its enforcement are unchanged.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
 class _Dask:
     """A dask.distributed client: on a local cluster par4 starts and stops, or on ``scheduler``."""
 
@@ -391,7 +434,8 @@ class _Dask:
             if method == "fork":
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
             # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
-            with dask.config.set({"distributed.worker.multiprocessing-method": method}), _no_sigint():
+            config = {"distributed.worker.multiprocessing-method": method, **LOCAL_CLUSTER_CONFIG}
+            with dask.config.set(config), _no_sigint():
                 self.cluster = LocalCluster(
                     n_workers=n,
                     threads_per_worker=1,
@@ -497,7 +541,8 @@ def run_chunks(
         return out
     sj = spec.to_json()
     with _InterruptLatch() as latch:
-        for i, rows in executor.map_unordered(evaluate_units, [(sj, u) for _, u in todo]):
+        for i, payload in executor.map_unordered(evaluate_units, [(sj, json.dumps(u)) for _, u in todo]):
+            rows = unpack_rows(payload)
             key = todo[i][0]
             store.write_chunk(phase, key, rows)
             out[key] = rows

@@ -115,13 +115,21 @@ class StudyStore:
         return {p.stem[n:] for p in self.rows_dir.glob(f"{phase}-*.parquet")}
 
     def write_chunk(self, phase: str, key: str, rows: list[dict]) -> Path:
-        """Write one finished chunk's rows (atomically: a temporary file, then a rename)."""
-        import pandas as pd
+        """Write one finished chunk's rows (atomically: a temporary file, then a rename).
+
+        The columns are the rows' keys in order of first appearance (a row may
+        lack a key, a refused one for instance: its cell is null), each typed
+        by pyarrow from its values, as pandas would type them, without building
+        a DataFrame first (half the time, in the process that collects the rows).
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
 
         path = self.chunk_path(phase, key)
-        df = pd.DataFrame(rows)
+        names = list(dict.fromkeys(k for r in rows for k in r))
+        table = pa.table({k: pa.array([r.get(k) for r in rows]) for k in names})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        df.to_parquet(tmp, index=False)
+        pq.write_table(table, tmp)
         os.replace(tmp, path)
         return path
 
