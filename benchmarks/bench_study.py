@@ -1,9 +1,9 @@
 """A study end to end: a 10,000-sample ensemble of one-second runs through ``par4 study run`` on the local Dask
 cluster, and the overhead of Dask against a plain process pool at 1,000 runs, each measured in one run.
 
-Usage: python benchmarks/bench_study.py [--samples 10000] [--overhead-runs 1000] [--skip-big]
+Usage: python benchmarks/bench_study.py [--samples 10000] [--overhead-runs 1000] [--skip-big] [--controller anpd]
 
-Every run: ANPD on the paper's sinusoid, 10,000 RK4 steps of 1e-4 s, started at
+Every run: ANPD (or ``--controller``) on the paper's sinusoid, 10,000 RK4 steps of 1e-4 s, started at
 rest 5 mm off the reference with its start nudged by up to 1 nm (saturated:
 the slowest case of the kernel's stop checks).  The floor printed beside
 each figure is the lockstep ensemble kernel alone (64 runs through
@@ -21,9 +21,9 @@ from pathlib import Path
 import tomli_w
 
 
-def spec(samples: int) -> dict:
+def spec(samples: int, controller: str = "anpd") -> dict:
     return {
-        "study": {"kind": "ensemble", "name": "bench", "seed": 1, "samples": samples, "controllers": ["anpd"],
+        "study": {"kind": "ensemble", "name": "bench", "seed": 1, "samples": samples, "controllers": [controller],
                   "metrics": ["rmse", "rmse_xz", "peak_torque", "saturated_fraction"]},
         "scenario": {"simulation": {"duration": 1.0, "dt": 1e-4, "start": [-0.145, 0.0, -0.53]}},
         "distributions": {
@@ -33,13 +33,13 @@ def spec(samples: int) -> dict:
     }
 
 
-def kernel_seconds_per_run(n: int = 64) -> tuple[float, float]:
+def kernel_seconds_per_run(n: int = 64, controller: str = "anpd") -> tuple[float, float]:
     """Seconds per one-second run on one core: (single runs one by one, n runs in the lockstep ensemble)."""
     from par4.studies.runner import run_unit, run_units
     from par4.studies.spec import parse_study
 
-    sp = parse_study(spec(n))
-    units = [("ensemble", 0, i, "anpd", -1, None) for i in range(n)]
+    sp = parse_study(spec(n, controller))
+    units = [("ensemble", 0, i, controller, -1, None) for i in range(n)]
     run_unit(sp, units[0])  # load the cached kernels
     run_units(sp, units[:8])  # load the lockstep kernel (groups of 4 or more)
     t0 = time.perf_counter()
@@ -53,9 +53,9 @@ def kernel_seconds_per_run(n: int = 64) -> tuple[float, float]:
     return single, lock
 
 
-def end_to_end(samples: int, tmp: Path) -> tuple[float, float]:
+def end_to_end(samples: int, tmp: Path, controller: str = "anpd") -> tuple[float, float]:
     f = tmp / "big.toml"
-    f.write_text(tomli_w.dumps(spec(samples)))
+    f.write_text(tomli_w.dumps(spec(samples, controller)))
     out = tmp / "big"
     par4 = [sys.executable, "-m", "par4.cli"]
     t0 = time.perf_counter()
@@ -67,7 +67,7 @@ def end_to_end(samples: int, tmp: Path) -> tuple[float, float]:
     return t_run, t_rep
 
 
-def overhead(runs: int, tmp: Path, reps: int = 3) -> dict:
+def overhead(runs: int, tmp: Path, reps: int = 3, controller: str = "anpd") -> dict:
     from par4.studies import load, run_study
 
     best = {}
@@ -76,7 +76,7 @@ def overhead(runs: int, tmp: Path, reps: int = 3) -> dict:
         for ex in ("processes", "dask"):
             out = tmp / f"{ex}-{r}"
             t0 = time.perf_counter()
-            run_study(spec(runs), out, executor=ex, fork_workers=True)  # as par4 study run does
+            run_study(spec(runs, controller), out, executor=ex, fork_workers=True)  # as par4 study run does
             t = time.perf_counter() - t0
             best[ex] = min(best.get(ex, t), t)
             frames[ex] = load(out)
@@ -90,18 +90,20 @@ def main():
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--overhead-runs", type=int, default=1000)
     ap.add_argument("--skip-big", action="store_true", help="only the overhead comparison")
+    ap.add_argument("--controller", default="anpd", help="the law of every run (default anpd, the slowest: "
+                    "saturated, its fal raises six errors to a power a step)")
     a = ap.parse_args()
     from par4.studies.runner import available_cores
 
     cores = available_cores()
-    single, per = kernel_seconds_per_run()
-    print(f"{cores} cores; on one core, per one-second run: single runs {single * 1e3:.1f} ms "
+    single, per = kernel_seconds_per_run(controller=a.controller)
+    print(f"{a.controller}: {cores} cores; on one core, per one-second run: single runs {single * 1e3:.1f} ms "
           f"({single / 1e4 * 1e6:.2f} us/step), lockstep ensemble of 64 {per * 1e3:.1f} ms "
           f"({per / 1e4 * 1e6:.3f} us per sample-step); the floors below use the lockstep figure\n")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         n = a.overhead_runs
-        b = overhead(n, tmp)
+        b = overhead(n, tmp, controller=a.controller)
         floor = n * per / cores
         print(f"{n} runs, best of 3 (interleaved), cluster or pool start included:")
         print(f"  plain process pool  {b['processes']:8.2f} s")
@@ -109,7 +111,7 @@ def main():
               f"(target <= 10 %)")
         print(f"  kernel floor        {floor:8.2f} s\n")
         if not a.skip_big:
-            t_run, t_rep = end_to_end(a.samples, tmp)
+            t_run, t_rep = end_to_end(a.samples, tmp, a.controller)
             floor = a.samples * per / cores
             print(f"{a.samples} samples end to end (par4 study run, local Dask cluster on {cores} cores):")
             print(f"  par4 study run      {t_run:8.1f} s   ({a.samples / t_run:.0f} runs/s; kernel floor {floor:.1f} s, "

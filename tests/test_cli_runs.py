@@ -187,3 +187,50 @@ def test_ensemble_study_gives_intervals_and_verdicts(tmp_path):
     assert (tmp_path / "ens" / "ensembles.md").read_text() == md
     assert ASSUMPTIONS[0] in md and ASSUMPTIONS[2] in md and ASSUMPTIONS[1] not in md
     assert "95 %" in md or "[" in md
+
+
+# ---- the par4 command's exit -------------------------------------------------
+
+
+def _par4(args, tmp_path, env=None, code=None):
+    import os
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "par4.cli", *args] if code is None else [sys.executable, "-c", code, *args]
+    e = {**os.environ, **(env or {})}
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=e, timeout=300)
+
+
+@pytest.mark.parametrize("fast", ["1", "0"])
+def test_the_command_exits_with_everything_written(tmp_path, fast):
+    # run() leaves with os._exit after the exit handlers: what the command printed and saved is all there,
+    # the same as after the interpreter's usual teardown (PAR4_FAST_EXIT=0)
+    d = tmp_path / "run"
+    p = _par4(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(d), "--json"], tmp_path,
+              {"PAR4_FAST_EXIT": fast})
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)  # the whole of stdout, flushed
+    assert out["status"] == "completed"
+    assert json.loads((d / "metrics.json").read_text())["metrics"]["rmse"] == out["metrics"]["rmse"]
+    assert np.load(d / "timeseries.npz")["t"].size == 21
+    bad = _par4(["simulate", "--dt", "-1"], tmp_path, {"PAR4_FAST_EXIT": fast})
+    assert bad.returncode == 2 and "dt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_command_waits_for_a_thread_that_is_still_working(tmp_path):
+    # a live non-daemon thread (a user's plugin, say) may still be writing: run() then exits the usual way
+    code = (
+        "import sys, threading, time, pathlib\n"
+        "def late():\n"
+        "    time.sleep(0.5)\n"
+        "    pathlib.Path('late.txt').write_text('done')\n"
+        "threading.Thread(target=late).start()\n"
+        "sys.argv = ['par4', 'config', 'show']\n"
+        "from par4.cli import run\n"
+        "run()\n"
+    )
+    p = _par4([], tmp_path, code=code)
+    assert p.returncode == 0, p.stderr
+    assert "[simulation]" in p.stdout
+    assert (tmp_path / "late.txt").read_text() == "done"

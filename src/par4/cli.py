@@ -653,5 +653,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+def run() -> None:
+    """The ``par4`` command: :func:`main`, then the process ends without the interpreter's teardown.
+
+    Once a command has returned, everything it wrote is closed (par4 writes
+    through ``with`` blocks and atomic renames) and the exit handlers (Dask's,
+    multiprocessing's, logging's) have run; what the interpreter would then
+    do is free every module, LLVM's compiled code among them: 0.14 s after
+    a ``par4 simulate`` whose kernel came from the cache, 0.27 s after one
+    that compiled it, 0.24-0.29 s after a study (measured on the 2-core CI
+    machine; a warm ``par4 simulate`` took 0.74 s in all).  So :func:`run`
+    runs the exit handlers, flushes the standard streams and leaves with
+    ``os._exit``.  It exits the usual way where a thread other than daemons
+    is still alive (its work might not be done) or where
+    ``PAR4_FAST_EXIT=0``; an exception out of :func:`main` (a bug) exits the
+    usual way too, with its traceback.
+    """
+    import atexit
+    import os
+    import threading
+
+    code = main()
+    others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if others or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (par4 ... | head) or a closed stream: nothing to keep
+            pass
+    os._exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

@@ -294,6 +294,8 @@ def plan_chunks(spec: StudySpec, done: set | None = None, workers: int | None = 
 def done_pairs(store: StudyStore, spec: StudySpec) -> set:
     """(cell, sample id) pairs whose runs are all stored."""
     phase = "grid" if spec.kind == "grid" else "ensemble"
+    if not store.done(phase):  # a new study: nothing to read (and pandas, 0.2 s to import, not needed)
+        return set()
     df = store.read_phase(phase)
     if not len(df):
         return set()
