@@ -173,7 +173,7 @@ def test_reproduce_study_runs_the_variants_as_ensembles(tmp_path, monkeypatch, c
     monkeypatch.setattr(rp, "assumption_study", lambda **kw: "# assumptions\n")
     monkeypatch.setattr(rp, "ensemble_study", lambda out, **kw: calls.append((Path(out).name, kw)) or "")
     assert main(["reproduce", "--out", str(tmp_path / "r"), "--quiet", "--study", "--samples", "7"]) == 0
-    assert calls == [("ensembles", {"samples": 7, "quiet": True})]
+    assert calls == [("ensembles", {"samples": 7, "quiet": True, "fork_workers": False})]
     assert main(["reproduce", "--out", str(tmp_path / "r0"), "--quiet", "--study", "--samples", "0"]) == 0
     assert len(calls) == 1
     assert main(["reproduce", "--out", str(tmp_path / "r1"), "--study", "--samples", "-1"]) == 2
@@ -187,6 +187,61 @@ def test_ensemble_study_gives_intervals_and_verdicts(tmp_path):
     assert (tmp_path / "ens" / "ensembles.md").read_text() == md
     assert ASSUMPTIONS[0] in md and ASSUMPTIONS[2] in md and ASSUMPTIONS[1] not in md
     assert "95 %" in md or "[" in md
+
+
+def test_the_ensemble_study_runs_every_variant_on_one_cluster(tmp_path, monkeypatch):
+    # one executor for all the variants, passed to each run_study, which leaves it running; closed at the end
+    import par4.studies.runner as rn
+    from par4.studies.reproduce import ASSUMPTIONS, ensemble_study
+    from par4.studies.storage import load
+
+    made = []
+    original = rn.make_executor
+
+    def make(kind="dask", **kw):
+        ex = original("inline")
+        ex.closed = 0
+        ex.close = lambda: setattr(ex, "closed", ex.closed + 1)
+        made.append((kind, kw, ex))
+        return ex
+
+    monkeypatch.setattr(rn, "make_executor", make)
+    variants = [ASSUMPTIONS[0], ASSUMPTIONS[2]]
+    md = ensemble_study(tmp_path / "one", samples=4, workers=1, variants=variants)
+    assert len(made) == 1 and made[0][0] == "dask" and made[0][1]["workers"] == 1
+    assert made[0][2].closed == 1
+    monkeypatch.undo()
+    # the same rows as each variant run on an executor of its own (the study as it ran before)
+    from par4.studies.storage import StudyStore
+    from par4.studies.study import run_study
+
+    dirs = sorted(p for p in (tmp_path / "one").iterdir() if p.is_dir())
+    assert len(dirs) == 2
+    for d in dirs:
+        own = run_study(StudyStore(d).read_spec()["spec"], tmp_path / "own" / d.name, executor="inline")
+        assert load(own).equals(load(d))
+    assert ASSUMPTIONS[2] in md
+
+
+def test_a_study_on_a_callers_executor_leaves_it_running(tmp_path):
+    from par4.studies.runner import make_executor
+    from par4.studies.storage import load
+    from par4.studies.study import run_study
+
+    spec = {
+        "study": {"kind": "ensemble", "name": "s", "seed": 3, "samples": 6, "controllers": ["apd", "anpd"]},
+        "scenario": {"simulation": {"duration": 0.01, "start": [-0.15, 0.0, -0.53]}},
+        "distributions": {"simulation.start[0]": {"dist": "uniform", "low": -1e-4, "high": 1e-4, "mode": "offset"}},
+    }
+    ex = make_executor("processes", workers=1)
+    try:
+        a = load(run_study(spec, tmp_path / "a", executor=ex))
+        b = load(run_study(spec, tmp_path / "b", executor=ex))  # the pool still runs
+        assert list(ex.map_unordered(len, [("abc",)])) == [(0, 3)]
+    finally:
+        ex.close()
+    c = load(run_study(spec, tmp_path / "c", executor="inline"))
+    assert a.equals(b) and a.equals(c) and len(a) == 12
 
 
 # ---- the par4 command's exit -------------------------------------------------

@@ -359,9 +359,17 @@ def _reproduce(args) -> int:
 
     if args.samples < 0:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
+    from par4.studies.cli import entry_process
+
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
         reproduce(
-            tmp, engine=args.engine, study=args.study, samples=args.samples, verbose=not args.quiet, report=args.report
+            tmp,
+            engine=args.engine,
+            study=args.study,
+            samples=args.samples,
+            verbose=not args.quiet,
+            report=args.report,
+            fork_workers=entry_process(),
         )
     print(f"wrote {args.out}/report.md" + (f" and {args.report}" if args.report else ""))
     return 0

@@ -33,7 +33,7 @@ def study_run(args) -> int:
             scheduler=args.scheduler,
             resume=args.resume,
             quiet=args.quiet,
-            fork_workers=_entry_process(),
+            fork_workers=entry_process(),
         )
     except StudyInterrupted as exc:
         print(f"par4 study run: {exc}", file=sys.stderr)
@@ -43,7 +43,7 @@ def study_run(args) -> int:
     return 0
 
 
-def _entry_process() -> bool:
+def entry_process() -> bool:
     """Whether this process is the ``par4`` command itself (not a caller of :func:`par4.cli.main`)."""
     import os
 
@@ -91,7 +91,12 @@ def study_reproduce(args) -> int:
     from par4.studies.reproduce import ensemble_study
 
     md = ensemble_study(
-        args.out, samples=args.samples, workers=args.workers, scheduler=args.scheduler, quiet=args.quiet
+        args.out,
+        samples=args.samples,
+        workers=args.workers,
+        scheduler=args.scheduler,
+        quiet=args.quiet,
+        fork_workers=entry_process(),
     )
     if not args.quiet:
         print(md)

@@ -181,6 +181,7 @@ def reproduce(
     samples: int = 100,
     verbose: bool = True,
     report: str | Path | None = None,
+    fork_workers: bool = False,
 ) -> Path:
     """Run the reproduction and write its files to ``out``; returns the directory.
 
@@ -193,7 +194,8 @@ def reproduce(
     as an ensemble of ``samples`` nudged starts (:func:`ensemble_study`), the intervals and paired win
     rates that decide the claims.
     With ``report`` (a path ending in .html), also the self-contained HTML
-    report of the runs (:func:`par4.report.write_report`).
+    report of the runs (:func:`par4.report.write_report`).  ``fork_workers``:
+    as for :func:`ensemble_study`.
     """
     html_report = report
     out = Path(out)
@@ -264,7 +266,7 @@ def reproduce(
         if samples > 0:
             if verbose:
                 print(f"  every variant as an ensemble of {samples} nudged starts -> ensembles/ensembles.md")
-            ensemble_study(out / "ensembles", samples=samples, quiet=not verbose)
+            ensemble_study(out / "ensembles", samples=samples, quiet=not verbose, fork_workers=fork_workers)
     s = Scenario().settings
     rows = [
         [
@@ -488,6 +490,7 @@ def ensemble_study(
     resume: bool = True,
     quiet: bool = True,
     variants: list[str] | None = None,
+    fork_workers: bool = False,
 ) -> str:
     """Run the assumption study's variants as ensembles of nudged starts and write ``ensembles.md``.
 
@@ -512,55 +515,30 @@ def ensemble_study(
         No progress output.
     variants : list of str, optional
         Labels of the variants to run (default: all of :data:`ASSUMPTIONS`).
+    fork_workers : bool
+        Fork the local cluster's workers (see :func:`par4.studies.study.run_study`).  One
+        cluster runs every variant.
     """
-    from par4.studies.stats import study_statistics
-    from par4.studies.storage import StudyStore, load
+    from par4.studies.runner import make_executor
+    from par4.studies.storage import StudyStore
     from par4.studies.study import run_study
 
     out = Path(out)
     rows, claims = [], []
     names = None
-    for label, spec in ensemble_specs(samples):
-        if variants is not None and label not in variants:
-            continue
-        d = out / _slug(label)
-        run_study(spec, d, resume=resume and StudyStore(d).exists(), workers=workers, scheduler=scheduler, quiet=quiet)
-        st = study_statistics(load(d), StudyStore(d).read_spec()["spec"])
-        g = st["groups"][0]
-        names = list(g["controllers"])
-        cells = [label]
-        for n in names:
-            c = g["controllers"][n]
-            m = c["metrics"]["rmse"]
-            bad = {k: v for k, v in c["status"].items() if k != "completed"}
-            cv = m["std"] / m["mean"] if m["n"] > 1 and m["mean"] > 0 else 0.0
-            cells.append(
-                f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
-                f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else "")
-            )
-        rows.append(cells)
-        pairs = {(p["a"], p["b"]): p for p in g["pairs"]}
-        t3 = pairs[("apd", "anpd")]["metrics"]["rmse"]
-        t4 = pairs[("anpd", "nanpd")]["metrics"]["rmse_xz"]
-
-        def claim(r, winner_is_a):
-            wr = r["win_rate"] if winner_is_a else 1 - r["win_rate"]
-            lo, hi = r["win_rate_ci"] if winner_is_a else (1 - r["win_rate_ci"][1], 1 - r["win_rate_ci"][0])
-            v = r["verdict"]
-            yes = "A better" if winner_is_a else "B better"
-            no = "B better" if winner_is_a else "A better"
-            word = "holds" if v == yes else "fails" if v == no else "not distinguishable"
-            return f"{100 * wr:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]: {word}"
-
-        claims.append(
-            [
-                label,
-                claim(t3, False),
-                claim(t4, True),
-                _improvement_text(load(d), "apd", "anpd", "rmse"),
-                _improvement_text(load(d), "nanpd", "anpd", "rmse_xz"),
-            ]
-        )
+    specs = [(label, spec) for label, spec in ensemble_specs(samples) if variants is None or label in variants]
+    # one cluster for every variant: a local cluster's start (spawned workers import par4 and load its
+    # kernels: 1-2 s each time on 2 cores) was most of a small reproduction's time
+    ex = make_executor("dask", workers=workers, scheduler=scheduler, fork=fork_workers)
+    try:
+        for label, spec in specs:
+            d = out / _slug(label)
+            run_study(spec, d, resume=resume and StudyStore(d).exists(), quiet=quiet, executor=ex)
+            names, cells, claim_row = _variant_rows(label, d)
+            rows.append(cells)
+            claims.append(claim_row)
+    finally:
+        ex.close()
     head = ["assumption"] + [f"{n.upper()} RMSE [mm]: median [95 % CI], CV" for n in (names or [])]
     t1 = _table(rows, head)
     t2 = _table(
@@ -603,3 +581,44 @@ def _improvement_text(df, baseline: str, better: str, metric: str) -> str:
         return "n/a"
     lo, hi = bootstrap_ci(imp, "median", seed=1)
     return f"{np.median(imp):.1f} [{lo:.1f}, {hi:.1f}]"
+
+
+def _variant_rows(label: str, d: Path) -> tuple[list, list, list]:
+    """(controller names, the RMSE row, the claims row) of one variant's stored ensemble in ``d``."""
+    from par4.studies.stats import study_statistics
+    from par4.studies.storage import StudyStore, load
+
+    st = study_statistics(load(d), StudyStore(d).read_spec()["spec"])
+    g = st["groups"][0]
+    names = list(g["controllers"])
+    cells = [label]
+    for n in names:
+        c = g["controllers"][n]
+        m = c["metrics"]["rmse"]
+        bad = {k: v for k, v in c["status"].items() if k != "completed"}
+        cv = m["std"] / m["mean"] if m["n"] > 1 and m["mean"] > 0 else 0.0
+        cells.append(
+            f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
+            f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else "")
+        )
+    pairs = {(p["a"], p["b"]): p for p in g["pairs"]}
+    t3 = pairs[("apd", "anpd")]["metrics"]["rmse"]
+    t4 = pairs[("anpd", "nanpd")]["metrics"]["rmse_xz"]
+
+    def claim(r, winner_is_a):
+        wr = r["win_rate"] if winner_is_a else 1 - r["win_rate"]
+        lo, hi = r["win_rate_ci"] if winner_is_a else (1 - r["win_rate_ci"][1], 1 - r["win_rate_ci"][0])
+        v = r["verdict"]
+        yes = "A better" if winner_is_a else "B better"
+        no = "B better" if winner_is_a else "A better"
+        word = "holds" if v == yes else "fails" if v == no else "not distinguishable"
+        return f"{100 * wr:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]: {word}"
+
+    claim_row = [
+        label,
+        claim(t3, False),
+        claim(t4, True),
+        _improvement_text(load(d), "apd", "anpd", "rmse"),
+        _improvement_text(load(d), "nanpd", "anpd", "rmse_xz"),
+    ]
+    return names, cells, claim_row

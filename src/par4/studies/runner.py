@@ -340,6 +340,21 @@ class _no_sigint:
         return False
 
 
+def _can_fork() -> bool:
+    """Whether this process may fork its workers: the platform forks and no other thread runs here.
+
+    A thread may hold a lock (numba's compiler lock, a logging handler's, the
+    allocator's) at the moment of the fork; the child would inherit it held
+    and wait on it for ever, or crash.  With other threads about (a Dask
+    client's, a test runner's), the workers are spawned instead: slower to
+    start, and safe.
+    """
+    import multiprocessing as mp
+    import threading
+
+    return "fork" in mp.get_all_start_methods() and threading.active_count() == 1
+
+
 def _warm() -> None:
     """Load the compiled kernel in this process (a 2-step run)."""
     from par4.simulation import simulate
@@ -371,8 +386,8 @@ class _Pool:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
-        if ctx is not None:
+        ctx = mp.get_context("fork") if _can_fork() else mp.get_context("spawn")
+        if ctx.get_start_method() == "fork":
             _warm()
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
         self.workers = workers
@@ -424,15 +439,13 @@ class _Dask:
             _check_workers(self.client, scheduler)
             self.workers = max(1, sum(self.client.nthreads().values()))
         else:
-            import multiprocessing as mp
-
             import dask
 
             n = workers or available_cores()
             self.workers = n
             # forking is fast (workers inherit the loaded kernel) but safe only from a process whose
             # threads hold no lock a child needs: par4's own command line; spawn elsewhere
-            method = "fork" if fork and "fork" in mp.get_all_start_methods() else "spawn"
+            method = "fork" if fork and _can_fork() else "spawn"
             if method == "fork":
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
             # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order

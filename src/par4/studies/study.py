@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
@@ -27,7 +28,7 @@ def run_study(
     scheduler: str | None = None,
     resume: bool = False,
     quiet: bool = True,
-    executor: str = "dask",
+    executor: str | Any = "dask",
     on_chunk: Callable | None = None,
     progress_stream=None,
     fork_workers: bool = False,
@@ -51,8 +52,11 @@ def run_study(
         unchanged), it keeps every stored sample and runs the new ones.
     quiet : bool
         No progress output.
-    executor : str
-        ``dask`` (default), ``processes`` (a plain process pool) or ``inline`` (this process).
+    executor : str or executor
+        ``dask`` (default), ``processes`` (a plain process pool) or ``inline`` (this process); or
+        an executor from :func:`par4.studies.runner.make_executor`, kept running for the caller
+        (several studies on one cluster: no start per study; ``workers``, ``scheduler`` and
+        ``fork_workers`` then go to ``make_executor`` instead).  On Ctrl-C it is stopped all the same.
     on_chunk : callable, optional
         Called as ``on_chunk(phase, key, rows)`` after each chunk is stored.
     progress_stream : file, optional
@@ -96,10 +100,13 @@ def run_study(
     pending = plan_chunks(spec, done)
     already = total - sum(len(u) for _, u in pending)
     progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
-    ex = None
+    shared = not isinstance(executor, str)
+    ex: Any = None
     try:
         if pending:
-            ex = make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
+            ex = (
+                executor if shared else make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
+            )
             chunks = plan_chunks(spec, done, ex.workers)  # enough tasks for every worker
             run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
@@ -110,7 +117,7 @@ def run_study(
         stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
         raise StudyInterrupted(stored, total, store.dir) from None
     finally:
-        if ex is not None:
+        if ex is not None and not shared:
             ex.close()
     progress.close()
     return store.dir

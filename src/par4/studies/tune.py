@@ -194,7 +194,8 @@ def run_tune(
     ev_done = _evaluate_done(store, spec) if tune["evaluate"] else set()
     already = len(done_keys) * E + len(ev_done) * n_ctrl
     progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
-    ex = None
+    shared = not isinstance(executor, str)  # the caller's executor (see run_study): kept running
+    ex = None if not shared else executor
 
     def executor_():
         nonlocal ex
@@ -266,7 +267,7 @@ def run_tune(
         stored = len(store.done("tune")) * E + len(_evaluate_done(store, spec)) * n_ctrl
         raise StudyInterrupted(stored, total, store.dir) from None
     finally:
-        if ex is not None:
+        if ex is not None and not shared:
             ex.close()
     progress.close()
     return store.dir
