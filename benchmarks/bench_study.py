@@ -67,21 +67,51 @@ def end_to_end(samples: int, tmp: Path, controller: str = "anpd") -> tuple[float
     return t_run, t_rep
 
 
-def overhead(runs: int, tmp: Path, reps: int = 3, controller: str = "anpd") -> dict:
-    from par4.studies import load, run_study
+_ONE_STUDY = """
+import json, sys, time
+from par4.studies.study import run_study
+spec, out, ex = json.loads(sys.argv[1]), sys.argv[2], sys.argv[3]
+t0 = time.perf_counter()
+run_study(spec, out, executor=ex, fork_workers=True)  # as par4 study run does
+print(time.perf_counter() - t0)
+"""
 
-    best = {}
+
+def overhead(runs: int, tmp: Path, reps: int = 3, controller: str = "anpd") -> dict:
+    """Best of ``reps`` (interleaved): one study in a fresh process per executor, as ``par4 study run`` runs it
+    (the clock starts after the imports they share: Dask's own import, its cluster's start and stop count), and
+    ``reps`` studies one after another on one executor kept running (``run_study(executor=...)``), per study."""
+    import json
+
+    from par4.studies import load, run_study
+    from par4.studies.runner import make_executor
+
+    best: dict = {}
     frames = {}
+    sj = json.dumps(spec(runs, controller))
     for r in range(reps):
         for ex in ("processes", "dask"):
             out = tmp / f"{ex}-{r}"
-            t0 = time.perf_counter()
-            run_study(spec(runs, controller), out, executor=ex, fork_workers=True)  # as par4 study run does
-            t = time.perf_counter() - t0
+            p = subprocess.run([sys.executable, "-c", _ONE_STUDY, sj, str(out), ex], check=True, capture_output=True,
+                               text=True)
+            t = float(p.stdout.split()[-1])
             best[ex] = min(best.get(ex, t), t)
             frames[ex] = load(out)
             shutil.rmtree(out)
     assert frames["dask"].equals(frames["processes"]), "rows must be bit-identical whatever the executor"
+    for kind in ("processes", "dask"):
+        ex = make_executor(kind)
+        try:
+            for r in range(reps):
+                out = tmp / f"kept-{kind}-{r}"
+                t0 = time.perf_counter()
+                run_study(spec(runs, controller), out, executor=ex)
+                t = time.perf_counter() - t0
+                best[f"kept {kind}"] = min(best.get(f"kept {kind}", t), t)
+                assert load(out).equals(frames["dask"])
+                shutil.rmtree(out)
+        finally:
+            ex.close()
     return best
 
 
@@ -105,11 +135,15 @@ def main():
         n = a.overhead_runs
         b = overhead(n, tmp, controller=a.controller)
         floor = n * per / cores
-        print(f"{n} runs, best of 3 (interleaved), cluster or pool start included:")
+        print(f"{n} runs, best of 3 (interleaved), one study per process, cluster or pool start included:")
         print(f"  plain process pool  {b['processes']:8.2f} s")
         print(f"  Dask local cluster  {b['dask']:8.2f} s   overhead {100 * (b['dask'] / b['processes'] - 1):+.1f} % "
               f"(target <= 10 %)")
-        print(f"  kernel floor        {floor:8.2f} s\n")
+        print(f"  kernel floor        {floor:8.2f} s")
+        print(f"{n} runs, best of 3 studies on one executor kept running:")
+        print(f"  plain process pool  {b['kept processes']:8.2f} s")
+        print(f"  Dask local cluster  {b['kept dask']:8.2f} s   overhead "
+              f"{100 * (b['kept dask'] / b['kept processes'] - 1):+.1f} %\n")
         if not a.skip_big:
             t_run, t_rep = end_to_end(a.samples, tmp, a.controller)
             floor = a.samples * per / cores
