@@ -73,6 +73,22 @@ def test_median_interval_is_the_limit_of_resampling():
         assert bootstrap_ci(x, "median") == pytest.approx((lo, hi), rel=0.02)
 
 
+def test_median_interval_is_the_binomial_order_statistic_interval():
+    # the exact interval from scipy.stats' binomial tail, computed here independently: the same ends
+    from scipy.stats import binom
+
+    rng = np.random.default_rng(11)
+    for n in (1, 2, 3, 10, 99, 100, 101, 1000, 2001):
+        xs = np.sort(rng.lognormal(size=n))
+        ends = []
+        for r in sorted({(n - 1) // 2, n // 2}):
+            cdf = binom.sf(r, n, np.arange(1, n + 1) / n)
+            j = [min(int(np.searchsorted(cdf, q)), n - 1) for q in (0.025, 0.975)]
+            ends.append((xs[j[0]], xs[j[1]]))
+        want = (float(np.mean([e[0] for e in ends])), float(np.mean([e[1] for e in ends])))
+        assert bootstrap_ci(xs, "median") == want
+
+
 def test_summary_of_a_known_sample():
     s = summarize([1.0, 2.0, 3.0, 4.0, np.nan], n_boot=200)
     assert s["n"] == 4 and s["mean"] == 2.5 and s["median"] == 2.5

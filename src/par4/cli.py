@@ -675,7 +675,9 @@ def run() -> None:
     ``os._exit``.  It exits the usual way where a thread other than daemons
     is still alive (its work might not be done) or where
     ``PAR4_FAST_EXIT=0``; an exception out of :func:`main` (a bug) exits the
-    usual way too, with its traceback.
+    usual way too, with its traceback, and so does a run under a profiler or
+    a tracer (``python -m cProfile -o ...``), which writes its output after
+    the command returns.
     """
     import atexit
     import os
@@ -683,7 +685,8 @@ def run() -> None:
 
     code = main()
     others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
-    if others or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
+    watched = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile -o, trace: they write after us
+    if others or watched or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
         sys.exit(code)
     atexit._run_exitfuncs()
     for stream in (sys.stdout, sys.stderr):

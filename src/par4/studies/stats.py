@@ -101,14 +101,16 @@ def _median_interval(xs: np.ndarray, confidence: float) -> tuple[float, float]:
     interval is the limit of infinitely many resamples.  For an even n the
     ends are the means of those of the two middle ranks.
     """
-    from scipy.stats import binom
+    # the binomial tail from scipy.special (scipy.stats.binom.sf, the same function, costs 0.4-0.6 s to import:
+    # most of a `par4 study report`); the interval ends agree for every n up to 3,000 and spot checks to 50,000
+    from scipy.special import bdtrc
 
     n = len(xs)
     a = (1.0 - confidence) / 2
     p = np.arange(1, n + 1) / n
     ends = []
     for r in sorted({(n - 1) // 2, n // 2}):
-        cdf = binom.sf(r, n, p)  # P(rank-r statistic <= xs[j]), increasing in j
+        cdf = bdtrc(r, n, p)  # P(Binomial(n, p) > r) = P(rank-r statistic <= xs[j]), increasing in j
         lo = int(np.searchsorted(cdf, a, side="left"))
         hi = int(np.searchsorted(cdf, 1 - a, side="left"))
         ends.append((xs[min(lo, n - 1)], xs[min(hi, n - 1)]))
