@@ -289,3 +289,15 @@ def test_the_command_waits_for_a_thread_that_is_still_working(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "[simulation]" in p.stdout
     assert (tmp_path / "late.txt").read_text() == "done"
+
+
+def test_a_profiled_command_exits_the_usual_way(tmp_path):
+    # cProfile writes its file after the command returns: the fast exit must not skip it
+    import subprocess
+    import sys
+
+    prof = tmp_path / "p.prof"
+    p = subprocess.run([sys.executable, "-m", "cProfile", "-o", str(prof), "-m", "par4.cli", "config", "show"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert "[simulation]" in p.stdout and prof.stat().st_size > 0
