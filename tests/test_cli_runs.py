@@ -221,6 +221,32 @@ def test_the_ensemble_study_runs_every_variant_on_one_cluster(tmp_path, monkeypa
         own = run_study(StudyStore(d).read_spec()["spec"], tmp_path / "own" / d.name, executor="inline")
         assert load(own).equals(load(d))
     assert ASSUMPTIONS[2] in md
+    # every variant stored: the tables again, and no cluster started (not even the unreachable scheduler's)
+    again = ensemble_study(tmp_path / "one", samples=4, scheduler="tcp://127.0.0.1:1", variants=variants)
+    assert again == md
+
+
+def test_a_failed_study_leaves_no_task_on_a_callers_executor(tmp_path):
+    from par4.studies.runner import make_executor
+    from par4.studies.study import run_study
+
+    spec = {
+        "study": {"kind": "ensemble", "name": "s", "seed": 3, "samples": 8, "controllers": ["apd"], "chunk_size": 1},
+        "scenario": {"simulation": {"duration": 0.2, "start": [-0.15, 0.0, -0.53]}},
+        "distributions": {"simulation.start[0]": {"dist": "uniform", "low": -1e-4, "high": 1e-4, "mode": "offset"}},
+    }
+
+    def boom(phase, key, rows):
+        raise RuntimeError("the caller's callback failed")
+
+    ex = make_executor("processes", workers=1)
+    try:
+        with pytest.raises(RuntimeError, match="callback failed"):
+            run_study(spec, tmp_path / "a", executor=ex, on_chunk=boom)
+        assert sum(f.cancelled() for f in ex.futures) >= 1  # the queued chunks were dropped
+        assert list(ex.map_unordered(len, [("ab",)])) == [(0, 2)]  # and the pool goes on
+    finally:
+        ex.close()
 
 
 def test_a_study_on_a_callers_executor_leaves_it_running(tmp_path):
@@ -271,6 +297,20 @@ def test_the_command_exits_with_everything_written(tmp_path, fast):
     assert np.load(d / "timeseries.npz")["t"].size == 21
     bad = _par4(["simulate", "--dt", "-1"], tmp_path, {"PAR4_FAST_EXIT": fast})
     assert bad.returncode == 2 and "dt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_the_command_fails_when_its_output_cannot_be_written(tmp_path):
+    # a full disk at the last flush: exit status 120 and a message, as Python's own exit gives, not 0
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    with open("/dev/full", "w") as full:
+        p = subprocess.run([sys.executable, "-m", "par4.cli", "config", "show"], stdout=full,
+                           stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env, timeout=300)
+    assert p.returncode == 120 and "could not write the output" in p.stderr
 
 
 def test_the_command_waits_for_a_thread_that_is_still_working(tmp_path):

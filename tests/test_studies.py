@@ -215,10 +215,14 @@ def test_an_ensemble_grows_with_resume_and_more_samples(tmp_path):
 
 
 def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp_path):
+    # enough work after the first stored chunk (40 chunks, about 3 s of runs, where the first write may wait
+    # 0.3 s for pyarrow's import) that the Ctrl-C lands mid-study
     spec = tmp_path / "spec.toml"
     import tomli_w
 
-    spec.write_text(tomli_w.dumps(small_ensemble(samples=12, duration=0.3)))
+    samples, duration = 400, 1.0
+    total = 3 * samples
+    spec.write_text(tomli_w.dumps(small_ensemble(samples=samples, duration=duration, chunk_size=10)))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "par4.cli", "study", "run", str(spec), "--out", str(out), "--workers", "1"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -230,13 +234,14 @@ def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp
     assert p.returncode == 130, err
     assert "--resume" in err
     kept = len(load(out))
-    assert 0 < kept < 36
+    assert 0 < kept < total
     r = subprocess.run(cmd + ["--resume", "--quiet"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout == "" and r.stderr == ""
     df = load(out)
-    assert len(df) == 36 and df[["sample_id", "controller"]].drop_duplicates().shape[0] == 36
-    ref = load(run_study(small_ensemble(samples=12, duration=0.3), tmp_path / "ref", executor="inline"))
+    assert len(df) == total and df[["sample_id", "controller"]].drop_duplicates().shape[0] == total
+    ref = small_ensemble(samples=samples, duration=duration, chunk_size=10)
+    ref = load(run_study(ref, tmp_path / "ref", executor="inline"))
     frames_equal(df, ref)
 
 
@@ -509,3 +514,19 @@ def test_progress_bar_on_a_terminal():
     p.update(["completed"] * 3 + ["diverged"])
     p.close()
     assert "4/10" in s.getvalue() and "completed 3, diverged 1" in s.getvalue()
+
+
+def test_a_refused_runs_metrics_are_nulls_in_the_parquet_files(tmp_path):
+    # a Parquet reader other than par4's (pyarrow, duckdb, polars) skips them in its aggregates
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    spec = {"study": {"kind": "grid", "name": "g", "seed": 1, "samples": 1, "controllers": ["apd"]},
+            "scenario": {"simulation": {"duration": 0.01}},
+            "grid": {"simulation.start": [[-0.15, 0.0, -0.53], [0.0, 0.0, -0.2]]}}
+    d = run_study(spec, tmp_path / "g", executor="inline")
+    t = pq.read_table(sorted((d / "rows").glob("*.parquet")))
+    status = t.column("status").to_pylist()
+    assert sorted(status) == ["completed", "refused"]
+    assert t.column("rmse").null_count == 1 and t.column("message").null_count == 0
+    assert pc.mean(t.column("rmse")).as_py() == load(d).rmse.mean()

@@ -361,16 +361,22 @@ def _reproduce(args) -> int:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
     from par4.studies.cli import entry_process
 
-    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
-        reproduce(
-            tmp,
-            engine=args.engine,
-            study=args.study,
-            samples=args.samples,
-            verbose=not args.quiet,
-            report=args.report,
-            fork_workers=entry_process(),
-        )
+    try:
+        with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+            reproduce(
+                tmp,
+                engine=args.engine,
+                study=args.study,
+                samples=args.samples,
+                verbose=not args.quiet,
+                report=args.report,
+                fork_workers=entry_process(),
+            )
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(
+            f"{args.out} left as it was (par4 reproduce writes its directory whole); "
+            "`par4 study reproduce --out DIR` runs the ensembles resumably"
+        ) from None
     print(f"wrote {args.out}/report.md" + (f" and {args.report}" if args.report else ""))
     return 0
 
@@ -692,8 +698,20 @@ def run() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed pipe (par4 ... | head) or a closed stream: nothing to keep
+        except BrokenPipeError:  # par4 ... | head: the reader has gone, nothing is lost
             pass
+        except (OSError, ValueError) as exc:  # a full disk, an I/O error: fail as Python's own exit would
+            try:
+                print(f"par4: error: could not write the output ({exc})", file=sys.__stderr__, flush=True)
+            except (OSError, ValueError):
+                pass
+            os._exit(120)
+    try:  # what C libraries printed (MuJoCo's warnings go through printf)
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):
+        pass
     os._exit(code)
 
 

@@ -519,7 +519,7 @@ def ensemble_study(
         Fork the local cluster's workers (see :func:`par4.studies.study.run_study`).  One
         cluster runs every variant.
     """
-    from par4.studies.runner import make_executor
+    from par4.studies.runner import LazyExecutor, StudyInterrupted
     from par4.studies.storage import StudyStore
     from par4.studies.study import run_study
 
@@ -528,12 +528,19 @@ def ensemble_study(
     names = None
     specs = [(label, spec) for label, spec in ensemble_specs(samples) if variants is None or label in variants]
     # one cluster for every variant: a local cluster's start (spawned workers import par4 and load its
-    # kernels: 1-2 s each time on 2 cores) was most of a small reproduction's time
-    ex = make_executor("dask", workers=workers, scheduler=scheduler, fork=fork_workers)
+    # kernels: 1-2 s each time on 2 cores) was most of a small reproduction's time; started only if a
+    # variant has runs left
+    ex = LazyExecutor("dask", workers=workers, scheduler=scheduler, fork=fork_workers)
     try:
         for label, spec in specs:
             d = out / _slug(label)
-            run_study(spec, d, resume=resume and StudyStore(d).exists(), quiet=quiet, executor=ex)
+            try:
+                run_study(spec, d, resume=resume and StudyStore(d).exists(), quiet=quiet, executor=ex)
+            except StudyInterrupted as exc:  # this command resumes by itself: say so rather than "--resume"
+                raise KeyboardInterrupt(
+                    f"{exc.done} of {exc.total} runs of {label!r} stored in {exc.directory}; "
+                    "run the same command again to continue"
+                ) from None
             names, cells, claim_row = _variant_rows(label, d)
             rows.append(cells)
             claims.append(claim_row)

@@ -40,6 +40,7 @@ __all__ = [
     "plan_chunks",
     "done_pairs",
     "make_executor",
+    "LazyExecutor",
     "EXECUTORS",
     "available_cores",
 ]
@@ -341,13 +342,18 @@ class _no_sigint:
 
 
 def _can_fork() -> bool:
-    """Whether this process may fork its workers: the platform forks and no other thread runs here.
+    """Whether this process may fork its workers: the platform forks and no other Python thread runs.
 
     A thread may hold a lock (numba's compiler lock, a logging handler's, the
     allocator's) at the moment of the fork; the child would inherit it held
-    and wait on it for ever, or crash.  With other threads about (a Dask
-    client's, a test runner's), the workers are spawned instead: slower to
-    start, and safe.
+    and wait on it for ever, or crash.  With other Python threads about (a
+    Dask client's, a test runner's), the workers are spawned instead: slower
+    to start, and safe.  The executors fork their workers as they start, so
+    the answer still holds then.  Threads a C library starts are not seen:
+    every process has OpenBLAS's (numpy starts it at import; OpenBLAS stops
+    and restarts it around a fork itself), so counting them would rule out
+    forking everywhere; numba's parallel layer, when a parallel kernel has
+    run, is not counted either.
     """
     import multiprocessing as mp
     import threading
@@ -373,6 +379,9 @@ class _Inline:
         for i, args in enumerate(args_list):
             yield i, fn(*args)
 
+    def cancel(self):
+        pass
+
     def close(self):
         pass
 
@@ -390,6 +399,7 @@ class _Pool:
         if ctx.get_start_method() == "fork":
             _warm()
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+        self.ex.submit(os.getpid).result()  # start the workers now, while _can_fork's answer holds
         self.workers = workers
         self.futures = []
 
@@ -401,9 +411,13 @@ class _Pool:
         for f in as_completed(futs):
             yield futs[f], f.result()
 
-    def close(self):
+    def cancel(self):
+        """Cancel the tasks of the last map not yet started (the pool keeps running)."""
         for f in self.futures:
             f.cancel()
+
+    def close(self):
+        self.cancel()
         self.ex.shutdown(wait=True, cancel_futures=True)
 
 
@@ -413,7 +427,8 @@ class _Pool:
 #: the system monitors (CPU and memory of each process, every 0.5 s; the nannies' memory check, every
 #: 0.1 s) and the event loops' health checks (every 20 ms) run every second or few.  Measured on 2 cores,
 #: 4,000 runs, three interleaved repetitions: 4.86-5.01 s against 5.03-5.15 s with Dask's defaults
-#: (a process pool: 4.47-4.54 s).  The memory limit and its enforcement are unchanged.
+#: (a process pool: 4.47-4.54 s).  The memory limit is unchanged; a nanny checks it every second
+#: instead of every 0.1 s.
 LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.system-monitor.interval": "5s",
@@ -475,6 +490,11 @@ class _Dask:
             yield index[f.key], res
             f.release()
 
+    def cancel(self):
+        """Cancel the tasks of the last map not yet finished (the cluster keeps running)."""
+        if self.futures:
+            self.client.cancel(self.futures)
+
     def close(self):
         try:
             if self.futures:
@@ -518,6 +538,48 @@ def _check_workers(client, scheduler: str) -> None:
             f"--scheduler {scheduler!r}: workers run par4 {sorted(set(other.values()))}, this is "
             f"par4 {__version__}; install the same version on every worker"
         )
+
+
+class LazyExecutor:
+    """An executor (:func:`make_executor`'s arguments) started when a study first needs it.
+
+    For a caller that runs several studies on one executor, some of which
+    may have nothing left to run (a resumed reproduction): nothing starts,
+    and no scheduler is reached, unless a study has runs to do.
+    """
+
+    def __init__(self, kind: str = "dask", **options):
+        self._kind, self._options = kind, options
+        self._ex: Any = None
+
+    @property
+    def started(self) -> bool:
+        return self._ex is not None
+
+    def _get(self):
+        if self._ex is None:
+            self._ex = make_executor(self._kind, **self._options)
+        return self._ex
+
+    @property
+    def name(self) -> str:
+        return self._get().name
+
+    @property
+    def workers(self) -> int:
+        return self._get().workers
+
+    def map_unordered(self, fn, args_list):
+        return self._get().map_unordered(fn, args_list)
+
+    def cancel(self) -> None:
+        if self._ex is not None:
+            self._ex.cancel()
+
+    def close(self) -> None:
+        if self._ex is not None:
+            self._ex.close()
+            self._ex = None
 
 
 def make_executor(kind: str = "dask", *, workers: int | None = None, scheduler: str | None = None, fork: bool = False):

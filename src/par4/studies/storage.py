@@ -118,16 +118,19 @@ class StudyStore:
         """Write one finished chunk's rows (atomically: a temporary file, then a rename).
 
         The columns are the rows' keys in order of first appearance (a row may
-        lack a key, a refused one for instance: its cell is null), each typed
-        by pyarrow from its values, as pandas would type them, without building
-        a DataFrame first (half the time, in the process that collects the rows).
+        lack a key: its cell is null), each typed by pyarrow from its values
+        without building a DataFrame first (half the time, in the process that
+        collects the rows).  NaN and None are nulls, as pandas' writer stored
+        them (a refused run's metrics: a Parquet reader's aggregates skip
+        them); an integer column with a missing value is int64 with nulls
+        where pandas stored float64.  :func:`load` gives the same frames.
         """
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         path = self.chunk_path(phase, key)
         names = list(dict.fromkeys(k for r in rows for k in r))
-        table = pa.table({k: pa.array([r.get(k) for r in rows]) for k in names})
+        table = pa.table({k: pa.array([r.get(k) for r in rows], from_pandas=True) for k in names})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         pq.write_table(table, tmp)
         os.replace(tmp, path)
