@@ -230,9 +230,12 @@ def test_a_failed_study_leaves_no_task_on_a_callers_executor(tmp_path):
     from par4.studies.runner import make_executor
     from par4.studies.study import run_study
 
+    import pyarrow.parquet  # noqa: F401 - imported now, so the first chunk's write does not wait for it
+
+    # 200 chunks of one 1-s run each (about 1.5 s of work on one worker); the callback fails at the first
     spec = {
-        "study": {"kind": "ensemble", "name": "s", "seed": 3, "samples": 8, "controllers": ["apd"], "chunk_size": 1},
-        "scenario": {"simulation": {"duration": 0.2, "start": [-0.15, 0.0, -0.53]}},
+        "study": {"kind": "ensemble", "name": "s", "seed": 3, "samples": 200, "controllers": ["apd"], "chunk_size": 1},
+        "scenario": {"simulation": {"duration": 1.0, "start": [-0.15, 0.0, -0.53]}},
         "distributions": {"simulation.start[0]": {"dist": "uniform", "low": -1e-4, "high": 1e-4, "mode": "offset"}},
     }
 
@@ -243,7 +246,7 @@ def test_a_failed_study_leaves_no_task_on_a_callers_executor(tmp_path):
     try:
         with pytest.raises(RuntimeError, match="callback failed"):
             run_study(spec, tmp_path / "a", executor=ex, on_chunk=boom)
-        assert sum(f.cancelled() for f in ex.futures) >= 1  # the queued chunks were dropped
+        assert sum(f.cancelled() for f in ex.futures) >= 100  # the queued chunks were dropped
         assert list(ex.map_unordered(len, [("ab",)])) == [(0, 2)]  # and the pool goes on
     finally:
         ex.close()
@@ -306,7 +309,7 @@ def test_the_command_fails_when_its_output_cannot_be_written(tmp_path):
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONUNBUFFERED", "PAR4_FAST_EXIT")}
     with open("/dev/full", "w") as full:
         p = subprocess.run([sys.executable, "-m", "par4.cli", "config", "show"], stdout=full,
                            stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env, timeout=300)

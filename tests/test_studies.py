@@ -530,3 +530,11 @@ def test_a_refused_runs_metrics_are_nulls_in_the_parquet_files(tmp_path):
     assert sorted(status) == ["completed", "refused"]
     assert t.column("rmse").null_count == 1 and t.column("message").null_count == 0
     assert pc.mean(t.column("rmse")).as_py() == load(d).rmse.mean()
+    # a chunk of refused runs only: its metric columns stay double, readable with the others in any order
+    one = run_study({**spec, "study": {**spec["study"], "chunk_size": 1}}, tmp_path / "one", executor="inline")
+    files = sorted((one / "rows").glob("*.parquet"))
+    assert len(files) == 2
+    for order in (files, files[::-1]):
+        t = pq.read_table(order)
+        assert str(t.schema.field("rmse").type) == "double" and t.column("rmse").null_count == 1
+    assert str(load(one).rmse.dtype) == "float64"

@@ -695,24 +695,37 @@ def run() -> None:
     if others or watched or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
         sys.exit(code)
     atexit._run_exitfuncs()
+    _flush_c_streams()
     for stream in (sys.stdout, sys.stderr):
+        if stream is None:  # started with the descriptor closed (par4 ... >&-)
+            continue
         try:
             stream.flush()
         except BrokenPipeError:  # par4 ... | head: the reader has gone, nothing is lost
             pass
-        except (OSError, ValueError) as exc:  # a full disk, an I/O error: fail as Python's own exit would
+        except ValueError:  # closed from Python: nothing left to write, as Python's own exit treats it
+            pass
+        except OSError as exc:  # a full disk, an I/O error: fail as Python's own exit would (status 120)
             try:
                 print(f"par4: error: could not write the output ({exc})", file=sys.__stderr__, flush=True)
-            except (OSError, ValueError):
+            except (OSError, ValueError, AttributeError):
                 pass
             os._exit(120)
-    try:  # what C libraries printed (MuJoCo's warnings go through printf)
+    os._exit(code)
+
+
+def _flush_c_streams() -> None:
+    """Flush C's stdio buffers (what C libraries printed: MuJoCo's warnings go through printf); POSIX only."""
+    import os
+
+    if os.name != "posix":
+        return
+    try:
         import ctypes
 
         ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):
+    except Exception:  # noqa: BLE001 - best effort: no libc to call
         pass
-    os._exit(code)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -399,7 +399,11 @@ class _Pool:
         if ctx.get_start_method() == "fork":
             _warm()
         self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
-        self.ex.submit(os.getpid).result()  # start the workers now, while _can_fork's answer holds
+        try:  # start the workers now, while _can_fork's answer holds (forked: all of them; spawned: one)
+            self.ex.submit(os.getpid).result()
+        except BaseException:
+            self.ex.shutdown(wait=False, cancel_futures=True)
+            raise
         self.workers = workers
         self.futures = []
 

@@ -130,7 +130,7 @@ class StudyStore:
 
         path = self.chunk_path(phase, key)
         names = list(dict.fromkeys(k for r in rows for k in r))
-        table = pa.table({k: pa.array([r.get(k) for r in rows], from_pandas=True) for k in names})
+        table = pa.table({k: _column(pa, [r.get(k) for r in rows]) for k in names})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         pq.write_table(table, tmp)
         os.replace(tmp, path)
@@ -146,6 +146,24 @@ class StudyStore:
         if not frames:
             return pd.DataFrame()
         return pd.concat(frames, ignore_index=True)
+
+
+def _column(pa, values: list):
+    """One Parquet column: typed from its values, NaN and None as nulls (as pandas' writer stored them).
+
+    The type comes first, from the values as they are (a column of NaN only,
+    a chunk of refused runs, stays double rather than becoming pyarrow's
+    null type, which other chunks' doubles cannot be read together with);
+    then NaN becomes null in float columns.  A column pyarrow cannot type (a
+    string beside a NaN) is typed with NaN as null from the start.
+    """
+    try:
+        a = pa.array(values)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return pa.array(values, from_pandas=True)
+    if pa.types.is_floating(a.type):
+        a = pa.array(values, type=a.type, from_pandas=True)
+    return a
 
 
 def _atomic_write(path: Path, data: bytes) -> None:

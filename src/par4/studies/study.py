@@ -118,7 +118,10 @@ def run_study(
         raise StudyInterrupted(stored, total, store.dir) from None
     except BaseException:
         if shared and ex is not None:  # the caller's executor goes on: drop this study's tasks from it
-            ex.cancel()
+            try:
+                ex.cancel()
+            except Exception:  # noqa: BLE001 - the study's own error is the one to report
+                pass
         raise
     finally:
         if ex is not None and not shared:
