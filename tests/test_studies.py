@@ -245,6 +245,27 @@ def test_ctrl_c_on_the_command_line_keeps_finished_runs_and_resume_completes(tmp
     frames_equal(df, ref)
 
 
+def test_a_study_started_with_ctrl_c_ignored_runs_through_it(tmp_path):
+    # `par4 study run ... &` in a script: the shell starts it with SIGINT ignored, and it stays ignored
+    import tomli_w
+
+    samples = 400
+    spec = tmp_path / "spec.toml"
+    spec.write_text(tomli_w.dumps(small_ensemble(samples=samples, duration=1.0, chunk_size=10)))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "par4.cli", "study", "run", str(spec), "--out", str(out), "--workers", "1", "--quiet"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    t0 = time.monotonic()
+    while not list((out / "rows").glob("*.parquet")) and time.monotonic() - t0 < 60:
+        time.sleep(0.05)
+    sent_at = len(list((out / "rows").glob("*.parquet")))
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    assert sent_at < 40 and len(load(out)) == 3 * samples
+
+
 def test_a_ctrl_c_that_python_swallows_still_stops_the_study(tmp_path):
     """A KeyboardInterrupt raised where Python ignores exceptions (a GC callback) is not lost."""
     import gc

@@ -650,6 +650,9 @@ class _InterruptLatch:
         import signal
 
         self.hit = False
+        self.old = None
+        if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # ignored by whoever started us (cmd &): keep it so
+            return self
         try:
             self.old = signal.signal(signal.SIGINT, self._handler)
         except ValueError:  # not the main thread: nothing to latch
