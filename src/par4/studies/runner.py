@@ -556,10 +556,6 @@ class LazyExecutor:
         self._kind, self._options = kind, options
         self._ex: Any = None
 
-    @property
-    def started(self) -> bool:
-        return self._ex is not None
-
     def _get(self):
         if self._ex is None:
             self._ex = make_executor(self._kind, **self._options)
@@ -622,16 +618,24 @@ def run_chunks(
         return out
     sj = spec.to_json()
     with _InterruptLatch() as latch:
-        for i, payload in executor.map_unordered(evaluate_units, [(sj, json.dumps(u)) for _, u in todo]):
-            rows = unpack_rows(payload)
-            key = todo[i][0]
-            store.write_chunk(phase, key, rows)
-            out[key] = rows
-            if progress is not None:
-                progress.update(r["status"] for r in rows)
-            if on_chunk is not None:
-                on_chunk(phase, key, rows)
-            latch.check()
+        try:
+            for i, payload in executor.map_unordered(evaluate_units, [(sj, json.dumps(u)) for _, u in todo]):
+                rows = unpack_rows(payload)
+                key = todo[i][0]
+                store.write_chunk(phase, key, rows)
+                out[key] = rows
+                if progress is not None:
+                    progress.update(r["status"] for r in rows)
+                if on_chunk is not None:
+                    on_chunk(phase, key, rows)
+                latch.check()
+        except BaseException:
+            # the executor may go on (a caller's, kept for its next study): drop these chunks' tasks from it
+            try:
+                getattr(executor, "cancel", lambda: None)()
+            except Exception:  # noqa: BLE001 - the study's own error is the one to report
+                pass
+            raise
         latch.check()  # a Ctrl-C during the last chunk still ends the study as interrupted
     return out
 

@@ -130,7 +130,7 @@ class StudyStore:
 
         path = self.chunk_path(phase, key)
         names = list(dict.fromkeys(k for r in rows for k in r))
-        table = pa.table({k: _column(pa, [r.get(k) for r in rows]) for k in names})
+        table = pa.table({k: _column([r.get(k) for r in rows]) for k in names})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         pq.write_table(table, tmp)
         os.replace(tmp, path)
@@ -148,7 +148,7 @@ class StudyStore:
         return pd.concat(frames, ignore_index=True)
 
 
-def _column(pa, values: list):
+def _column(values: list):
     """One Parquet column: typed from its values, NaN and None as nulls (as pandas' writer stored them).
 
     The type comes first, from the values as they are (a column of NaN only,
@@ -157,6 +157,8 @@ def _column(pa, values: list):
     then NaN becomes null in float columns.  A column pyarrow cannot type (a
     string beside a NaN) is typed with NaN as null from the start.
     """
+    import pyarrow as pa
+
     try:
         a = pa.array(values)
     except (pa.ArrowInvalid, pa.ArrowTypeError):

@@ -116,13 +116,6 @@ def run_study(
             ex = None
         stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
         raise StudyInterrupted(stored, total, store.dir) from None
-    except BaseException:
-        if shared and ex is not None:  # the caller's executor goes on: drop this study's tasks from it
-            try:
-                ex.cancel()
-            except Exception:  # noqa: BLE001 - the study's own error is the one to report
-                pass
-        raise
     finally:
         if ex is not None and not shared:
             ex.close()

@@ -266,13 +266,6 @@ def run_tune(
             ex = None
         stored = len(store.done("tune")) * E + len(_evaluate_done(store, spec)) * n_ctrl
         raise StudyInterrupted(stored, total, store.dir) from None
-    except BaseException:
-        if shared and ex is not None:  # the caller's executor goes on: drop this study's tasks from it
-            try:
-                ex.cancel()
-            except Exception:  # noqa: BLE001 - the study's own error is the one to report
-                pass
-        raise
     finally:
         if ex is not None and not shared:
             ex.close()
