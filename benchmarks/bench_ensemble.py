@@ -47,14 +47,17 @@ from par4.control import make_controller  # noqa: E402
 from par4.control.laws import fal_sloped  # noqa: E402
 from par4.model.terms import (  # noqa: E402
     EQ15_ZERO,
+    GRAM_ZERO,
     arm_row,
     closure,
     cofactor_solve,
     constants,
     elbows_out_cs,
     geometry,
+    gram_add,
     mass_coriolis_add,
     mass_coriolis_entries,
+    mass_entries,
 )
 from par4.simulation.engine import (
     ReferenceCache,  # noqa: E402
@@ -81,12 +84,11 @@ def floor_ensemble(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz, chun
 @njit(cache=True, error_model="numpy", inline="always")
 def _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz):
     """Arm i's rows of J_m and J_m' at one sample's state (the model's laws, no checks)."""
-    ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
-    a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
-    cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, rho2 - K * K)
-    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(ux, uy, uz, geo[i, 3], geo[i, 4], geo[i, 5], R_tp, l_A, x, y, z, vx, vy,
-                                             vz, cq, sq)
-    return j0, j1, j2, d0, d1, d2
+    ux, uy = geo[i, 0], geo[i, 1]
+    dx, dy, a, K, rho2 = closure(ux, uy, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
+    cq, sq, wq = elbows_out_cs(a, z, K, 1.0 / rho2, rho2 - K * K)
+    j0, j1, j2, d0, d1, d2, qdi, D, jdv = arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, wq, vx, vy, vz)
+    return j0, j1, j2, d0, d1, d2, jdv
 
 
 @njit(**LANE_OPTIONS)
@@ -97,7 +99,7 @@ def _soa_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, J, M, C, arms, L):
         x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
         e = EQ15_ZERO
         for i in range(len(arms)):  # a compile-time arm count (as lockstep.lane_terms)
-            j0, j1, j2, d0, d1, d2 = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
+            j0, j1, j2, d0, d1, d2, _ = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
             e = mass_coriolis_add(e, j0, j1, j2, d0, d1, d2)
             J[i, 0, b], J[i, 1, b], J[i, 2, b] = j0, j1, j2
         e = mass_coriolis_entries(e, I_tot, M_tot)
@@ -114,20 +116,18 @@ def _soa_stage(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, tau, acc, arms, L):
     inv_2lA = 0.5 / l_A
     for b in range(L):
         x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
-        e = EQ15_ZERO
+        g = GRAM_ZERO
         f0 = f1 = f2 = 0.0
         for i in range(len(arms)):
-            j0, j1, j2, d0, d1, d2 = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
-            e = mass_coriolis_add(e, j0, j1, j2, d0, d1, d2)
-            f0 += j0 * tau[i, b]
-            f1 += j1 * tau[i, b]
-            f2 += j2 * tau[i, b]
-        e = mass_coriolis_entries(e, I_tot, M_tot)
-        r0 = f0 - (e[6] * vx + e[7] * vy + e[8] * vz)
-        r1 = f1 - (e[9] * vx + e[10] * vy + e[11] * vz)
-        r2 = f2 - (e[12] * vx + e[13] * vy + e[14] * vz)
+            j0, j1, j2, _, _, _, jdv = _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz)
+            g = gram_add(g, j0, j1, j2)
+            ti = tau[i, b] - I_tot * jdv
+            f0 += j0 * ti
+            f1 += j1 * ti
+            f2 += j2 * ti
+        e = mass_entries(g, I_tot, M_tot)
         acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5],
-                                                         r0, r1, r2)
+                                                         f0, f1, f2)
 
 
 @njit(**LANE_OPTIONS)

@@ -22,7 +22,7 @@ from numba import njit
 
 from par4.control import ANPD, APD
 from par4.control.laws import anpd_law, apd_law
-from par4.model.terms import constants, geometry, model_terms, pinv_torques, plate_acceleration
+from par4.model.terms import constants, geometry, held_acceleration, model_terms, pinv_torques, plate_acceleration
 from par4.simulation import simulate
 from par4.simulation.scenario import Scenario
 
@@ -42,7 +42,7 @@ def floor_kernel(geo, consts, ctrl, gains, dt, n, X0, V0, amp, w, ph, cz):
     work = (np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)),
             np.empty((3, 3)), np.empty(3), np.empty(3), np.empty(3), np.zeros(m), np.zeros(m), X0.copy(), V0.copy(),
             np.empty(3), np.empty(3), np.empty((4, 3)), np.empty((4, 3)), np.zeros(2), np.zeros(3), np.zeros(3),
-            np.zeros(3))
+            np.zeros(3), np.empty(m))
     return floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz)
 
 
@@ -52,7 +52,7 @@ def floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz):
     R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max = consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], \
         consts[6]
     m = geo.shape[0]
-    q, qd, jqn, J, Jd, M, C, F, rhs, acc, tau_cmd, tau, X, V, Xs, Vs, kx, kv, info, Xr, Vr, Ar = work
+    q, qd, jqn, J, Jd, M, C, F, rhs, acc, tau_cmd, tau, X, V, Xs, Vs, kx, kv, info, Xr, Vr, Ar, jdv = work
     for k in range(n):
         t = k * dt
         th = w * t + ph
@@ -60,7 +60,7 @@ def floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz):
         Xr[2] = cz
         Vr[0] = amp * w * math.cos(th)
         Ar[0] = -amp * w * w * math.sin(th)
-        if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info) != 0:
+        if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd, M, C, jqn, info) != 0:
             return k
         if ctrl == 0:
             apd_law(t, X, V, Xr, Vr, Ar, M, C, gains, F)
@@ -78,9 +78,9 @@ def floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz):
             for i in range(3):
                 Xs[i] = X[i] + h * kx[s - 1, i]
                 Vs[i] = V[i] + h * kv[s - 1, i]
-            if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, J, Jd, M, C, jqn, info) != 0:
+            if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, info) != 0:
                 return k
-            plate_acceleration(J, M, C, Vs, tau, rhs, acc)
+            held_acceleration(J, M, jdv, I_tot, tau, rhs, acc)
             for i in range(3):
                 kx[s, i] = Vs[i]
                 kv[s, i] = acc[i]

@@ -241,8 +241,8 @@ def _edge_state(robot, angle):
     d = np.array([np.cos(angle), np.sin(angle)])
 
     def reachable(s):
-        for u in geo[:, :3]:
-            a, c, K, rho2 = closure(
+        for u in geo[:, :2]:
+            _, _, a, K, rho2 = closure(
                 *u, robot.R_tp, robot.R_b, robot.l_A, robot.l_B, 0.5 / robot.l_A, s * d[0], s * d[1], -0.53
             )
             if not K * K < rho2:
@@ -259,7 +259,7 @@ def _edge_state(robot, angle):
 def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
     """The lockstep model terms and held stages against the single run's, state by state: values, codes, arms."""
     from par4.compiling import unrolling
-    from par4.model.terms import checked_model_terms, constants, geometry, plate_acceleration
+    from par4.model.terms import checked_model_terms, constants, geometry, held_acceleration
     from par4.simulation.lockstep import lane_stage, lane_terms
 
     rng = np.random.default_rng(7)
@@ -288,10 +288,10 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         np.testing.assert_array_equal(scode, code)
         codes, speed_stops = set(), 0
         for b in range(L):
-            q, qd, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
+            q, qd, jdv, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3))
             Mb, Cb, jq, info = np.empty((3, 3)), np.empty((3, 3)), np.empty(m), np.zeros(2)
             c = checked_model_terms(
-                geometry(robot), consts, X[:, b].copy(), V[:, b].copy(), q, qd, Jb, Jdb, Mb, Cb, jq, info
+                geometry(robot), consts, X[:, b].copy(), V[:, b].copy(), q, qd, jdv, Jb, Jdb, Mb, Cb, jq, info
             )
             assert code[b] == c, b
             codes.add(c)
@@ -300,8 +300,9 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
                 np.testing.assert_array_equal(M[:, :, b], Mb)
                 np.testing.assert_array_equal(C[:, :, b], Cb)
                 ab = np.empty(3)
-                plate_acceleration(Jb, Mb, Cb, V[:, b].copy(), tau[:, b].copy(), np.empty(3), ab)
+                held_acceleration(Jb, Mb, jdv, robot.I_tot, tau[:, b].copy(), np.empty(3), ab)
                 np.testing.assert_array_equal(acc[:, b], ab)  # a held stage's X'' (eq 14), in one pass
+                np.testing.assert_allclose(jdv, Jdb @ V[:, b], rtol=1e-12, atol=1e-12 * np.abs(Jdb @ V[:, b]).max())
             else:  # a speed stop (arm -1) holds the squared speed: stop_lanes reports its square root
                 reported = np.sqrt(val[b]) if arm[b] == -1.0 else val[b]
                 assert (arm[b], reported) == (info[0], info[1]), b

@@ -14,14 +14,13 @@ M' - 2C is skew-symmetric (the property used in eq 46).
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from par4.model import terms
-from par4.model.kinematics import inverse_kinematics
+from par4.model.kinematics import arm_at, inverse_kinematics
 from par4.model.robot import Robot
 
 __all__ = [
@@ -48,7 +47,7 @@ def _state(geo, consts, X, V, q):
     M = np.empty((3, 3))
     C = np.empty((3, 3))
     for i in range(n):
-        qd[i], _ = terms.arm_terms(geo, i, consts[0], consts[2], X, V, math.cos(q[i]), math.sin(q[i]), J, Jd)
+        qd[i], _ = arm_at(geo, consts, i, X, V, q, J, Jd)
     terms.mass_coriolis(J, Jd, consts[4], consts[5], M, C)
     return J, Jd, qd, M, C
 

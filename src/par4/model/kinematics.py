@@ -38,6 +38,7 @@ from par4.model.terms import SINGULAR_JQ
 
 __all__ = [
     "SINGULAR_JQ",
+    "arm_at",
     "COND_WARN",
     "inverse_kinematics",
     "reach_margin",
@@ -66,10 +67,9 @@ def _closure_batch(geo, consts, X):
     out = np.empty((5, P, n))
     for p in range(P):
         for i in range(n):
-            a, c, K, rho2 = terms.closure(
+            _, _, a, K, rho2 = terms.closure(
                 geo[i, 0],
                 geo[i, 1],
-                geo[i, 2],
                 consts[0],
                 consts[1],
                 consts[2],
@@ -79,6 +79,7 @@ def _closure_batch(geo, consts, X):
                 X[p, 1],
                 X[p, 2],
             )
+            c = X[p, 2]  # d_z (terms.closure)
             out[0, p, i], out[1, p, i], out[2, p, i], out[3, p, i] = a, c, K, math.sqrt(rho2)
             out[4, p, i] = rho2
     return out
@@ -95,15 +96,30 @@ def _angles_batch(a, c, ratio):
 
 
 @njit(cache=True, error_model="numpy")
+def arm_at(geo, consts, i, X, V, q, J, Jd):
+    """Arm i's rows of J_m and J_m' at (X, X') written into J and Jd; returns (q_i', J_q,ii).
+
+    q (n,) are the elbows-outward joint angles at X (:func:`inverse_kinematics`):
+    :func:`par4.model.terms.arm_row` uses the closure's solution on that branch.
+    """
+    dx, dy, _, K, rho2 = terms.closure(
+        geo[i, 0], geo[i, 1], consts[0], consts[1], consts[2], consts[3], 0.5 / consts[2], X[0], X[1], X[2]
+    )
+    w = math.sqrt(max(rho2 - K * K, 0.0))
+    qdi, D, _ = terms.arm_terms(geo, i, consts[2], K, dx, dy, X, V, math.cos(q[i]), math.sin(q[i]), w, J, Jd)
+    return qdi, D
+
+
+@njit(cache=True, error_model="numpy")
 def _rows(geo, consts, X, V, q):
-    """J_m, J_m' (n, 3), q' and D = J_q,ii (n,) at (X, X') for given joint angles."""
+    """J_m, J_m' (n, 3), q' and D = J_q,ii (n,) at (X, X') for the joint angles at X."""
     n = geo.shape[0]
     J = np.empty((n, 3))
     Jd = np.empty((n, 3))
     qd = np.empty(n)
     D = np.empty(n)
     for i in range(n):
-        qd[i], D[i] = terms.arm_terms(geo, i, consts[0], consts[2], X, V, math.cos(q[i]), math.sin(q[i]), J, Jd)
+        qd[i], D[i] = arm_at(geo, consts, i, X, V, q, J, Jd)
     return J, Jd, qd, D
 
 

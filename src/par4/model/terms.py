@@ -48,6 +48,8 @@ __all__ = [
     "solve3",
     "cofactor_solve",
     "plate_acceleration",
+    "held_acceleration",
+    "mass_entries",
     "pinv_torques",
     "gram_add",
     "gram_solve",
@@ -110,10 +112,12 @@ def squared_speed_limit(max_speed: float) -> float:
 
 
 @scalar_law
-def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
-    """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (a, c, K, rho^2).
+def closure(ux, uy, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
+    """Loop closure of one arm as a cos q + c sin q = K (eqs 1-3); returns (d_x, d_y, a, K, rho^2).
 
-    d = P_C - P_A = X + (R_tp - R_b) u; a = d . u, c = d_z; expanding
+    par4's arms have horizontal axes, u = (cos alpha, sin alpha, 0), and
+    shoulders in the base plane, P_A = R_b u (eq 3), so d = P_C - P_A =
+    X + (R_tp - R_b) u has d_z = z; a = d . u, c = d_z = z; expanding
     |d - l_A (cos q u + sin q e_z)|^2 = l_B^2 gives K = (|d|^2 + l_A^2 - l_B^2) / (2 l_A);
     rho^2 = a^2 + c^2.  The arm reaches the pose when K^2 <= rho^2 (and rho > 0).
     ``inv_2lA`` = 0.5 / l_A (the same for every arm and step: a product, where
@@ -121,10 +125,9 @@ def closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z):
     """
     dx = x + (R_tp - R_b) * ux
     dy = y + (R_tp - R_b) * uy
-    dz = z + (R_tp - R_b) * uz
-    a = dx * ux + dy * uy + dz * uz
-    K = (dx * dx + dy * dy + dz * dz + l_A * l_A - l_B * l_B) * inv_2lA
-    return a, dz, K, a * a + dz * dz
+    a = dx * ux + dy * uy
+    K = (dx * dx + dy * dy + z * z + l_A * l_A - l_B * l_B) * inv_2lA
+    return dx, dy, a, K, a * a + z * z
 
 
 @scalar_law
@@ -139,7 +142,7 @@ def elbows_out(a, c, ratio):
 
 @scalar_law
 def elbows_out_cs(a, c, K, inv_rho2, disc):
-    """cos q and sin q of the elbows-outward branch without trigonometric functions, from one square root.
+    """cos q, sin q and w of the elbows-outward branch without trigonometric functions, from one square root.
 
     With q = phi + beta, phi = atan2(c, a), cos beta = K / rho and
     sin beta = w / rho >= 0, w = sqrt(rho^2 - K^2) (the + branch of
@@ -149,7 +152,7 @@ def elbows_out_cs(a, c, K, inv_rho2, disc):
     # max(., 0) changes nothing where the arm reaches; it lets LLVM use the sqrt instruction (libm's sqrt
     # may set errno) and vectorise the lockstep kernel's arm loop, which runs on unreachable lanes too
     w = math.sqrt(max(disc, 0.0))
-    return (a * K - c * w) * inv_rho2, (c * K + a * w) * inv_rho2
+    return (a * K - c * w) * inv_rho2, (c * K + a * w) * inv_rho2, w
 
 
 @scalar_law
@@ -165,63 +168,75 @@ def arm_vectors(ux, uy, l_A, cq, sq):
 
 
 @scalar_law
-def arm_row(ux, uy, uz, px, py, pz, R_tp, l_A, x, y, z, vx, vy, vz, cq, sq):
-    """Row i of J_m and J_m' (eqs 4-6) of one arm, as numbers: (J (3), J' (3), q_i', D_i).
+def arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, w, vx, vy, vz):
+    """Row i of J_m and J_m' (eqs 4-6) of one arm, as numbers: (J (3), J' (3), q_i', D_i, J_m,i' X').
 
-    The arm's axis u = (ux, uy, uz) and shoulder P_A = (px, py, pz), the
-    plate state (x, y, z, vx, vy, vz), the joint angle's cosine cq and sine
-    sq.  With s = P_C - P_B and b = dP_B/dq, differentiating |s|^2 = l_B^2
-    gives s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b
-    (eq 5).  With ell = P_B - P_A, s' = X' - b q' and b' = -ell q', so
-    D' = s' . b - (s . ell) q' and (s / D)' = s' / D - s D' / D^2.  One
-    division, 1 / D, serves every quotient.
+    The arm's axis (ux, uy), its closure (d_x, d_y, z, K: :func:`closure`),
+    the joint angle's cosine cq, sine sq and w (:func:`elbows_out_cs`), the
+    plate's velocity (vx, vy, vz).  With ell = P_B - P_A = l_A (cos q u +
+    sin q e_z) (eq 1), b = dP_B/dq = l_A (-sin q u + cos q e_z) and
+    s = P_C - P_B = d - ell, differentiating |s|^2 = l_B^2 gives
+    s . X' = (s . b) q' (eq 4): row i of J_m is s / D with D = s . b (eq 5).
+    The closure's solution makes D and its rate closed forms:
+
+    * D = d . b - ell . b = l_A (c cos q - a sin q) = -l_A w (ell . b = 0,
+      and c cos q - a sin q = -w from cos q, sin q above): the arm is
+      singular exactly where the closure has a double root, w = 0;
+    * with s' = X' - b q' and b' = -ell q', D' = s' . b - (s . ell) q', where
+      s' . b = X' . b - l_A^2 q' and s . ell = d . ell - l_A^2 = l_A K - l_A^2
+      (d . ell = l_A (a cos q + c sin q) = l_A K, eq 2), so D' = X' . b - l_A K q'.
+
+    Then (s / D)' = (s' - s D' / D) / D (eq 6) and J_m,i' X' =
+    (|X'|^2 - q' (X' . b + D')) / D, the row's product with X' that eq (14)
+    needs under a held command.  One division, 1 / D, serves every quotient.
     """
-    ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, cq, sq)
-    sx = x + R_tp * ux - (px + ex)
-    sy = y + R_tp * uy - (py + ey)
-    sz = z + R_tp * uz - (pz + ez)
-    D = sx * bx + sy * by + sz * bz
+    lc = l_A * cq
+    ls = l_A * sq
+    sx = dx - lc * ux
+    sy = dy - lc * uy
+    sz = z - ls
+    D = -(l_A * w)
     iD = 1.0 / D
+    bv = lc * vz - ls * (vx * ux + vy * uy)
     qdi = (sx * vx + sy * vy + sz * vz) * iD
-    sdx, sdy, sdz = vx - bx * qdi, vy - by * qdi, vz - bz * qdi
-    Dd = sdx * bx + sdy * by + sdz * bz - (sx * ex + sy * ey + sz * ez) * qdi
-    f = Dd * iD * iD
-    return sx * iD, sy * iD, sz * iD, sdx * iD - sx * f, sdy * iD - sy * f, sdz * iD - sz * f, qdi, D
+    Dd = bv - l_A * K * qdi
+    f = Dd * iD
+    sdx = vx + ls * ux * qdi
+    sdy = vy + ls * uy * qdi
+    sdz = vz - lc * qdi
+    jdv = (vx * vx + vy * vy + vz * vz - qdi * (bv + Dd)) * iD
+    return (
+        sx * iD,
+        sy * iD,
+        sz * iD,
+        (sdx - sx * f) * iD,
+        (sdy - sy * f) * iD,
+        (sdz - sz * f) * iD,
+        qdi,
+        D,
+        jdv,
+    )
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd):
-    """Row i of J_m and J_m' (:func:`arm_row`) written into J and Jd; returns (q_i', D_i)."""
-    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
-        geo[i, 0],
-        geo[i, 1],
-        geo[i, 2],
-        geo[i, 3],
-        geo[i, 4],
-        geo[i, 5],
-        R_tp,
-        l_A,
-        X[0],
-        X[1],
-        X[2],
-        V[0],
-        V[1],
-        V[2],
-        cq,
-        sq,
+def arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd):
+    """Row i of J_m and J_m' (:func:`arm_row`) written into J and Jd; returns (q_i', D_i, J_m,i' X')."""
+    j0, j1, j2, d0, d1, d2, qdi, D, jdv = arm_row(
+        geo[i, 0], geo[i, 1], l_A, dx, dy, X[2], K, cq, sq, w, V[0], V[1], V[2]
     )
     J[i, 0], J[i, 1], J[i, 2] = j0, j1, j2
     Jd[i, 0], Jd[i, 1], Jd[i, 2] = d0, d1, d2
-    return qdi, D
+    return qdi, D, jdv
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C, jqn, info):
-    """cos q, sin q, q', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
+def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
+    """cos q, sin q, q', J_m' X', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
 
     Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho),
     solved trig-free from one square root (:func:`elbows_out_cs`): ``q`` (2, n) receives cos q (row 0)
-    and sin q (row 1); :func:`joint_angle` gives q where it is recorded;
+    and sin q (row 1); :func:`joint_angle` gives q where it is recorded; ``jdv`` (n,) the rows of
+    J_m' times X' (:func:`arm_row`, for :func:`held_acceleration`);
     then M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15).
     Codes: 1 the state is not finite, 2 an arm cannot reach X (value
     (K / rho)^2: at least 1 up to rounding, inf or NaN for rho = 0), 3 an
@@ -240,17 +255,17 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, J, Jd, M, C
             info[1] = 0.0
             return 1
     for i in range(n):
-        a, c, K, rho2 = closure(geo[i, 0], geo[i, 1], geo[i, 2], R_tp, R_b, l_A, l_B, inv_2lA, X[0], X[1], X[2])
+        dx, dy, a, K, rho2 = closure(geo[i, 0], geo[i, 1], R_tp, R_b, l_A, l_B, inv_2lA, X[0], X[1], X[2])
         inv_rho2 = 1.0 / rho2
         disc = rho2 - K * K
         if not (disc >= 0.0 and rho2 > 0.0):
             info[0] = i + 1
             info[1] = K * K * inv_rho2
             return 2
-        cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
+        cq, sq, w = elbows_out_cs(a, X[2], K, inv_rho2, disc)
         q[0, i] = cq
         q[1, i] = sq
-        qdi, D = arm_terms(geo, i, R_tp, l_A, X, V, cq, sq, J, Jd)
+        qdi, D, jdv[i] = arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd)
         qd[i] = qdi
         jqn[i] = abs(D) * inv_lab
     worst = 0
@@ -292,19 +307,33 @@ def mass_coriolis_add(s, j0, j1, j2, d0, d1, d2):
 
 
 @scalar_law
-def mass_coriolis_entries(s, I_tot, M_tot):
-    """M = M_tot I + I_tot J_m^T J_m (its upper triangle, 6) and C = I_tot J_m^T J_m' (9, row-major), eq (15).
+def mass_entries(g, I_tot, M_tot):
+    """M = M_tot I + I_tot J_m^T J_m (eq 15), its upper triangle (00 01 02 11 12 22), from J_m^T J_m's sums ``g``.
 
     M is symmetric exactly (J_ir J_ic = J_ic J_ir in floating point too), so
     its lower triangle is the upper one.
     """
     return (
-        I_tot * s[0] + M_tot,
-        I_tot * s[1] + 0.0,
-        I_tot * s[2] + 0.0,
-        I_tot * s[3] + M_tot,
-        I_tot * s[4] + 0.0,
-        I_tot * s[5] + M_tot,
+        I_tot * g[0] + M_tot,
+        I_tot * g[1] + 0.0,
+        I_tot * g[2] + 0.0,
+        I_tot * g[3] + M_tot,
+        I_tot * g[4] + 0.0,
+        I_tot * g[5] + M_tot,
+    )
+
+
+@scalar_law
+def mass_coriolis_entries(s, I_tot, M_tot):
+    """M (its upper triangle, 6: :func:`mass_entries`) and C = I_tot J_m^T J_m' (9, row-major), eq (15)."""
+    m = mass_entries(s, I_tot, M_tot)
+    return (
+        m[0],
+        m[1],
+        m[2],
+        m[3],
+        m[4],
+        m[5],
         I_tot * s[6],
         I_tot * s[7],
         I_tot * s[8],
@@ -332,10 +361,10 @@ def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
+def checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
     """:func:`model_terms` plus the speed limit (consts[7], squared): 0 or a status code (info: arm or -1, value)."""
     code = model_terms(
-        geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, J, Jd, M, C, jqn, info
+        geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, jdv, J, Jd, M, C, jqn, info
     )
     if code == 0:
         fast, sp2 = too_fast(V[0], V[1], V[2], consts[7])
@@ -394,6 +423,25 @@ def plate_acceleration(J, M, C, V, tau, rhs, out):
     solve3(M, rhs, out)
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def held_acceleration(J, M, jdv, I_tot, tau, rhs, out):
+    """X'' = M^-1 J_m^T (tau - I_tot J_m' X'), eq (14) with C X' of eq (15) regrouped; rhs is a (3,) work buffer.
+
+    C X' = I_tot J_m^T (J_m' X'), and J_m' X' (``jdv``, one number per arm)
+    has a closed form (:func:`arm_row`), so a stage under a held command
+    needs neither J_m' nor C: the lockstep kernel's held stages compute only
+    this (``lockstep.lane_stage``), and the single run's use it too, so the
+    two agree bit for bit.
+    """
+    n = J.shape[0]
+    for r in range(3):
+        f = 0.0
+        for i in range(n):
+            f += J[i, r] * (tau[i] - I_tot * jdv[i])
+        rhs[r] = f
+    solve3(M, rhs, out)
+
+
 #: The sums of G = J_m^T J_m before any arm (upper triangle: 00 01 02 11 12 22).
 GRAM_ZERO = (0.0,) * 6
 
@@ -445,16 +493,15 @@ def first_unreachable(geo, consts, ref, n):
             return k
         g00 = g01 = g02 = g11 = g12 = g22 = 0.0
         for i in range(m):
-            ux, uy, uz = geo[i, 0], geo[i, 1], geo[i, 2]
-            a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
+            ux, uy = geo[i, 0], geo[i, 1]
+            dx, dy, a, K, rho2 = closure(ux, uy, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
             disc = rho2 - K * K
             if not (rho2 > 0.0 and disc > 0.0):
                 return k
-            cq, sq = elbows_out_cs(a, c, K, 1.0 / rho2, disc)
-            ex, ey, ez, bx, by, bz = arm_vectors(ux, uy, l_A, cq, sq)
-            sx = x + R_tp * ux - (geo[i, 3] + ex)
-            sy = y + R_tp * uy - (geo[i, 4] + ey)
-            sz = z + R_tp * uz - (geo[i, 5] + ez)
+            cq, sq, _ = elbows_out_cs(a, z, K, 1.0 / rho2, disc)
+            sx = dx - l_A * cq * ux  # s = d - ell (arm_row)
+            sy = dy - l_A * cq * uy
+            sz = z - l_A * sq
             g00 += sx * sx
             g01 += sx * sy
             g02 += sx * sz

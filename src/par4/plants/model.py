@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from par4.model.terms import checked_model_terms, joint_angle, plate_acceleration
+from par4.model.terms import checked_model_terms, held_acceleration, joint_angle, plate_acceleration
 from par4.plants.base import PlantType
 
 __all__ = ["MODEL", "ADAPTIVE", "build_model_plant", "AdaptiveModel"]
@@ -59,6 +59,7 @@ def new_model_state(X0, V0, n):
         np.empty(3),
         np.empty(3),
         np.zeros(2),
+        np.empty(n),
     )
 
 
@@ -94,7 +95,7 @@ def model_check(plant, k, t):
 
 def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
     """One classical RK4 step from (X, V); stage s at t + c_s dt reads reference row 2k + {1, 1, 2}."""
-    P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo = (
+    P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo, jdv = (
         plant[0],
         plant[1],
         plant[2],
@@ -112,6 +113,7 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         plant[14],
         plant[15],
         plant[16],
+        plant[17],
     )
     row = 2 * k
     for i in range(3):
@@ -122,7 +124,7 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         for i in range(3):
             Xs[i] = X[i] + h * kx[s - 1, i]
             Vs[i] = V[i] + h * kv[s - 1, i]
-        code = checked_model_terms(geo, consts, Xs, Vs, q, qd, J, Jd, M, C, jqn, sinfo)
+        code = checked_model_terms(geo, consts, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, sinfo)
         if code != 0:
             info[0] = t + h
             info[1], info[2], info[3] = Xs[0], Xs[1], Xs[2]
@@ -131,7 +133,9 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         if hold == 0:
             srow = row + (1 if s < 3 else 2)
             COMMAND(consts, g, sat, t + h, Xs, Vs, ref, srow, J, M, C, G, y, F, tau_cmd, tau)
-        plate_acceleration(J, M, C, Vs, tau, rhs, acc)
+            plate_acceleration(J, M, C, Vs, tau, rhs, acc)
+        else:  # the command held: eq (14) without C (the lockstep kernel's held stage)
+            held_acceleration(J, M, jdv, consts[4], tau, rhs, acc)
         for i in range(3):
             kx[s, i] = Vs[i]
             kv[s, i] = acc[i]
@@ -209,12 +213,13 @@ class AdaptiveModel:
             np.empty(3),
             np.zeros(2),
             np.empty(3),
+            np.empty(n),
         )
 
     def derivative(self, t, yy, geo, consts, g, sat, ref_fn, command):
-        q, qd, J, Jd, M, C, jqn, G, y, F, tau_cmd, tau, rhs, sinfo, acc = self.buf
+        q, qd, J, Jd, M, C, jqn, G, y, F, tau_cmd, tau, rhs, sinfo, acc, jdv = self.buf
         X, V = np.ascontiguousarray(yy[:3]), np.ascontiguousarray(yy[3:])
-        code = checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
+        code = checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, sinfo)
         if code != 0:
             raise _Stop(code, t, X, sinfo)
         command(consts, g, sat, t, X, V, ref_fn(t), 0, J, M, C, G, y, F, tau_cmd, tau)

@@ -54,6 +54,7 @@ from par4.model.terms import (
     gram_solve,
     mass_coriolis_add,
     mass_coriolis_entries,
+    mass_entries,
     too_fast,
 )
 from par4.simulation.loop import error_metrics, torque_metrics
@@ -160,24 +161,23 @@ def sample_checks(code, arm, val, wv, wi, vx, vy, vz, speed2_limit):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz):
-    """Arm i of sample b at its state: its rows of J_m and J_m' and its checks' inputs.
+    """Arm i of sample b at its state: its rows of J_m and J_m', J_m,i' X' and its checks' inputs.
 
-    Returns (J (3), J' (3), reaches, (K / rho)^2, |J_q,ii| / (l_A l_B)):
+    Returns (J (3), J' (3), J_m,i' X', reaches, (K / rho)^2, |J_q,ii| / (l_A l_B)):
     the model's laws (:func:`par4.model.terms.closure`,
     :func:`~par4.model.terms.elbows_out_cs`, :func:`~par4.model.terms.arm_row`)
-    on the sample's robot, ``cs[:, b]``.
+    on the sample's robot, ``cs[:, b]``.  Where only J and J' X' are used
+    (:func:`lane_stage`), LLVM drops the rest.
     """
     R_tp, R_b, l_A, l_B = cs[0, b], cs[1, b], cs[2, b], cs[3, b]
-    ux, uy, uz = geo[i, 0, b], geo[i, 1, b], geo[i, 2, b]
-    a, c, K, rho2 = closure(ux, uy, uz, R_tp, R_b, l_A, l_B, cs[11, b], x, y, z)  # cs[11] = 0.5 / l_A
+    ux, uy = geo[i, 0, b], geo[i, 1, b]
+    dx, dy, a, K, rho2 = closure(ux, uy, R_tp, R_b, l_A, l_B, cs[11, b], x, y, z)  # cs[11] = 0.5 / l_A
     inv_rho2 = 1.0 / rho2
     disc = rho2 - K * K
-    cq, sq = elbows_out_cs(a, c, K, inv_rho2, disc)
-    j0, j1, j2, d0, d1, d2, qdi, D = arm_row(
-        ux, uy, uz, geo[i, 3, b], geo[i, 4, b], geo[i, 5, b], R_tp, l_A, x, y, z, vx, vy, vz, cq, sq
-    )
+    cq, sq, w = elbows_out_cs(a, z, K, inv_rho2, disc)
+    j0, j1, j2, d0, d1, d2, qdi, D, jdv = arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, w, vx, vy, vz)
     # cs[10] = 1 / (l_A l_B)
-    return j0, j1, j2, d0, d1, d2, (disc >= 0.0) & (rho2 > 0.0), K * K * inv_rho2, abs(D) * cs[10, b]
+    return j0, j1, j2, d0, d1, d2, jdv, (disc >= 0.0) & (rho2 > 0.0), K * K * inv_rho2, abs(D) * cs[10, b]
 
 
 @njit(**LANE_OPTIONS)
@@ -199,7 +199,7 @@ def lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L):
         wv, wi = math.inf, 0.0
         s = EQ15_ZERO
         for i in range(len(arms)):
-            j0, j1, j2, d0, d1, d2, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
+            j0, j1, j2, d0, d1, d2, _, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
             cd, ar, vl, wv, wi = arm_checks(cd, ar, vl, wv, wi, i, reaches, ratio, jq)
             s = mass_coriolis_add(s, j0, j1, j2, d0, d1, d2)
             J[i, 0, b] = j0
@@ -218,32 +218,32 @@ def lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L):
 def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
     """One RK4 stage under a held command for L samples: the checks of :func:`lane_terms` and X'' (eq 14).
 
-    The model terms, eq (15) and X'' = M^-1 (J_m^T tau - C X') of each
+    The model terms and X'' = M^-1 J_m^T (tau - I_tot J_m' X') of each
     sample in one pass over the samples, every term in registers (nothing
-    of J_m, M or C is stored): the single run's operations in its order
-    (the values of :func:`lane_terms` then :func:`lane_accel`).
+    of J_m or M is stored, J_m' and C are never formed): the single run's
+    operations in its order (the values of
+    :func:`par4.model.terms.checked_model_terms` then
+    :func:`~par4.model.terms.held_acceleration`).
     """
     for b in range(L):
         x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
         cd, ar, vl = state_check(x, y, z, vx, vy, vz)
         wv, wi = math.inf, 0.0
-        s = EQ15_ZERO
+        g = GRAM_ZERO
         f0 = f1 = f2 = 0.0
+        I_tot = cs[4, b]
         for i in range(len(arms)):
-            j0, j1, j2, d0, d1, d2, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
+            j0, j1, j2, _, _, _, jdv, reaches, ratio, jq = lane_arm(geo, cs, b, i, x, y, z, vx, vy, vz)
             cd, ar, vl, wv, wi = arm_checks(cd, ar, vl, wv, wi, i, reaches, ratio, jq)
-            s = mass_coriolis_add(s, j0, j1, j2, d0, d1, d2)
-            ti = tau[i, b]
+            g = gram_add(g, j0, j1, j2)
+            ti = tau[i, b] - I_tot * jdv
             f0 += j0 * ti
             f1 += j1 * ti
             f2 += j2 * ti
         code[b], arm[b], val[b] = sample_checks(cd, ar, vl, wv, wi, vx, vy, vz, cs[7, b])
-        e = mass_coriolis_entries(s, cs[4, b], cs[5, b])
-        r0 = f0 - (e[6] * vx + e[7] * vy + e[8] * vz)
-        r1 = f1 - (e[9] * vx + e[10] * vy + e[11] * vz)
-        r2 = f2 - (e[12] * vx + e[13] * vy + e[14] * vz)
+        e = mass_entries(g, I_tot, cs[5, b])
         acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(
-            e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], r0, r1, r2
+            e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], f0, f1, f2
         )
 
 
@@ -433,16 +433,14 @@ def lockstep_body(
     while k <= n:
         t = k * dt
         row = 2 * k
-        sampled = hold == 0 or k % hold == 0
-        if sampled:  # the law needs J_m, M and C
-            lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L)
-        else:
-            lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L)
+        # at a sample the terms are stored and X'' is eq (14) with C, as the single run's loop does at every
+        # sample (its plant's accel hook), commanded or not
+        lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L)
         if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
-        if sampled:
+        if hold == 0 or k % hold == 0:
             lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, peak, arms, L)
-            lane_accel(J, M, C, V, tau, rhs, acc, L)
+        lane_accel(J, M, C, V, tau, rhs, acc, L)
         lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L)
         if k == n:
             for b in range(L):

@@ -240,6 +240,7 @@ def work_buffers(m, delay):
         np.zeros(m),
         np.zeros((delay + 1, m)),
         np.zeros(2),
+        np.empty(m),
     )
 
 
@@ -370,7 +371,8 @@ def loop_body(
         tau_new,
         queue,
         sinfo,
-    ) = work  # q, qm: cos q, sin q (terms.model_terms)
+        jdv,
+    ) = work  # q, qm: cos q, sin q (terms.model_terms); jdv: J_m' X' (unused: X'' at a sample is eq 14 with C)
     m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
@@ -378,7 +380,7 @@ def loop_body(
         t = k * dt
         row = 2 * k
         PLANT_OBSERVE(plant, X, V)
-        code = checked_model_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, sinfo)
+        code = checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, sinfo)
         if code != 0:
             info[0] = t
             info[1], info[2], info[3] = X[0], X[1], X[2]
@@ -392,7 +394,7 @@ def loop_body(
             # the controller sees the true state (code < 0: its terms are reused) or a measured one
             Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
             if PLANT_MEASURES and code == 0:  # a constant per plant: numba drops the branch for the model
-                code = MEASURED_TERMS(geo, consts, Xm, Vm, qm, qdm, Jm, Jdm, Mm, Cm, jqnm, sinfo)
+                code = MEASURED_TERMS(geo, consts, Xm, Vm, qm, qdm, jdv, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
                     info[0] = t
                     info[1], info[2], info[3] = Xm[0], Xm[1], Xm[2]
@@ -555,7 +557,7 @@ def ensemble_loop(
             codes[b] = code
 
 
-def unmeasured_terms(geo, consts, X, V, q, qd, J, Jd, M, C, jqn, info):
+def unmeasured_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
     """Bound as ``MEASURED_TERMS`` for plants whose controller sees the true state; never called.
 
     numba inlines a kernel's callees before it drops the branch that would
