@@ -62,6 +62,19 @@ def test_fal_delta_zero_is_the_power_law_and_finite():
     assert fal_integral(0.0, 0.1, 0.0) == 0.0
 
 
+@given(st.floats(0.0, 1e6), st.sampled_from([0.1, 0.5, 0.75, 1.0, 1.5]))
+def test_fal_power_is_libm_pow_or_the_correctly_rounded_square_root(x, a):
+    import math
+
+    p = laws.fal_power(x, a)
+    if a == 0.5:
+        assert p == math.sqrt(x)  # correctly rounded: within half an ulp of the exact root
+        assert abs(p - x**0.5) <= math.ulp(x**0.5)  # and within an ulp of libm's pow
+        assert laws.fal_power.py_func(x, a) == p
+    else:
+        assert p == x**a
+
+
 def test_fal_is_linear_at_alpha_one():
     x = np.linspace(-2, 2, 41)
     np.testing.assert_allclose(fal(x, 1.0, 0.3), x)

@@ -24,6 +24,8 @@ e = X_d - X, e' = X_d' - X'.
 
 from __future__ import annotations
 
+import math
+
 from numba import njit, vectorize
 
 from par4.compiling import scalar_law
@@ -34,6 +36,7 @@ __all__ = [
     "nonlinear_gain",
     "fal_scalar",
     "fal_sloped",
+    "fal_power",
     "fal_slope",
     "fal_corner",
     "fal_integral_scalar",
@@ -67,12 +70,24 @@ def fal_corner(alpha, delta):
 
 
 @scalar_law
+def fal_power(ax, alpha):
+    """ax^alpha for ax >= 0: libm's ``pow``, or the square root where alpha = 0.5.
+
+    The square root is correctly rounded (``pow`` is within an ulp) and an
+    instruction rather than a call of about 20 ns; NumPy's ``power`` takes
+    the same shortcut for that exponent.  alpha = 0.5 is the paper's alpha_2,
+    so a saturated ANPD or NANPD run spends half its ``pow`` calls here.
+    """
+    return math.sqrt(ax) if alpha == 0.5 else ax**alpha
+
+
+@scalar_law
 def fal_sloped(x, alpha, delta, slope):
     """Han's fal of one number, eq (20), with the linear region's slope ``slope`` = :func:`fal_slope` given."""
     # |x|^alpha sign(x) outside the linear region, x delta^(alpha-1) inside
     ax = abs(x)
     if ax > delta:
-        return ax**alpha * (1.0 if x > 0 else -1.0)
+        return fal_power(ax, alpha) * (1.0 if x > 0 else -1.0)
     if delta > 0:
         return x * slope
     return 0.0

@@ -219,18 +219,22 @@ def arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, w, vx, vy, vz):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd):
-    """Row i of J_m and J_m' (:func:`arm_row`) written into J and Jd; returns (q_i', D_i, J_m,i' X')."""
+def arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd, rates=True):
+    """Row i of J_m and J_m' (:func:`arm_row`) written into J and Jd (J alone with ``rates`` False).
+
+    Returns (q_i', D_i, J_m,i' X').
+    """
     j0, j1, j2, d0, d1, d2, qdi, D, jdv = arm_row(
         geo[i, 0], geo[i, 1], l_A, dx, dy, X[2], K, cq, sq, w, V[0], V[1], V[2]
     )
     J[i, 0], J[i, 1], J[i, 2] = j0, j1, j2
-    Jd[i, 0], Jd[i, 1], Jd[i, 2] = d0, d1, d2
+    if rates:
+        Jd[i, 0], Jd[i, 1], Jd[i, 2] = d0, d1, d2
     return qdi, D, jdv
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
+def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd, M, C, jqn, info, coriolis=True):
     """cos q, sin q, q', J_m' X', J_m, J_m', M and C at the plate state (X, X').  Returns 0 or a status code.
 
     Inverse kinematics on the elbows-outward branch, q = atan2(c, a) + acos(K / rho),
@@ -241,7 +245,9 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
     Codes: 1 the state is not finite, 2 an arm cannot reach X (value
     (K / rho)^2: at least 1 up to rounding, inf or NaN for rho = 0), 3 an
     arm is singular (|J_q,ii| / (l_A l_B) < :data:`SINGULAR_JQ`); ``info``
-    gets (arm, value) on a stop.
+    gets (arm, value) on a stop.  With ``coriolis`` False (a Runge-Kutta
+    stage under a held command, :func:`held_acceleration`) J_m' and C are
+    not written: J_m, M, q' and J_m' X' are.
 
     Inlined at numba's IR level: called as a function, its 17 array arguments
     cost about 0.1 us a call, a quarter of a step.
@@ -265,7 +271,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
         cq, sq, w = elbows_out_cs(a, X[2], K, inv_rho2, disc)
         q[0, i] = cq
         q[1, i] = sq
-        qdi, D, jdv[i] = arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd)
+        qdi, D, jdv[i] = arm_terms(geo, i, l_A, K, dx, dy, X, V, cq, sq, w, J, Jd, coriolis)
         qd[i] = qdi
         jqn[i] = abs(D) * inv_lab
     worst = 0
@@ -276,7 +282,10 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
         info[0] = worst + 1
         info[1] = jqn[worst]
         return 3
-    mass_coriolis(J, Jd, I_tot, M_tot, M, C)
+    if coriolis:
+        mass_coriolis(J, Jd, I_tot, M_tot, M, C)
+    else:
+        mass_matrix(J, I_tot, M_tot, M)
     return 0
 
 
@@ -347,6 +356,17 @@ def mass_coriolis_entries(s, I_tot, M_tot):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def mass_matrix(J, I_tot, M_tot, M):
+    """M = M_tot I + I_tot J_m^T J_m (eq 15) alone: the same sums in the same order as :func:`mass_coriolis`."""
+    g = GRAM_ZERO
+    for i in range(J.shape[0]):
+        g = gram_add(g, J[i, 0], J[i, 1], J[i, 2])
+    e = mass_entries(g, I_tot, M_tot)
+    M[0, 0], M[0, 1], M[0, 2], M[1, 1], M[1, 2], M[2, 2] = e[0], e[1], e[2], e[3], e[4], e[5]
+    M[1, 0], M[2, 0], M[2, 1] = e[1], e[2], e[4]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
     """M = M_tot I + I_tot J_m^T J_m and C = I_tot J_m^T J_m' (eq 15), summed over the arms in order."""
     s = EQ15_ZERO
@@ -361,10 +381,28 @@ def mass_coriolis(J, Jd, I_tot, M_tot, M, C):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
+def checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info, coriolis=True):
     """:func:`model_terms` plus the speed limit (consts[7], squared): 0 or a status code (info: arm or -1, value)."""
     code = model_terms(
-        geo, consts[0], consts[1], consts[2], consts[3], consts[4], consts[5], X, V, q, qd, jdv, J, Jd, M, C, jqn, info
+        geo,
+        consts[0],
+        consts[1],
+        consts[2],
+        consts[3],
+        consts[4],
+        consts[5],
+        X,
+        V,
+        q,
+        qd,
+        jdv,
+        J,
+        Jd,
+        M,
+        C,
+        jqn,
+        info,
+        coriolis,
     )
     if code == 0:
         fast, sp2 = too_fast(V[0], V[1], V[2], consts[7])

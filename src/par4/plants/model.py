@@ -124,7 +124,7 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         for i in range(3):
             Xs[i] = X[i] + h * kx[s - 1, i]
             Vs[i] = V[i] + h * kv[s - 1, i]
-        code = checked_model_terms(geo, consts, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, sinfo)
+        code = checked_model_terms(geo, consts, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, sinfo, hold == 0)
         if code != 0:
             info[0] = t + h
             info[1], info[2], info[3] = Xs[0], Xs[1], Xs[2]
