@@ -87,7 +87,7 @@ def _soa_arm(geo, i, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z, vx, vy, vz):
     ux, uy = geo[i, 0], geo[i, 1]
     dx, dy, a, K, rho2 = closure(ux, uy, R_tp, R_b, l_A, l_B, inv_2lA, x, y, z)
     cq, sq, wq = elbows_out_cs(a, z, K, 1.0 / rho2, rho2 - K * K)
-    j0, j1, j2, d0, d1, d2, qdi, D, jdv = arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, wq, vx, vy, vz)
+    j0, j1, j2, d0, d1, d2, _, _, jdv = arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, wq, vx, vy, vz)
     return j0, j1, j2, d0, d1, d2, jdv
 
 

@@ -78,7 +78,8 @@ def floor_body(work, geo, consts, ctrl, gains, dt, n, amp, w, ph, cz):
             for i in range(3):
                 Xs[i] = X[i] + h * kx[s - 1, i]
                 Vs[i] = V[i] + h * kv[s - 1, i]
-            if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, info) != 0:
+            if model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, info,
+                           False) != 0:  # a held stage: J_m, M and J_m' X' only (the model plant's)
                 return k
             held_acceleration(J, M, jdv, I_tot, tau, rhs, acc)
             for i in range(3):

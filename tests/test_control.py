@@ -1,5 +1,6 @@
 """fal, the nonlinear gains, the controllers' validation and the saturation modes."""
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -64,8 +65,6 @@ def test_fal_delta_zero_is_the_power_law_and_finite():
 
 @given(st.floats(0.0, 1e6), st.sampled_from([0.1, 0.5, 0.75, 1.0, 1.5]))
 def test_fal_power_is_libm_pow_or_the_correctly_rounded_square_root(x, a):
-    import math
-
     p = laws.fal_power(x, a)
     if a == 0.5:
         assert p == math.sqrt(x)  # correctly rounded: within half an ulp of the exact root

@@ -214,6 +214,29 @@ def test_lockstep_stops_each_sample_on_its_own_with_the_single_runs_words():
     assert ens[3].samples <= 1 and "max_speed" in ens[3].message
 
 
+def test_lockstep_stops_under_a_held_command_with_any_arm_count():
+    """Stops in the middle of a hold (1 kHz and 3.3 kHz control at 10 kHz steps) and under continuous control,
+    for 3, 4 and 5 arms and the preload distribution: every sample equals its single run, stops included."""
+    from par4.model.robot import load_robot
+
+    five = replace(BASE.robot, alpha=tuple(2 * np.pi * i / 5 for i in range(5)))
+    for robot in (BASE.robot, load_robot("delta3"), five):
+        sc = replace(BASE, robot=robot).replace(duration=0.03, saturation="none")
+        wild = replace(sc, controller=make_controller("apd", {"kp": 3e7, "kd": 10.0}))
+        scs = [
+            sc.replace(control_dt=1e-3),
+            wild.replace(control_dt=1e-3),  # unstable under the hold: stops between controller samples
+            wild.replace(control_dt=3e-4, start=(-0.149, 0.0, -0.53)),
+            sc.replace(control_dt=0.0, start=(-0.148, 0.0, -0.53)),
+            wild.replace(control_dt=0.0),
+        ]
+        if robot.n == 4:  # preload needs a null space and is compiled for 3 or 4 motors
+            scs.append(sc.replace(control_dt=1e-3, distribution="preload", preload=0.5))
+        ens = _lockstep_vs_single(scs, chunk=4)
+        stopped = [r for r in ens if r.status != "completed"]
+        assert stopped and all(r.samples % 10 for r in stopped[:1]), [(r.status, r.samples) for r in ens]
+
+
 def test_lockstep_bit_identical_for_any_chunking_and_threads():
     base = BASE.replace(controller=make_controller("anpd"))
     scs = [base.replace(start=(-0.15 + 4e-3 * i / 13, 1e-4 * (i % 3), -0.53)) for i in range(14)]

@@ -209,3 +209,41 @@ def test_numpy_reach_test_is_the_engines_at_the_boundary():
                 assert (np.min(k.reach_margin(robot, X)) > 0) == ok
                 if ok:
                     assert np.all(np.isfinite(k.inverse_kinematics(robot, X)))
+
+
+def test_a_given_q_must_be_the_elbows_outward_solution():
+    """The closed-form rows hold on the elbows-outward branch: another q is refused, naming q and the arm."""
+    from par4.model import dynamics, kinematics
+
+    robot = Robot()
+    X = np.array([-0.12, 0.03, -0.55])
+    q = kinematics.inverse_kinematics(robot, X)
+    np.testing.assert_array_equal(kinematics.jacobian(robot, X, q), kinematics.jacobian(robot, X))
+    np.testing.assert_array_equal(dynamics.mass_matrix(robot, X, q), dynamics.mass_matrix(robot, X))
+    # the elbows-inward solution closes every loop too: q_in = 2 atan2(c, a) - q_out
+    a, c, _ = _closure_parts(robot, X)
+    q_in = 2 * np.arctan2(c, a) - q
+    for bad, arm in ((q_in, None), (q + np.r_[0.0, 1e-3, 0.0, 0.0], 2)):
+        with pytest.raises(ValueError, match="elbows-outward") as e:
+            kinematics.jacobian(robot, X, bad)
+        assert "q = (" in str(e.value) and ("arm" in str(e.value))
+        if arm:
+            assert f"arm {arm} is 0.001 rad" in str(e.value)
+        with pytest.raises(ValueError, match="elbows-outward"):
+            dynamics.model_state(robot, X, None, bad)
+    q_wrapped = q + 2 * np.pi  # the same angles
+    np.testing.assert_allclose(kinematics.jacobian(robot, X, q_wrapped), kinematics.jacobian(robot, X), rtol=1e-12)
+
+
+def _closure_parts(robot, X):
+    from par4.model import terms
+
+    a, c, K = [], [], []
+    for u in robot.u:
+        _, _, ai, Ki, _ = terms.closure(
+            u[0], u[1], robot.R_tp, robot.R_b, robot.l_A, robot.l_B, 0.5 / robot.l_A, X[0], X[1], X[2]
+        )
+        a.append(ai)
+        c.append(X[2])
+        K.append(Ki)
+    return np.array(a), np.array(c), np.array(K)

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from par4.model import terms
-from par4.model.kinematics import arm_at, inverse_kinematics
+from par4.model.kinematics import arm_at, joint_angles_at
 from par4.model.robot import Robot
 
 __all__ = [
@@ -66,11 +66,12 @@ class ModelState(NamedTuple):
 def model_state(robot: Robot, X, Xd=None, q=None) -> ModelState:
     """q, q', J_m, J_m', M and C at (X, X') (:func:`par4.model.terms.mass_coriolis`).
 
-    One inverse-kinematics solve unless q is given; X' = 0 when omitted.
+    q: the elbows-outward angles at X, solved when omitted and checked when
+    given (:func:`par4.model.kinematics.joint_angles_at`); X' = 0 when omitted.
     """
     X = np.ascontiguousarray(X, dtype=float)
     Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
-    q = inverse_kinematics(robot, X) if q is None else np.ascontiguousarray(q, dtype=float)
+    q = np.ascontiguousarray(joint_angles_at(robot, X, q))
     J, Jd, qd, M, C = _state(terms.geometry(robot), terms.constants(robot), X, Xd, q)
     return ModelState(q, qd, J, Jd, M, C)
 

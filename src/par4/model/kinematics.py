@@ -38,7 +38,9 @@ from par4.model.terms import SINGULAR_JQ
 
 __all__ = [
     "SINGULAR_JQ",
+    "Q_TOLERANCE",
     "arm_at",
+    "joint_angles_at",
     "COND_WARN",
     "inverse_kinematics",
     "reach_margin",
@@ -228,19 +230,40 @@ def inverse_kinematics(robot: Robot, X) -> np.ndarray:
     return _angles_batch(a.reshape(-1, robot.n), c.reshape(-1, robot.n), ratio.reshape(-1, robot.n)).reshape(shape)
 
 
-def _joint_angles(robot: Robot, X: np.ndarray, q) -> np.ndarray:
+#: How far [rad] a given q may be from the elbows-outward solution at X (:func:`joint_angles_at`).
+Q_TOLERANCE = 1e-9
+
+
+def joint_angles_at(robot: Robot, X, q=None) -> np.ndarray:
+    """The elbows-outward joint angles at X: :func:`inverse_kinematics`, or a given ``q`` checked against it.
+
+    The model's rows of J_m and J_m' (:func:`par4.model.terms.arm_row`) use
+    the closure's solution on that branch, so a q from the other branch (the
+    elbows inward, which closes the loops too) or a q that does not close
+    them is refused rather than given a wrong Jacobian.
+    """
+    X = np.asarray(X, dtype=float)
+    solved = inverse_kinematics(robot, X)
     if q is None:
-        return inverse_kinematics(robot, X)
+        return solved
     q = np.asarray(q, dtype=float)
     if q.shape != (robot.n,):
         raise ValueError(f"q has shape {q.shape}: expected ({robot.n},), one angle per arm [rad]")
+    off = np.abs(np.angle(np.exp(1j * (q - solved))))
+    if not np.all(off <= Q_TOLERANCE):
+        i = int(np.nanargmax(np.where(np.isfinite(off), off, np.inf)))
+        raise ValueError(
+            f"q = {_fmt(q)} rad is not the elbows-outward solution at X = {_fmt(X)} m: arm {i + 1} is "
+            f"{off[i]:.3g} rad from {solved[i]:.6g} rad (accepted: within {Q_TOLERANCE:g} rad; "
+            "pass q=None to solve it)"
+        )
     return q
 
 
 def _terms_at(robot: Robot, X, Xd, q):
     X = np.ascontiguousarray(X, dtype=float)
     Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
-    q = _joint_angles(robot, X, q)
+    q = joint_angles_at(robot, X, q)
     return _rows(terms.geometry(robot), terms.constants(robot), X, Xd, np.ascontiguousarray(q))
 
 

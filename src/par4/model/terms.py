@@ -10,7 +10,10 @@ of arms n >= 3), so a step allocates nothing; each is also plain Python
 The geometry of a robot is packed once into ``geo`` (n, 6): u_i (3) and
 P_Ai (3) per arm, and ``consts``: R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max,
 and the speed limit as a bound on the squared speed (:func:`constants`,
-:func:`squared_speed_limit`).
+:func:`squared_speed_limit`).  par4's arms are horizontal with shoulders in
+the base plane (u_i = (cos alpha_i, sin alpha_i, 0), P_Ai = R_b u_i, as
+:class:`par4.model.robot.Robot` builds them), so the laws read u_x and u_y
+only; the other columns serve the figures (:func:`par4.model.kinematics.elbow_points`).
 """
 
 from __future__ import annotations
@@ -50,6 +53,7 @@ __all__ = [
     "plate_acceleration",
     "held_acceleration",
     "mass_entries",
+    "mass_alone",
     "pinv_torques",
     "gram_add",
     "gram_solve",
@@ -249,7 +253,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
     stage under a held command, :func:`held_acceleration`) J_m' and C are
     not written: J_m, M, q' and J_m' X' are.
 
-    Inlined at numba's IR level: called as a function, its 17 array arguments
+    Inlined at numba's IR level: called as a function, its 18 array arguments
     cost about 0.1 us a call, a quarter of a step.
     """
     n = geo.shape[0]
@@ -285,7 +289,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
     if coriolis:
         mass_coriolis(J, Jd, I_tot, M_tot, M, C)
     else:
-        mass_matrix(J, I_tot, M_tot, M)
+        mass_alone(J, I_tot, M_tot, M)
     return 0
 
 
@@ -356,7 +360,7 @@ def mass_coriolis_entries(s, I_tot, M_tot):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def mass_matrix(J, I_tot, M_tot, M):
+def mass_alone(J, I_tot, M_tot, M):
     """M = M_tot I + I_tot J_m^T J_m (eq 15) alone: the same sums in the same order as :func:`mass_coriolis`."""
     g = GRAM_ZERO
     for i in range(J.shape[0]):
