@@ -165,7 +165,7 @@ from par4.simulation.scenario import Scenario
 s = Scenario().replace(duration=1e-3)
 run_ensemble([s.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
 for f in (lane_terms, lane_stage, lane_pinv):
-    print(f.__name__, [len(re.findall(r"vdivpd\\s+%ymm", a)) for a in f.inspect_asm().values()])
+    print(f.__name__, [len(re.findall(r"vdivpd\\s+%[yz]mm", a)) for a in f.inspect_asm().values()])
 """
 
 
@@ -174,7 +174,7 @@ def test_the_kernel_runs_the_vectorised_lane_functions(tmp_path):
 
     They vectorise only under par4.compiling.unrolling (their arm loops
     unrolled), which the kernel enters before its first call for an arm
-    count: 256-bit divisions in each one's assembly (none when compiled
+    count: 256-bit (or, with AVX-512, 512-bit) divisions in each one's assembly (none when compiled
     outside it), and no second compilation for another argument type.
     """
     import ast

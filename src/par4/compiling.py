@@ -62,7 +62,7 @@ import textwrap
 from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["install", "installed", "unrolling", "scalar_law", "is_scalar_law"]
+__all__ = ["install", "installed", "unrolling", "lane_width", "scalar_law", "is_scalar_law"]
 
 _BLOCKWISE_COPY = """\
         for block_label, block in the_ir.blocks.items():
@@ -267,13 +267,35 @@ def _clear_after_compiling() -> bool:
 #: The LLVM options :func:`unrolling` raises, with LLVM's own defaults, which it puts back.  Each is read by
 #: value wherever LLVM uses it (``-unroll-threshold`` is not: once given, it overrides the target's and the
 #: optimisation level's choice for the rest of the process), so putting the default back is the same as
-#: never having set it.  The full-unroll threshold at -O3 (``aggressive``) and below (``default``), and the
-#: loop vectoriser's limit on run-time overlap checks.
+#: never having set it.  The full-unroll threshold at -O3 (``aggressive``) and below (``default``), the
+#: loop vectoriser's limit on run-time overlap checks, and its vector width (0: the target's choice).
 _LLVM_DEFAULTS = {
     "unroll-threshold-aggressive": 300,
     "unroll-threshold-default": 150,
     "vectorize-memory-check-threshold": 128,
+    "force-vector-width": 0,
 }
+
+
+def lane_width() -> int:
+    """The lockstep loops' vector width: 8 doubles (512 bits) where numba's target has AVX-512, else 0.
+
+    LLVM prefers 256-bit vectors on CPUs with AVX-512 (``prefer-256-bit``)
+    and has no option to say otherwise for one function; forcing the loop
+    vectoriser's width gives the lane loops 512-bit vectors (and 32 vector
+    registers: the held stage spilled a third of its values at 256 bits),
+    5-9 % faster on this machine's one core.  0 elsewhere: LLVM's choice.
+    The arithmetic of each sample is the same at any width (no value is
+    combined across samples).
+    """
+    from numba.core import config
+
+    features = config.CPU_FEATURES
+    if features is None:
+        import llvmlite.binding as llvm
+
+        features = llvm.get_host_cpu_features().flatten()
+    return 8 if "+avx512f" in str(features).split(",") else 0
 
 
 @contextmanager
@@ -287,7 +309,8 @@ def unrolling(threshold: int = 20000, memory_checks: int = 100000):
     The loop that stores J_m, M and C then writes 30 rows of three arrays
     whose distance LLVM cannot prove, so it checks at run time, once per
     loop, that they do not overlap: more checks than the vectoriser allows
-    by default (``memory_checks``).  These limits are process-wide LLVM
+    by default (``memory_checks``).  Where the target has AVX-512 the loops
+    get 512-bit vectors (:func:`lane_width`).  These limits are process-wide LLVM
     options: they are raised for the block while it holds numba's compiler
     lock (reentrant: no other thread compiles meanwhile, and a compilation
     inside the block may start another), then LLVM's defaults are put back
@@ -303,6 +326,7 @@ def unrolling(threshold: int = 20000, memory_checks: int = 100000):
         "unroll-threshold-aggressive": int(threshold),
         "unroll-threshold-default": int(threshold),
         "vectorize-memory-check-threshold": int(memory_checks),
+        "force-vector-width": lane_width(),
     }
     with global_compiler_lock:
         for name, value in raised.items():
