@@ -290,7 +290,7 @@ def lane_width() -> int:
     """
     from numba.core import config
 
-    features = config.CPU_FEATURES
+    features = getattr(config, "CPU_FEATURES", None)  # numba sets its config names at run time
     if features is None:
         import llvmlite.binding as llvm
 
