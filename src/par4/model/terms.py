@@ -417,6 +417,12 @@ def checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info, c
     return code
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def held_checked_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info):
+    """:func:`checked_model_terms` at a stage under a held command: J_m, M, q' and J_m' X', no J_m' and no C."""
+    return checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info, False)
+
+
 @scalar_law
 def too_fast(vx, vy, vz, speed2_limit):
     """The speed check: (|X'| > max_speed, |X'|^2), with ``speed2_limit`` = :func:`squared_speed_limit` (max_speed)."""

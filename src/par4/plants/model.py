@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from par4.model.terms import checked_model_terms, held_acceleration, joint_angle, plate_acceleration
+from par4.model.terms import checked_model_terms, held_acceleration, held_checked_terms, joint_angle, plate_acceleration
 from par4.plants.base import PlantType
 
 __all__ = ["MODEL", "ADAPTIVE", "build_model_plant", "AdaptiveModel"]
@@ -93,6 +93,13 @@ def model_check(plant, k, t):
     return 0
 
 
+#: The model terms at an RK4 stage after the first: bound per kernel (par4.simulation.kernels.loop_for) to
+#: held_checked_terms (a held command: J_m, M and J_m' X' only) or, for continuous control (hold 0, the law at
+#: every stage), to checked_model_terms.  A binding rather than a branch on the hold: numba compiles one
+#: copy of the inlined terms, without J_m' and C where they are not needed.
+STAGE_TERMS = held_checked_terms
+
+
 def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
     """One classical RK4 step from (X, V); stage s at t + c_s dt reads reference row 2k + {1, 1, 2}."""
     P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo, jdv = (
@@ -124,7 +131,7 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         for i in range(3):
             Xs[i] = X[i] + h * kx[s - 1, i]
             Vs[i] = V[i] + h * kv[s - 1, i]
-        code = checked_model_terms(geo, consts, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, sinfo, hold == 0)
+        code = STAGE_TERMS(geo, consts, Xs, Vs, q, qd, jdv, J, Jd, M, C, jqn, sinfo)
         if code != 0:
             info[0] = t + h
             info[1], info[2], info[3] = Xs[0], Xs[1], Xs[2]

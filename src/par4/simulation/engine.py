@@ -315,7 +315,7 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     s, kind = scenario.settings, p.kind
     N = s.n_steps + 1
     m = scenario.robot.n
-    run = loop_for(p.law, p.potential, kind, _mode(scenario, kind), p.distribution)
+    run = loop_for(p.law, p.potential, kind, _mode(scenario, kind), p.distribution, p.hold == 0)
     plant = kind.build(scenario, p.X0, p.V0)
     out = new_outputs(N, m)
     metrics = np.zeros(N_METRICS + 2 * m)

@@ -143,6 +143,8 @@ def run_group(
     V0 = np.ascontiguousarray(np.stack([p.V0 for p in prepared]), dtype=float)
     if kernel not in KERNELS:
         raise ValueError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
+    if len({int(h) == 0 for h in hold}) > 1:  # ensemble_key groups by the hold
+        raise ValueError("samples of one group: continuous control (hold 0) and held commands do not mix")
     lockstep = lockstep_applies(prepared, keep_series)
     if kernel == "lockstep" and not lockstep:
         raise ValueError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
@@ -168,7 +170,7 @@ def run_group(
     info = np.zeros((B, 6))
     samples = np.zeros(B, dtype=np.int64)
     codes = np.zeros(B, dtype=np.int64)
-    per_sample = ensemble_for(p0.law, p0.potential, p0.kind, p0.distribution)
+    per_sample = ensemble_for(p0.law, p0.potential, p0.kind, p0.distribution, p0.hold == 0)
     before = numba.get_num_threads()
     numba.set_num_threads(nt)
     try:

@@ -33,6 +33,7 @@ from numba.core.errors import TypingError
 
 from par4.compiling import is_scalar_law, unrolling
 from par4.control.distribution import DISTRIBUTIONS
+from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
 
@@ -219,7 +220,7 @@ def _unmeasured():
 _globals: dict[tuple, dict] = {}
 
 
-def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
+def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, continuous: bool = False):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
     Parameters
@@ -241,11 +242,12 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         potential = _nan_potential()
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
-    key = (id(law), id(potential), id(distribution), plant.name, mode)
+    continuous = bool(continuous)
+    key = (id(law), id(potential), id(distribution), plant.name, mode, continuous)
     if key in _loops:
         return _loops[key]
     hooks = plant.hooks
-    tag = _fingerprint(law, potential, distribution, *hooks.values())
+    tag = _fingerprint(law, potential, distribution, *hooks.values()) + ("c" if continuous else "")
     jit_all = mode == "compiled"
     jit_helpers = mode in ("compiled", "hybrid")
     if jit_all and not plant.compiled:
@@ -270,6 +272,11 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
         if jit_all:
             measured = _called(measured)
         g["MEASURED_TERMS"] = prepare(measured) if mode == "interpreted" else measured
+        # the terms at a held RK4 stage skip J_m' and C; under continuous control the law needs them
+        stage = _terms_module.checked_model_terms if continuous else _terms_module.held_checked_terms
+        if jit_all:
+            stage = _called(stage)
+        g["STAGE_TERMS"] = prepare(stage) if mode == "interpreted" else stage
         made = {}
         for fn in _loop_module.LOOP_FUNCTIONS:
             name = f"{fn.__name__}__{tag}{suffix}"
@@ -304,9 +311,30 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None):
     run, g = make(False, "")
     if jit_all:
         run = _WithFallback(run, lambda: make(True, "_nrt")[0])
+    run = _HoldChecked(run, continuous)
     _loops[key] = run
     _globals[key] = g
     return run
+
+
+class _HoldChecked:
+    """A single-run kernel built for held or continuous control (``loop_for``'s ``continuous``): refuses the other.
+
+    The model plant's RK4 stages compute the terms the kernel was built for
+    (``STAGE_TERMS``); a held kernel run with hold 0 would give the law no C.
+    """
+
+    def __init__(self, run, continuous: bool):
+        self.run, self.continuous = run, continuous
+
+    def __call__(self, plant, geo, consts, g, sat, dt, n, hold, *rest):
+        if (int(hold) == 0) != self.continuous:
+            kind = "continuous control (hold 0)" if self.continuous else "a held command (hold >= 1)"
+            raise ValueError(f"hold = {hold}: this kernel was built for {kind}; build it with loop_for(continuous=...)")
+        return self.run(plant, geo, consts, g, sat, dt, n, hold, *rest)
+
+    def __getattr__(self, name):
+        return getattr(self.run, name)
 
 
 class _Entry:
@@ -369,7 +397,7 @@ class _WithFallback:
 _ensembles: dict[tuple, object] = {}
 
 
-def ensemble_for(law, potential, plant, distribution=None):
+def ensemble_for(law, potential, plant, distribution=None, continuous: bool = False):
     """The ensemble kernel (:func:`par4.simulation.loop.ensemble_loop`) for a law, a potential and a plant.
 
     The same specialisation as :func:`loop_for` in mode ``compiled`` (the same
@@ -380,15 +408,16 @@ def ensemble_for(law, potential, plant, distribution=None):
         raise ValueError(f"plant {plant.name!r} has no compiled constructor: it cannot run in the ensemble kernel")
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
-    loop_for(law, potential, plant, "compiled", distribution)
+    continuous = bool(continuous)
+    loop_for(law, potential, plant, "compiled", distribution, continuous)
     if potential is None:
         potential = _nan_potential()
-    key = (id(law), id(potential), id(distribution), plant.name, "compiled")
+    key = (id(law), id(potential), id(distribution), plant.name, "compiled", continuous)
     if key in _ensembles:
         return _ensembles[key]
     g = _globals[key]
     g["PLANT_NEW"] = plant.new
-    tag = _fingerprint(law, potential, distribution, *plant.hooks.values(), plant.new)
+    tag = _fingerprint(law, potential, distribution, *plant.hooks.values(), plant.new) + ("c" if continuous else "")
     fn = _loop_module.ensemble_loop
     copy = _with_globals(fn, g, f"{fn.__name__}__{tag}")
     _ensembles[key] = njit(cache=True, error_model="numpy", parallel=True)(copy)
