@@ -365,3 +365,20 @@ def test_the_lockstep_kernel_refuses_an_arm_count_that_is_not_the_robots():
     with pytest.raises(ValueError, match="one entry per arm"):
         kernel(*args, (0,) * (m - 1))
     kernel(*args, (0,) * m)  # the right count runs
+
+
+def test_a_kernel_runs_only_the_hold_it_was_built_for():
+    """The model plant's stage terms are bound per kernel (held or continuous): the other hold is refused."""
+    from par4.simulation.engine import prepare
+    from par4.simulation.ensemble import run_group
+    from par4.simulation.kernels import loop_for
+
+    p = prepare(BASE)
+    held = loop_for(p.law, p.potential, p.kind, "compiled", p.distribution, False)
+    with pytest.raises(ValueError, match="hold = 0: this kernel was built for a held command"):
+        held(None, p.geo, p.consts, p.gains, p.sat, 1e-4, 2, 0)
+    continuous = loop_for(p.law, p.potential, p.kind, "compiled", p.distribution, True)
+    with pytest.raises(ValueError, match="hold = 1: this kernel was built for continuous control"):
+        continuous(None, p.geo, p.consts, p.gains, p.sat, 1e-4, 2, 1)
+    with pytest.raises(ValueError, match="do not mix"):
+        run_group([p, prepare(BASE.replace(control_dt=0.0))], kernel="per-sample")
