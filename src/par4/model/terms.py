@@ -41,6 +41,7 @@ __all__ = [
     "joint_angle",
     "arm_vectors",
     "arm_row",
+    "forearm",
     "arm_terms",
     "mass_coriolis",
     "mass_coriolis_add",
@@ -172,6 +173,12 @@ def arm_vectors(ux, uy, l_A, cq, sq):
 
 
 @scalar_law
+def forearm(ux, uy, l_A, dx, dy, z, cq, sq):
+    """s = P_C - P_B = d - ell of one arm (eq 1: ell = l_A (cos q u + sin q e_z)), d from :func:`closure`."""
+    return dx - l_A * cq * ux, dy - l_A * cq * uy, z - l_A * sq
+
+
+@scalar_law
 def arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, w, vx, vy, vz):
     """Row i of J_m and J_m' (eqs 4-6) of one arm, as numbers: (J (3), J' (3), q_i', D_i, J_m,i' X').
 
@@ -196,9 +203,7 @@ def arm_row(ux, uy, l_A, dx, dy, z, K, cq, sq, w, vx, vy, vz):
     """
     lc = l_A * cq
     ls = l_A * sq
-    sx = dx - lc * ux
-    sy = dy - lc * uy
-    sz = z - ls
+    sx, sy, sz = forearm(ux, uy, l_A, dx, dy, z, cq, sq)
     D = -(l_A * w)
     iD = 1.0 / D
     bv = lc * vz - ls * (vx * ux + vy * uy)
@@ -547,9 +552,7 @@ def first_unreachable(geo, consts, ref, n):
             if not (rho2 > 0.0 and disc > 0.0):
                 return k
             cq, sq, _ = elbows_out_cs(a, z, K, 1.0 / rho2, disc)
-            sx = dx - l_A * cq * ux  # s = d - ell (arm_row)
-            sy = dy - l_A * cq * uy
-            sz = z - l_A * sq
+            sx, sy, sz = forearm(ux, uy, l_A, dx, dy, z, cq, sq)
             g00 += sx * sx
             g01 += sx * sy
             g02 += sx * sz
