@@ -220,3 +220,15 @@ def test_a_law_compiled_later_reads_its_modules_globals_as_they_are_then():
         np.testing.assert_array_equal(simulate(sc).X, simulate(sc, engine="reference").X)
     finally:
         del globals()["_LATE_SCALE"]
+
+
+def test_lane_width_follows_the_targets_avx512(monkeypatch):
+    """512-bit lanes exactly where numba's target features include AVX-512 (else LLVM's own choice, 0)."""
+    from numba.core import config
+
+    from par4.compiling import lane_width
+
+    monkeypatch.setattr(config, "CPU_FEATURES", "+avx2,+avx512f,+fma", raising=False)
+    assert lane_width() == 8
+    monkeypatch.setattr(config, "CPU_FEATURES", "+avx2,-avx512f,+fma", raising=False)
+    assert lane_width() == 0

@@ -164,8 +164,10 @@ from par4.simulation.scenario import Scenario
 
 s = Scenario().replace(duration=1e-3)
 run_ensemble([s.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
+from par4.compiling import lane_width
+reg = "zmm" if lane_width() == 8 else "ymm"
 for f in (lane_terms, lane_stage, lane_pinv):
-    print(f.__name__, [len(re.findall(r"vdivpd\\s+%[yz]mm", a)) for a in f.inspect_asm().values()])
+    print(f.__name__, [len(re.findall(r"vdivpd\\s+%" + reg, a)) for a in f.inspect_asm().values()])
 """
 
 
