@@ -98,6 +98,10 @@ def model_check(plant, k, t):
 #: every stage), to checked_model_terms.  A binding rather than a branch on the hold: numba compiles one
 #: copy of the inlined terms, without J_m' and C where they are not needed.
 STAGE_TERMS = held_checked_terms
+#: Whether the kernel runs the law at every RK4 stage (continuous control, hold 0): bound per kernel with
+#: STAGE_TERMS.  A constant, so that numba drops the other branch before typing it: a held kernel does not
+#: compile the command at the stages (about 0.6 s of a cold compilation); the kernel refuses the other hold.
+CONTINUOUS = False
 
 
 def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
@@ -137,7 +141,7 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
             info[1], info[2], info[3] = Xs[0], Xs[1], Xs[2]
             info[4], info[5] = sinfo[0], sinfo[1]
             return code
-        if hold == 0:
+        if CONTINUOUS:  # hold == 0 (kernels.loop_for binds it)
             srow = row + (1 if s < 3 else 2)
             COMMAND(consts, g, sat, t + h, Xs, Vs, ref, srow, J, M, C, G, y, F, tau_cmd, tau)
             plate_acceleration(J, M, C, Vs, tau, rhs, acc)

@@ -277,6 +277,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
         if jit_all:
             stage = _called(stage)
         g["STAGE_TERMS"] = prepare(stage) if mode == "interpreted" else stage
+        g["CONTINUOUS"] = continuous  # the stages' branch of the other hold is dropped before typing
         made = {}
         for fn in _loop_module.LOOP_FUNCTIONS:
             name = f"{fn.__name__}__{tag}{suffix}"
