@@ -316,6 +316,27 @@ def test_the_command_fails_when_its_output_cannot_be_written(tmp_path):
     assert p.returncode == 120 and "could not write the output" in p.stderr
 
 
+def test_a_reader_that_goes_away_ends_nothing(tmp_path):
+    # par4 ... | head: the reader closes the pipe; the command still saves what it was asked to, its exit
+    # status is its own, and nothing is printed about the pipe
+    import os
+    import subprocess
+    import sys
+
+    d = tmp_path / "run"
+    r, w = os.pipe()
+    os.close(r)  # the reader has gone before the first line
+    try:
+        p = subprocess.run([sys.executable, "-m", "par4.cli", "simulate", "--controller", "apd", "--duration",
+                            "0.002", "--out", str(d), "--json"], stdout=w, stderr=subprocess.PIPE, text=True,
+                           cwd=tmp_path, timeout=300)
+    finally:
+        os.close(w)
+    assert p.returncode == 0, p.stderr
+    assert "Broken pipe" not in p.stderr and "Traceback" not in p.stderr
+    assert np.load(d / "timeseries.npz")["t"].size == 21
+
+
 def test_the_command_waits_for_a_thread_that_is_still_working(tmp_path):
     # a live non-daemon thread (a user's plugin, say) may still be writing: run() then exits the usual way
     code = (

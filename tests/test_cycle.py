@@ -11,6 +11,7 @@ from par4.analysis.arms import arm_set
 from par4.analysis.cycle import TimeScaled, cycle_loads, peak_torque, shortest_period
 from par4.cli import main
 from par4.errors import ConfigError
+from par4.model.robot import ROBOTS
 from par4.trajectories import PickAndPlace
 
 N = 400
@@ -109,4 +110,12 @@ def test_rescaled_equals_time_scaled_and_writes_a_loadable_scenario(tmp_path, ca
     sc = load_scenario_file(path)
     assert sc["trajectory"].period == pytest.approx(r["period"], rel=1e-12)
     assert sc["robot"].m_tp == pytest.approx(0.6 + 0.5)
-    assert main(["cycle", "--robot", "delta3", "--write-scenario", str(path)]) == 2
+    # any robot whose arms all have motors: the scenario has its arms (delta3: three)
+    assert main(["cycle", "--robot", "delta3", "--samples", "400", "--write-scenario", str(path), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    sc = load_scenario_file(path)
+    assert sc["robot"].n == 3 and sc["robot"].alpha == ROBOTS["delta3"].alpha
+    assert sc["trajectory"].period == pytest.approx(r["period"], rel=1e-12)
+    # a removed motor: no robot the closed loop can drive
+    assert main(["cycle", "--robot", "par4-minus-one", "--write-scenario", str(path)]) == 2
+    assert "motor of arm 4 is removed" in capsys.readouterr().err

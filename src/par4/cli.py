@@ -649,6 +649,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import signal
 
     args = None
+    guard = _ReaderGone.install()
     try:
         parser = build_parser()
         args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
@@ -665,6 +666,61 @@ def main(argv: Sequence[str] | None = None) -> int:
         cmd = getattr(args, "command", None) or "par4"
         print(f"par4 {cmd}: error: {msg}", file=sys.stderr)
         return 2
+    finally:
+        guard.remove()
+
+
+class _ReaderGone:
+    """``sys.stdout`` that stops writing, quietly, once its reader has gone (``par4 inspect | head -3``).
+
+    The command goes on, so what it writes to files is written and its exit
+    status is its own; what it would still print goes nowhere (the standard
+    output's descriptor then points at the null device, so that the final
+    flush finds a reader too).  Any other error of the stream is raised.
+    """
+
+    def __init__(self, stream):
+        self._stream, self.gone = stream, False
+
+    @classmethod
+    def install(cls) -> _ReaderGone:
+        guard = cls(sys.stdout)
+        if sys.stdout is not None and not isinstance(sys.stdout, cls):
+            sys.stdout = guard  # type: ignore[assignment]
+        return guard
+
+    def remove(self) -> None:
+        if sys.stdout is self:
+            sys.stdout = self._stream
+
+    def _lost(self) -> None:
+        import os
+
+        self.gone = True
+        try:
+            fd = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(fd, self._stream.fileno())
+            os.close(fd)
+        except (OSError, ValueError, AttributeError):  # no descriptor (a captured stream): nothing to redirect
+            pass
+
+    def write(self, text: str) -> int:
+        if not self.gone:
+            try:
+                return self._stream.write(text)
+            except BrokenPipeError:
+                self._lost()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self.gone:
+            try:
+                self._stream.flush()
+            except BrokenPipeError:
+                self._lost()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
 
 
 def run() -> None:

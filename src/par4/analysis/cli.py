@@ -139,9 +139,15 @@ def _redundancy(args) -> int:
 
 
 def _finite(text):
-    v = float(text)
+    """An option's finite number (argparse names the option in its error: "argument --z: expected ...")."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
     if not math.isfinite(v):
-        raise ValueError(f"{text!r} is not finite")
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return v
 
 

@@ -130,20 +130,25 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
 
     For ``par4 compare --config``: the robot (payload added to m_tp, the
     simplified model's plate), the rescaled trajectory and ``cycles`` periods
-    of simulation with ``clip`` saturation.  Only for four-arm robots without
-    removed motors, the robots the closed loop simulates.
+    of simulation with ``clip`` saturation.  The robot has the set's arms
+    (any n >= 3); a set with a removed motor (a passive arm) has no such
+    robot: the closed loop drives every arm.
 
     Raises
     ------
     ConfigError
-        For other arm sets, or an infeasible result.
+        For an arm set with passive arms, or an infeasible result.
     """
-    if arms.n != 4 or arms.passive or tuple(arms.alpha) != tuple(arms.robot.alpha):
-        raise ConfigError(f"robot {arms.name!r}: the closed loop simulates the four-arm Robot only")
+    if arms.passive:
+        removed = ", ".join(str(i + 1) for i in arms.passive)
+        raise ConfigError(
+            f"robot {arms.name!r}: the motor of arm {removed} is removed, and the closed loop drives every arm's "
+            "motor; write the scenario for a robot whose arms all have motors (par4, delta3 or a robot file)"
+        )
     if not result.get("feasible", False):
         raise ConfigError("no feasible period to write a scenario for")
     traj = rescaled(trajectory, result["time_scale"])
-    robot = arms.robot.replace(m_tp=arms.robot.m_tp + arms.payload).to_dict()
+    robot = arms.arms.replace(m_tp=arms.arms.m_tp + arms.payload).to_dict()
     return {
         "robot": robot,
         "trajectory": traj.to_dict(),
