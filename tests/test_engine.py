@@ -209,6 +209,73 @@ def test_plain_python_law_is_compiled_for_the_user():
     assert np.all(np.isnan(a.lyapunov))  # no potential declared: V(t) is not defined
 
 
+def helper_not_compiled(x):
+    return x
+
+
+def untyped_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = helper_not_compiled(g[0, i]) * (Xr[i] - X[i])
+
+
+def past_the_gains_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = g[5, i] * (Xr[i] - X[i])  # LinearGains has two rows
+
+
+def dict_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    d = {"kp": 0, "kd": 1}  # a dict needs reference counting: the loop is compiled again with it
+    for i in range(3):
+        F[i] = g[d["kp"], i] * (Xr[i] - X[i]) + g[d["kd"], i] * (Vr[i] - V[i])
+
+
+def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypatch, capsys):
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from par4.cli import main
+    from par4.control import Controller, LinearGains
+    from par4.errors import ConfigError
+
+    def law5(t, X, V, g, F):
+        pass
+
+    with pytest.raises(ConfigError, match=r"Bad.law: takes law5\(t, X, V, g, F\); par4 calls law\(t, X, V, Xr, Vr"):
+
+        @dataclass(frozen=True)
+        class Bad(Controller):
+            name: ClassVar[str] = "bad"
+            law: ClassVar = law5
+
+    def make(law_fn, name):
+        return dataclass(frozen=True)(
+            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
+                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
+        )
+
+    # compiled code would read past g without a word; plain Python says IndexError, refused before the run
+    with pytest.raises(ConfigError, match=r"PastGains: .*past_the_gains_law failed .*IndexError.*g has 2 rows"):
+        simulate(Scenario(controller=make(past_the_gains_law, "PastGains")()), duration=0.001)
+    # what numba cannot compile: one line that names the law and says how par4 calls it
+    with pytest.raises(ConfigError, match=r"untyped_law: numba cannot compile it: .*helper_not_compiled.*@njit"):
+        simulate(Scenario(controller=make(untyped_law, "Untyped")()), duration=0.001)
+    # a law that needs reference counting runs (the loop compiled again with it), as NAPD's law
+    a = simulate(Scenario(controller=make(dict_law, "DictPD")()), duration=0.002)
+    b = simulate(Scenario(controller=make_controller("napd")), duration=0.002)
+    np.testing.assert_array_equal(a.X, b.X)
+    # and from the command line: exit 2 and one line, no traceback
+    (tmp_path / "mylaws.py").write_text(
+        "from dataclasses import dataclass\nfrom typing import ClassVar\nfrom par4.control import Controller\n"
+        "def law5(t, X, V, g, F):\n    pass\n"
+        "@dataclass(frozen=True)\nclass BadSig(Controller):\n    name: ClassVar[str] = 'badsig'\n"
+        "    law: ClassVar = law5\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert main(["simulate", "--controller", "mylaws:BadSig", "--duration", "0.001"]) == 2
+    err = capsys.readouterr().err
+    assert "BadSig.law: takes law5(t, X, V, g, F)" in err and "Traceback" not in err and len(err.splitlines()) == 1
+
+
 def test_bad_controller_specs_are_refused():
     from par4.errors import ConfigError
 

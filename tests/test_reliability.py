@@ -150,6 +150,50 @@ def test_options_with_no_effect_are_refused(capsys, argv, pattern):
     assert pattern in capsys.readouterr().err
 
 
+def test_scenario_file_errors_name_the_key_as_the_file_writes_it():
+    from par4.simulation.scenario import parse_scenario
+
+    with pytest.raises(ConfigError, match=r"controller.name = 5: expected a controller's name, a string"):
+        parse_scenario({"controller": {"name": 5}})
+    path = "examples.custom_controller:SlidingPD"
+    with pytest.raises(ConfigError, match=r'controllers."examples.custom_controller:SlidingPD".ks = -1'):
+        parse_scenario({"controllers": {path: {"ks": -1}}})
+
+
+def test_compare_runs_the_controllers_named_once_each(tmp_path, capsys):
+    # an empty list is not "all of them", and a controller named twice is not silently run once
+    for argv, words in ((["--controllers", ""], "--controllers '': expected controller names"),
+                        (["--controllers", "apd,APD"], "named more than once")):
+        assert main(["compare", "--duration", "0.001", *argv]) == 2
+        assert words in capsys.readouterr().err
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[compare]\ncontrollers = []\n")
+    assert main(["compare", "--duration", "0.001", "--config", str(cfg)]) == 2
+    assert "expected a non-empty list" in capsys.readouterr().err
+
+
+def test_paths_that_cannot_be_used_are_named(tmp_path, capsys):
+    # the operating system's error, in the words of the option that gave the path (no bare "[Errno 17]")
+    (tmp_path / "afile").write_text("x")
+    cases = [
+        (["simulate", "--duration", "0.001", "--out", str(tmp_path / "afile" / "sub")],
+         f"--out '{tmp_path / 'afile' / 'sub'}': cannot write there: File exists"),
+        (["simulate", "--config", str(tmp_path)], "is a directory; expected a TOML file"),
+    ]
+    for argv, words in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err and "Errno" not in err and "Traceback" not in err, err
+    with pytest.raises(SystemExit) as exit_:  # argparse's refusal, with the option's own words
+        main(["workspace", "--z", "abc"])
+    assert exit_.value.code == 2
+    assert "argument --z: expected a finite number, got 'abc'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # an unknown option: the subcommand's usage, not the top level's
+        main(["simulate", "--bogus"])
+    err = capsys.readouterr().err
+    assert "usage: par4 simulate" in err and "par4 simulate: error: unrecognized arguments: --bogus" in err
+
+
 def test_mujoco_table_without_the_mujoco_plant_is_refused(tmp_path, capsys):
     p = tmp_path / "s.toml"
     p.write_text("[mujoco]\ngravity = 9.81\n")
@@ -170,10 +214,12 @@ def test_batch_exit_status_and_summary(capsys, tmp_path):
     assert main([*base, "--grid", "controller=apd,anpd"]) == 0
     assert "runs: 2 completed" in capsys.readouterr().out
     assert main([*base, "--grid", "robot.nonsense=1,2"]) == 2
-    assert "runs: 2 refused" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "runs: 2 refused" in out
+    assert out.count("refused (row 1, 2): ") == 1 and "nonsense" in out.split("refused (row 1, 2): ")[1]  # why, once
     assert main([*base, "--grid", "controller.kp=1e4,-1"]) == 2
     out = capsys.readouterr().out
-    assert "1 completed" in out and "1 refused" in out
+    assert "1 completed" in out and "1 refused" in out and "refused (row 2): " in out
     cfg = tmp_path / "s.toml"
     cfg.write_text("[simulation]\nmax_speed = 20.0\ncontrol_dt = 1e-3\nsaturation = 'none'\n")
     assert main(["batch", "--config", str(cfg), "--duration", "0.05", "--workers", "1", "--grid",

@@ -168,6 +168,12 @@ def test_cli_simulate_report_plot_and_batch(tmp_path, capsys):
     assert "report source" in capsys.readouterr().err
     assert main(["render", "--out", str(tmp_path / "r"), "--video", "x.avi"]) == 2
     assert "--video 'x.avi'" in capsys.readouterr().err and not (tmp_path / "r").exists()  # refused up front
+    # the video's options are checked before the still is written: a refusal leaves no output
+    for bad, words in ((["--video", "v.gif", "--size", "10"], "--size '10'"),
+                       (["--video", "v.gif", "--run", str(tmp_path / "nodir")], "not a saved run"),
+                       (["--size", "64,48"], "it sets the video")):
+        assert main(["render", "--out", str(tmp_path / "r"), *bad]) == 2
+        assert words in capsys.readouterr().err and not (tmp_path / "r").exists()
     assert main(["plot", str(d), "--out", str(tmp_path / "png")]) == 0
     import matplotlib.image as mpimg
 

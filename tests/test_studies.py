@@ -203,6 +203,30 @@ def test_resume_after_an_interrupt_equals_an_uninterrupted_study(tmp_path):
     frames_equal(load(tmp_path / "cut"), full)
 
 
+def test_a_refused_study_leaves_nothing_and_a_folder_of_other_files_is_refused(tmp_path):
+    spec = small_ensemble(samples=2, duration=0.02)
+    # refused before any run: no study is left to block the corrected command
+    with pytest.raises(ConfigError, match="workers = 0"):
+        run_study(spec, tmp_path / "w0", workers=0, executor="processes")
+    assert not (tmp_path / "w0").exists()
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(ConfigError, match="workers = 0"):
+        run_study(spec, tmp_path / "kept", workers=0, executor="processes")
+    assert (tmp_path / "kept").is_dir() and not any((tmp_path / "kept").iterdir())  # the user's folder stays
+    run_study(spec, tmp_path / "w0", executor="inline")  # the retry is a new study
+    assert len(load(tmp_path / "w0")) == 6  # 2 samples x 3 controllers
+    # a folder that holds something else, or a file: refused, nothing written into it
+    other = tmp_path / "run"
+    other.mkdir()
+    (other / "metrics.json").write_text("{}")
+    with pytest.raises(ConfigError, match="not empty and holds no study"):
+        run_study(spec, other, executor="inline")
+    assert sorted(p.name for p in other.iterdir()) == ["metrics.json"]
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ConfigError, match="exists and is not a directory"):
+        run_study(spec, tmp_path / "afile", executor="inline")
+
+
 def test_an_ensemble_grows_with_resume_and_more_samples(tmp_path):
     spec = small_ensemble(samples=2, duration=0.02, chunk_size=3)
     run_study(spec, tmp_path / "grown", executor="inline")

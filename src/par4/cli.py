@@ -154,11 +154,11 @@ def _refuse_no_ops(args, sim, cfg):
             )
 
 
-def _summary_line(name, summ):
+def _summary_line(name, summ, width=7):
     m = {k: (v if v is not None else float("nan")) for k, v in summ["metrics"].items()}
     m["max_abs_error"] = [float("nan") if v is None else v for v in summ["metrics"]["max_abs_error"]]
     return (
-        f"{name:<7} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
+        f"{name:<{width}} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
         f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
         f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}"
     )
@@ -196,24 +196,34 @@ def _simulate(args) -> int:
 
 
 def _compare(args) -> int:
-    from par4.control import CONTROLLERS
+    from par4.control import CONTROLLERS, resolve_controller
     from par4.simulation import simulate
 
     _, cfg = _scenario(args, "apd")
-    if args.controllers:
+    where = "--controllers"
+    if args.controllers is not None:
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]
-    elif cfg and cfg["controllers"]:
-        names = cfg["controllers"]
+        if not names:
+            raise CLIError(f"--controllers {args.controllers!r}: expected controller names, comma-separated")
+    elif cfg and cfg["controllers"] is not None:
+        names, where = cfg["controllers"], "compare.controllers"
     else:
         names = list(CONTROLLERS)
+    keys = [resolve_controller(n, where=where).key() for n in names]
+    twice = sorted({n for n, k in zip(names, keys) if keys.count(k) > 1})
+    if twice:
+        raise CLIError(
+            f"{where} {','.join(map(str, names))!r}: {', '.join(twice)} named more than once; name each once"
+        )
     import contextlib
 
     from par4.io import atomic_directory, dumps
 
-    out, runs = {}, {}
+    out, runs, short = {}, {}, {}
     with atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext() as tmp:
         for name in names:
             sc, _ = _scenario(args, name)
+            short[name] = sc.controller.name or name
             res = runs[name] = simulate(sc)
             out[name] = res.summary()
             if tmp is not None:
@@ -221,9 +231,12 @@ def _compare(args) -> int:
     if args.json:
         print(dumps(out))
     else:
-        print(_HEADER)
+        # the table names a controller as simulate does (its short name) where no two share one
+        labels = short if len(set(short.values())) == len(short) else {n: n for n in out}
+        width = max([7, *map(len, labels.values())])
+        print(_HEADER.replace(f"{'ctrl':<7}", f"{'ctrl':<{width}}", 1))
         for name, summ in out.items():
-            print(_summary_line(name, summ))
+            print(_summary_line(labels[name], summ, width))
     _write_report(args, runs, quiet=args.json)
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
 
@@ -288,12 +301,18 @@ def _batch(args) -> int:
         print(dumps({"rows": res.rows, "statuses": counts}))
     else:
         keys = list(axes)
-        print(" ".join(f"{k:>16}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
-        for r in res.rows:
-            cells = " ".join(f"{str(r.get(k))[:16]:>16}" for k in keys)
+        widths = {k: max([16, len(k)] + [len(str(r.get(k))) for r in res.rows]) for k in keys}  # whole values
+        print(" ".join(f"{k:>{widths[k]}}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
+        why: dict = {}
+        for i, r in enumerate(res.rows):
+            cells = " ".join(f"{str(r.get(k)):>{widths[k]}}" for k in keys)
             rmse = r.get("rmse") if r.get("rmse") is not None else float("nan")
             peak = r.get("peak_torque") if r.get("peak_torque") is not None else float("nan")
             print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>9.2f}")
+            if r["status"] in ("refused", "error"):
+                why.setdefault((r["status"], str(r.get("message", ""))), []).append(i + 1)
+        for (status, message), rows in why.items():  # each reason once, with the rows it stopped
+            print(f"{status} (row {', '.join(map(str, rows))}): {message}")
         if args.out:
             print(f"saved to {args.out}/batch.csv")
     _write_report(args, res, quiet=args.json)
@@ -333,8 +352,12 @@ def _render(args) -> int:
 
     if args.video and not args.video.lower().endswith((".mp4", ".gif")):
         raise CLIError(f"--video {args.video!r}: expected a file name ending in .mp4 or .gif")
+    for flag, value in (("--size", args.size), ("--run", args.run)):
+        if value is not None and not args.video:
+            raise CLIError(f"{flag} {value!r}: it sets the video; give --video FILE.mp4 (or .gif) with it")
     robot = _load_robot(args.robot)
     X = parse_vector(args.pose, "--pose")
+    video = _video_source(args)  # before anything is written: a bad --size or --run leaves no output
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
         render_still(f"{tmp}/still.png", robot, X)
         n = 0
@@ -348,7 +371,7 @@ def _render(args) -> int:
     print(f"wrote {args.out}/still.png")
     if n:
         print(f"wrote {n} frames to {args.out}/frames/ (or use --video FILE.mp4)")
-    _render_video(args, robot)
+    _render_video(args, robot, video)
     return 0
 
 
@@ -554,6 +577,7 @@ def build_parser() -> argparse.ArgumentParser:
     from par4.studies.cli import add_commands as _add_study_commands
 
     _add_study_commands(sub)  # par4 study run | report
+    p.set_defaults(_commands=sub.choices)  # the subcommands' parsers, for the words of an unknown option
     return p
 
 
@@ -587,23 +611,38 @@ def _plot(args) -> int:
     return 0
 
 
-def _render_video(args, robot) -> None:
+def _video_source(args):
+    """(the saved run of ``--run`` or None, (width, height)) of the video, checked; None without ``--video``."""
+    if not args.video:
+        return None
+    w, h = parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480)
+    if w < 16 or h < 16:
+        raise CLIError(f"--size {args.size!r}: expected a width and a height of at least 16 pixels, e.g. 640,480")
+    res = None
+    if args.run:
+        from pathlib import Path
+
+        from par4.simulation.results import SimulationResult
+
+        if not (Path(args.run) / "timeseries.npz").is_file():
+            raise CLIError(f"--run {args.run!r}: not a saved run (no timeseries.npz); give a par4 simulate --out DIR")
+        res = SimulationResult.load(args.run)
+    return res, (int(w), int(h))
+
+
+def _render_video(args, robot, source=None) -> None:
     if not args.video:
         return
     from par4.viz.video import write_video
 
-    if args.run:
-        from par4.simulation.results import SimulationResult
-
-        res = SimulationResult.load(args.run)
-    else:
+    res, (w, h) = source if source is not None else _video_source(args)
+    if res is None:
         from par4.control import make_controller
         from par4.simulation import simulate
         from par4.simulation.scenario import Scenario
 
         res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
-    w, h = parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480)
-    print(f"wrote {write_video(res, args.video, fps=args.fps, speed=args.speed, width=int(w), height=int(h))}")
+    print(f"wrote {write_video(res, args.video, fps=args.fps, speed=args.speed, width=w, height=h)}")
 
 
 def _add_video_options(sp) -> None:
@@ -652,7 +691,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     guard = _ReaderGone.install()
     try:
         parser = build_parser()
-        args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+        args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+        if extra:  # the subcommand's usage, not the top level's, says what it accepts
+            sp = args._commands.get(getattr(args, "command", None), parser)
+            sp.error(f"unrecognized arguments: {' '.join(extra)}")
         return int(args.func(args) or 0)
     except KeyboardInterrupt as exc:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback

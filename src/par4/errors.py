@@ -80,3 +80,9 @@ def read_toml(path, what: str) -> dict:
         raise ConfigError(f"{what} file {str(path)!r}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{what} file {str(path)!r}: not valid TOML ({exc})") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{what} file {str(path)!r}: is a directory; expected a TOML file") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{what} file {str(path)!r}: not text (a TOML file is UTF-8)") from None
+    except OSError as exc:
+        raise ConfigError(f"{what} file {str(path)!r}: cannot read it ({exc.strerror or exc})") from None

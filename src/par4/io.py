@@ -106,10 +106,16 @@ def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     import fcntl
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     lock = path.parent / f".{path.name}.lock"
     while True:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:  # a file where a folder should be, no permission, a read-only file system
+            bad = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(lock) else ""
+            raise OutputError(
+                f"{what} {str(path)!r}: cannot write there: {exc.strerror or exc}{bad}; choose another directory"
+            ) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as exc:

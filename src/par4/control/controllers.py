@@ -215,11 +215,28 @@ def _static(cls, name):
     return v.__func__ if isinstance(v, staticmethod) else v
 
 
-def _compiled(f, where: str):
-    if f is None or isinstance(f, Dispatcher):
+#: How par4 calls a controller's functions: (name, number of positional arguments, the call).
+_CALLS = {
+    "law": (10, "law(t, X, V, Xr, Vr, Ar, M, C, g, F)"),
+    "potential": (3, "potential(e, ed, g) -> (P, dP/dt)"),
+}
+
+
+def _compiled(f, where: str, role: str = "law"):
+    if f is None:
         return f
     if not callable(f):
         raise ConfigError(f"{where} = {f!r}: expected a function (a numba @njit function or plain Python)")
+    n, call = _CALLS[role]
+    py = getattr(f, "py_func", f)
+    try:
+        inspect.signature(py).bind(*([None] * n))
+    except TypeError:
+        raise ConfigError(f"{where}: takes {py.__name__}{inspect.signature(py)}; par4 calls {call}") from None
+    except ValueError:  # no signature to read (a builtin): numba says more when it compiles it
+        pass
+    if isinstance(f, Dispatcher):
+        return f
     return njit(cache=True, error_model="numpy")(f)
 
 
@@ -253,7 +270,7 @@ class Controller:
             return
         cls.law = staticmethod(_compiled(law, f"{cls.__qualname__}.law"))  # type: ignore[assignment]
         pot = _static(cls, "potential")
-        cls.potential = staticmethod(_compiled(pot, f"{cls.__qualname__}.potential"))  # type: ignore[assignment]
+        cls.potential = staticmethod(_compiled(pot, f"{cls.__qualname__}.potential", "potential"))  # type: ignore[assignment]
 
     @classmethod
     def laws(cls) -> tuple[Any, Any]:
@@ -469,7 +486,9 @@ def make_controller(name, gains: dict | None = None) -> Controller:
         printed (delta_y = 0).
     """
     cls = resolve_controller(name)
-    key = cls.key()
+    # the messages name the table as the file or the call does ([controllers."mod:Class"] for an import path)
+    label = str(name) if isinstance(name, str) else cls.key()
+    key = f'"{label}"' if any(c in label for c in ".: ") else label
     default = cls()
     if not gains:
         return default
@@ -488,7 +507,7 @@ def make_controller(name, gains: dict | None = None) -> Controller:
     known = {f.name for f in fields(base)}
     for k in gains:
         if k not in known:
-            raise ConfigError(f"controllers.{key}.{k}: unknown gain; {key} accepts {', '.join(sorted(known))}")
+            raise ConfigError(f"controllers.{key}.{k}: unknown gain; {label} accepts {', '.join(sorted(known))}")
     try:
         new = replace(base, **gains)
     except ConfigError as exc:

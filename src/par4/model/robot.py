@@ -252,5 +252,11 @@ def load_robot(spec: str | Path | Robot | None) -> Robot:
     if key in ROBOTS:
         return ROBOTS[key]
     if not Path(key).exists() and not key.endswith(".toml"):
-        raise ConfigError(f"robot {key!r}: not a file and not a named robot; named robots: {', '.join(ROBOTS)}")
+        hint = ""
+        if key.lower().replace("_", "-").startswith("par4-minus-"):  # par4.analysis.arms' presets
+            hint = (
+                " (par4-minus-K, arm K's motor removed, is an arm set of the analyses: workspace, capability, "
+                "cycle, redundancy; a simulation drives every arm)"
+            )
+        raise ConfigError(f"robot {key!r}: not a file and not a named robot; named robots: {', '.join(ROBOTS)}{hint}")
     return Robot.load(key)

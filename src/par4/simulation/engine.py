@@ -26,7 +26,7 @@ from par4.errors import fmt_vector as _fmt
 from par4.model.kinematics import check_trajectory
 from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
-from par4.simulation.kernels import loop_for
+from par4.simulation.kernels import check_law, loop_for
 from par4.simulation.loop import N_METRICS, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
@@ -248,6 +248,7 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
+    check_law(ctrl)  # a user's law: an index past its gains is refused here, not read compiled
     law, potential = type(ctrl).laws()
     return Prepared(
         scenario,

@@ -36,7 +36,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
-from numba.core.errors import TypingError
+from numba.core.errors import NumbaError
 
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import ensemble_for, lockstep_for
@@ -293,7 +293,7 @@ def run_ensemble(
             results = run_group(
                 [p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk, kernel=kernel
             )
-        except TypingError:  # a law or hook that allocates arrays cannot run without reference counting
+        except NumbaError:  # a law or hook that allocates arrays (or does not compile): one run at a time
             results = [_single(p.scenario, keep_series) for _, p in members]
         for (i, _), r in zip(members, results):
             out[i] = r

@@ -24,20 +24,23 @@ from __future__ import annotations
 import hashlib
 import inspect
 import types
+from dataclasses import fields
 from functools import cache
 from pathlib import Path
 
+import numpy as np
 from numba import njit
 from numba.core.dispatcher import Dispatcher
-from numba.core.errors import TypingError
+from numba.core.errors import NumbaError
 
 from par4.compiling import is_scalar_law, unrolling
 from par4.control.distribution import DISTRIBUTIONS
+from par4.errors import ConfigError
 from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "MODES"]
+__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "check_law", "MODES"]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -313,9 +316,124 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
     if jit_all:
         run = _WithFallback(run, lambda: make(True, "_nrt")[0])
     run = _HoldChecked(run, continuous)
+    if mode != "interpreted":
+        run = _NamedCompileErrors(run, law, potential)
     _loops[key] = run
     _globals[key] = g
     return run
+
+
+#: How par4 calls a law (``par4.control.Controller``), for the words of a compile error.
+LAW_CALL = (
+    "par4 calls law(t, X, V, Xr, Vr, Ar, M, C, g, F) with float64 arrays: X, V, Xr, Vr, Ar and F (written) of "
+    "shape (3,), M and C (3, 3), g the packed gains (one row per gain field, 3 columns), and potential(e, ed, g) "
+    "-> (P, dP/dt); every function a law calls must be numba-compiled too (@njit)"
+)
+
+
+def _users(*fns) -> list:
+    """The functions among ``fns`` that are not par4's own (a user's law or potential)."""
+    out = []
+    for f in fns:
+        py = getattr(f, "py_func", f)
+        if py is not None and not _is_par4(getattr(py, "__globals__", {})):
+            out.append(py)
+    return out
+
+
+def compile_error_words(exc: Exception, fns) -> str:
+    """numba's compile error as one line: the functions it is about, numba's reason and where, how par4 calls them."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    skip = ("During:", "File ", ">>>", "^", "Failed in ", "- Resolution failure")
+    reason = next((ln for ln in lines if not ln.startswith(skip)), lines[0] if lines else type(exc).__name__)
+    where = next((ln.rstrip(":") for ln in lines if ln.startswith("File ")), "")
+    names = " and ".join(f"{f.__module__}.{f.__qualname__}" for f in fns)
+    msg = f"{names}: numba cannot compile it: {reason}"
+    if where:
+        msg += f" ({where})"
+    return f"{msg}; {LAW_CALL}; --engine reference runs it as plain Python, where a debugger can step through it"
+
+
+_checked_laws: set = set()
+
+
+def check_law(ctrl) -> None:
+    """A user's law (and potential) called once in plain Python on a test state, before it runs compiled.
+
+    Compiled code does not check indices: a law that reads a gain row its
+    controller does not have (``g[5, i]`` with two gain fields) reads
+    whatever memory follows, and the run goes wrong without a word.  Plain
+    Python raises ``IndexError`` there, and ``TypeError`` for a call that
+    does not fit; either is refused here with the controller's name, the
+    shape of ``g`` and how par4 calls a law.  Other exceptions are left to
+    the run (a division by zero at this made-up state means nothing).  par4's
+    own laws are not called; a class is checked once per gains shape.  The
+    law runs as ``--engine reference`` runs it (:func:`interpreted`: the
+    numba functions it calls interpreted too, none compiled for this).
+
+    Raises
+    ------
+    ConfigError
+        If the law or the potential raises IndexError or TypeError.
+    """
+    cls = type(ctrl)
+    law, pot = cls.laws()
+    fns = _users(law, pot)
+    g = ctrl.packed_gains()
+    key = (cls, g.shape)
+    if not fns or key in _checked_laws:
+        return
+    X, Xr = np.array([0.0, 0.0, -0.5]), np.array([1e-3, 1e-3, -0.5])
+    z = np.zeros(3)
+    with np.errstate(all="ignore"):
+        for f in fns:
+            try:
+                run = interpreted(f)
+                if f is getattr(law, "py_func", law):
+                    state = (X.copy(), z.copy(), Xr.copy(), z.copy(), z.copy(), np.eye(3), np.zeros((3, 3)))
+                    run(0.0, *state, g.copy(), np.zeros(3))
+                else:
+                    run(Xr - X, z.copy(), g.copy())
+            except (IndexError, TypeError) as exc:
+                rows = ", ".join(fl.name for fl in fields(ctrl.gains))
+                raise ConfigError(
+                    f"controller {cls.key()}: {f.__module__}.{f.__qualname__} failed when par4 called it in Python "
+                    f"on a test state ({type(exc).__name__}: {exc}); g has {g.shape[0]} rows (the gain fields "
+                    f"{rows}, then any derived rows) and 3 columns (x, y, z); par4 calls "
+                    "law(t, X, V, Xr, Vr, Ar, M, C, g, F) and potential(e, ed, g)"
+                ) from None
+            except Exception:  # noqa: BLE001 - only what compiled code would hide is refused here
+                pass
+    _checked_laws.add(key)
+
+
+class _NamedCompileErrors:
+    """A single-run kernel whose compile error, where a user's law or potential is in it, names them (``ConfigError``).
+
+    The ensemble kernels raise numba's errors as they are: a group whose
+    kernel does not compile runs its samples one by one
+    (:func:`par4.simulation.ensemble.run_ensemble`), which ends here.
+    numba's own message (tens of lines about the loop's variables) goes in
+    one line: what numba could not type and where in the user's source.  An
+    error in a kernel of par4's own laws is par4's bug and is raised as it is.
+    """
+
+    def __init__(self, run, law, potential):
+        self.run, self.users = run, _users(law, potential)
+
+    def __call__(self, *args):
+        if not self.users:
+            return self.run(*args)
+        try:
+            return self.run(*args)
+        except NumbaError as exc:
+            raise ConfigError(compile_error_words(exc, self.users)) from None
+
+    def __getattr__(self, name):
+        d = self.__dict__
+        if "run" not in d:
+            raise AttributeError(name)
+        return getattr(d["run"], name)
 
 
 class _HoldChecked:
@@ -367,8 +485,9 @@ class _WithFallback:
     """The loop without reference counting, or, for a law or hook that allocates arrays, with it.
 
     ``loop_body`` compiles with ``_nrt=False``; a law that calls ``np.zeros``
-    (say) fails to type there, and the loop is then compiled again with
-    numba's reference counting, as fast as before that optimisation.
+    (say) fails to type there, one that builds a dict fails to lower, and
+    the loop is then compiled again with numba's reference counting, as
+    fast as before that optimisation.
     """
 
     def __init__(self, fast, make_slow):
@@ -378,7 +497,7 @@ class _WithFallback:
         if self.slow is None:
             try:
                 return self.fast(*args)
-            except TypingError:
+            except NumbaError:  # a law that allocates fails to type (np.zeros) or to lower (a dict) without it
                 self.slow = self.make_slow()
         return self.slow(*args)
 

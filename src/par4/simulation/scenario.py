@@ -335,8 +335,9 @@ def parse_scenario(data: dict) -> dict:
     if not isinstance(gains, dict):
         raise ConfigError(f"controllers = {gains!r}: expected tables [controllers.NAME]")
     for cname, g in gains.items():
-        resolve_controller(cname, where=f"controllers.{cname}")
-        _check_gain_values(f"controllers.{cname}", g)
+        table = f'controllers."{cname}"' if any(c in str(cname) for c in ".: ") else f"controllers.{cname}"
+        resolve_controller(cname, where=table)
+        _check_gain_values(table, g)
         make_controller(cname, g)  # validate the overrides
     compare = data.get("compare", {})
     for k in compare:
@@ -344,8 +345,8 @@ def parse_scenario(data: dict) -> dict:
             raise ConfigError(f"compare.{k}: unknown key; accepted: controllers")
     names = compare.get("controllers")
     if names is not None:
-        if not isinstance(names, list):
-            raise ConfigError(f"compare.controllers = {names!r}: expected a list of controller names")
+        if not isinstance(names, list) or not names:
+            raise ConfigError(f"compare.controllers = {names!r}: expected a non-empty list of controller names")
         for n in names:
             resolve_controller(n, where="compare.controllers")
     grid = data.get("grid", {})
@@ -356,7 +357,12 @@ def parse_scenario(data: dict) -> dict:
             raise ConfigError(f"grid.{k} = {v!r}: expected a non-empty list of values")
     mujoco = MujocoOptions.from_dict(data.get("mujoco", {}))
     ctrl = data.get("controller", {})
-    if not isinstance(ctrl, dict) or set(ctrl) - {"name"} or not isinstance(ctrl.get("name", ""), str):
+    if isinstance(ctrl, dict) and not set(ctrl) - {"name"} and not isinstance(ctrl.get("name", ""), str):
+        raise ConfigError(
+            f"controller.name = {ctrl['name']!r}: expected a controller's name, a string "
+            '(apd, anpd, ... or "module:Class")'
+        )
+    if not isinstance(ctrl, dict) or set(ctrl) - {"name"}:
         raise ConfigError(
             f"controller = {ctrl!r}: expected a table with one key, name (gains go in [controllers.NAME])"
         )

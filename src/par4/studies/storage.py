@@ -84,9 +84,46 @@ class StudyStore:
                     "resume with the same spec and --samples"
                 )
         else:
-            self.dir.mkdir(parents=True, exist_ok=True)
+            if self.dir.exists() and not self.dir.is_dir():
+                raise ConfigError(f"--out {str(self.dir)!r}: exists and is not a directory; choose a directory")
+            if self.dir.is_dir() and any(self.dir.iterdir()):
+                raise ConfigError(
+                    f"--out {str(self.dir)!r}: the directory is not empty and holds no study; "
+                    "choose a new or empty directory"
+                )
+            self.made_dir = not self.dir.exists()
+            try:
+                self.dir.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise ConfigError(f"--out {str(self.dir)!r}: cannot create it ({exc.strerror or exc})") from None
             self._write_spec(spec)
+            self.created = True
         self.rows_dir.mkdir(exist_ok=True)
+
+    #: Whether :meth:`open` created the study (rather than finding it to resume), and its directory.
+    created = made_dir = False
+
+    def discard(self) -> bool:
+        """Remove a study :meth:`open` created and nothing ran in (a refused executor); True if removed.
+
+        Only what ``open`` made goes (``study.json``, an empty ``rows/``, the
+        directory if it made it and nothing else is in it): a retry finds no study.
+        """
+        if not self.created or not self.dir.is_dir():
+            return False
+        others = [p for p in self.dir.iterdir() if p.name not in (self.spec_path.name, self.rows_dir.name)]
+        if others or (self.rows_dir.exists() and any(self.rows_dir.iterdir())):
+            return False  # something ran (rows, tuning state): the study stays, resumable
+        if self.rows_dir.exists():
+            self.rows_dir.rmdir()
+        self.spec_path.unlink(missing_ok=True)
+        if self.made_dir:
+            try:
+                self.dir.rmdir()
+            except OSError:  # something else appeared in it: leave the directory
+                pass
+        self.created = False
+        return True
 
     def _write_spec(self, spec) -> None:
         from par4 import __version__

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from par4.errors import ConfigError
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
 from par4.studies.spec import StudySpec, load_study, parse_study
@@ -82,6 +83,14 @@ def run_study(
     spec = spec.with_samples(samples)
     store = StudyStore(out)
     store.open(spec, resume=resume)
+    try:
+        return _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
+    except (ConfigError, OSError):
+        store.discard()  # refused before any run (a bad --workers, an unreachable --scheduler): no study left
+        raise
+
+
+def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers) -> Path:
     if spec.kind == "tune":
         return run_tune(
             spec,
