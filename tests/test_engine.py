@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from numba.extending import overload
 
 from par4.control import CONTROLLERS, make_controller
 from par4.simulation import simulate
@@ -229,6 +230,20 @@ def dict_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
         F[i] = g[d["kp"], i] * (Xr[i] - X[i]) + g[d["kd"], i] * (Vr[i] - V[i])
 
 
+def clip1(x):
+    """In Python a stub (None); numba compiles its @overload (a law may differ from Python where numba does)."""
+
+
+@overload(clip1)
+def _clip1_numba(x):
+    return lambda x: min(max(x, -1e-3), 1e-3)
+
+
+def overloaded_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = g[0, i] * clip1(Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+
+
 def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypatch, capsys):
     from dataclasses import dataclass, field
     from typing import ClassVar
@@ -259,6 +274,15 @@ def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypa
     # what numba cannot compile: one line that names the law and says how par4 calls it
     with pytest.raises(ConfigError, match=r"untyped_law: numba cannot compile it: .*helper_not_compiled.*@njit"):
         simulate(Scenario(controller=make(untyped_law, "Untyped")()), duration=0.001)
+    # in an ensemble, each of its samples is an entry with the refusal; the other groups keep their runs
+    from par4.simulation.ensemble import run_ensemble
+
+    bad = Scenario(controller=make(untyped_law, "Untyped")()).replace(duration=0.001)
+    entries = run_ensemble([bad, bad.replace(start=(-0.148, 0.0, -0.53)), Scenario().replace(duration=0.001)])
+    assert all(isinstance(e, ConfigError) and "untyped_law" in str(e) for e in entries[:2])
+    assert entries[2].status == "completed"
+    # a law that Python cannot run but numba can (an @overload) is not refused: only IndexError is
+    assert simulate(Scenario(controller=make(overloaded_law, "Overloaded")()), duration=0.002).status == "completed"
     # a law that needs reference counting runs (the loop compiled again with it), as NAPD's law
     a = simulate(Scenario(controller=make(dict_law, "DictPD")()), duration=0.002)
     b = simulate(Scenario(controller=make_controller("napd")), duration=0.002)

@@ -188,10 +188,12 @@ def test_paths_that_cannot_be_used_are_named(tmp_path, capsys):
         main(["workspace", "--z", "abc"])
     assert exit_.value.code == 2
     assert "argument --z: expected a finite number, got 'abc'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # an unknown option: the subcommand's usage, not the top level's
-        main(["simulate", "--bogus"])
-    err = capsys.readouterr().err
-    assert "usage: par4 simulate" in err and "par4 simulate: error: unrecognized arguments: --bogus" in err
+    for argv in (["simulate"], ["config", "show"], ["study", "run", "s.toml", "--out", "d"]):
+        with pytest.raises(SystemExit):  # an unknown option: the (sub)command's usage, not the top level's
+            main([*argv, "--bogus"])
+        err = capsys.readouterr().err
+        cmd = " ".join(a for a in argv if a not in ("s.toml", "--out", "d"))
+        assert f"usage: par4 {cmd}" in err and f"par4 {cmd}: error: unrecognized arguments: --bogus" in err, err
 
 
 def test_mujoco_table_without_the_mujoco_plant_is_refused(tmp_path, capsys):

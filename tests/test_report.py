@@ -171,7 +171,9 @@ def test_cli_simulate_report_plot_and_batch(tmp_path, capsys):
     # the video's options are checked before the still is written: a refusal leaves no output
     for bad, words in ((["--video", "v.gif", "--size", "10"], "--size '10'"),
                        (["--video", "v.gif", "--run", str(tmp_path / "nodir")], "not a saved run"),
-                       (["--size", "64,48"], "it sets the video")):
+                       (["--size", "64,48"], "it sets the video"),
+                       (["--video", "v.gif", "--fps", "0"], "--fps 0"),
+                       (["--video", "v.gif", "--speed", "-1"], "--speed -1")):
         assert main(["render", "--out", str(tmp_path / "r"), *bad]) == 2
         assert words in capsys.readouterr().err and not (tmp_path / "r").exists()
     assert main(["plot", str(d), "--out", str(tmp_path / "png")]) == 0

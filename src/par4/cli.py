@@ -477,9 +477,9 @@ def _add_run_options(sp, *, many=False):
 def build_parser() -> argparse.ArgumentParser:
     from par4 import __version__
 
-    p = argparse.ArgumentParser(prog="par4", description="Delta/Par4-like robot toolkit")
+    p = _Parser(prog="par4", description="Delta/Par4-like robot toolkit")
     p.add_argument("--version", action="version", version=f"par4 {__version__}")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True)  # its parsers are _Parsers too, and theirs
 
     sp = sub.add_parser("inspect", help="kinematics and dynamics at one plate state")
     sp.add_argument("--pose", default="-0.15,0,-0.53", help="plate position X,Y,Z [m]")
@@ -577,8 +577,19 @@ def build_parser() -> argparse.ArgumentParser:
     from par4.studies.cli import add_commands as _add_study_commands
 
     _add_study_commands(sub)  # par4 study run | report
-    p.set_defaults(_commands=sub.choices)  # the subcommands' parsers, for the words of an unknown option
     return p
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser that leaves itself in the arguments it parses (``_parser``: the deepest one wins).
+
+    ``main`` reports an unknown option with the usage of the (sub)command
+    that was given it, ``par4 study run`` rather than ``par4``.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.set_defaults(_parser=self)
 
 
 # ---- report, plot, render --video ------------------------------------------
@@ -615,6 +626,10 @@ def _video_source(args):
     """(the saved run of ``--run`` or None, (width, height)) of the video, checked; None without ``--video``."""
     if not args.video:
         return None
+    if args.fps < 1:
+        raise CLIError(f"--fps {args.fps}: expected a whole number of frames per second >= 1")
+    if not (math.isfinite(args.speed) and args.speed > 0):
+        raise CLIError(f"--speed {args.speed}: expected simulated seconds per video second > 0")
     w, h = parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480)
     if w < 16 or h < 16:
         raise CLIError(f"--size {args.size!r}: expected a width and a height of at least 16 pixels, e.g. 640,480")
@@ -693,8 +708,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser = build_parser()
         args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
         if extra:  # the subcommand's usage, not the top level's, says what it accepts
-            sp = args._commands.get(getattr(args, "command", None), parser)
-            sp.error(f"unrecognized arguments: {' '.join(extra)}")
+            getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
         return int(args.func(args) or 0)
     except KeyboardInterrupt as exc:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback
@@ -722,7 +736,7 @@ class _ReaderGone:
     """
 
     def __init__(self, stream):
-        self._stream, self.gone = stream, False
+        self._stream, self.gone, self._saved = stream, False, None
 
     @classmethod
     def install(cls) -> _ReaderGone:
@@ -732,16 +746,32 @@ class _ReaderGone:
         return guard
 
     def remove(self) -> None:
+        """Put ``sys.stdout`` back, and its descriptor where it pointed (a caller of :func:`main` in-process)."""
+        import os
+
         if sys.stdout is self:
             sys.stdout = self._stream
+        if self._saved is not None:
+            try:
+                self._stream.flush()  # what was buffered goes to the null device, not to the restored reader
+            except (OSError, ValueError):
+                pass
+            try:
+                os.dup2(self._saved, self._stream.fileno())
+                os.close(self._saved)
+            except (OSError, ValueError, AttributeError):
+                pass
+            self._saved = None
 
     def _lost(self) -> None:
         import os
 
         self.gone = True
         try:
+            fileno = self._stream.fileno()
+            self._saved = os.dup(fileno)
             fd = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(fd, self._stream.fileno())
+            os.dup2(fd, fileno)
             os.close(fd)
         except (OSError, ValueError, AttributeError):  # no descriptor (a captured stream): nothing to redirect
             pass

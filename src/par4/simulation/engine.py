@@ -248,7 +248,7 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
-    check_law(ctrl)  # a user's law: an index past its gains is refused here, not read compiled
+    check_law(ctrl, X0, V0, ref[0])  # a user's law: an index past its gains is refused here, not read compiled
     law, potential = type(ctrl).laws()
     return Prepared(
         scenario,

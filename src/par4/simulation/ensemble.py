@@ -39,7 +39,7 @@ import numpy as np
 from numba.core.errors import NumbaError
 
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
-from par4.simulation.kernels import ensemble_for, lockstep_for
+from par4.simulation.kernels import ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
 
@@ -293,8 +293,11 @@ def run_ensemble(
             results = run_group(
                 [p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk, kernel=kernel
             )
-        except NumbaError:  # a law or hook that allocates arrays (or does not compile): one run at a time
-            results = [_single(p.scenario, keep_series) for _, p in members]
+        except NumbaError:  # a user's law or hook that allocates arrays (or does not compile): one run at a time
+            p0 = members[0][1]
+            if not user_functions(p0.law, p0.potential, *p0.kind.hooks.values()):
+                raise  # par4's own kernel: a bug to see, not a slow path to hide
+            results = [_single_or_error(p.scenario, keep_series) for _, p in members]
         for (i, _), r in zip(members, results):
             out[i] = r
     return out
@@ -327,3 +330,11 @@ def run_together(scenarios: list) -> list:
 def _single(sc: Scenario, keep_series: bool) -> RunOutput:
     r = run_arrays(sc)
     return r if keep_series else RunOutput(None, r.samples, r.status, r.message, r.metrics, r.extras)
+
+
+def _single_or_error(sc: Scenario, keep_series: bool):
+    """:func:`_single`, or the exception that refused the run (an entry, as for a refused sample)."""
+    try:
+        return _single(sc, keep_series)
+    except Exception as exc:  # noqa: BLE001 - a refused sample is an entry, never a lost one
+        return exc

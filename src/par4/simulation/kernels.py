@@ -40,7 +40,7 @@ from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "check_law", "MODES"]
+__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "check_law", "user_functions", "MODES"]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -331,7 +331,7 @@ LAW_CALL = (
 )
 
 
-def _users(*fns) -> list:
+def user_functions(*fns) -> list:
     """The functions among ``fns`` that are not par4's own (a user's law or potential)."""
     out = []
     for f in fns:
@@ -357,48 +357,51 @@ def compile_error_words(exc: Exception, fns) -> str:
 _checked_laws: set = set()
 
 
-def check_law(ctrl) -> None:
-    """A user's law (and potential) called once in plain Python on a test state, before it runs compiled.
+def check_law(ctrl, X0, V0, ref_row) -> None:
+    """A user's law (and potential) called once in plain Python at the run's first sample, before it runs compiled.
 
     Compiled code does not check indices: a law that reads a gain row its
     controller does not have (``g[5, i]`` with two gain fields) reads
     whatever memory follows, and the run goes wrong without a word.  Plain
-    Python raises ``IndexError`` there, and ``TypeError`` for a call that
-    does not fit; either is refused here with the controller's name, the
-    shape of ``g`` and how par4 calls a law.  Other exceptions are left to
-    the run (a division by zero at this made-up state means nothing).  par4's
-    own laws are not called; a class is checked once per gains shape.  The
-    law runs as ``--engine reference`` runs it (:func:`interpreted`: the
-    numba functions it calls interpreted too, none compiled for this).
+    Python raises ``IndexError`` there, which is refused here with the
+    controller's name, the shape of ``g`` and how par4 calls a law.  The law
+    sees the run's start ``X0``, ``V0`` and the reference's first row
+    ``ref_row`` (X_d, X_d', X_d'': 9 numbers), with M the identity and C
+    zero (their values index nothing).  Any other exception is left to the
+    compiled run, which may differ from Python where numba does (an
+    ``@overload``, say) and says so itself.  The law runs as ``--engine
+    reference`` runs it (:func:`interpreted`: the numba functions it calls
+    interpreted too, none compiled for this).  par4's own laws are not
+    called; a class is checked once per gains shape.
 
     Raises
     ------
     ConfigError
-        If the law or the potential raises IndexError or TypeError.
+        If the law or the potential raises IndexError.
     """
     cls = type(ctrl)
     law, pot = cls.laws()
-    fns = _users(law, pot)
+    fns = user_functions(law, pot)
     g = ctrl.packed_gains()
     key = (cls, g.shape)
     if not fns or key in _checked_laws:
         return
-    X, Xr = np.array([0.0, 0.0, -0.5]), np.array([1e-3, 1e-3, -0.5])
-    z = np.zeros(3)
+    X, V = np.array(X0, dtype=float), np.array(V0, dtype=float)
+    r = np.asarray(ref_row, dtype=float)
+    Xr, Vr, Ar = r[0:3].copy(), r[3:6].copy(), r[6:9].copy()
     with np.errstate(all="ignore"):
         for f in fns:
             try:
                 run = interpreted(f)
                 if f is getattr(law, "py_func", law):
-                    state = (X.copy(), z.copy(), Xr.copy(), z.copy(), z.copy(), np.eye(3), np.zeros((3, 3)))
-                    run(0.0, *state, g.copy(), np.zeros(3))
+                    run(0.0, X.copy(), V.copy(), Xr, Vr, Ar, np.eye(3), np.zeros((3, 3)), g.copy(), np.zeros(3))
                 else:
-                    run(Xr - X, z.copy(), g.copy())
-            except (IndexError, TypeError) as exc:
+                    run(Xr - X, Vr - V, g.copy())
+            except IndexError as exc:
                 rows = ", ".join(fl.name for fl in fields(ctrl.gains))
                 raise ConfigError(
                     f"controller {cls.key()}: {f.__module__}.{f.__qualname__} failed when par4 called it in Python "
-                    f"on a test state ({type(exc).__name__}: {exc}); g has {g.shape[0]} rows (the gain fields "
+                    f"at the run's start ({type(exc).__name__}: {exc}); g has {g.shape[0]} rows (the gain fields "
                     f"{rows}, then any derived rows) and 3 columns (x, y, z); par4 calls "
                     "law(t, X, V, Xr, Vr, Ar, M, C, g, F) and potential(e, ed, g)"
                 ) from None
@@ -419,7 +422,7 @@ class _NamedCompileErrors:
     """
 
     def __init__(self, run, law, potential):
-        self.run, self.users = run, _users(law, potential)
+        self.run, self.users = run, user_functions(law, potential)
 
     def __call__(self, *args):
         if not self.users:

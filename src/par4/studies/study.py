@@ -6,6 +6,7 @@ both build on the runner, so neither imports the other.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -86,7 +87,8 @@ def run_study(
     try:
         return _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
     except (ConfigError, OSError):
-        store.discard()  # refused before any run (a bad --workers, an unreachable --scheduler): no study left
+        with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
+            store.discard()  # refused before any run (a bad --workers, an unreachable --scheduler): no study left
         raise
 
 
