@@ -355,6 +355,7 @@ def compile_error_words(exc: Exception, fns) -> str:
 
 
 _checked_laws: set = set()
+_par4_laws: set = set()  # controller classes whose law and potential are par4's
 
 
 def check_law(ctrl, X0, V0, ref_row) -> None:
@@ -380,11 +381,16 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
         If the law or the potential raises IndexError.
     """
     cls = type(ctrl)
+    if cls in _par4_laws:  # par4's own (the common case, once per run of a study's samples): nothing to call
+        return
     law, pot = cls.laws()
     fns = user_functions(law, pot)
+    if not fns:
+        _par4_laws.add(cls)
+        return
     g = ctrl.packed_gains()
     key = (cls, g.shape)
-    if not fns or key in _checked_laws:
+    if key in _checked_laws:
         return
     X, V = np.array(X0, dtype=float), np.array(V0, dtype=float)
     r = np.asarray(ref_row, dtype=float)
