@@ -645,12 +645,13 @@ def _video_source(args):
     return res, (int(w), int(h))
 
 
-def _render_video(args, robot, source=None) -> None:
-    if not args.video:
+def _render_video(args, robot, source) -> None:
+    """The video of ``--video`` from :func:`_video_source`'s checked (run, size); nothing without one."""
+    if source is None:
         return
     from par4.viz.video import write_video
 
-    res, (w, h) = source if source is not None else _video_source(args)
+    res, (w, h) = source
     if res is None:
         from par4.control import make_controller
         from par4.simulation import simulate

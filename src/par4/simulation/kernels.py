@@ -316,8 +316,9 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
     if jit_all:
         run = _WithFallback(run, lambda: make(True, "_nrt")[0])
     run = _HoldChecked(run, continuous)
-    if mode != "interpreted":
-        run = _NamedCompileErrors(run, law, potential)
+    users = user_functions(law, potential)
+    if mode != "interpreted" and users:  # numba's refusal of a user's law in one line (par4's own: as raised)
+        run = _NamedCompileErrors(run, users)
     _loops[key] = run
     _globals[key] = g
     return run
@@ -416,7 +417,22 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
     _checked_laws.add(key)
 
 
-class _NamedCompileErrors:
+class _Delegating:
+    """A wrapper of a kernel that passes every other attribute (numba's stats, signatures, ...) to the one it wraps.
+
+    ``_inner`` names the attribute that holds the wrapped kernel.
+    """
+
+    _inner = "run"
+
+    def __getattr__(self, name):
+        d = self.__dict__
+        if self._inner not in d:  # not built yet (copy, pickle): no attribute to pass on
+            raise AttributeError(name)
+        return getattr(d[self._inner], name)
+
+
+class _NamedCompileErrors(_Delegating):
     """A single-run kernel whose compile error, where a user's law or potential is in it, names them (``ConfigError``).
 
     The ensemble kernels raise numba's errors as they are: a group whose
@@ -427,25 +443,17 @@ class _NamedCompileErrors:
     error in a kernel of par4's own laws is par4's bug and is raised as it is.
     """
 
-    def __init__(self, run, law, potential):
-        self.run, self.users = run, user_functions(law, potential)
+    def __init__(self, run, users):
+        self.run, self.users = run, users
 
     def __call__(self, *args):
-        if not self.users:
-            return self.run(*args)
         try:
             return self.run(*args)
         except NumbaError as exc:
             raise ConfigError(compile_error_words(exc, self.users)) from None
 
-    def __getattr__(self, name):
-        d = self.__dict__
-        if "run" not in d:
-            raise AttributeError(name)
-        return getattr(d["run"], name)
 
-
-class _HoldChecked:
+class _HoldChecked(_Delegating):
     """A single-run kernel built for held or continuous control (``loop_for``'s ``continuous``): refuses the other.
 
     The model plant's RK4 stages compute the terms the kernel was built for
@@ -461,11 +469,8 @@ class _HoldChecked:
             raise ValueError(f"hold = {hold}: this kernel was built for {kind}; build it with loop_for(continuous=...)")
         return self.run(plant, geo, consts, g, sat, dt, n, hold, *rest)
 
-    def __getattr__(self, name):
-        return getattr(self.run, name)
 
-
-class _Entry:
+class _Entry(_Delegating):
     """:func:`~par4.simulation.loop.closed_loop` of a single run: its work buffers allocated by NumPy.
 
     ``loop_body`` is then the whole kernel of a run; ``closed_loop``, which
@@ -475,19 +480,14 @@ class _Entry:
     same arrays either way (C-contiguous float64), so are the results.
     """
 
+    _inner = "body"
+
     def __init__(self, body):
         self.body = body
 
     def __call__(self, plant, geo, consts, g, sat, dt, n, hold, delay, ref, *rest):
         work = _loop_module.work_buffers(geo.shape[0], delay)
         return self.body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, *rest)
-
-    def __getattr__(self, name):
-        # the numba dispatcher's attributes (stats, signatures, ...)
-        d = self.__dict__
-        if "body" not in d:
-            raise AttributeError(name)
-        return getattr(d["body"], name)
 
 
 class _WithFallback:
