@@ -322,3 +322,45 @@ def test_compare_out_is_one_atomic_directory(tmp_path, capsys):
     assert main(argv) == 2 and "not empty" in capsys.readouterr().err
     assert main([*argv, "--overwrite"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cmp"]
+
+
+def test_outputs_that_cannot_be_written_are_refused_before_the_run(tmp_path, capsys, monkeypatch):
+    import par4.simulation
+
+    def no_run(*a, **k):
+        raise AssertionError("the run started before its outputs were checked")
+
+    monkeypatch.setattr(par4.simulation, "simulate", no_run)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("kept")
+    cases = [
+        (["simulate", "--out", str(tmp_path / "full")], "not empty; give --overwrite"),
+        (["simulate", "--report", str(tmp_path)], "expected a name ending in .html"),
+        (["simulate", "--report", str(tmp_path / "r.txt")], "expected a name ending in .html"),
+        (["compare", "--report", str(tmp_path / "r.txt")], "expected a name ending in .html"),
+        (["batch", "--grid", "controller=apd", "--report", str(tmp_path / "r.txt")], "expected a name ending in .html"),
+    ]
+    (tmp_path / "d.html").mkdir()
+    cases.append((["simulate", "--report", str(tmp_path / "d.html")], "is a directory"))
+    for argv, words in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err, err
+    assert (tmp_path / "full" / "x").read_text() == "kept"
+
+
+def test_outputs_get_the_permissions_of_the_umask(tmp_path, capsys):
+    # tempfile makes 0600 files and 0700 directories; an output renamed into place must not keep them
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    os.umask(old)
+    out, page = tmp_path / "run", tmp_path / "r.html"
+    assert main(["simulate", "--controller", "apd", "--duration", "0.01", "--out", str(out),
+                 "--report", str(page)]) == 0
+    expect_dir, expect_file = 0o777 & ~old, 0o666 & ~old
+    assert stat.S_IMODE(out.stat().st_mode) == expect_dir
+    assert stat.S_IMODE(page.stat().st_mode) == expect_file
+    for f in out.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == expect_file, f

@@ -174,6 +174,7 @@ def _simulate(args) -> int:
     from par4.simulation import simulate
 
     sc, _ = _scenario(args, args.controller)
+    _check_outputs(args)
     res = simulate(sc)
     summ = res.summary()
     if args.out:
@@ -209,6 +210,7 @@ def _compare(args) -> int:
         names, where = cfg["controllers"], "compare.controllers"
     else:
         names = list(CONTROLLERS)
+    _check_report(args)
     keys = [resolve_controller(n, where=where).key() for n in names]
     twice = sorted({n for n, k in zip(names, keys) if keys.count(k) > 1})
     if twice:
@@ -279,6 +281,7 @@ def _batch(args) -> int:
     if "controller" not in axes and args.controller_name:
         base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
     items = grid(base, axes)
+    _check_report(args)
     if args.resume and not args.out:
         raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
     if args.workers is not None and args.workers < 1:
@@ -593,6 +596,22 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ---- report, plot, render --video ------------------------------------------
+
+
+def _check_outputs(args) -> None:
+    """Refuse an --out or --report that could not be written, before the run rather than after it."""
+    from par4.io import check_output_dir
+
+    if getattr(args, "out", None):
+        check_output_dir(args.out, overwrite=args.overwrite)
+    _check_report(args)
+
+
+def _check_report(args) -> None:
+    if getattr(args, "report", None):
+        from par4.report.html import check_report_path
+
+        check_report_path(args.report)
 
 
 def _write_report(args, source, quiet=False):

@@ -37,6 +37,7 @@ __all__ = [
     "OutputError",
     "atomic_directory",
     "write_atomic",
+    "temporary_sibling",
     "output_lock",
     "check_output_dir",
     "dumps",
@@ -72,11 +73,31 @@ def dumps(obj: Any, **kw) -> str:
     return json.dumps(sanitize(obj), allow_nan=False, **kw)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+#: The process's umask when par4 was imported: the permissions a file or directory made by open() or
+#: mkdir() would get.  tempfile makes its files 0600 and its directories 0700, which an output must not keep.
+_UMASK = _umask()
+
+
+def temporary_sibling(path: str | Path) -> Path:
+    """A new empty directory next to ``path`` (``.NAME.tmp-XXXX``), with the permissions mkdir would give it."""
+    path = Path(path)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    os.chmod(tmp, 0o777 & ~_UMASK)
+    return tmp
+
+
 def write_atomic(path: str | Path, text: str | bytes) -> Path:
     """Write a file through a temporary sibling and ``os.replace``: readers see the old or the new file."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would make it, not tempfile's 0600
         with os.fdopen(fd, "wb") as fh:
             fh.write(text.encode() if isinstance(text, str) else text)
             fh.flush()
@@ -196,7 +217,7 @@ def atomic_directory(
     ctx = output_lock(path, what) if lock else contextlib.nullcontext()
     with ctx:
         check_output_dir(path, overwrite=overwrite, what=what)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        tmp = temporary_sibling(path)
         try:
             yield tmp
             install_directory(tmp, path)

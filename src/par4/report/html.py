@@ -15,9 +15,10 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
+from par4.io import write_atomic
 from par4.report import animation, figures
 
-__all__ = ["build_report", "write_report", "load_source"]
+__all__ = ["build_report", "write_report", "check_report_path", "load_source"]
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa}
@@ -274,10 +275,18 @@ def write_report(
     source, path: str | Path, *, title: str | None = None, notes: list[tuple[str, str]] | None = None, robot=None
 ) -> Path:
     """Write :func:`build_report`'s page to ``path`` (``.html``); returns the path."""
+    p = check_report_path(path)
+    text = build_report(source, title=title, notes=notes, robot=robot)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(p, text)  # a reader never sees half a page; an interrupted write leaves the old one
+    return p
+
+
+def check_report_path(path: str | Path) -> Path:
+    """The report's path, refused before anything runs if it cannot be a report file (returns it as a Path)."""
     p = Path(path)
     if p.suffix.lower() not in (".html", ".htm"):
         raise ValueError(f"report file {str(p)!r}: expected a name ending in .html")
-    text = build_report(source, title=title, notes=notes, robot=robot)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(text, encoding="utf-8")
+    if p.is_dir():
+        raise ValueError(f"report file {str(p)!r}: is a directory; expected a file name ending in .html")
     return p

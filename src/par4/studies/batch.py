@@ -23,7 +23,6 @@ import multiprocessing as mp
 import os
 import shutil
 import signal
-import tempfile
 import traceback
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,6 +42,7 @@ from par4.io import (
     dumps,
     install_directory,
     output_lock,
+    temporary_sibling,
     write_atomic,
 )
 from par4.model.robot import Robot
@@ -368,7 +368,7 @@ class _BatchDir:
         check_output_dir(out, overwrite=self.overwrite)
         from par4.simulation.configfile import config_toml
 
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+        tmp = temporary_sibling(out)
         try:
             (tmp / "fingerprint.json").write_text(self.fp)
             (tmp / _ROWS).write_text("")
