@@ -284,8 +284,15 @@ def new_outputs(N: int, m: int) -> dict:
     }
 
 
-def finish(p: Prepared, plant, out: dict | None, samples: int, code: int, metrics, info) -> RunOutput:
-    """The status, the words of a stop and the trimmed series of a run the loop returned."""
+def finish(
+    p: Prepared, plant, out: dict | None, samples: int, code: int, metrics, info, completed: str | None = None
+) -> RunOutput:
+    """The status, the words of a stop and the trimmed series of a run the loop returned.
+
+    ``completed``: the words of a completed run when the caller has them
+    (an ensemble's group, whose samples share the plant, dt and the steps,
+    asks its plant once); by default the plant's ``completed(scenario)``.
+    """
     scenario, kind, ref, s = p.scenario, p.kind, p.ref, p.scenario.settings
     samples, code = int(samples), int(code)
     if out is not None:
@@ -294,7 +301,7 @@ def finish(p: Prepared, plant, out: dict | None, samples: int, code: int, metric
         out["V_ref"] = ref[0 : 2 * samples : 2, 3:6].copy()
         out["A_ref"] = ref[0 : 2 * samples : 2, 6:9].copy()
     if code == 0:
-        status, message = "completed", kind.completed(scenario)
+        status, message = "completed", (kind.completed(scenario) if completed is None else completed)
     else:
         if code >= 4:
             status, message = kind.status(plant, code), kind.stop_message(plant, code)

@@ -133,14 +133,16 @@ def run_group(
         seen[key] = len(refs)
         ref_index[b] = len(refs)
         refs.append(p.ref)
-    geo = np.ascontiguousarray(np.stack([p.geo for p in prepared]))
-    consts = np.ascontiguousarray(np.stack([p.consts for p in prepared]))
-    g = np.ascontiguousarray(np.stack([np.asarray(p.gains, dtype=float) for p in prepared]))
+    # np.array of a list of equal-shaped arrays: what np.stack gives, in half the time (a group's samples share
+    # the arm count and the gains' shape, ensemble_key)
+    geo = _packed([p.geo for p in prepared])
+    consts = _packed([p.consts for p in prepared])
+    g = _packed([p.gains for p in prepared])
     sat = np.array([p.sat for p in prepared], dtype=np.int64)
     hold = np.array([p.hold for p in prepared], dtype=np.int64)
     delay = np.array([p.delay for p in prepared], dtype=np.int64)
-    X0 = np.ascontiguousarray(np.stack([p.X0 for p in prepared]), dtype=float)
-    V0 = np.ascontiguousarray(np.stack([p.V0 for p in prepared]), dtype=float)
+    X0 = _packed([p.X0 for p in prepared])
+    V0 = _packed([p.V0 for p in prepared])
     if kernel not in KERNELS:
         raise ValueError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
     if len({int(h) == 0 for h in hold}) > 1:  # ensemble_key groups by the hold
@@ -206,11 +208,23 @@ def run_group(
         )
     finally:
         numba.set_num_threads(before)
+    done = _completed_words(prepared)
     out = []
-    for b, p in enumerate(prepared):
+    for b, (p, ns, code) in enumerate(zip(prepared, samples.tolist(), codes.tolist())):
         arrays = {k: v[b] for k, v in ser.items()} if keep_series else None
-        out.append(finish(p, None, arrays, samples[b], codes[b], metrics[b], info[b]))
+        out.append(finish(p, None, arrays, ns, code, metrics[b], info[b], done))
     return out
+
+
+def _packed(arrays: list) -> np.ndarray:
+    """The samples' arrays of one shape, one row each: float64, C-contiguous (as ``np.stack`` would give them)."""
+    return np.array(arrays, dtype=float)  # arrays of different shapes: NumPy's ValueError, as np.stack raised
+
+
+def _completed_words(prepared: list) -> str:
+    """The words of a completed sample of the group: its samples share the plant, dt and the steps (ensemble_key)."""
+    p0 = prepared[0]
+    return p0.kind.completed(p0.scenario)
 
 
 def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, nt, chunk) -> list[RunOutput]:
@@ -242,7 +256,12 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
                 f.result()
         finally:  # on Ctrl-C the chunks running finish, the others never start
             pool.shutdown(wait=True, cancel_futures=True)
-    return [finish(p, None, None, samples[b], codes[b], metrics[b], info[b]) for b, p in enumerate(prepared)]
+    done = _completed_words(prepared)
+    rows = list(metrics)  # one view a sample, made at once
+    return [
+        finish(p, None, None, ns, code, rows[b], info[b], done)
+        for b, (p, ns, code) in enumerate(zip(prepared, samples.tolist(), codes.tolist()))
+    ]
 
 
 def run_ensemble(
