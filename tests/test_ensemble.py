@@ -309,8 +309,11 @@ def test_lane_terms_equal_the_single_runs_terms_and_checks_on_any_state():
         acc, scode, sarm, sval = np.empty((3, L)), np.zeros(L, dtype=np.int64), np.empty(L), np.empty(L)
         with unrolling():  # as the kernel compiles them (vectorised)
             lane_terms(geo, cs, X, V, J, M, C, code, arm, val, (0,) * m, L)
-            lane_stage(geo, cs, X, V, tau, acc, scode, sarm, sval, (0,) * m, L)
+            zero, Xs, Vs = np.zeros((3, L)), np.empty((3, L)), np.empty((3, L))
+            lane_stage(geo, cs, X, V, 0.5, zero, zero, Xs, Vs, acc, tau, scode, sarm, sval, (0,) * m, L)
         np.testing.assert_array_equal(scode, code)
+        np.testing.assert_array_equal(Xs, X)  # the stage's state: X + h 0 (NaN stays NaN)
+        np.testing.assert_array_equal(Vs, V)
         codes, speed_stops = set(), 0
         for b in range(L):
             q, qd, jdv, Jb, Jdb = np.empty((2, m)), np.empty(m), np.empty(m), np.empty((m, 3)), np.empty((m, 3))

@@ -215,18 +215,27 @@ def lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L):
 
 
 @njit(**LANE_OPTIONS)
-def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
-    """One RK4 stage under a held command for L samples: the checks of :func:`lane_terms` and X'' (eq 14).
+def lane_stage(geo, cs, X, V, h, kx_prev, kv_prev, Xs, kx, kv, tau, code, arm, val, arms, L):
+    """One RK4 stage under a held command for L samples: its state, the checks of :func:`lane_terms`, X'' (eq 14).
 
-    The model terms and X'' = M^-1 J_m^T (tau - I_tot J_m' X') of each
-    sample in one pass over the samples, every term in registers (nothing
-    of J_m or M is stored, J_m' and C are never formed): the single run's
-    operations in its order (the values of
-    :func:`par4.model.terms.checked_model_terms` then
-    :func:`~par4.model.terms.held_acceleration`).
+    The stage's state is (X + h kx_prev, V + h kv_prev); the model terms and
+    X'' = M^-1 J_m^T (tau - I_tot J_m' X') of each sample in one pass over
+    the samples, every term in registers (nothing of J_m or M is stored, J_m'
+    and C are never formed): the single run's operations in its order (its
+    RK4 stage, then the values of :func:`par4.model.terms.checked_model_terms`
+    and :func:`~par4.model.terms.held_acceleration`).  Writes the stage's
+    position to ``Xs`` (a stop's pose), its velocity to ``kx`` and its X''
+    to ``kv`` (the stage's slopes: one pass where three were).
     """
     for b in range(L):
-        x, y, z, vx, vy, vz = X[0, b], X[1, b], X[2, b], V[0, b], V[1, b], V[2, b]
+        x = X[0, b] + h * kx_prev[0, b]
+        y = X[1, b] + h * kx_prev[1, b]
+        z = X[2, b] + h * kx_prev[2, b]
+        vx = V[0, b] + h * kv_prev[0, b]
+        vy = V[1, b] + h * kv_prev[1, b]
+        vz = V[2, b] + h * kv_prev[2, b]
+        Xs[0, b], Xs[1, b], Xs[2, b] = x, y, z
+        kx[0, b], kx[1, b], kx[2, b] = vx, vy, vz
         cd, ar, vl = state_check(x, y, z, vx, vy, vz)
         wv, wi = math.inf, 0.0
         g = GRAM_ZERO
@@ -242,7 +251,7 @@ def lane_stage(geo, cs, X, V, tau, acc, code, arm, val, arms, L):
             f2 += j2 * ti
         code[b], arm[b], val[b] = sample_checks(cd, ar, vl, wv, wi, vx, vy, vz, cs[7, b])
         e = mass_entries(g, I_tot, cs[5, b])
-        acc[0, b], acc[1, b], acc[2, b] = cofactor_solve(
+        kv[0, b], kv[1, b], kv[2, b] = cofactor_solve(
             e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], f0, f1, f2
         )
 
@@ -262,7 +271,7 @@ def compile_lanes(m: int) -> None:
     geo, cs, J, M = np.zeros((m, 6, 0)), np.zeros((12, 0)), np.zeros((m, 3, 0)), np.zeros((3, 3, 0))
     code, arm, tau = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((m, 0))
     lane_terms(geo, cs, X, X, J, M, M, code, arm, arm, (0,) * m, 0)
-    lane_stage(geo, cs, X, X, tau, X, code, arm, arm, (0,) * m, 0)
+    lane_stage(geo, cs, X, X, 0.0, X, X, X, X, X, tau, code, arm, arm, (0,) * m, 0)
     lane_pinv(J, X, tau, (0,) * m, 0)
 
 
@@ -456,23 +465,23 @@ def lockstep_body(
                 kv[0, r, b] = acc[r, b]
         for s in range(1, 4):
             h = 0.5 * dt if s < 3 else dt
-            for r in range(3):
-                for b in range(L):
-                    Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
-                    Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
             if hold == 0:  # continuous control: the law at every stage
+                for r in range(3):
+                    for b in range(L):
+                        Xs[r, b] = X[r, b] + h * kx[s - 1, r, b]
+                        Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
                 lane_terms(geo, cs, Xs, Vs, J, M, C, code, arm, val, arms, L)
                 stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
                 srow = row + (1 if s < 3 else 2)
                 lane_command(cs, g, sat, t + h, Xs, Vs, refs, ri, srow, J, M, C, F, tau_cmd, tau, peak, arms, L)
                 lane_accel(J, M, C, Vs, tau, rhs, acc, L)
-            else:  # the command held: terms and X'' in one pass, nothing stored
-                lane_stage(geo, cs, Xs, Vs, tau, acc, code, arm, val, arms, L)
+                for r in range(3):
+                    for b in range(L):
+                        kx[s, r, b] = Vs[r, b]
+                        kv[s, r, b] = acc[r, b]
+            else:  # the command held: the stage's state, terms, X'' and slopes in one pass, nothing else stored
+                lane_stage(geo, cs, X, V, h, kx[s - 1], kv[s - 1], Xs, kx[s], kv[s], tau, code, arm, val, arms, L)
                 stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
-            for r in range(3):
-                for b in range(L):
-                    kx[s, r, b] = Vs[r, b]
-                    kv[s, r, b] = acc[r, b]
         for r in range(3):
             for b in range(L):
                 xn = X[r, b] + dt / 6 * (kx[0, r, b] + 2 * kx[1, r, b] + 2 * kx[2, r, b] + kx[3, r, b])
