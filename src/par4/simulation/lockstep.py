@@ -251,9 +251,7 @@ def lane_stage(geo, cs, X, V, h, kx_prev, kv_prev, Xs, kx, kv, tau, code, arm, v
             f2 += j2 * ti
         code[b], arm[b], val[b] = sample_checks(cd, ar, vl, wv, wi, vx, vy, vz, cs[7, b])
         e = mass_entries(g, I_tot, cs[5, b])
-        kv[0, b], kv[1, b], kv[2, b] = cofactor_solve(
-            e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], f0, f1, f2
-        )
+        kv[0, b], kv[1, b], kv[2, b] = cofactor_solve(e[0], e[1], e[2], e[1], e[3], e[4], e[2], e[4], e[5], f0, f1, f2)
 
 
 def compile_lanes(m: int) -> None:
