@@ -353,6 +353,13 @@ def stop_lanes(live, code, arm, val, kept, t, X, samples, codes, info, L):
     A speed stop (arm -1) holds the squared speed (:func:`sample_checks`): its value is the square root.
     """
     running = 0
+    hits = 0
+    for b in range(L):  # branch-free, so it vectorises: most calls stop no sample and end here
+        hits += (live[b] != 0) & (code[b] != 0)
+        running += live[b]
+    if hits == 0:
+        return running
+    running = 0
     for b in range(L):
         if live[b] != 0 and code[b] != 0:
             live[b] = 0
