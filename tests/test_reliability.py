@@ -364,3 +364,27 @@ def test_outputs_get_the_permissions_of_the_umask(tmp_path, capsys):
     assert stat.S_IMODE(page.stat().st_mode) == expect_file
     for f in out.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == expect_file, f
+
+
+def test_every_json_output_is_strict(tmp_path, capsys):
+    # an infeasible cycle has no period: null, not Infinity (json.loads would accept Infinity: parse strictly)
+    def strict(text):
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+
+    assert main(["cycle", "--payload", "200", "--gravity", "9.81", "--samples", "200", "--json"]) == 0
+    r = strict(capsys.readouterr().out)
+    assert r["feasible"] is False and r["period"] is None
+    assert main(["workspace", "--grid", "5", "--out", str(tmp_path / "w"), "--json"]) == 0
+    strict(capsys.readouterr().out)
+    strict((tmp_path / "w" / "workspace.json").read_text())
+
+
+def test_workspace_out_is_complete_or_refused(tmp_path, capsys):
+    out = tmp_path / "w"
+    assert main(["workspace", "--grid", "5", "--out", str(out)]) == 0
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert main(["workspace", "--grid", "5", "--out", str(out)]) == 2
+    assert "not empty; give --overwrite" in capsys.readouterr().err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert main(["workspace", "--grid", "5", "--out", str(out), "--overwrite"]) == 0
+    assert sorted(before) == sorted(p.name for p in out.iterdir())

@@ -293,3 +293,8 @@ def test_reproduce_report_wiring(tmp_path, monkeypatch, capsys):
     names = [r["name"] for r in _anim(text)["runs"]]
     assert names == ["apd", "anpd", "nanpd", "apd (5 mm off)", "anpd (5 mm off)", "nanpd (5 mm off)"]
     assert "Table 3" in text  # report.md is in the page
+    # a report inside --out (the docs' example): written into the directory built whole, not lost when it is
+    # renamed into place
+    inside = tmp_path / "r2" / "report.html"
+    assert main(["reproduce", "--out", str(tmp_path / "r2"), "--quiet", "--report", str(inside)]) == 0
+    assert "Table 3" in inside.read_text() and (tmp_path / "r2" / "report.md").exists()

@@ -385,6 +385,7 @@ def _reproduce(args) -> int:
 
     if args.samples < 0:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
+    _check_report(args)
     from par4.studies.cli import entry_process
 
     try:
@@ -395,7 +396,7 @@ def _reproduce(args) -> int:
                 study=args.study,
                 samples=args.samples,
                 verbose=not args.quiet,
-                report=args.report,
+                report=_within(args.report, args.out, tmp),
                 fork_workers=entry_process(),
             )
     except KeyboardInterrupt:
@@ -405,6 +406,17 @@ def _reproduce(args) -> int:
         ) from None
     print(f"wrote {args.out}/report.md" + (f" and {args.report}" if args.report else ""))
     return 0
+
+
+def _within(path, out, tmp):
+    """``path``, or where it lies in ``tmp`` when it is inside ``out``: ``out`` is built in ``tmp`` and then
+    renamed into place whole, which would remove a file written into ``out`` meanwhile."""
+    from pathlib import Path
+
+    if path is None:
+        return None
+    p, o = Path(path).resolve(), Path(out).resolve()
+    return Path(tmp) / p.relative_to(o) if p.is_relative_to(o) else path
 
 
 def _add_run_options(sp, *, many=False):

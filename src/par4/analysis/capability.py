@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from par4.errors import ConfigError
+from par4.io import dumps
 
 __all__ = [
     "ForcePolytope",
@@ -327,7 +328,6 @@ def save_workspace(maps: dict, out, title: str = "") -> dict:
 
     Returns the summary.
     """
-    import json
 
     import matplotlib
 
@@ -338,7 +338,7 @@ def save_workspace(maps: dict, out, title: str = "") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "workspace.npz", **{k: np.asarray(v) for k, v in maps.items()})  # type: ignore[arg-type]
     summ = _summary(maps)
-    (out / "workspace.json").write_text(json.dumps(summ, indent=2))
+    (out / "workspace.json").write_text(dumps(summ, indent=2))
     panels = [
         ("isotropic_force", "isotropic force, null space [N]"),
         ("isotropic_force_pinv", "isotropic force, pinv only [N]"),

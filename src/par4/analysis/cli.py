@@ -7,10 +7,11 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
+
+from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
 
 __all__ = ["add_commands"]
 
@@ -34,11 +35,14 @@ def _workspace(args) -> int:
     from par4.analysis.capability import save_workspace, workspace_map
 
     arms = resolve_robot(args.robot)
+    check_output_dir(args.out, overwrite=args.overwrite)  # before the maps are computed
     maps = workspace_map(arms, z=args.z, extent=args.extent, n=args.grid, directions=args.directions)
-    summ = save_workspace(maps, args.out, title=f"{arms.name} ({arms.n_motors} motors, tau_max {arms.tau_max:g} N m)")
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:  # complete or absent
+        title = f"{arms.name} ({arms.n_motors} motors, tau_max {arms.tau_max:g} N m)"
+        summ = save_workspace(maps, tmp, title=title)
     summ.update(robot=arms.name, n_motors=arms.n_motors, out=str(args.out))
     if args.json:
-        print(json.dumps(summ))
+        print(dumps(summ))
         return 0
     print(f"{arms.name}: {arms.n_motors} motors, plane z = {args.z:g} m, statistics within r <= 0.3 m")
     print(f"{'quantity':<24} {'min':>10} {'mean':>10} {'max':>10}")
@@ -69,7 +73,7 @@ def _capability(args) -> int:
     out["direction_gain"] = direction_gain(arms.motor_jacobian(X), arms.tau_max, args.directions)
     out["robot"] = arms.name
     if args.json:
-        print(json.dumps(out))
+        print(dumps(out))
         return 0
     print(f"{arms.name} at X = {X.tolist()} m ({out['n_motors']} motors, tau_max {out['tau_max']:g} N m)")
     print(f"isotropic force          {out['isotropic_force']:10.4g} N  (pinv only {out['isotropic_force_pinv']:.4g} N)")
@@ -109,10 +113,9 @@ def _cycle(args) -> int:
         from par4.analysis.cycle import scenario_at_period
 
         sc = scenario_at_period(arms, traj, res[names[0]])
-        with open(args.write_scenario, "wb") as fh:
-            tomli_w.dump(sc, fh)
+        write_atomic(args.write_scenario, tomli_w.dumps(sc))
     if args.json:
-        print(json.dumps(res[names[0]] if len(names) == 1 else {"results": res}))
+        print(dumps(res[names[0]] if len(names) == 1 else {"results": res}))
         return 0
     print(
         f"{arms.name} ({arms.n_motors} motors), {traj.name}, payload {args.payload:g} kg, "
@@ -133,7 +136,8 @@ def _cycle(args) -> int:
 def _redundancy(args) -> int:
     from par4.analysis.study import run_study
 
-    run_study(args.out, n_dirs=args.directions, n_samples=args.samples, verbose=not args.quiet)
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:  # complete or absent
+        run_study(tmp, n_dirs=args.directions, n_samples=args.samples, verbose=not args.quiet)
     print(f"wrote {args.out}/study.md and {args.out}/study.json")
     return 0
 
@@ -165,6 +169,7 @@ def add_commands(sub) -> None:
     )
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--out", default="workspace", help="output directory (workspace/)")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_workspace)
 
@@ -201,6 +206,7 @@ def add_commands(sub) -> None:
 
     sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (about a minute)")
     sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
+    sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--directions", type=int, default=200, help="random directions per pose (200)")
     sp.add_argument("--samples", type=int, default=2000, help="samples per cycle (2000)")
     sp.add_argument("--quiet", action="store_true")

@@ -17,7 +17,6 @@ Writes ``study.json``, ``study.md`` (the tables) and ``cycle_payload.png`` to th
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from par4.analysis.arms import arm_set
 from par4.analysis.capability import direction_gain, isotropic_force, max_force
 from par4.analysis.cycle import cycle_loads, shortest_period
 from par4.control.distribution import DISTRIBUTION_CODES, distribute_code
+from par4.io import dumps
 from par4.model.kinematics import NominalWorkspace, condition_number
 from par4.trajectories import PickAndPlace
 
@@ -170,7 +170,7 @@ def run_study(out="redundancy", n_dirs: int = 200, n_samples: int = 2000, verbos
     res["cost_ns"] = strategy_cost()
 
     _plot_cycle(res, out / "cycle_payload.png")
-    (out / "study.json").write_text(json.dumps(res, indent=2))
+    (out / "study.json").write_text(dumps(res, indent=2))
     (out / "study.md").write_text(_markdown(res))
     return res
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
+from par4.io import write_atomic
 from par4.simulation import plots
 from par4.simulation.results import SimulationResult
 
@@ -34,7 +36,9 @@ def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 
     for kind in plots.KINDS:
         fig = plots.plot_result(res, kind)
         p = o / f"{kind}.png"
-        fig.savefig(p, dpi=dpi)
+        buf = io.BytesIO()
+        fig.savefig(buf, dpi=dpi, format="png")
         plt.close(fig)
+        write_atomic(p, buf.getvalue())  # each plot complete or absent (a plot of an earlier call replaced whole)
         paths.append(p)
     return paths

@@ -11,8 +11,9 @@ Registered by :func:`add_commands` on the ``par4`` parser.
 
 from __future__ import annotations
 
-import json
 import sys
+
+from par4.io import dumps
 
 __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 
@@ -56,7 +57,7 @@ def study_report(args) -> int:
     from par4.studies.report import report
 
     data, text = report(args.dir)
-    print(json.dumps(data, allow_nan=True) if args.json else text)
+    print(dumps(data) if args.json else text)  # strict JSON: a missing figure is null
     return 0
 
 

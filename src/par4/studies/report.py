@@ -36,8 +36,9 @@ def report(directory: str | Path) -> tuple[dict, str]:
         ]
         for label, b in best.items():
             ps = ", ".join(f"{k} = {v:.6g}" for k, v in b["params"].items())
+            obj = "not finite" if b["objective"] is None else f"{b['objective']:.6g}"  # best.json: strict JSON
             lines.append(
-                f"  {label:<8} best trial {b['trial']:>4}: objective {b['objective']:.6g} "
+                f"  {label:<8} best trial {b['trial']:>4}: objective {obj} "
                 f"({'feasible' if b['feasible'] else 'infeasible'}); {ps}  -> best/{label}.toml"
             )
         text = text + "\n" + "\n".join(lines)

@@ -9,13 +9,13 @@ per-motor clipping at 90 N m.  ``docs/reproduction.md`` explains each choice;
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from par4 import __version__
 from par4.control import fal, make_controller
+from par4.io import dumps
 from par4.simulation import simulate
 from par4.simulation.results import improvement
 from par4.simulation.scenario import Scenario
@@ -234,7 +234,7 @@ def reproduce(
         "table3": {"apd": m["apd"].rmse, "anpd": m["anpd"].rmse, "improvement": imp3},
         "table4": {"nanpd": m["nanpd"].rmse_xz, "anpd": m["anpd"].rmse_xz, "improvement": imp4},
     }
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    (out / "results.json").write_text(dumps(results, indent=2))
     _fig_fal(out / "fig04_fal.png")
     _fig_reference(runs["apd"], out / "fig08_reference.png")
     _fig_series(

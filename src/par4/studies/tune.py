@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from par4.io import dumps
 from par4.studies.spec import (  # noqa: F401 - re-exported
     AGGREGATES,
     METRICS,
@@ -245,7 +246,7 @@ def run_tune(
         for label, (num, params, value, feas) in best.items():
             _write_best(spec, store, label, num, params, value, feas)
         (store.dir / "best" / "best.json").write_text(
-            json.dumps(
+            dumps(
                 {
                     label: {"trial": num, "params": params, "objective": value, "feasible": feas}
                     for label, (num, params, value, feas) in best.items()

@@ -8,13 +8,13 @@ controller on both plants) and, with ``--realism``, :func:`realism_study`.
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from par4.control import CONTROLLERS, make_controller
+from par4.io import dumps
 from par4.model import dynamics, kinematics
 from par4.model.robot import Robot
 from par4.plants.mujoco import MujocoOptions, MujocoPlant
@@ -169,7 +169,7 @@ def validate(
     if realism:
         summary["realism"] = realism_study()
         (out / "realism.md").write_text(realism_markdown(summary["realism"]))
-    (out / "validation.json").write_text(json.dumps(summary, indent=2))
+    (out / "validation.json").write_text(dumps(summary, indent=2))
     if verbose:
         print(f"accelerations: median {np.median(acc):.2e}, max {np.max(acc):.2e} relative ({len(acc)} states)")
         print(
