@@ -2,6 +2,9 @@
 
 import importlib
 import inspect
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -29,3 +32,28 @@ def test_every_field_is_documented(cls):
     c = getattr(importlib.import_module(mod), name)
     for f in fields(c):
         assert f.name in c.__doc__, f"{cls}.{f.name} is not in the docstring"
+
+
+def test_the_readme_library_example_runs_as_written(tmp_path, monkeypatch, capsys):
+    import re
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    (block,) = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    monkeypatch.chdir(tmp_path)  # it saves run/
+    exec(compile(block, "README.md", "exec"), {})  # noqa: S102 - the README's own example
+    out = capsys.readouterr().out.split("\n")
+    assert out[0].startswith("completed ") and out[1].startswith("completed ")
+    assert 0 < float(out[1].split()[1]) < 1e-3  # an RMSE in metres, not a raw accumulator
+    assert (tmp_path / "run" / "scenario.toml").exists()
+
+
+@pytest.mark.skipif(sys.version_info[:2] != (3, 11), reason="argparse's layout differs between Python versions")
+def test_the_command_reference_is_what_the_parser_prints():
+    # docs/cli.md is generated from the parser: every option of every command is in it
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "tools" / "cli_reference.py"), "--check"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr

@@ -170,7 +170,8 @@ def test_nominal_workspace_is_reachable_and_well_conditioned(robot):
     S = ws.samples()
     assert np.all(ws.contains(S))
     assert np.all(k.is_reachable(robot, S))
-    assert max(k.condition_number(k.jacobian(robot, X)) for X in S) < 4
+    assert max(k.condition_number(k.jacobian(robot, X)) for X in S) < 1.7  # docs/model.md's figures
+    assert min(np.min(k.reach_margin(robot, X)) for X in S) > 0.36
     assert not ws.contains([0.0, 0.31, -0.55]) and not ws.contains([0, 0, -0.52])
 
 

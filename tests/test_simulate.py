@@ -208,3 +208,17 @@ def test_a_non_finite_state_stops_as_diverged(engine):
     assert res.status == "diverged"
     assert res.message.startswith("the state became non-finite at t = 0.00")
     assert np.all(np.isfinite(res.X)) and 45 <= len(res.t) <= 52
+
+
+def test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it(tmp_path):
+    class Still:
+        def evaluate(self, t):
+            t = np.asarray(t, dtype=float)
+            X = np.stack([-0.15 + 0 * t, 0 * t, -0.53 + 0 * t], -1)
+            return X, np.zeros_like(X), np.zeros_like(X)
+
+    res = simulate(Scenario(trajectory=Still()), duration=0.01)
+    assert res.status == "completed"
+    assert res.config["trajectory"]["name"].endswith(":test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it.<locals>.Still")
+    res.save(tmp_path / "run")
+    assert (tmp_path / "run" / "config.json").exists()  # the record; no scenario.toml: it could not be loaded back

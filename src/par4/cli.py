@@ -544,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     csub = sp.add_subparsers(dest="config_command", required=True)
     cp = csub.add_parser("show", help="print the scenario --config and the options describe")
     cp.add_argument("--config", default=None, help="scenario TOML file")
-    cp.add_argument("--robot", default=None, help="robot TOML file")
+    cp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
     cp.add_argument("--controller", default=None, help="the controller (default: the file's, else anpd)")
     cp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place")
     cp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m]")
@@ -575,7 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--study",
         action="store_true",
         help="also run the assumption study of docs/reproduction.md: one run per variant, then every variant as an "
-        "ensemble of --samples nudged starts (intervals, paired win rates; a few minutes)",
+        "ensemble of --samples nudged starts (intervals, paired win rates; about 20 s on 2 cores once compiled)",
     )
     sp.add_argument(
         "--samples", type=int, default=100, help="nudged starts per variant with --study (100; 0: no ensembles)"

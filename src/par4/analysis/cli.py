@@ -15,7 +15,7 @@ from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
 
 __all__ = ["add_commands"]
 
-_ROBOT_HELP = "robot TOML file, or a preset: par4 (default), par4-minus-one, delta3"
+_ROBOT_HELP = "robot TOML file, or a preset: par4 (default), par4-minus-one (= par4-minus-4), par4-minus-1 ... par4-minus-4, delta3"
 
 
 def _vector(text: str, name: str) -> np.ndarray:
@@ -204,7 +204,7 @@ def add_commands(sub) -> None:
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_cycle)
 
-    sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (about a minute)")
+    sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (30 s to a minute)")
     sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--directions", type=int, default=200, help="random directions per pose (200)")

@@ -399,7 +399,8 @@ class NominalWorkspace:
     par4 centres it on the base axis with its top face at z = -0.53 m, the
     plane of the paper's reference trajectory (eq 51), so it spans
     z in [-0.63, -0.53] m.  It lies entirely in the reachable set of the
-    default robot (tested), with cond(J_m) below 4 everywhere in it.
+    default robot, with reach margins above 0.36 and cond(J_m) below 1.7 at
+    :meth:`samples` (tested).
 
     Parameters
     ----------

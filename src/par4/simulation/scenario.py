@@ -266,13 +266,26 @@ class Scenario:
         d = {
             "par4_version": __version__,
             "robot": self.robot.to_dict(),
-            "trajectory": self.trajectory.to_dict(),
+            "trajectory": _trajectory_dict(self.trajectory),
             "controller": self.controller.to_dict(),
             "simulation": {k: v for k, v in self.settings.to_dict().items() if v is not None},
         }
         if self.settings.plant == "mujoco":
             d["mujoco"] = self.mujoco.to_dict()
         return d
+
+
+def _trajectory_dict(trajectory) -> dict:
+    """A trajectory's configuration: its ``to_dict()``, or for any other object with ``evaluate`` its class and repr.
+
+    Such a trajectory runs on every engine (the run tabulates it), but its
+    record cannot be loaded back: a saved ``scenario.toml`` names its class
+    for the reader, and ``--config`` refuses it (an unknown trajectory name).
+    """
+    if hasattr(trajectory, "to_dict"):
+        return trajectory.to_dict()
+    cls = type(trajectory)
+    return {"name": f"{cls.__module__}:{cls.__qualname__}", "repr": repr(trajectory)}
 
 
 _TOP = {"robot", "trajectory", "simulation", "controller", "controllers", "compare", "grid", "mujoco"}

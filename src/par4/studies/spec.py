@@ -97,8 +97,9 @@ class StudySpec:
     seed : int
         The study seed; every sample's draws come from it and the sample id.
     samples : int
-        Ensemble size (per grid cell for a grid; the size of the final
-        comparison ensemble for a tuning study).
+        Ensemble size (per grid cell for a grid).  A tuning study does not
+        read it: its sizes are ``tune.trials`` per controller, ``tune.ensemble``
+        samples per trial and ``tune.evaluate`` samples in the final comparison.
     controllers : tuple of str
         Controller labels, each run on every sample (paired).
     metrics : tuple of str
