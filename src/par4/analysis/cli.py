@@ -15,7 +15,10 @@ from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
 
 __all__ = ["add_commands"]
 
-_ROBOT_HELP = "robot TOML file, or a preset: par4 (default), par4-minus-one (= par4-minus-4), par4-minus-1 ... par4-minus-4, delta3"
+_ROBOT_HELP = (
+    "robot TOML file, or a preset: par4 (default), par4-minus-one (= par4-minus-4), par4-minus-1 ... par4-minus-4, "
+    "delta3"
+)
 
 
 def _vector(text: str, name: str) -> np.ndarray:
