@@ -176,6 +176,14 @@ def test_cli_simulate_report_plot_and_batch(tmp_path, capsys):
                        (["--video", "v.gif", "--speed", "-1"], "--speed -1")):
         assert main(["render", "--out", str(tmp_path / "r"), *bad]) == 2
         assert words in capsys.readouterr().err and not (tmp_path / "r").exists()
+    # options with no effect are refused, not ignored
+    for bad, words in ((["--fps", "10"], "--fps 10: it sets the video"),
+                       (["--speed", "1"], "--speed 1.0: it sets the video"),
+                       (["--controller", "ctc"], "it sets the run of --frames or --video"),
+                       (["--video", "v.gif", "--run", str(d), "--duration", "1"], "the saved run of --run has its own"),
+                       (["--video", "v.gif", "--size", "100000,100000"], "from 16 to 8192 pixels")):
+        assert main(["render", "--out", str(tmp_path / "r"), *bad]) == 2, bad
+        assert words in capsys.readouterr().err and not (tmp_path / "r").exists()
     assert main(["plot", str(d), "--out", str(tmp_path / "png")]) == 0
     import matplotlib.image as mpimg
 

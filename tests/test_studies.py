@@ -290,7 +290,7 @@ def test_a_study_started_with_ctrl_c_ignored_runs_through_it(tmp_path):
     assert sent_at < 40 and len(load(out)) == 3 * samples
 
 
-def test_a_ctrl_c_that_python_swallows_still_stops_the_study(tmp_path):
+def test_a_ctrl_c_that_python_swallows_still_stops_the_study(tmp_path, capsys):
     """A KeyboardInterrupt raised where Python ignores exceptions (a GC callback) is not lost."""
     import gc
 
@@ -326,6 +326,7 @@ def test_a_ctrl_c_that_python_swallows_still_stops_the_study(tmp_path):
         run_chunks(Swallowing(), store, spec, "ensemble", chunks)
     # the Ctrl-C was swallowed while the second chunk ran: that chunk is kept, and the study stops before the third
     assert len(store.done("ensemble")) == 2
+    assert "Exception ignored" not in capsys.readouterr().err  # no traceback of the swallowed Ctrl-C either
 
 
 # ---- Dask -------------------------------------------------------------------------
@@ -583,3 +584,21 @@ def test_a_refused_runs_metrics_are_nulls_in_the_parquet_files(tmp_path):
         t = pq.read_table(order)
         assert str(t.schema.field("rmse").type) == "double" and t.column("rmse").null_count == 1
     assert str(load(one).rmse.dtype) == "float64"
+
+
+def test_resume_refuses_a_users_controller_whose_module_changed(tmp_path, monkeypatch):
+    from par4.studies.storage import StudyStore
+
+    src = (Path(__file__).resolve().parents[1] / "examples" / "custom_controller.py").read_text()
+    src = src.replace('name: ClassVar[str] = "sliding_pd"', 'name: ClassVar[str] = "sliding_pd_resume_test"')
+    src = src.replace("@register\n", "")
+    mod = tmp_path / "mylaw_resume.py"
+    mod.write_text(src)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = parse_study(small_ensemble(samples=2, controllers=["apd", "mylaw_resume:SlidingPD"]))
+    StudyStore(tmp_path / "s").open(spec, resume=False)
+    assert json.loads((tmp_path / "s" / "study.json").read_text())["user_code"]["mylaw_resume:SlidingPD"]
+    StudyStore(tmp_path / "s").open(spec.with_samples(4), resume=True)  # unchanged: it grows
+    mod.write_text(src.replace("kp: Any = 2e4", "kp: Any = 3e4"))
+    with pytest.raises(ConfigError, match="module of controller 'mylaw_resume:SlidingPD' changed"):
+        StudyStore(tmp_path / "s").open(spec.with_samples(4), resume=True)

@@ -8,6 +8,7 @@ import sys
 import warnings
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -350,31 +351,49 @@ def _validate(args) -> int:
 
 
 def _render(args) -> int:
+    """``par4 render``: a still (and frames) into --out, a video into --video; each only when asked for.
+
+    With --video alone only the video is written; --out, --pose or --frames
+    add the still (and the frames) to it.
+    """
     from par4.io import atomic_directory
     from par4.viz.render import render_frames, render_still
 
     if args.video and not args.video.lower().endswith((".mp4", ".gif")):
         raise CLIError(f"--video {args.video!r}: expected a file name ending in .mp4 or .gif")
-    for flag, value in (("--size", args.size), ("--run", args.run)):
+    for flag, value in (("--size", args.size), ("--run", args.run), ("--fps", args.fps), ("--speed", args.speed)):
         if value is not None and not args.video:
             raise CLIError(f"{flag} {value!r}: it sets the video; give --video FILE.mp4 (or .gif) with it")
+    if args.frames < 0:
+        raise CLIError(f"--frames {args.frames}: expected a number of frames >= 0")
+    films = bool(args.frames) or (args.video and not args.run)  # a run is simulated for them
+    for flag, value in (("--controller", args.controller), ("--duration", args.duration)):
+        if value is not None and not films:
+            why = "the saved run of --run has its own" if args.run else "it sets the run of --frames or --video"
+            raise CLIError(f"{flag} {value!r}: {why}; leave it out")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise CLIError(f"--duration {args.duration}: expected a run length > 0 [s]")
+    still = not args.video or args.out is not None or args.pose is not None or bool(args.frames)
+    out = args.out or "render"
     robot = _load_robot(args.robot)
-    X = parse_vector(args.pose, "--pose")
+    X = parse_vector(args.pose or "-0.15,0,-0.53", "--pose")
     video = _video_source(args)  # before anything is written: a bad --size or --run leaves no output
-    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
-        render_still(f"{tmp}/still.png", robot, X)
-        n = 0
-        if args.frames:
-            from par4.control import make_controller
-            from par4.simulation import simulate
-            from par4.simulation.scenario import Scenario
+    controller, duration = args.controller or "apd", args.duration or 0.34
+    n = 0
+    if still:
+        with atomic_directory(out, overwrite=args.overwrite) as tmp:
+            render_still(f"{tmp}/still.png", robot, X)
+            if args.frames:
+                from par4.control import make_controller
+                from par4.simulation import simulate
+                from par4.simulation.scenario import Scenario
 
-            res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
-            n = len(render_frames(res, f"{tmp}/frames", n_frames=args.frames))
-    print(f"wrote {args.out}/still.png")
+                res = simulate(Scenario(robot=robot, controller=make_controller(controller)), duration=duration)
+                n = len(render_frames(res, f"{tmp}/frames", n_frames=args.frames))
+        print(f"wrote {Path(out) / 'still.png'}")
     if n:
-        print(f"wrote {n} frames to {args.out}/frames/ (or use --video FILE.mp4)")
-    _render_video(args, robot, video)
+        print(f"wrote {n} frames to {Path(out) / 'frames'}/ (or use --video FILE.mp4)")
+    _render_video(args, robot, video, controller, duration)
     return 0
 
 
@@ -558,12 +577,14 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_validate)
 
     sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
-    sp.add_argument("--out", default="render", help="output directory")
-    sp.add_argument("--pose", default="-0.15,0,-0.53", help="plate position of the still X,Y,Z [m]")
+    sp.add_argument(
+        "--out", default=None, help="directory of the still and frames (render/; with --video only: none written)"
+    )
+    sp.add_argument("--pose", default=None, help="plate position of the still X,Y,Z [m] (-0.15,0,-0.53)")
     sp.add_argument("--robot", default=None, help="robot TOML file or name: par4, delta3")
     sp.add_argument("--frames", type=int, default=0, help="also write N frames of a run")
-    sp.add_argument("--controller", default="apd", help="controller of the run the frames show")
-    sp.add_argument("--duration", type=float, default=0.34, help="duration of that run [s]")
+    sp.add_argument("--controller", default=None, help="controller of the run the frames or video show (apd)")
+    sp.add_argument("--duration", type=float, default=None, help="duration of that run [s] (0.34)")
     _add_video_options(sp)
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_render)
@@ -657,13 +678,15 @@ def _video_source(args):
     """(the saved run of ``--run`` or None, (width, height)) of the video, checked; None without ``--video``."""
     if not args.video:
         return None
-    if args.fps < 1:
+    if args.fps is not None and args.fps < 1:
         raise CLIError(f"--fps {args.fps}: expected a whole number of frames per second >= 1")
-    if not (math.isfinite(args.speed) and args.speed > 0):
+    if args.speed is not None and not (math.isfinite(args.speed) and args.speed > 0):
         raise CLIError(f"--speed {args.speed}: expected simulated seconds per video second > 0")
     w, h = parse_vector(args.size, "--size", 2).astype(int) if args.size else (640, 480)
-    if w < 16 or h < 16:
-        raise CLIError(f"--size {args.size!r}: expected a width and a height of at least 16 pixels, e.g. 640,480")
+    if not (16 <= w <= MAX_FRAME and 16 <= h <= MAX_FRAME):
+        raise CLIError(
+            f"--size {args.size!r}: expected a width and a height from 16 to {MAX_FRAME} pixels, e.g. 640,480"
+        )
     res = None
     if args.run:
         from pathlib import Path
@@ -676,7 +699,11 @@ def _video_source(args):
     return res, (int(w), int(h))
 
 
-def _render_video(args, robot, source) -> None:
+#: The largest video frame side par4 renders [pixels] (an offscreen buffer of 8192 x 8192 is 256 MB).
+MAX_FRAME = 8192
+
+
+def _render_video(args, robot, source, controller: str, duration: float) -> None:
     """The video of ``--video`` from :func:`_video_source`'s checked (run, size); nothing without one."""
     if source is None:
         return
@@ -688,15 +715,17 @@ def _render_video(args, robot, source) -> None:
         from par4.simulation import simulate
         from par4.simulation.scenario import Scenario
 
-        res = simulate(Scenario(robot=robot, controller=make_controller(args.controller)), duration=args.duration)
-    print(f"wrote {write_video(res, args.video, fps=args.fps, speed=args.speed, width=w, height=h)}")
+        res = simulate(Scenario(robot=robot, controller=make_controller(controller)), duration=duration)
+    fps = 30 if args.fps is None else args.fps
+    speed = 0.25 if args.speed is None else args.speed
+    print(f"wrote {write_video(res, args.video, fps=fps, speed=speed, width=w, height=h)}")
 
 
 def _add_video_options(sp) -> None:
     sp.add_argument("--video", default=None, metavar="FILE", help="also write a video of a run: .mp4 or .gif")
     sp.add_argument("--run", default=None, metavar="DIR", help="film this saved run (par4 simulate --out DIR)")
-    sp.add_argument("--fps", type=int, default=30, help="video frames per second (30)")
-    sp.add_argument("--speed", type=float, default=0.25, help="simulated seconds per video second (0.25)")
+    sp.add_argument("--fps", type=int, default=None, help="video frames per second (30)")
+    sp.add_argument("--speed", type=float, default=None, help="simulated seconds per video second (0.25)")
     sp.add_argument("--size", default=None, metavar="W,H", help="video frame size in pixels (640,480)")
 
 

@@ -323,13 +323,16 @@ def _summary(maps, radius: float = 0.3) -> dict:
     return s
 
 
-def save_workspace(maps: dict, out, title: str = "") -> dict:
+def save_workspace(maps: dict, out, title: str = "", record: dict | None = None) -> dict:
     """Write ``workspace.npz``, ``workspace.json`` (summary within r <= 0.3 m) and ``workspace.png``.
 
+    ``record`` (what the maps were computed for: robot, plane, grid, ...) is
+    stored in ``workspace.json`` under ``config``, with par4's version.
     Returns the summary.
     """
-
     import matplotlib
+
+    from par4 import __version__
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -338,7 +341,8 @@ def save_workspace(maps: dict, out, title: str = "") -> dict:
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / "workspace.npz", **{k: np.asarray(v) for k, v in maps.items()})  # type: ignore[arg-type]
     summ = _summary(maps)
-    (out / "workspace.json").write_text(dumps(summ, indent=2))
+    record = {"par4_version": __version__, **(record or {})}
+    (out / "workspace.json").write_text(dumps({**summ, "config": record}, indent=2))
     panels = [
         ("isotropic_force", "isotropic force, null space [N]"),
         ("isotropic_force_pinv", "isotropic force, pinv only [N]"),

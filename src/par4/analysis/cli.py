@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from par4.errors import ConfigError
 from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
 
 __all__ = ["add_commands"]
@@ -22,8 +23,6 @@ _ROBOT_HELP = (
 
 
 def _vector(text: str, name: str) -> np.ndarray:
-    from par4.errors import ConfigError
-
     try:
         v = np.array([float(p) for p in text.split(",")])
     except ValueError:
@@ -42,7 +41,16 @@ def _workspace(args) -> int:
     maps = workspace_map(arms, z=args.z, extent=args.extent, n=args.grid, directions=args.directions)
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:  # complete or absent
         title = f"{arms.name} ({arms.n_motors} motors, tau_max {arms.tau_max:g} N m)"
-        summ = save_workspace(maps, tmp, title=title)
+        record = {
+            "robot": arms.name,
+            "n_motors": arms.n_motors,
+            "tau_max": arms.tau_max,
+            "z": args.z,
+            "extent": args.extent,
+            "grid": args.grid,
+            "directions": args.directions,
+        }
+        summ = save_workspace(maps, tmp, title=title, record=record)
     summ.update(robot=arms.name, n_motors=arms.n_motors, out=str(args.out))
     if args.json:
         print(dumps(summ))
@@ -94,6 +102,21 @@ def _cycle(args) -> int:
     from par4.control.distribution import DISTRIBUTIONS, check_distribution
     from par4.trajectories import make_trajectory
 
+    if args.setting and args.distribution not in ("preload", "all"):
+        raise ConfigError(
+            f"--setting {args.setting:g}: only --distribution preload (or all) takes a setting, its preload [N m]"
+        )
+    if args.write_scenario:
+        from pathlib import Path
+
+        parent = Path(args.write_scenario).resolve().parent
+        if not parent.is_dir():
+            raise ConfigError(f"--write-scenario {args.write_scenario!r}: no directory {str(parent)!r} to write it in")
+        if args.gravity:
+            raise ConfigError(
+                f"--gravity {args.gravity:g} with --write-scenario: the simplified model the scenario runs has no "
+                "gravity, so it would not run what the period is computed for; write the scenario without --gravity"
+            )
     arms = resolve_robot(args.robot, payload=args.payload)
     traj = make_trajectory(args.trajectory)
     names = list(DISTRIBUTIONS) if args.distribution == "all" else [args.distribution]
@@ -158,15 +181,41 @@ def _finite(text):
     return v
 
 
+def _positive(text):
+    """A finite number > 0."""
+    import argparse
+
+    v = _finite(text)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def _count(lo: int, hi: int):
+    """An argparse type: an integer in [lo, hi] (hi keeps the arrays a run allocates within memory)."""
+    import argparse
+
+    def count(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer from {lo} to {hi}, got {text!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"expected an integer from {lo} to {hi}, got {text!r}")
+        return v
+
+    return count
+
+
 def add_commands(sub) -> None:
     """Add ``workspace``, ``capability`` and ``cycle`` to an argparse subparsers object."""
     sp = sub.add_parser("workspace", help="maps of force capability, cond(J_m) and reach over a plane")
     sp.add_argument("--z", type=_finite, default=-0.58, help="plane height [m] (-0.58)")
-    sp.add_argument("--extent", type=_finite, default=0.35, help="half-width of the square grid [m] (0.35)")
-    sp.add_argument("--grid", type=int, default=41, help="points per side (41)")
+    sp.add_argument("--extent", type=_positive, default=0.35, help="half-width of the square grid [m] (0.35)")
+    sp.add_argument("--grid", type=_count(3, 1001), default=41, help="points per side, 3-1001 (41)")
     sp.add_argument(
         "--directions",
-        type=int,
+        type=_count(0, 10_000),
         default=0,
         help="also the null-space gain along N random directions at each point (0: off)",
     )
@@ -181,7 +230,9 @@ def add_commands(sub) -> None:
     sp.add_argument(
         "--direction", default=None, help="also the largest force along DX,DY,DZ (write --direction=-1,0,0)"
     )
-    sp.add_argument("--directions", type=int, default=500, help="random directions for the gain statistics")
+    sp.add_argument(
+        "--directions", type=_count(1, 1_000_000), default=500, help="random directions for the gain statistics"
+    )
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_capability)
@@ -195,7 +246,7 @@ def add_commands(sub) -> None:
     sp.add_argument("--payload", type=_finite, default=0.0, help="mass added to the plate [kg]")
     sp.add_argument("--gravity", type=_finite, default=0.0, help="g along -z [m/s^2] (0: the paper's model)")
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
-    sp.add_argument("--samples", type=int, default=2000, help="samples of the cycle (2000)")
+    sp.add_argument("--samples", type=_count(10, 1_000_000), default=2000, help="samples of the cycle (2000)")
     sp.add_argument(
         "--write-scenario",
         dest="write_scenario",
@@ -210,7 +261,7 @@ def add_commands(sub) -> None:
     sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (30 s to a minute)")
     sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
-    sp.add_argument("--directions", type=int, default=200, help="random directions per pose (200)")
-    sp.add_argument("--samples", type=int, default=2000, help="samples per cycle (2000)")
+    sp.add_argument("--directions", type=_count(1, 100_000), default=200, help="random directions per pose (200)")
+    sp.add_argument("--samples", type=_count(10, 1_000_000), default=2000, help="samples per cycle (2000)")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(func=_redundancy)

@@ -130,14 +130,16 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
 
     For ``par4 compare --config``: the robot (payload added to m_tp, the
     simplified model's plate), the rescaled trajectory and ``cycles`` periods
-    of simulation with ``clip`` saturation.  The robot has the set's arms
+    of simulation with ``clip`` saturation and the result's distribution
+    (and preload).  The robot has the set's arms
     (any n >= 3); a set with a removed motor (a passive arm) has no such
     robot: the closed loop drives every arm.
 
     Raises
     ------
     ConfigError
-        For an arm set with passive arms, or an infeasible result.
+        For an arm set with passive arms, an infeasible result, or a result
+        with gravity (the simplified model has none).
     """
     if arms.passive:
         removed = ", ".join(str(i + 1) for i in arms.passive)
@@ -147,13 +149,20 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
         )
     if not result.get("feasible", False):
         raise ConfigError("no feasible period to write a scenario for")
+    if result.get("gravity", 0.0):
+        raise ConfigError(
+            f"--gravity {result['gravity']:g}: the simplified model the scenario runs has no gravity, so it would "
+            "not run what this period was computed for; write the scenario without --gravity"
+        )
     traj = rescaled(trajectory, result["time_scale"])
     robot = arms.arms.replace(m_tp=arms.arms.m_tp + arms.payload).to_dict()
-    return {
-        "robot": robot,
-        "trajectory": traj.to_dict(),
-        "simulation": {"duration": float(cycles * result["period"]), "saturation": "clip"},
-    }
+    sim = {"duration": float(cycles * result["period"]), "saturation": "clip"}
+    dist = result.get("distribution", "pinv")
+    if dist != "pinv":  # the period holds for the distribution it was computed with
+        sim["distribution"] = dist
+        if dist == "preload":
+            sim["preload"] = float(result.get("setting", 0.0))
+    return {"robot": robot, "trajectory": traj.to_dict(), "simulation": sim}
 
 
 @dataclass(frozen=True)

@@ -86,7 +86,8 @@ def apply_change(sc: Scenario, key: str, value: Any) -> Scenario:
         gains = {f.name: getattr(ctrl.gains, f.name) for f in fields(ctrl.gains)}
         if tail not in gains:
             raise ConfigError(f"grid key {key!r}: {ctrl.name} has no gain {tail!r}; it has {', '.join(gains)}")
-        return replace(sc, controller=make_controller(ctrl.name, {**gains, tail: value}))
+        # by its class: a user's controller need not be registered under its name
+        return replace(sc, controller=make_controller(type(ctrl), {**gains, tail: value}))
     if head == "robot":
         if tail not in {f.name for f in fields(Robot)}:
             raise ConfigError(f"grid key {key!r}: unknown robot field {tail!r}")

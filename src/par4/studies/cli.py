@@ -19,9 +19,11 @@ __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 
 
 def study_run(args) -> int:
-    """``par4 study run``: 0 when done, 130 when interrupted (every finished chunk kept)."""
+    """``par4 study run``: 0 when every run completed, 1 when some stopped (diverged, singular, left the
+    workspace), 2 when some were refused (as ``par4 batch``; a tuning study: 0), 130 when interrupted
+    (every finished chunk kept)."""
     from par4.studies.runner import StudyInterrupted
-    from par4.studies.study import run_study
+    from par4.studies.study import run_study, stored_statuses
 
     if args.workers is not None and args.scheduler:
         raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
@@ -39,9 +41,16 @@ def study_run(args) -> int:
     except StudyInterrupted as exc:
         print(f"par4 study run: {exc}", file=sys.stderr)
         return 130
+    counts = stored_statuses(out)
     if not args.quiet:
+        if counts:
+            print("runs: " + ", ".join(f"{n} {st}" for st, n in counts.most_common()), file=sys.stderr)
         print(f"wrote {out}/ (study.json, rows/*.parquet); par4 study report {out}", file=sys.stderr)
-    return 0
+    if not counts:
+        return 0
+    if counts.get("refused") or counts.get("error"):
+        return 2
+    return 0 if set(counts) <= {"completed"} else 1
 
 
 def entry_process() -> bool:

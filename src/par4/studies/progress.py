@@ -29,7 +29,10 @@ class Progress:
     stream : file, optional
         Where to write (stderr).
     interval : float
-        Seconds between plain lines (when the stream is not a terminal).
+        Least seconds between plain lines (when the stream is not a terminal):
+        a line is written when a chunk finishes, at most one per interval.
+    counts : mapping, optional
+        Statuses of the runs already finished (a resumed study), counted from the start.
     """
 
     def __init__(
@@ -41,11 +44,12 @@ class Progress:
         quiet: bool = False,
         stream=None,
         interval: float = 5.0,
+        counts=None,
     ):
         self.total, self.done, self.label, self.quiet = int(total), int(done), label, quiet
         self.stream = stream if stream is not None else sys.stderr
         self.interval = interval
-        self.counts: Counter = Counter()
+        self.counts: Counter = Counter(counts or {})  # a resumed study's: the stored runs' statuses
         self.t0 = time.monotonic()
         self.start_done = self.done
         self._last = 0.0

@@ -23,6 +23,7 @@ import logging
 import math
 import os
 import pickle
+import sys
 import traceback
 from collections.abc import Callable
 from pathlib import Path
@@ -455,6 +456,10 @@ class _Dask:
                 self.client = Client(scheduler, timeout=30)
             except OSError as exc:
                 raise ConfigError(f"--scheduler {scheduler!r}: cannot reach it ({exc})") from None
+            except (ValueError, TypeError) as exc:  # dask's parse of the address
+                raise ConfigError(
+                    f"--scheduler {scheduler!r}: not a scheduler address ({exc}); expected tcp://HOST:PORT"
+                ) from None
             _check_workers(self.client, scheduler)
             self.workers = max(1, sum(self.client.nthreads().values()))
         else:
@@ -469,14 +474,23 @@ class _Dask:
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
             # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
             config = {"distributed.worker.multiprocessing-method": method, **LOCAL_CLUSTER_CONFIG}
-            with dask.config.set(config), _no_sigint():
-                self.cluster = LocalCluster(
-                    n_workers=n,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=":0",
-                    silence_logs=logging.ERROR,
+            try:
+                with dask.config.set(config), _no_sigint():
+                    self.cluster = LocalCluster(
+                        n_workers=n,
+                        threads_per_worker=1,
+                        processes=True,
+                        dashboard_address=":0",
+                        silence_logs=logging.ERROR,
+                    )
+            except (RuntimeError, OSError, TimeoutError) as exc:
+                hint = (
+                    '; a script that runs a study must do so under if __name__ == "__main__": (spawned workers '
+                    "import it)"
+                    if method == "spawn"
+                    else ""
                 )
+                raise ConfigError(f"the local Dask cluster did not start ({type(exc).__name__}: {exc}){hint}") from None
             self.client = Client(self.cluster)
         self.futures = []
 
@@ -655,17 +669,28 @@ class _InterruptLatch:
 
         self.hit = False
         self.old = None
+        self.old_hook = None
         if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # ignored by whoever started us (cmd &): keep it so
             return self
         try:
             self.old = signal.signal(signal.SIGINT, self._handler)
         except ValueError:  # not the main thread: nothing to latch
             self.old = None
+            return self
+        # Python reports a swallowed exception through sys.unraisablehook ("Exception ignored in ..." and a
+        # traceback): a Ctrl-C swallowed there is this latch's to raise again, not a traceback to show
+        self.old_hook = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
         return self
 
     def _handler(self, signum, frame):
         self.hit = True
         raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable) -> None:
+        if self.hit and unraisable.exc_type is not None and issubclass(unraisable.exc_type, KeyboardInterrupt):
+            return  # raised again by check()
+        (self.old_hook or sys.__unraisablehook__)(unraisable)
 
     def check(self) -> None:
         if self.hit:
@@ -676,6 +701,8 @@ class _InterruptLatch:
 
         if self.old is not None:
             signal.signal(signal.SIGINT, self.old)
+        if self.old_hook is not None:
+            sys.unraisablehook = self.old_hook
         return False
 
 

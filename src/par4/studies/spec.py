@@ -181,6 +181,27 @@ class StudySpec:
 
     # ---- scenarios -----------------------------------------------------
 
+    def user_code(self) -> dict:
+        """{controller name: SHA-256 of its module's source} of the users' controllers (``module:Class``).
+
+        Stored with the study: a resumed study whose controllers' code changed
+        would mix rows of two laws (the spec names the class, not its code).
+        """
+        import inspect
+
+        from par4.control import resolve_controller
+
+        out = {}
+        for label in self.controllers:
+            name = self.controller_def(label)[0]
+            if isinstance(name, str) and ":" in name and name not in out:
+                cls = resolve_controller(name, where=f"controllers.{label}")
+                try:
+                    out[name] = hashlib.sha256(Path(inspect.getfile(cls)).read_bytes()).hexdigest()
+                except (OSError, TypeError):  # no source file (defined interactively): nothing to compare
+                    out[name] = None
+        return out
+
     def controller_def(self, label: str) -> tuple[str, dict]:
         """(registered name, gain overrides) of a controller label."""
         table = dict(self.scenario.get("controllers", {}).get(label, {}))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import Counter
 from pathlib import Path
 
 from par4.errors import ConfigError
@@ -70,6 +71,7 @@ class StudyStore:
                     f"({stored.get('spec', {}).get('study', {}).get('name')!r}); "
                     "pass --resume to continue it, or choose another directory"
                 )
+            _check_same_code(self.dir, stored, spec)
             grows = (
                 spec.kind != "tune"
                 and stored.get("growth_digest") == spec.growth_digest()
@@ -133,6 +135,7 @@ class StudyStore:
             json.dumps(
                 {
                     "par4_version": __version__,
+                    "user_code": spec.user_code(),
                     "digest": spec.digest(),
                     "growth_digest": spec.growth_digest(),
                     "spec": spec.to_dict(),
@@ -173,6 +176,15 @@ class StudyStore:
         os.replace(tmp, path)
         return path
 
+    def status_counts(self, phase: str) -> Counter:
+        """How many stored runs of a phase ended in each status (only the status column is read)."""
+        import pyarrow.parquet as pq
+
+        counts: Counter = Counter()
+        for f in sorted(self.rows_dir.glob(f"{phase}-*.parquet")) if self.rows_dir.exists() else []:
+            counts.update(pq.read_table(f, columns=["status"]).column("status").to_pylist())
+        return counts
+
     def read_phase(self, phase: str):
         """The rows of one phase as a DataFrame (empty if none)."""
         import pandas as pd
@@ -183,6 +195,28 @@ class StudyStore:
         if not frames:
             return pd.DataFrame()
         return pd.concat(frames, ignore_index=True)
+
+
+def _check_same_code(directory: Path, stored: dict, spec) -> None:
+    """Refuse to resume a study with another par4, or with a user's controller whose module changed."""
+    from par4 import __version__
+
+    if stored.get("par4_version", __version__) != __version__:
+        raise ConfigError(
+            f"--resume {str(directory)!r}: the study's runs were made by par4 {stored['par4_version']}, this is "
+            f"par4 {__version__}; its rows could differ from theirs: resume with par4 {stored['par4_version']}, "
+            "or start a new study"
+        )
+    before = stored.get("user_code")
+    if before is None:  # a study stored before par4 recorded its users' code
+        return
+    now = spec.user_code()
+    for name in sorted(set(before) | set(now)):
+        if before.get(name) != now.get(name):
+            raise ConfigError(
+                f"--resume {str(directory)!r}: the module of controller {name!r} changed since the study's runs "
+                "were stored; resumed, its rows would mix two laws: restore the module, or start a new study"
+            )
 
 
 def _column(values: list):

@@ -7,6 +7,7 @@ both build on the runner, so neither imports the other.
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -82,14 +83,44 @@ def run_study(
     elif isinstance(spec, dict):
         spec = parse_study(spec)
     spec = spec.with_samples(samples)
+    _refuse_in_a_starting_worker()
     store = StudyStore(out)
     store.open(spec, resume=resume)
     try:
         return _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
-    except (ConfigError, OSError):
+    except Exception:
         with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
-            store.discard()  # refused before any run (a bad --workers, an unreachable --scheduler): no study left
+            store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
         raise
+
+
+def stored_statuses(out: str | Path):
+    """How many of a grid's or an ensemble's stored runs ended in each status (a Counter); None for a tuning study."""
+    store = StudyStore(out)
+    kind = store.read_spec()["spec"]["study"]["kind"]
+    if kind == "tune":
+        return None
+    return store.status_counts("grid" if kind == "grid" else "ensemble")
+
+
+def _refuse_in_a_starting_worker() -> None:
+    """Refuse a study started while this process is a spawned worker importing its parent's script.
+
+    A spawned worker (Dask's local cluster from a script) imports the
+    parent's main module as ``__mp_main__``; a script without a
+    ``if __name__ == "__main__":`` guard would run its study again there,
+    from that module's top-level code (what the stack shows).
+    """
+    frame = sys._getframe(1)  # noqa: SLF001 - the stack, to see who runs the study: cheap, once a study
+    while frame is not None:
+        if frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__mp_main__":
+            break
+        frame = frame.f_back
+    if frame is not None:
+        raise ConfigError(
+            "run_study: called while this process starts as a worker of a local cluster, which imports the "
+            'script that started it; put the script\'s code under if __name__ == "__main__":'
+        )
 
 
 def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers) -> Path:
@@ -110,18 +141,23 @@ def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, prog
     done = done_pairs(store, spec)
     pending = plan_chunks(spec, done)
     already = total - sum(len(u) for _, u in pending)
-    progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
     shared = not isinstance(executor, str)
     ex: Any = None
+    progress: Progress | None = None
     try:
         if pending:
             ex = (
                 executor if shared else make_executor(executor, workers=workers, scheduler=scheduler, fork=fork_workers)
             )
+        # the first progress line once the executor runs: a refused --workers or --scheduler prints only its error
+        stored = store.status_counts(phase) if already else None
+        progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream, counts=stored)
+        if pending:
             chunks = plan_chunks(spec, done, ex.workers)  # enough tasks for every worker
             run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
-        progress.close()
+        if progress is not None:
+            progress.close()
         if ex is not None:
             ex.close()
             ex = None
@@ -130,5 +166,6 @@ def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, prog
     finally:
         if ex is not None and not shared:
             ex.close()
-    progress.close()
+    if progress is not None:
+        progress.close()
     return store.dir
