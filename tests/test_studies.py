@@ -602,3 +602,18 @@ def test_resume_refuses_a_users_controller_whose_module_changed(tmp_path, monkey
     mod.write_text(src.replace("kp: Any = 2e4", "kp: Any = 3e4"))
     with pytest.raises(ConfigError, match="module of controller 'mylaw_resume:SlidingPD' changed"):
         StudyStore(tmp_path / "s").open(spec.with_samples(4), resume=True)
+
+
+def test_samples_with_nothing_to_sample_are_refused():
+    # the runs are deterministic: several samples without distributions would be copies counted as draws
+    spec = {"study": {"kind": "ensemble", "samples": 3, "controllers": ["apd"]},
+            "scenario": {"simulation": {"duration": 0.01}}}
+    with pytest.raises(ConfigError, match=r"study.samples = 3: with no \[distributions\] every sample is the same run"):
+        parse_study(spec)
+    one = parse_study({**spec, "study": {**spec["study"], "samples": 1}})
+    with pytest.raises(ConfigError, match="--samples = 5: with no"):
+        one.with_samples(5)
+    grid = {"study": {"kind": "grid", "controllers": ["apd"]}, "scenario": {"simulation": {"duration": 0.01}},
+            "grid": {"simulation.distribution": ["pinv", "magic"]}}
+    with pytest.raises(ConfigError, match="grid.simulation.distribution: .*'magic': unknown"):
+        parse_study(grid)  # every cell checked up front, not a refused row

@@ -770,6 +770,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
         if extra:  # the subcommand's usage, not the top level's, says what it accepts
             getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
+        if isinstance(getattr(args, "out", None), str) and args.out:
+            import os
+
+            args.out = os.path.normpath(args.out)  # "run/" is run: the messages name run/still.png, not run//
         return int(args.func(args) or 0)
     except KeyboardInterrupt as exc:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback
@@ -779,12 +783,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CLIError, ValueError, RuntimeError, OSError, ArithmeticError, MemoryError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         if isinstance(exc, MemoryError):
-            msg = "out of memory; shorten the run, lengthen dt or lower --memory-budget"
+            msg = (
+                "out of memory; shorten the run, lengthen dt or lower --memory-budget"
+                if cmd_takes_runs(args)
+                else "out of memory; ask for less (fewer points, directions or samples)"
+            )
         cmd = getattr(args, "command", None) or "par4"
         print(f"par4 {cmd}: error: {msg}", file=sys.stderr)
         return 2
     finally:
         guard.remove()
+
+
+def cmd_takes_runs(args) -> bool:
+    """Whether the command has the run options (``--duration``, ``--dt``, ``--memory-budget``)."""
+    return args is not None and hasattr(args, "memory_budget")
 
 
 class _ReaderGone:

@@ -171,7 +171,7 @@ def check_output_dir(path: str | Path, *, overwrite: bool = False, what: str = "
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise OutputError(
             f"{what} {str(path)!r}: the directory exists and is not empty; "
-            "give --overwrite to replace it (or choose another directory)"
+            "give --overwrite (overwrite=True in Python) to replace it, or choose another directory"
         )
 
 

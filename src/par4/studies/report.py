@@ -32,7 +32,7 @@ def report(directory: str | Path) -> tuple[dict, str]:
         lines = [
             "",
             f"tuning: {spec['tune']['sampler']}, {spec['tune']['trials']} trials per controller, "
-            f"each on {spec['tune']['ensemble']} samples; objective {spec['tune']['objective']}",
+            f"each on {spec['tune']['ensemble']} samples; objective {_objective_words(spec['tune']['objective'])}",
         ]
         for label, b in best.items():
             ps = ", ".join(f"{k} = {v:.6g}" for k, v in b["params"].items())
@@ -55,3 +55,14 @@ def _planned_runs(spec: dict):
     for v in spec.get("grid", {}).values():
         cells *= len(v)
     return n_ctrl * cells * st["samples"]
+
+
+def _objective_words(obj) -> str:
+    """A tuning objective as words: "mean of rmse", "quantile 0.9 of 1 rmse + 0.01 peak_torque"."""
+    if not isinstance(obj, dict):
+        return str(obj)
+    weights = obj.get("weights", {})
+    terms = " + ".join(k if w == 1 else f"{w:g} {k}" for k, w in weights.items()) or "?"
+    agg = obj.get("aggregate", "mean")
+    head = f"quantile {obj.get('quantile', 0.9):g}" if agg == "quantile" else str(agg)
+    return f"{head} of {terms} over the samples"

@@ -131,13 +131,13 @@ def unit_scenario(spec: StudySpec, unit: tuple, shared: dict | None = None) -> t
             shared["cells"] = spec.grid_cells()
         sc = shared["base", label]
         cell = shared["cells"][ci]
-        for k, v in cell.items():
+        for k, v in cell.items():  # each input in the row before it is applied: a refused value is kept too
             v = tuple(v) if isinstance(v, list) else v
-            sc = set_value(sc, k, v, label)
             row[k] = _cell(v)
+            sc = set_value(sc, k, v, label)
         for k, v in (gains or {}).items():
-            sc = set_value(sc, k, v, label)
             row[k] = _cell(v)
+            sc = set_value(sc, k, v, label)
         if spec.distributions:
             stream = {"tune": "tune", "evaluate": "evaluate"}.get(phase, "ensemble")
             rng = sample_rng(spec.seed, sid, stream)
@@ -145,9 +145,9 @@ def unit_scenario(spec: StudySpec, unit: tuple, shared: dict | None = None) -> t
                 draw = d.draw(rng)  # drawn for every controller, so the samples stay paired
                 applies = not d.key.startswith("controllers.") or d.key.split(".")[1] == label
                 value = d.value(draw, get_value(sc, d.key, label)) if applies else None
+                row[d.key] = _cell(value)
                 if applies:
                     sc = set_value(sc, d.key, value, label)
-                row[d.key] = _cell(value)
     except Exception as exc:  # noqa: BLE001 - refused below, with its words
         return row, exc
     return row, sc

@@ -177,6 +177,7 @@ class StudySpec:
             raise ConfigError(f"samples = {n!r}: expected an integer >= 1")
         if self.kind == "tune":
             return replace(self, tune={**self.tune, "trials": n})
+        _check_copies(self.kind, n, self.distributions, where="--samples")
         return replace(self, samples=n)
 
     # ---- scenarios -----------------------------------------------------
@@ -402,6 +403,7 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     if not isinstance(dists, dict):
         raise ConfigError(f'distributions = {dists!r}: expected tables [distributions."KEY"]')
     dist_objs = tuple(parse_distribution(k, v) for k, v in dists.items())
+    _check_copies(kind, samples, dist_objs)
 
     grid = data.get("grid", {})
     if grid and kind != "grid":
@@ -434,10 +436,31 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     return spec
 
 
+def _check_copies(kind: str, samples: int, distributions, where: str = "study.samples") -> None:
+    """Refuse several samples of a grid or ensemble with nothing to sample: par4's runs are deterministic, so the
+    samples would be copies of one run, and statistics over them would treat copies as independent draws."""
+    if kind != "tune" and samples > 1 and not distributions:
+        raise ConfigError(
+            f"{where} = {samples}: with no [distributions] every sample is the same run (the runs are "
+            "deterministic); give distributions to sample over (a start nudged by 1e-9 m, say), or samples = 1"
+        )
+
+
 def _check_keys(spec: StudySpec) -> None:
     """Build every controller's base scenario and apply each key once, so that bad keys fail before any run."""
     for label in spec.controllers:
         sc = build_scenario(spec.scenario, label)
+        plant_varies = any(k in ("simulation.plant", "plant") for k in spec.grid)
+        if sc.settings.plant != "mujoco" and not plant_varies:
+            for where, k in [
+                *(("distributions", d.key) for d in spec.distributions),
+                *(("grid", k) for k in spec.grid),
+            ]:
+                if k.startswith("mujoco."):
+                    raise ConfigError(
+                        f'{where}.{k}: a MuJoCo option has no effect without plant = "mujoco" '
+                        '(set [scenario.simulation] plant = "mujoco")'
+                    )
         for d in spec.distributions:
             base = get_value(sc, d.key, label)
             try:
@@ -446,11 +469,19 @@ def _check_keys(spec: StudySpec) -> None:
                 raise ConfigError(f"distributions.{d.key}: {exc}") from None
             except (TypeError, ValueError) as exc:
                 raise ConfigError(f"distributions.{d.key}: {type(exc).__name__}: {exc}") from None
-        for k, vals in spec.grid.items():
-            try:
-                set_value(sc, k, tuple(vals[0]) if isinstance(vals[0], list) else vals[0], label)
-            except ConfigError as exc:
-                raise ConfigError(f"grid.{k}: {exc}") from None
+        # every cell, its keys applied in order as its runs apply them (a value may be valid only with another
+        # key's, distribution = "preload" with a preload): a bad value is refused here, not stored as a refused row
+        for cell in spec.grid_cells() if len(spec.grid_cells()) <= _CHECKED_CELLS else spec.grid_cells()[:1]:
+            c = sc
+            for k, v in cell.items():
+                try:
+                    c = set_value(c, k, tuple(v) if isinstance(v, list) else v, label)
+                except ConfigError as exc:
+                    raise ConfigError(f"grid.{k}: {exc}") from None
+
+
+#: Grids of up to this many cells have every cell checked when the spec is read (a few ms each).
+_CHECKED_CELLS = 5000
 
 
 def load_study(path: str | Path) -> StudySpec:

@@ -135,6 +135,7 @@ class StudyStore:
             json.dumps(
                 {
                     "par4_version": __version__,
+                    "versions": _library_versions(spec.kind == "tune"),
                     "user_code": spec.user_code(),
                     "digest": spec.digest(),
                     "growth_digest": spec.growth_digest(),
@@ -195,6 +196,19 @@ class StudyStore:
         if not frames:
             return pd.DataFrame()
         return pd.concat(frames, ignore_index=True)
+
+
+def _library_versions(tune: bool) -> dict:
+    """The versions of the libraries a study's numbers depend on (optuna's sampler too, for a tuning study)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("numpy", "numba", "scipy", *(("optuna",) if tune else ())):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:  # pragma: no cover - a dependency par4 installs
+            out[name] = None
+    return out
 
 
 def _check_same_code(directory: Path, stored: dict, spec) -> None:
