@@ -192,7 +192,7 @@ class StudySpec:
 
         from par4.control import resolve_controller
 
-        out = {}
+        out: dict[str, str | None] = {}
         for label in self.controllers:
             name = self.controller_def(label)[0]
             if isinstance(name, str) and ":" in name and name not in out:

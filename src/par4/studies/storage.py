@@ -202,7 +202,7 @@ def _library_versions(tune: bool) -> dict:
     """The versions of the libraries a study's numbers depend on (optuna's sampler too, for a tuning study)."""
     from importlib.metadata import PackageNotFoundError, version
 
-    out = {}
+    out: dict[str, str | None] = {}
     for name in ("numpy", "numba", "scipy", *(("optuna",) if tune else ())):
         try:
             out[name] = version(name)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
+import types
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -111,7 +112,7 @@ def _refuse_in_a_starting_worker() -> None:
     ``if __name__ == "__main__":`` guard would run its study again there,
     from that module's top-level code (what the stack shows).
     """
-    frame = sys._getframe(1)  # noqa: SLF001 - the stack, to see who runs the study: cheap, once a study
+    frame: types.FrameType | None = sys._getframe(1)  # noqa: SLF001 - the stack, to see who runs the study: cheap, once a study
     while frame is not None:
         if frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__mp_main__":
             break
