@@ -195,7 +195,7 @@ def test_resume_after_an_interrupt_equals_an_uninterrupted_study(tmp_path):
         run_study(spec, tmp_path / "cut", executor="inline")
     with pytest.raises(ConfigError, match="holds another study"):
         run_study({**spec, "study": {**spec["study"], "seed": 4}}, tmp_path / "cut", executor="inline", resume=True)
-    with pytest.raises(ConfigError, match="holds another study"):
+    with pytest.raises(ConfigError, match="grows but does not shrink"):
         run_study(spec, tmp_path / "cut", executor="inline", resume=True, samples=3)  # shrinking is not resuming
     done = []
     run_study(spec, tmp_path / "cut", executor="inline", resume=True, on_chunk=lambda p, k, r: done.append(k))
@@ -617,3 +617,12 @@ def test_samples_with_nothing_to_sample_are_refused():
             "grid": {"simulation.distribution": ["pinv", "magic"]}}
     with pytest.raises(ConfigError, match="grid.simulation.distribution: .*'magic': unknown"):
         parse_study(grid)  # every cell checked up front, not a refused row
+
+
+def test_a_study_resumed_with_fewer_samples_says_it_cannot_shrink(tmp_path):
+    from par4.studies.storage import StudyStore
+
+    spec = parse_study(small_ensemble(samples=4))
+    StudyStore(tmp_path / "s").open(spec, resume=False)
+    with pytest.raises(ConfigError, match="the study has 4 samples and --samples asks for 2; a study grows but does not"):
+        StudyStore(tmp_path / "s").open(spec.with_samples(2), resume=True)

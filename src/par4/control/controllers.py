@@ -473,7 +473,7 @@ def resolve_controller(spec, where: str | None = None) -> type[Controller]:
     return obj
 
 
-def make_controller(name, gains: dict | None = None) -> Controller:
+def make_controller(name, gains: dict | None = None, *, table: str | None = None) -> Controller:
     """Build a controller, optionally overriding some of its gains.
 
     Parameters
@@ -484,32 +484,36 @@ def make_controller(name, gains: dict | None = None) -> Controller:
         Gain fields to override, e.g. ``{"kp": 3e4}``; a ``"preset"`` key with
         value ``"paper-literal"`` starts a nonlinear controller from Table 2 as
         printed (delta_y = 0).
+    table : str, optional
+        The name of the table the gains come from, for messages
+        (``controllers.<table>.kp``; default: ``name``).
     """
     cls = resolve_controller(name)
     # the messages name the table as the file or the call does ([controllers."mod:Class"] for an import path)
     label = str(name) if isinstance(name, str) else cls.key()
     key = f'"{label}"' if any(c in label for c in ".: ") else label
+    prefix = table if table is not None else f"controllers.{key}"  # a study's table names its label (anpd_lit)
     default = cls()
     if not gains:
         return default
     if not isinstance(gains, dict):
-        raise ConfigError(f"controllers.{key} = {gains!r}: expected a table of gain overrides")
+        raise ConfigError(f"{prefix} = {gains!r}: expected a table of gain overrides")
     gains = dict(gains)
     preset = gains.pop("preset", None)
     base = default.gains
     if preset is not None:
         if preset != "paper-literal" or not isinstance(base, NonlinearGains):
             raise ConfigError(
-                f"controllers.{key}.preset = {preset!r}: the only preset is 'paper-literal', "
+                f"{prefix}.preset = {preset!r}: the only preset is 'paper-literal', "
                 "for the nonlinear controllers (anpd, nanpd)"
             )
         base = NonlinearGains.paper_literal()
     known = {f.name for f in fields(base)}
     for k in gains:
         if k not in known:
-            raise ConfigError(f"controllers.{key}.{k}: unknown gain; {label} accepts {', '.join(sorted(known))}")
+            raise ConfigError(f"{prefix}.{k}: unknown gain; {label} accepts {', '.join(sorted(known))}")
     try:
         new = replace(base, **gains)
     except ConfigError as exc:
-        raise ConfigError(str(exc).replace("gains.", f"controllers.{key}.", 1)) from None
+        raise ConfigError(str(exc).replace("gains.", f"{prefix}.", 1)) from None
     return cls(gains=new)

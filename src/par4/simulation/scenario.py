@@ -194,9 +194,9 @@ class Settings:
         r = self.record_every
         if isinstance(r, float) and r.is_integer():
             r = int(r)
-        if isinstance(r, bool) or not isinstance(r, int) or r < 0:
+        if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= 2**53:  # past 2^53: not an index NumPy takes
             raise ConfigError(
-                f"{w}.record_every = {self.record_every!r}: expected an integer >= 0 "
+                f"{w}.record_every = {self.record_every!r}: expected an integer from 0 to 2^53 "
                 "(1 keeps every sample, k every k-th, 0 only the metrics)"
             )
         object.__setattr__(self, "record_every", r)

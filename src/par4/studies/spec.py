@@ -257,7 +257,7 @@ def build_scenario(tables: dict, label: str):
     settings = Settings(**sim)
     ctable = dict(tables.get("controllers", {}).get(label, {}))
     name = ctable.pop("controller", label)
-    controller = make_controller(name, ctable)
+    controller = make_controller(name, ctable, table=f"scenario.controllers.{label}" if name != label else None)
     mujoco = MujocoOptions.from_dict(tables.get("mujoco", {}), "scenario.mujoco")
     return Scenario(robot=robot, trajectory=trajectory, controller=controller, settings=settings, mujoco=mujoco)
 

@@ -79,6 +79,16 @@ class StudyStore:
             )
             if grows and stored.get("digest") != spec.digest():
                 self._write_spec(spec)  # the same study, more samples: the stored ones are kept
+            elif (
+                spec.kind != "tune"
+                and stored.get("growth_digest") == spec.growth_digest()
+                and spec.samples < stored["spec"]["study"]["samples"]
+            ):
+                n = stored["spec"]["study"]["samples"]
+                raise ConfigError(
+                    f"--resume {str(self.dir)!r}: the study has {n} samples and --samples asks for {spec.samples}; "
+                    f"a study grows but does not shrink: resume with --samples {n} or more"
+                )
             elif stored.get("digest") != spec.digest():
                 raise ConfigError(
                     f"--resume {str(self.dir)!r}: the directory holds another study (spec digest "
