@@ -392,6 +392,6 @@ def test_workspace_out_is_complete_or_refused(tmp_path, capsys):
 
 def test_record_every_past_what_numpy_indexes_is_refused():
     # found by the fuzz test: 1e19 passed the integer check, then failed as a NumPy index after the run
-    with pytest.raises(ConfigError, match=r"record_every = 10000000000000000000: expected an integer from 0 to 2\^53"):
+    with pytest.raises(ConfigError, match=r"record_every = 1e\+19: expected an integer from 0 to 2\^53"):
         Settings(record_every=1e19)
     assert Settings(record_every=2**53).record_every == 2**53
