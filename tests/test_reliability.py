@@ -395,3 +395,15 @@ def test_record_every_past_what_numpy_indexes_is_refused():
     with pytest.raises(ConfigError, match=r"record_every = 1e\+19: expected an integer from 0 to 2\^53"):
         Settings(record_every=1e19)
     assert Settings(record_every=2**53).record_every == 2**53
+
+
+def test_a_damaged_run_file_and_a_file_as_plot_out_are_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    simulate(duration=0.01).save(run)
+    assert main(["plot", str(run), "--out", str(run / "timeseries.csv")]) == 2
+    assert "exists and is not a directory" in capsys.readouterr().err
+    np.savez(run / "timeseries.npz", t=np.array([object()], dtype=object))  # pickled data: NumPy would advise loading it
+    for argv in (["plot", str(run)], ["report", str(run)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "not a par4 run's series file" in err and "allow_pickle" not in err, err

@@ -29,6 +29,8 @@ def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 
         )
     res = SimulationResult.load(d)
     o = Path(out) if out else d / "plots"
+    if o.exists() and not o.is_dir():
+        raise FileExistsError(f"--out {str(o)!r}: exists and is not a directory; give a directory for the plots")
     o.mkdir(parents=True, exist_ok=True)
     import matplotlib.pyplot as plt
 

@@ -195,6 +195,19 @@ class SimulationResult:
         p = Path(path)
         if p.is_dir():
             p = p / "timeseries.npz"
+        try:
+            return cls._load(p)
+        except (ValueError, KeyError, EOFError, OSError, json.JSONDecodeError) as exc:
+            if isinstance(exc, FileNotFoundError):
+                raise
+            # a damaged or foreign file: say which, not NumPy's advice to load pickles
+            raise ValueError(
+                f"{str(p)!r}: not a par4 run's series file ({type(exc).__name__}); rewrite it with "
+                "par4 simulate --out, or point at another run"
+            ) from None
+
+    @classmethod
+    def _load(cls, p: Path) -> SimulationResult:
         with np.load(p, allow_pickle=False) as z:
             kw = {k: z[k] for k in cls.SERIES}
             cv = z["constraint_violation"] if "constraint_violation" in z.files else None
