@@ -626,3 +626,15 @@ def test_a_study_resumed_with_fewer_samples_says_it_cannot_shrink(tmp_path):
     StudyStore(tmp_path / "s").open(spec, resume=False)
     with pytest.raises(ConfigError, match="the study has 4 samples and --samples asks for 2; a study grows but does not"):
         StudyStore(tmp_path / "s").open(spec.with_samples(2), resume=True)
+
+
+def test_the_report_table_fits_a_long_controller_label():
+    from par4.studies.stats import format_statistics
+
+    one = {"n": 2, "mean": 1.0, "median": 1.0, "std": 0.0, "mean_ci": [1.0, 1.0], "median_ci": [1.0, 1.0]}
+    ctrls = {c: {"status": {"completed": 2}, "metrics": {"rmse": one}} for c in ("apd", "examples.custom:SlidingPD")}
+    stats = {"name": "s", "kind": "ensemble", "phase": "ensemble", "runs": 4, "metrics": ["rmse"],
+             "groups": [{"inputs": {}, "cell": 0, "controllers": ctrls, "pairs": []}]}
+    rows = [ln for ln in format_statistics(stats).splitlines() if ln.startswith("  ")]
+    cols = {ln.index(" n") if "controller" in ln else ln.index(" 2 ") for ln in rows}  # the n column, every row
+    assert len(cols) == 1, rows

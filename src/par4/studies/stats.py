@@ -310,11 +310,12 @@ def format_statistics(stats: dict) -> str:
                 f"{c} " + ", ".join(f"{k} {v}" for k, v in d["status"].items()) for c, d in grp["controllers"].items()
             )
         )
+        w = max([14, *map(len, grp["controllers"])])  # the column fits the longest label (mod:Class)
         for m in stats["metrics"]:
             lines.append("")
             lines.append(f"{m} (completed runs)")
             lines.append(
-                f"  {'controller':<14} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
+                f"  {'controller':<{w}} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
                 f"{'95% CI of mean':>25} {'95% CI of median':>25}"
             )
             for c, d in grp["controllers"].items():
@@ -322,7 +323,7 @@ def format_statistics(stats: dict) -> str:
                 ci = f"[{_g(s['mean_ci'][0])}, {_g(s['mean_ci'][1])}]"
                 cm = f"[{_g(s['median_ci'][0])}, {_g(s['median_ci'][1])}]"
                 lines.append(
-                    f"  {c:<14} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
+                    f"  {c:<{w}} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
                     f"{ci:>25} {cm:>25}"
                 )
         if grp["pairs"]:
