@@ -193,7 +193,8 @@ class StudyStore:
 
         counts: Counter = Counter()
         for f in sorted(self.rows_dir.glob(f"{phase}-*.parquet")) if self.rows_dir.exists() else []:
-            counts.update(pq.read_table(f, columns=["status"]).column("status").to_pylist())
+            # ParquetFile, not pq.read_table: that one imports pyarrow.dataset (0.25 s) on its first call
+            counts.update(pq.ParquetFile(f).read(columns=["status"]).column("status").to_pylist())
         return counts
 
     def read_phase(self, phase: str):
