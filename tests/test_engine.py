@@ -1,5 +1,6 @@
 """One loop, three ways to run it: compiled against interpreted, series by series; custom controllers."""
 
+import os
 import subprocess
 import sys
 import time
@@ -244,6 +245,42 @@ def overloaded_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
         F[i] = g[0, i] * clip1(Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
 
 
+def returning_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    return g[0] * (Xr - X)
+
+
+def rebinding_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    F = g[0] * (Xr - X)  # noqa: F841 - the mistake under test: F rebound, the caller's F never written
+
+
+def state_writing_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    X[0] = 0.0
+    for i in range(3):
+        F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+
+
+def test_a_law_that_returns_rebinds_f_or_writes_its_inputs_is_refused():
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from par4.control import Controller, LinearGains
+    from par4.errors import ConfigError
+
+    def make(law_fn, name):
+        return dataclass(frozen=True)(
+            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
+                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
+        )
+
+    # compiled, each would run on: on F's last contents, or on a corrupted state
+    cases = ((returning_law, "Returning", r"returns ndarray; par4 ignores a law's return value"),
+             (rebinding_law, "Rebinding", r"left F\[0, 1, 2\] unwritten"),
+             (state_writing_law, "StateWriting", r"writes into one of its inputs"))
+    for law_fn, name, words in cases:
+        with pytest.raises(ConfigError, match=rf"{name}: .*{law_fn.__name__} {words}"):
+            simulate(Scenario(controller=make(law_fn, name)()), duration=0.001)
+
+
 def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypatch, capsys):
     from dataclasses import dataclass, field
     from typing import ClassVar
@@ -415,3 +452,51 @@ def test_a_speed_stop_reports_the_speed():
     assert np.sqrt(np.sum(res.V[-1] ** 2)) <= 0.05  # the last sample kept was within the limit
     ens = run_ensemble([sc] * 4, kernel="lockstep")
     assert all(e.message == res.message and e.samples == len(res.t) for e in ens)
+
+
+_GLOBAL_LAW = """
+from dataclasses import dataclass, field
+from typing import ClassVar
+from par4.control import Controller, LinearGains
+
+KP = 2e4
+
+
+def law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    for i in range(3):
+        F[i] = KP * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
+
+
+@dataclass(frozen=True)
+class GlobalPD(Controller):
+    gains: LinearGains = field(default_factory=LinearGains)
+    name: ClassVar[str] = "global_pd"
+    law: ClassVar = law
+"""
+
+_RUN_GLOBAL = """
+import sys
+import globlaw
+if len(sys.argv) > 1:
+    globlaw.KP = float(sys.argv[1])
+from par4.simulation import Scenario, simulate
+for engine in ("compiled", "reference"):
+    r = simulate(Scenario(controller=globlaw.GlobalPD()), duration=0.005, start=(-0.148, 0, -0.53), engine=engine)
+    print(repr(r.metrics().rmse))
+"""
+
+
+def test_a_cached_kernel_is_not_reused_for_a_law_whose_module_constant_changed(tmp_path):
+    # numba compiles a law's module globals in as constants; the kernel's cache key holds their values
+    (tmp_path / "globlaw.py").write_text(_GLOBAL_LAW)
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+
+    def run(*argv):
+        out = subprocess.run([sys.executable, "-c", _RUN_GLOBAL, *argv], capture_output=True, text=True, env=env,
+                             timeout=300)
+        assert out.returncode == 0, out.stderr
+        compiled, reference = out.stdout.split()
+        assert compiled == reference  # the compiled kernel computes what the module says now
+        return compiled
+
+    assert run("1e3") != run()  # the second process must not load the first one's kernel

@@ -123,7 +123,49 @@ def _fingerprint(*funcs) -> str:
             h.update(Path(inspect.getfile(py)).read_bytes())
         except (OSError, TypeError):
             h.update(py.__code__.co_code)
+        if not _is_par4(getattr(py, "__globals__", {})):
+            _hash_user_globals(py, h, set())
     return h.hexdigest()[:12]
+
+
+#: Values numba compiles into a kernel as constants when a law names them as globals.
+_CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
+
+
+def _hash_user_globals(py, h, seen: set) -> None:
+    """Fold into ``h`` what a user's function reads from its module: numba freezes it into the compiled code.
+
+    The values of the globals it names (numbers, strings, tuples of them,
+    arrays: numba compiles them in as constants) and, for each function it
+    calls from a module outside par4, that function's source file and, in
+    turn, what it reads.  So a kernel cached on disk is not loaded for a law
+    whose module constant or helper module changed since it was compiled.
+    """
+    if id(py) in seen:
+        return
+    seen.add(id(py))
+    g = getattr(py, "__globals__", {})
+    codes, names = [py.__code__], []
+    while codes:  # the function's code and the code objects nested in it (comprehensions, inner functions)
+        c = codes.pop()
+        names.extend(c.co_names)
+        codes.extend(k for k in c.co_consts if isinstance(k, types.CodeType))
+    for name in sorted(set(names)):
+        if name not in g:
+            continue
+        v = g[name]
+        if isinstance(v, _CONSTANT_TYPES) or (isinstance(v, tuple) and all(isinstance(e, _CONSTANT_TYPES) for e in v)):
+            h.update(f"{name}={v!r};".encode())
+        elif isinstance(v, np.ndarray):
+            h.update(f"{name}:{v.dtype}{v.shape};".encode() + np.ascontiguousarray(v).tobytes())
+        else:
+            f = getattr(v, "py_func", v)
+            if isinstance(f, types.FunctionType) and not _is_par4(f.__globals__):
+                try:
+                    h.update(Path(inspect.getfile(f)).read_bytes())
+                except (OSError, TypeError):
+                    h.update(f.__code__.co_code)
+                _hash_user_globals(f, h, seen)
 
 
 _loops: dict[tuple, object] = {}
@@ -133,7 +175,7 @@ def _inlined(f, tag: str, called: bool = False):
     """A copy of a law or potential compiled to be inlined into the kernel (its own globals kept).
 
     With ``called``, the scalar laws a law of par4 calls are their compiled twins (:func:`_called`);
-    a user's law keeps its module's live globals.
+    a user's law keeps its module's globals (read when it compiles; :func:`_fingerprint` hashes them).
     """
     py = getattr(f, "py_func", f)
     g = _rebound(py.__globals__) if called and _is_par4(py.__globals__) else py.__globals__
@@ -376,10 +418,17 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
     interpreted too, none compiled for this).  par4's own laws are not
     called; a class is checked once per gains shape.
 
+    It also refuses a law that writes into its inputs (they are read-only
+    here: compiled, such a write would corrupt the run's state), one that
+    returns a value (par4 ignores it) and one that leaves a component of F
+    unwritten (F starts as NaN here; compiled, F is zeroed before each call,
+    so the component would silently be 0).
+
     Raises
     ------
     ConfigError
-        If the law or the potential raises IndexError.
+        If the law or the potential raises IndexError, or the law writes its
+        inputs, returns a value or leaves F unwritten.
     """
     cls = type(ctrl)
     if cls in _par4_laws:  # par4's own (the common case, once per run of a study's samples): nothing to call
@@ -395,25 +444,56 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
         return
     X, V = np.array(X0, dtype=float), np.array(V0, dtype=float)
     r = np.asarray(ref_row, dtype=float)
-    Xr, Vr, Ar = r[0:3].copy(), r[3:6].copy(), r[6:9].copy()
+
+    def inputs(*arrays):  # read-only: a law that writes one of them raises here instead of corrupting the run
+        out = []
+        for a in arrays:
+            a = np.array(a, dtype=float)
+            a.flags.writeable = False
+            out.append(a)
+        return out
+
+    where = f"controller {cls.key()}"
     with np.errstate(all="ignore"):
         for f in fns:
+            name = f"{f.__module__}.{f.__qualname__}"
+            is_law = f is getattr(law, "py_func", law)
+            F = np.full(3, np.nan)
             try:
                 run = interpreted(f)
-                if f is getattr(law, "py_func", law):
-                    run(0.0, X.copy(), V.copy(), Xr, Vr, Ar, np.eye(3), np.zeros((3, 3)), g.copy(), np.zeros(3))
+                if is_law:
+                    args = inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)), g)
+                    out = run(0.0, *args, F)
                 else:
-                    run(Xr - X, Vr - V, g.copy())
+                    out = run(*inputs(r[0:3] - X, r[3:6] - V, g))
             except IndexError as exc:
                 rows = ", ".join(fl.name for fl in fields(ctrl.gains))
                 raise ConfigError(
-                    f"controller {cls.key()}: {f.__module__}.{f.__qualname__} failed when par4 called it in Python "
+                    f"{where}: {name} failed when par4 called it in Python "
                     f"at the run's start ({type(exc).__name__}: {exc}); g has {g.shape[0]} rows (the gain fields "
                     f"{rows}, then any derived rows) and 3 columns (x, y, z); par4 calls "
                     "law(t, X, V, Xr, Vr, Ar, M, C, g, F) and potential(e, ed, g)"
                 ) from None
+            except ValueError as exc:
+                if "read-only" not in str(exc):
+                    continue  # only what compiled code would hide is refused here
+                raise ConfigError(
+                    f"{where}: {name} writes into one of its inputs (X, V, the reference, M, C or g), which are the "
+                    "run's own state and terms; a law writes only F, the force, in place"
+                ) from None
             except Exception:  # noqa: BLE001 - only what compiled code would hide is refused here
-                pass
+                continue
+            if is_law and out is not None:
+                raise ConfigError(
+                    f"{where}: {name} returns {type(out).__name__}; par4 ignores a law's return value: write the "
+                    "force into F in place (F[0] = ..., F[1] = ..., F[2] = ...) and return nothing"
+                )
+            if is_law and not np.all(np.isfinite(F)):
+                left = [i for i in range(3) if np.isnan(F[i])]
+                raise ConfigError(
+                    f"{where}: {name} left F{left} unwritten (or not finite) at the run's start; a law writes all "
+                    "three components of the force into F in place (F[0] = ...; rebinding F = ... writes nothing)"
+                )
     _checked_laws.add(key)
 
 

@@ -414,6 +414,9 @@ def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, p
     """
     for b in range(L):
         ref = refs[ri[b]]
+        F[0, b] = 0.0  # as loop.command: an unwritten component is 0
+        F[1, b] = 0.0
+        F[2, b] = 0.0
         LAW(
             t,
             X[:, b],

@@ -75,8 +75,13 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     """Controller law at (t, X, V) with the model terms (J, M, C) there, the distribution, saturation.
 
     ``DISTRIBUTE`` is the distribution strategy (:mod:`par4.control.distribution`,
-    eq 18 by default); consts[9] is its setting.
+    eq 18 by default); consts[9] is its setting.  F is zeroed first: a law
+    that leaves a component unwritten gives 0 there, never the memory's last
+    value (par4's own laws write all three, and LLVM drops these stores).
     """
+    F[0] = 0.0
+    F[1] = 0.0
+    F[2] = 0.0
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
     DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
