@@ -259,6 +259,48 @@ def state_writing_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
         F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
 
 
+def importing_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    import math
+
+    for i in range(3):
+        F[i] = g[0, i] * (Xr[i] - X[i]) + 0.0 * math.sin(t)
+
+
+def late_index_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    k = 5 if t > 0 else 0  # past the gains only after the start, where check_law does not look
+    for i in range(3):
+        F[i] = g[k, i] * (Xr[i] - X[i])
+
+
+def test_law_mistakes_numba_or_python_find_later_are_one_line_naming_the_law():
+    from dataclasses import dataclass, field
+    from typing import ClassVar
+
+    from par4.control import Controller, LinearGains
+    from par4.errors import ConfigError
+
+    def make(law_fn, name):
+        return dataclass(frozen=True)(
+            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
+                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
+        )
+
+    with pytest.raises(ConfigError, match=r"importing_law: numba cannot compile it: Use of unsupported opcode"):
+        simulate(Scenario(controller=make(importing_law, "Importing")()), duration=0.001)
+    with pytest.raises(ConfigError, match=r"late_index_law raised IndexError during the run: index 5"):
+        simulate(Scenario(controller=make(late_index_law, "LateIndex")()), duration=0.001, engine="reference")
+
+    def star_law(*args):
+        pass
+
+    with pytest.raises(ConfigError, match=r"Star.law: takes star_law\(\*args\); numba compiles no \*args"):
+
+        @dataclass(frozen=True)
+        class Star(Controller):
+            name: ClassVar[str] = "star"
+            law: ClassVar = star_law
+
+
 def test_a_law_that_returns_rebinds_f_or_writes_its_inputs_is_refused():
     from dataclasses import dataclass, field
     from typing import ClassVar

@@ -230,11 +230,19 @@ def _compiled(f, where: str, role: str = "law"):
     n, call = _CALLS[role]
     py = getattr(f, "py_func", f)
     try:
-        inspect.signature(py).bind(*([None] * n))
-    except TypeError:
-        raise ConfigError(f"{where}: takes {py.__name__}{inspect.signature(py)}; par4 calls {call}") from None
+        sig = inspect.signature(py)
     except ValueError:  # no signature to read (a builtin): numba says more when it compiles it
-        pass
+        sig = None
+    if sig is not None:
+        if any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in sig.parameters.values()):
+            raise ConfigError(
+                f"{where}: takes {py.__name__}{sig}; numba compiles no *args or **kwargs law: name the arguments, "
+                f"as par4 calls {call}"
+            )
+        try:
+            sig.bind(*([None] * n))
+        except TypeError:
+            raise ConfigError(f"{where}: takes {py.__name__}{sig}; par4 calls {call}") from None
     if isinstance(f, Dispatcher):
         return f
     return njit(cache=True, error_model="numpy")(f)

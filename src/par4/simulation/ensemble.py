@@ -36,10 +36,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
-from numba.core.errors import NumbaError
 
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
-from par4.simulation.kernels import ensemble_for, lockstep_for, user_functions
+from par4.simulation.kernels import COMPILE_ERRORS, ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
 
@@ -312,7 +311,7 @@ def run_ensemble(
             results = run_group(
                 [p for _, p in members], keep_series=keep_series, threads=threads, chunk=chunk, kernel=kernel
             )
-        except NumbaError:  # a user's law or hook that allocates arrays (or does not compile): one run at a time
+        except COMPILE_ERRORS:  # a user's law or hook that allocates arrays (or does not compile): one run at a time
             p0 = members[0][1]
             if not user_functions(p0.law, p0.potential, *p0.kind.hooks.values()):
                 raise  # par4's own kernel: a bug to see, not a slow path to hide

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 from numba.core.dispatcher import Dispatcher
-from numba.core.errors import NumbaError
+from numba.core.errors import NumbaError, UnsupportedBytecodeError
 
 from par4.compiling import is_scalar_law, unrolling
 from par4.control.distribution import DISTRIBUTIONS
@@ -40,7 +40,16 @@ from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
 
-__all__ = ["loop_for", "ensemble_for", "lockstep_for", "interpreted", "check_law", "user_functions", "MODES"]
+__all__ = [
+    "loop_for",
+    "COMPILE_ERRORS",
+    "ensemble_for",
+    "lockstep_for",
+    "interpreted",
+    "check_law",
+    "user_functions",
+    "MODES",
+]
 
 #: How the loop can run.
 MODES = ("compiled", "hybrid", "interpreted")
@@ -181,6 +190,10 @@ def _inlined(f, tag: str, called: bool = False):
     g = _rebound(py.__globals__) if called and _is_par4(py.__globals__) else py.__globals__
     return njit(cache=True, error_model="numpy", inline="always")(_with_globals(py, g, f"{py.__name__}__{tag}"))
 
+
+#: What numba raises for code it cannot compile: its errors, and an unsupported opcode (``import`` inside a law),
+#: which is not one of them.
+COMPILE_ERRORS = (NumbaError, UnsupportedBytecodeError)
 
 _twins: dict[int, object] = {}
 #: Options of a function called only from compiled code: numba builds no CPython or C entry point for it (it
@@ -359,7 +372,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
         run = _WithFallback(run, lambda: make(True, "_nrt")[0])
     run = _HoldChecked(run, continuous)
     users = user_functions(law, potential)
-    if mode != "interpreted" and users:  # numba's refusal of a user's law in one line (par4's own: as raised)
+    if users:  # numba's refusal of a user's law, or its error as plain Python, in one line (par4's own: as raised)
         run = _NamedCompileErrors(run, users)
     _loops[key] = run
     _globals[key] = g
@@ -529,8 +542,29 @@ class _NamedCompileErrors(_Delegating):
     def __call__(self, *args):
         try:
             return self.run(*args)
-        except NumbaError as exc:
+        except COMPILE_ERRORS as exc:
             raise ConfigError(compile_error_words(exc, self.users)) from None
+        except (ConfigError, KeyboardInterrupt, MemoryError):
+            raise
+        except Exception as exc:
+            if _raised_in(exc, self.users):
+                # a user's law run as plain Python (--engine reference) raised: its name, not a traceback
+                names = " and ".join(f"{f.__module__}.{f.__qualname__}" for f in self.users)
+                raise ConfigError(f"{names} raised {type(exc).__name__} during the run: {exc}") from None
+            if isinstance(exc, NotImplementedError):  # numba's inliner (a *args law, say)
+                raise ConfigError(compile_error_words(exc, self.users)) from None
+            raise
+
+
+def _raised_in(exc: BaseException, fns) -> bool:
+    """Whether the traceback of ``exc`` passes through the code of one of ``fns`` (a user's law, run as Python)."""
+    files = {f.__code__.co_filename for f in fns}
+    tb = exc.__traceback__
+    while tb is not None:
+        if tb.tb_frame.f_code.co_filename in files:
+            return True
+        tb = tb.tb_next
+    return False
 
 
 class _HoldChecked(_Delegating):
@@ -586,7 +620,7 @@ class _WithFallback:
         if self.slow is None:
             try:
                 return self.fast(*args)
-            except NumbaError:  # a law that allocates fails to type (np.zeros) or to lower (a dict) without it
+            except COMPILE_ERRORS:  # a law that allocates fails to type (np.zeros) or to lower (a dict) without it
                 self.slow = self.make_slow()
         return self.slow(*args)
 
