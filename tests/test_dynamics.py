@@ -102,3 +102,23 @@ def test_pseudo_inverse_and_null_space(X):
 def test_derived_inertias(robot):
     assert robot.I_tot == pytest.approx(0.003 + 0.071 + 0.3 * 0.35**2 / 2)
     assert robot.M_tot == pytest.approx(0.6 + 4 * 0.3 / 2)
+
+
+def test_the_numpy_api_refuses_vectors_of_the_wrong_length():
+    # compiled code reads three entries whatever the length: a (2,) force was read past its end
+    import numpy as np
+
+    from par4 import Robot
+    from par4.model import dynamics as d
+    from par4.model import kinematics as k
+
+    r, X = Robot(), np.array([-0.15, 0.0, -0.53])
+    J = k.jacobian(r, X)
+    cases = [(lambda: d.distribute(J, [0.0, 1.0]), r"F has shape \(2,\)"),
+             (lambda: d.forward_dynamics(r, X, [0.0, 1.0], np.zeros(4)), r"Xd has shape \(2,\)"),
+             (lambda: k.jacobian_dot(r, X, [1.0, 2.0]), r"Xd has shape \(2,\)"),
+             (lambda: d.inverse_dynamics(r, X, np.zeros(3), [1.0]), r"Xdd has shape \(1,\)"),
+             (lambda: d.distribute(np.zeros((4, 3)), [0.0, 0.0, 1.0]), "rank < 3")]
+    for call, words in cases:
+        with pytest.raises(ValueError, match=words):
+            call()

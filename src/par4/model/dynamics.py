@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit
 
 from par4.model import terms
-from par4.model.kinematics import arm_at, joint_angles_at
+from par4.model.kinematics import arm_at, check_vector3, joint_angles_at
 from par4.model.robot import Robot
 
 __all__ = [
@@ -70,7 +70,7 @@ def model_state(robot: Robot, X, Xd=None, q=None) -> ModelState:
     given (:func:`par4.model.kinematics.joint_angles_at`); X' = 0 when omitted.
     """
     X = np.ascontiguousarray(X, dtype=float)
-    Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
+    Xd = np.zeros(3) if Xd is None else check_vector3(Xd, "Xd", "m/s")
     q = np.ascontiguousarray(joint_angles_at(robot, X, q))
     J, Jd, qd, M, C = _state(terms.geometry(robot), terms.constants(robot), X, Xd, q)
     return ModelState(q, qd, J, Jd, M, C)
@@ -112,7 +112,7 @@ def forward_dynamics(robot: Robot, X, Xd, tau, q=None) -> np.ndarray:
 def inverse_dynamics(robot: Robot, X, Xd, Xdd, q=None) -> np.ndarray:
     """Plate force F = M X'' + C X', eq (15), shape (3,) [N]."""
     ms = model_state(robot, X, Xd, q)
-    return ms.M @ np.asarray(Xdd, dtype=float) + ms.C @ np.asarray(Xd, dtype=float)
+    return ms.M @ check_vector3(Xdd, "Xdd", "m/s^2") + ms.C @ check_vector3(Xd, "Xd", "m/s")
 
 
 @njit(cache=True, error_model="numpy")
@@ -139,6 +139,10 @@ def _check_J(J) -> np.ndarray:
     J = np.ascontiguousarray(J, dtype=float)
     if J.ndim != 2 or J.shape[1] != 3 or J.shape[0] < 3:
         raise ValueError(f"J has shape {J.shape}: expected (n, 3) with n >= 3 arms, J_m at a pose")
+    if not np.all(np.isfinite(J)):
+        raise ValueError("J has entries that are not finite: expected J_m at a reachable pose")
+    if np.linalg.matrix_rank(J) < 3:
+        raise ValueError("J has rank < 3: the motors cannot push the plate in every direction (a singular pose)")
     return J
 
 
@@ -179,7 +183,7 @@ def distribute(J: np.ndarray, F, preload: float = 0.0) -> np.ndarray:
         (n = 4 only); it changes no plate force.
     """
     J = _check_J(J)
-    tau = _pinv(J, np.ascontiguousarray(F, dtype=float))
+    tau = _pinv(J, check_vector3(F, "F", "N"))
     if preload:
         N = null_space(J)
         if N.ndim != 1:

@@ -181,6 +181,17 @@ def is_reachable(robot: Robot, X) -> np.ndarray | bool:
     return bool(ok) if ok.ndim == 0 else ok
 
 
+def check_vector3(v, name: str, unit: str) -> np.ndarray:
+    """``v`` as a C-contiguous float (3,) array of finite numbers, or ValueError naming it (compiled code reads
+    three entries whatever the length: a shorter array would be read past its end)."""
+    a = np.ascontiguousarray(v, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"{name} has shape {a.shape}: expected (3,) = (x, y, z) in {unit}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} = {a.tolist()}: expected finite numbers")
+    return a
+
+
 def _check_pose(X, name: str = "pose") -> np.ndarray:
     X = np.asarray(X, dtype=float)
     if X.shape[-1:] != (3,):
@@ -262,7 +273,7 @@ def joint_angles_at(robot: Robot, X, q=None) -> np.ndarray:
 
 def _terms_at(robot: Robot, X, Xd, q):
     X = np.ascontiguousarray(X, dtype=float)
-    Xd = np.ascontiguousarray(np.zeros(3) if Xd is None else Xd, dtype=float)
+    Xd = np.zeros(3) if Xd is None else check_vector3(Xd, "Xd", "m/s")
     q = joint_angles_at(robot, X, q)
     return _rows(terms.geometry(robot), terms.constants(robot), X, Xd, np.ascontiguousarray(q))
 
