@@ -231,3 +231,11 @@ def test_a_mujoco_warning_stops_the_run_with_plant_error(tmp_path, monkeypatch):
     assert res.status == "plant_error"
     assert "MuJoCo warned mjWARN_BADQACC during the step from t = " in res.message
     assert len(res.t) >= 1 and len(res.constraint_violation) == len(res.t)
+
+
+def test_the_acceleration_check_runs_for_a_three_arm_robot():
+    from par4.model.robot import ROBOTS
+    from par4.studies.validation import acceleration_agreement
+
+    rel = acceleration_agreement(10, seed=3, robot=ROBOTS["delta3"])  # one torque per motor (was always four)
+    assert rel.shape == (10,) and np.median(rel) < 2e-4

@@ -222,3 +222,20 @@ def test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it(tmp_pa
     assert res.config["trajectory"]["name"].endswith(":test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it.<locals>.Still")
     res.save(tmp_path / "run")
     assert (tmp_path / "run" / "config.json").exists()  # the record; no scenario.toml: it could not be loaded back
+
+
+def test_a_trajectory_whose_evaluate_gives_the_wrong_shapes_is_refused_in_words():
+    class TwoColumns:
+        def evaluate(self, t):
+            t = np.asarray(t, dtype=float)
+            X = np.stack([-0.15 + 0 * t, -0.53 + 0 * t], -1)
+            return X, 0 * X, 0 * X
+
+    class OneArray:
+        def evaluate(self, t):
+            return np.zeros((len(t), 3))
+
+    with pytest.raises(ConfigError, match=r"TwoColumns: evaluate\(t\) for \d+ times returned X of shape \(\d+, 2\)"):
+        simulate(Scenario(trajectory=TwoColumns()), duration=0.01)
+    with pytest.raises(ConfigError, match=r"OneArray: .* must return three arrays"):
+        simulate(Scenario(trajectory=OneArray()), duration=0.01)

@@ -61,8 +61,24 @@ def reference_table(trajectory, dt: float, n: int) -> np.ndarray:
     t = np.empty(2 * n + 3)
     t[0::2] = k * dt
     t[1::2] = k[:-1] * dt + dt / 2
-    X, V, A = trajectory.evaluate(t)
+    X, V, A = _evaluated(trajectory, t)
     return np.ascontiguousarray(np.hstack([X, V, A]))
+
+
+def _evaluated(trajectory, t: np.ndarray) -> tuple:
+    """``trajectory.evaluate(t)`` for an array of times, checked: (X, X', X''), each of shape (len(t), 3)."""
+    what = f"trajectory {type(trajectory).__name__}: evaluate(t) for {len(t)} times"
+    try:
+        out = trajectory.evaluate(t)
+        X, V, A = (np.asarray(a, dtype=float) for a in out)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(
+            f"{what} must return three arrays (X, X', X''), each of shape ({len(t)}, 3); it gave {exc}"
+        ) from None
+    for name, a in (("X", X), ("X'", V), ("X''", A)):
+        if a.shape != (len(t), 3):
+            raise ConfigError(f"{what} returned {name} of shape {a.shape}; expected ({len(t)}, 3): a row per time")
+    return X, V, A
 
 
 class ReferenceCache:
@@ -141,8 +157,8 @@ def initial_state(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     s = scenario.settings
     if s.start is not None:
         return np.array(s.start, dtype=float), np.zeros(3)
-    X, V, _ = scenario.trajectory.evaluate(0.0)
-    return np.array(X, dtype=float), np.array(V, dtype=float)
+    X, V, _ = _evaluated(scenario.trajectory, np.zeros(1))  # an array of times, as the docs promise
+    return X[0].copy(), V[0].copy()
 
 
 def check_start(scenario: Scenario) -> None:

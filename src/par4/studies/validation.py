@@ -33,7 +33,7 @@ __all__ = [
 
 
 def random_states(n: int, seed: int = 0, robot: Robot | None = None):
-    """n random (X, X', tau) in the nominal workspace: |X'| ~ 2 m/s, tau ~ 30 N m."""
+    """n random (X, X', tau) in the nominal workspace: |X'| ~ 2 m/s, tau ~ 30 N m (one per motor of ``robot``)."""
     robot = robot or Robot()
     ws = kinematics.NominalWorkspace()
     rng = np.random.default_rng(seed)
@@ -42,7 +42,7 @@ def random_states(n: int, seed: int = 0, robot: Robot | None = None):
         r = ws.radius * np.sqrt(rng.uniform())
         th = rng.uniform(0, 2 * np.pi)
         X = np.array([r * np.cos(th), r * np.sin(th), rng.uniform(ws.z_top - ws.height, ws.z_top)])
-        out.append((X, rng.normal(scale=2.0, size=3), rng.normal(scale=30.0, size=4)))
+        out.append((X, rng.normal(scale=2.0, size=3), rng.normal(scale=30.0, size=robot.n)))  # one torque a motor
     return out
 
 
