@@ -407,3 +407,13 @@ def test_a_damaged_run_file_and_a_file_as_plot_out_are_named(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert "not a par4 run's series file" in err and "allow_pickle" not in err, err
+
+
+def test_nearly_parallel_motor_axes_run_with_a_warning_in_words(tmp_path, capsys):
+    # one degree apart passes the reference check (rank 3) but leaves cond(J_m) at 3e4: said, not silent
+    robot = tmp_path / "near.toml"
+    robot.write_text("alpha = [0.0, 0.0175, 0.035]\n")
+    assert main(["simulate", "--robot", str(robot), "--duration", "0.005"]) in (0, 1)
+    err = capsys.readouterr().err
+    assert "par4 simulate: warning: robot.alpha = [0.0, 0.0175, 0.035]: cond(J_m) = 3.34e+04 > 100" in err, err
+    assert "Warning:" not in err  # the command's words, not Python's file:line format

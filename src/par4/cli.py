@@ -765,6 +765,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = None
     guard = _ReaderGone.install()
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        # a warning in the command's words, as its errors are, not Python's file:line and source line
+        cmd = getattr(args, "command", None) or "par4"
+        print(f"par4 {cmd}: warning: {message}", file=sys.stderr if file is None else file)
+
+    warnings.showwarning = show
     try:
         parser = build_parser()
         args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
@@ -792,6 +800,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"par4 {cmd}: error: {msg}", file=sys.stderr)
         return 2
     finally:
+        warnings.showwarning = shown
         guard.remove()
 
 

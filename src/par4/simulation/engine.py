@@ -405,6 +405,30 @@ def run_metrics(r: RunOutput, n_motors: int) -> Metrics:
     return kernel_metrics(r.metrics, r.samples)
 
 
+def _warn_if_ill_conditioned(scenario: Scenario) -> None:
+    """A SingularityWarning when J_m is ill-conditioned at the run's start (cond > COND_WARN): nearly parallel
+    motor axes, say, which the reference check (rank) lets through and which leave the plate a weak direction."""
+    import warnings
+
+    from par4.errors import SingularityWarning
+    from par4.model.kinematics import COND_WARN, condition_number, jacobian
+
+    X0, _ = initial_state(scenario)
+    try:
+        cond = condition_number(jacobian(scenario.robot, X0))
+    except (ValueError, ArithmeticError):  # the run itself says what went wrong at its start
+        return
+    if cond > COND_WARN:
+        warnings.warn(
+            SingularityWarning(
+                f"robot.alpha = {list(map(float, scenario.robot.alpha))}: cond(J_m) = {cond:.3g} > {COND_WARN:g} at "
+                f"the start {_fmt(X0)} m: the motors can barely push the plate in one direction (the motor axes "
+                "nearly parallel, or a pose near a singularity)"
+            ),
+            stacklevel=3,
+        )
+
+
 def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     """Run one closed loop.
 
@@ -435,6 +459,7 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     if changes:
         scenario = scenario.replace(**changes)
     r = run_arrays(scenario)
+    _warn_if_ill_conditioned(scenario)
     res = SimulationResult(
         **r.arrays,
         status=r.status,
