@@ -207,3 +207,21 @@ def test_saturation_modes():
     np.testing.assert_array_equal(saturate(tau / 10, 90, "scale"), tau / 10)
     with pytest.raises(ConfigError, match="saturation 'soft': unknown; choose one of clip, scale, none"):
         saturate(tau, 90, "soft")
+
+
+def test_a_boolean_gain_and_a_controller_name_with_a_colon_are_refused():
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from par4.control import APD, register
+    from par4.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"controllers.apd.kp = True: expected a number .* not a boolean"):
+        make_controller("apd", {"kp": True})
+
+    @dataclass(frozen=True)
+    class Colon(APD):
+        name: ClassVar[str] = "a:b"
+
+    with pytest.raises(ConfigError, match=r"name 'a:b': expected a plain word"):
+        register(Colon)

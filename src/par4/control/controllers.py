@@ -55,7 +55,15 @@ __all__ = [
 # ---- gains ----------------------------------------------------------------
 
 
+def _is_bool(value) -> bool:
+    return isinstance(value, (bool, np.bool_)) or (
+        isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value)
+    )
+
+
 def _vec3(name: str, value, *, positive: bool = False, nonneg: bool = False, upper=None) -> tuple:
+    if _is_bool(value):  # True is not a gain of 1: a TOML or a call that meant something else
+        raise ConfigError(f"{name} = {value!r}: expected a number or 3 numbers (x, y, z), not a boolean")
     arr = np.atleast_1d(np.asarray(value, dtype=float)) if not isinstance(value, str) else None
     if arr is None or arr.ndim != 1 or arr.size not in (1, 3):
         raise ConfigError(f"{name} = {value!r}: expected a number or 3 numbers (x, y, z)")
@@ -373,6 +381,11 @@ def register(cls: type[Controller]) -> type[Controller]:
         raise ConfigError(f"register({cls!r}): expected a subclass of par4.control.Controller")
     if not cls.name or cls.laws()[0] is None:
         raise ConfigError(f"register({cls.__qualname__}): a controller needs a name and a law")
+    if not isinstance(cls.name, str) or any(c in cls.name for c in ":., ") or cls.name != cls.name.strip():
+        raise ConfigError(
+            f"register({cls.__qualname__}): name {cls.name!r}: expected a plain word (letters, digits, _ or -); "
+            "':' and '.' mean MODULE:CLASS"
+        )
     old = CONTROLLERS.get(cls.name)
     if old is not None and old is not cls and old.key() != f"{cls.__module__}:{cls.__qualname__}":
         raise ConfigError(f"controller name {cls.name!r} is already registered for {old.__module__}.{old.__qualname__}")
