@@ -225,3 +225,19 @@ def test_a_boolean_gain_and_a_controller_name_with_a_colon_are_refused():
 
     with pytest.raises(ConfigError, match=r"name 'a:b': expected a plain word"):
         register(Colon)
+
+
+def test_derived_gain_rows_that_are_not_finite_are_named():
+    from dataclasses import dataclass
+
+    from par4.control import LinearGains
+    from par4.errors import ConfigError
+
+    @dataclass(frozen=True)
+    class Derived(LinearGains):
+        def derived(self):
+            return [(float("nan"), 0.0, 0.0)]
+
+    with pytest.raises(ConfigError, match=r"Derived.derived\(\): row 0 = \[nan, 0.0, 0.0\] is not finite"):
+        Derived().packed()
+    assert np.isfinite(make_controller("anpd", {"preset": "paper-literal"}).packed_gains()).all()

@@ -116,6 +116,12 @@ class Gains:
         rows = self.__dict__.get("_packed")
         if rows is None:
             rows = np.array(self._rows(), dtype=float).reshape(-1, 3)
+            bad = [i for i in range(len(fields(self)), rows.shape[0]) if not np.all(np.isfinite(rows[i]))]
+            if bad:  # the fields are checked when set; the derived rows are the subclass's own arithmetic
+                raise ConfigError(
+                    f"{type(self).__name__}.derived(): row {bad[0] - len(fields(self))} = {rows[bad[0]].tolist()} "
+                    "is not finite (the law would read it at every sample); check the gains it is computed from"
+                )
             object.__setattr__(self, "_packed", rows)
         return rows.copy()
 

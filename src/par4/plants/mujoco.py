@@ -461,8 +461,10 @@ def options_from_pairs(pairs: list[str]) -> MujocoOptions:
                 raise ConfigError(f"--mujoco {p!r}: expected forearm_inertia=true or false")
             kw[key] = v in ("true", "1")
         else:
+            whole = key in ("encoder_counts", "seed", "delay")
             try:
-                kw[key] = int(v) if key in ("encoder_counts", "seed", "delay") else float(v)
+                kw[key] = int(v) if whole else float(v)
             except ValueError:
-                raise ConfigError(f"--mujoco {p!r}: {key} expects a number") from None
+                kind = "a whole number (an integer)" if whole else "a number"
+                raise ConfigError(f"--mujoco {p!r}: {key} expects {kind}") from None
     return MujocoOptions(**kw)
