@@ -287,8 +287,11 @@ def test_law_mistakes_numba_or_python_find_later_are_one_line_naming_the_law():
 
     with pytest.raises(ConfigError, match=r"importing_law: numba cannot compile it: Use of unsupported opcode"):
         simulate(Scenario(controller=make(importing_law, "Importing")()), duration=0.001)
-    with pytest.raises(ConfigError, match=r"late_index_law raised IndexError during the run: index 5"):
+    from par4.errors import LawError
+
+    with pytest.raises(LawError, match=r"late_index_law raised IndexError during the run: index 5") as info:
         simulate(Scenario(controller=make(late_index_law, "LateIndex")()), duration=0.001, engine="reference")
+    assert isinstance(info.value.__cause__, IndexError)  # the law's own exception, for a debugger
 
     def star_law(*args):
         pass
@@ -301,7 +304,7 @@ def test_law_mistakes_numba_or_python_find_later_are_one_line_naming_the_law():
             law: ClassVar = star_law
 
 
-def test_a_law_that_returns_rebinds_f_or_writes_its_inputs_is_refused():
+def test_a_law_that_writes_its_inputs_is_refused_and_one_that_writes_no_force_gives_none():
     from dataclasses import dataclass, field
     from typing import ClassVar
 
@@ -314,13 +317,15 @@ def test_a_law_that_returns_rebinds_f_or_writes_its_inputs_is_refused():
                 default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
         )
 
-    # compiled, each would run on: on F's last contents, or on a corrupted state
-    cases = ((returning_law, "Returning", r"returns ndarray; par4 ignores a law's return value"),
-             (rebinding_law, "Rebinding", r"left F\[0, 1, 2\] unwritten"),
-             (state_writing_law, "StateWriting", r"writes into one of its inputs"))
-    for law_fn, name, words in cases:
-        with pytest.raises(ConfigError, match=rf"{name}: .*{law_fn.__name__} {words}"):
-            simulate(Scenario(controller=make(law_fn, name)()), duration=0.001)
+    # writing the state would corrupt the compiled run: refused at its start, where the inputs are read-only
+    with pytest.raises(ConfigError, match=r"StateWriting: .*state_writing_law writes into one of its inputs"):
+        simulate(Scenario(controller=make(state_writing_law, "StateWriting")()), duration=0.001)
+    # a law that writes nothing into F (it returns its force, or rebinds F) runs with F zeroed before each call:
+    # no force, the same on every run, never the memory's last contents
+    for law_fn, name in ((returning_law, "Returning"), (rebinding_law, "Rebinding")):
+        runs = [simulate(Scenario(controller=make(law_fn, name)()), duration=0.002) for _ in range(2)]
+        assert all(r.metrics().peak_torque == 0.0 for r in runs), name
+        np.testing.assert_array_equal(runs[0].X, runs[1].X)
 
 
 def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypatch, capsys):

@@ -364,6 +364,11 @@ def test_outputs_get_the_permissions_of_the_umask(tmp_path, capsys):
     assert stat.S_IMODE(page.stat().st_mode) == expect_file
     for f in out.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == expect_file, f
+    from par4.io import write_atomic
+
+    os.chmod(page, 0o600)  # a file replaced keeps the mode its owner gave it
+    write_atomic(page, "<html></html>")
+    assert stat.S_IMODE(page.stat().st_mode) == 0o600
 
 
 def test_every_json_output_is_strict(tmp_path, capsys):
@@ -407,6 +412,10 @@ def test_a_damaged_run_file_and_a_file_as_plot_out_are_named(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert "not a par4 run's series file" in err and "allow_pickle" not in err, err
+    data = (run / "timeseries.npz").read_bytes()
+    (run / "timeseries.npz").write_bytes(data[: len(data) // 2])  # truncated: zipfile's BadZipFile
+    assert main(["plot", str(run)]) == 2
+    assert "not a par4 run's series file (BadZipFile)" in capsys.readouterr().err
 
 
 def test_nearly_parallel_motor_axes_run_with_a_warning_in_words(tmp_path, capsys):

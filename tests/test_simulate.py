@@ -220,6 +220,7 @@ def test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it(tmp_pa
     res = simulate(Scenario(trajectory=Still()), duration=0.01)
     assert res.status == "completed"
     assert res.config["trajectory"]["name"].endswith(":test_any_object_with_evaluate_is_a_trajectory_and_its_record_names_it.<locals>.Still")
+    assert "repr" not in res.config["trajectory"]  # object's default repr holds an address: the record would vary
     res.save(tmp_path / "run")
     assert (tmp_path / "run" / "config.json").exists()  # the record; no scenario.toml: it could not be loaded back
 

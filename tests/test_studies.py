@@ -615,8 +615,11 @@ def test_samples_with_nothing_to_sample_are_refused():
         one.with_samples(5)
     grid = {"study": {"kind": "grid", "controllers": ["apd"]}, "scenario": {"simulation": {"duration": 0.01}},
             "grid": {"simulation.distribution": ["pinv", "magic"]}}
-    with pytest.raises(ConfigError, match="grid.simulation.distribution: .*'magic': unknown"):
-        parse_study(grid)  # every cell checked up front, not a refused row
+    with pytest.raises(ConfigError, match="grid.simulation.distribution = 'magic': no cell it is in builds"):
+        parse_study(grid)  # a value that fails in every cell is refused up front, not stored as refused rows
+    # a value valid only with another key's is not: the failing combinations are refused rows of their own
+    combos = {**grid, "grid": {"simulation.distribution": ["pinv", "preload"], "simulation.preload": [0.0, 5.0]}}
+    assert len(parse_study(combos).grid_cells()) == 4
 
 
 def test_a_study_resumed_with_fewer_samples_says_it_cannot_shrink(tmp_path):

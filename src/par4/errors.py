@@ -7,6 +7,7 @@ __all__ = [
     "SingularityWarning",
     "ForwardKinematicsError",
     "SimulationError",
+    "LawError",
 ]
 
 
@@ -28,6 +29,11 @@ def check_number(where: str, value, *, positive: bool = False, nonneg: bool = Fa
     if nonneg and value < 0:
         raise ConfigError(f"{where} = {value!r}: expected a value >= 0")
     return float(value)
+
+
+class LawError(RuntimeError):
+    """A user's controller law raised while a run ran it (as plain Python, ``--engine reference``); the
+    law's own exception is the cause."""
 
 
 class ConfigError(ValueError):

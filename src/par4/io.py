@@ -88,16 +88,22 @@ def temporary_sibling(path: str | Path) -> Path:
     """A new empty directory next to ``path`` (``.NAME.tmp-XXXX``), with the permissions mkdir would give it."""
     path = Path(path)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-    os.chmod(tmp, 0o777 & ~_UMASK)
+    with contextlib.suppress(OSError):  # a file system without modes (vfat, some mounts): as it comes
+        os.chmod(tmp, 0o777 & ~_UMASK)
     return tmp
 
 
 def write_atomic(path: str | Path, text: str | bytes) -> Path:
     """Write a file through a temporary sibling and ``os.replace``: readers see the old or the new file."""
     path = Path(path)
+    try:
+        mode = path.stat().st_mode & 0o777  # a file replaced keeps its mode
+    except OSError:
+        mode = 0o666 & ~_UMASK  # a new one gets open()'s, not tempfile's 0600
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would make it, not tempfile's 0600
+        with contextlib.suppress(OSError):  # a file system without modes: as it comes
+            os.fchmod(fd, mode)
         with os.fdopen(fd, "wb") as fh:
             fh.write(text.encode() if isinstance(text, str) else text)
             fh.flush()

@@ -333,7 +333,7 @@ class Controller:
 
     def force(self, t, X, V, ref, terms) -> np.ndarray:
         """The plate force [N] of the law at (t, X, V), reference (X_d, X_d', X_d''), model terms (.M, .C)."""
-        F = np.empty(3)
+        F = np.zeros(3)  # as the loop: a component the law leaves unwritten is 0
         law, _ = self.laws()
         f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
         law(

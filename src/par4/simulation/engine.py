@@ -413,8 +413,8 @@ def _warn_if_ill_conditioned(scenario: Scenario) -> None:
     from par4.errors import SingularityWarning
     from par4.model.kinematics import COND_WARN, condition_number, jacobian
 
-    X0, _ = initial_state(scenario)
     try:
+        X0, _ = initial_state(scenario)
         cond = condition_number(jacobian(scenario.robot, X0))
     except (ValueError, ArithmeticError):  # the run itself says what went wrong at its start
         return
@@ -458,8 +458,8 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     scenario = scenario or Scenario()
     if changes:
         scenario = scenario.replace(**changes)
+    _warn_if_ill_conditioned(scenario)  # before the run: under -W error nothing computed is lost
     r = run_arrays(scenario)
-    _warn_if_ill_conditioned(scenario)
     res = SimulationResult(
         **r.arrays,
         status=r.status,

@@ -35,7 +35,7 @@ from numba.core.errors import NumbaError, UnsupportedBytecodeError
 
 from par4.compiling import is_scalar_law, unrolling
 from par4.control.distribution import DISTRIBUTIONS
-from par4.errors import ConfigError
+from par4.errors import ConfigError, LawError
 from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
@@ -141,6 +141,13 @@ def _fingerprint(*funcs) -> str:
 _CONSTANT_TYPES = (bool, int, float, complex, str, bytes, type(None))
 
 
+def _is_constant(v) -> bool:
+    """A value numba compiles in as a constant: a number, a string, a NumPy scalar, or a (nested) tuple of them."""
+    if isinstance(v, (*_CONSTANT_TYPES, np.generic)):
+        return True
+    return isinstance(v, tuple) and all(_is_constant(e) for e in v)
+
+
 def _hash_user_globals(py, h, seen: set) -> None:
     """Fold into ``h`` what a user's function reads from its module: numba freezes it into the compiled code.
 
@@ -163,8 +170,8 @@ def _hash_user_globals(py, h, seen: set) -> None:
         if name not in g:
             continue
         v = g[name]
-        if isinstance(v, _CONSTANT_TYPES) or (isinstance(v, tuple) and all(isinstance(e, _CONSTANT_TYPES) for e in v)):
-            h.update(f"{name}={v!r};".encode())
+        if _is_constant(v):
+            h.update(f"{name}={type(v).__name__}:{v!r};".encode())
         elif isinstance(v, np.ndarray):
             h.update(f"{name}:{v.dtype}{v.shape};".encode() + np.ascontiguousarray(v).tobytes())
         else:
@@ -432,16 +439,14 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
     called; a class is checked once per gains shape.
 
     It also refuses a law that writes into its inputs (they are read-only
-    here: compiled, such a write would corrupt the run's state), one that
-    returns a value (par4 ignores it) and one that leaves a component of F
-    unwritten (F starts as NaN here; compiled, F is zeroed before each call,
-    so the component would silently be 0).
+    here: compiled, such a write would corrupt the run's state).  F is
+    zeroed before each compiled call, so a law that adds to F, or leaves a
+    component unwritten, is deterministic (the component is 0).
 
     Raises
     ------
     ConfigError
-        If the law or the potential raises IndexError, or the law writes its
-        inputs, returns a value or leaves F unwritten.
+        If the law or the potential raises IndexError, or the law writes its inputs.
     """
     cls = type(ctrl)
     if cls in _par4_laws:  # par4's own (the common case, once per run of a study's samples): nothing to call
@@ -470,15 +475,13 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
     with np.errstate(all="ignore"):
         for f in fns:
             name = f"{f.__module__}.{f.__qualname__}"
-            is_law = f is getattr(law, "py_func", law)
-            F = np.full(3, np.nan)
             try:
                 run = interpreted(f)
-                if is_law:
-                    args = inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)), g)
-                    out = run(0.0, *args, F)
+                if f is getattr(law, "py_func", law):
+                    # its inputs read-only: a law that writes X (say) would corrupt the compiled run's state
+                    run(0.0, *inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)), g), np.zeros(3))
                 else:
-                    out = run(*inputs(r[0:3] - X, r[3:6] - V, g))
+                    run(r[0:3] - X, r[3:6] - V, g.copy())  # a potential may use e and ed as scratch
             except IndexError as exc:
                 rows = ", ".join(fl.name for fl in fields(ctrl.gains))
                 raise ConfigError(
@@ -496,17 +499,6 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
                 ) from None
             except Exception:  # noqa: BLE001 - only what compiled code would hide is refused here
                 continue
-            if is_law and out is not None:
-                raise ConfigError(
-                    f"{where}: {name} returns {type(out).__name__}; par4 ignores a law's return value: write the "
-                    "force into F in place (F[0] = ..., F[1] = ..., F[2] = ...) and return nothing"
-                )
-            if is_law and not np.all(np.isfinite(F)):
-                left = [i for i in range(3) if np.isnan(F[i])]
-                raise ConfigError(
-                    f"{where}: {name} left F{left} unwritten (or not finite) at the run's start; a law writes all "
-                    "three components of the force into F in place (F[0] = ...; rebinding F = ... writes nothing)"
-                )
     _checked_laws.add(key)
 
 
@@ -548,9 +540,10 @@ class _NamedCompileErrors(_Delegating):
             raise
         except Exception as exc:
             if _raised_in(exc, self.users):
-                # a user's law run as plain Python (--engine reference) raised: its name, not a traceback
+                # a user's law run as plain Python (--engine reference) raised: one line that names it (the
+                # original, with its traceback, is the cause: a debugger or a script still has it)
                 names = " and ".join(f"{f.__module__}.{f.__qualname__}" for f in self.users)
-                raise ConfigError(f"{names} raised {type(exc).__name__} during the run: {exc}") from None
+                raise LawError(f"{names} raised {type(exc).__name__} during the run: {exc}") from exc
             if isinstance(exc, NotImplementedError):  # numba's inliner (a *args law, say)
                 raise ConfigError(compile_error_words(exc, self.users)) from None
             raise

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -197,9 +198,7 @@ class SimulationResult:
             p = p / "timeseries.npz"
         try:
             return cls._load(p)
-        except (ValueError, KeyError, EOFError, OSError, json.JSONDecodeError) as exc:
-            if isinstance(exc, FileNotFoundError):
-                raise
+        except (ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
             # a damaged or foreign file: say which, not NumPy's advice to load pickles
             raise ValueError(
                 f"{str(p)!r}: not a par4 run's series file ({type(exc).__name__}); rewrite it with "

@@ -285,7 +285,11 @@ def _trajectory_dict(trajectory) -> dict:
     if hasattr(trajectory, "to_dict"):
         return trajectory.to_dict()
     cls = type(trajectory)
-    return {"name": f"{cls.__module__}:{cls.__qualname__}", "repr": repr(trajectory)}
+    text = repr(trajectory)
+    d = {"name": f"{cls.__module__}:{cls.__qualname__}"}
+    if " at 0x" not in text:  # object's default repr holds a memory address: the same run would differ
+        d["repr"] = text
+    return d
 
 
 _TOP = {"robot", "trajectory", "simulation", "controller", "controllers", "compare", "grid", "mujoco"}

@@ -469,19 +469,35 @@ def _check_keys(spec: StudySpec) -> None:
                 raise ConfigError(f"distributions.{d.key}: {exc}") from None
             except (TypeError, ValueError) as exc:
                 raise ConfigError(f"distributions.{d.key}: {type(exc).__name__}: {exc}") from None
-        # every cell, its keys applied in order as its runs apply them (a value may be valid only with another
-        # key's, distribution = "preload" with a preload): a bad value is refused here, not stored as a refused row
-        for cell in spec.grid_cells() if len(spec.grid_cells()) <= _CHECKED_CELLS else spec.grid_cells()[:1]:
+        # each grid value must build a scenario in some cell (a value may be valid only with another key's:
+        # distribution = "preload" with a preload): a value that fails in every cell it is in is refused here;
+        # a combination that fails is a refused row of its own, with its inputs
+        cells = spec.grid_cells()
+        if len(cells) > _CHECKED_CELLS:  # a large grid: each value with the other keys at their first values
+            cells = [{**cells[0], k: v} for k, vals in spec.grid.items() for v in vals]
+        failed: dict = {}
+        for cell in cells:
             c = sc
-            for k, v in cell.items():
-                try:
+            try:
+                for k, v in cell.items():
                     c = set_value(c, k, tuple(v) if isinstance(v, list) else v, label)
-                except ConfigError as exc:
-                    raise ConfigError(f"grid.{k}: {exc}") from None
+                ok = True
+            except ConfigError as exc:
+                ok, why = False, exc
+            for k, v in cell.items():
+                entry = failed.setdefault((k, repr(v)), [True, None])
+                entry[0] = entry[0] and not ok
+                if not ok and entry[1] is None:
+                    entry[1] = why
+        for (k, v), (every, why) in failed.items():
+            if every:
+                raise ConfigError(f"grid.{k} = {v}: no cell it is in builds a scenario ({why})")
 
 
-#: Grids of up to this many cells have every cell checked when the spec is read (a few ms each).
-_CHECKED_CELLS = 5000
+#: Grids of up to this many cells have every cell checked when the spec is read (about 70 us a cell and
+#: controller, each time a worker rebuilds the spec); larger ones have each value checked with the others'
+#: first values.
+_CHECKED_CELLS = 256
 
 
 def load_study(path: str | Path) -> StudySpec:
