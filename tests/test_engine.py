@@ -245,6 +245,18 @@ def overloaded_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
         F[i] = g[0, i] * clip1(Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i])
 
 
+def make_user_controller(law_fn, name):
+    """A controller class of this module (a user's, to par4) with linear gains around ``law_fn``."""
+    from dataclasses import dataclass, field
+
+    from par4.control import Controller, LinearGains
+
+    return dataclass(frozen=True)(
+        type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
+            default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
+    )
+
+
 def returning_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
     return g[0] * (Xr - X)
 
@@ -273,102 +285,76 @@ def late_index_law(t, X, V, Xr, Vr, Ar, M, C, g, F):
 
 
 def test_law_mistakes_numba_or_python_find_later_are_one_line_naming_the_law():
-    from dataclasses import dataclass, field
-    from typing import ClassVar
 
-    from par4.control import Controller, LinearGains
     from par4.errors import ConfigError
 
-    def make(law_fn, name):
-        return dataclass(frozen=True)(
-            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
-                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
-        )
-
     with pytest.raises(ConfigError, match=r"importing_law: numba cannot compile it: Use of unsupported opcode"):
-        simulate(Scenario(controller=make(importing_law, "Importing")()), duration=0.001)
+        simulate(Scenario(controller=make_user_controller(importing_law, "Importing")()), duration=0.001)
     from par4.errors import LawError
 
     with pytest.raises(LawError, match=r"late_index_law raised IndexError during the run: index 5") as info:
-        simulate(Scenario(controller=make(late_index_law, "LateIndex")()), duration=0.001, engine="reference")
+        late = Scenario(controller=make_user_controller(late_index_law, "LateIndex")())
+        simulate(late, duration=0.001, engine="reference")
     assert isinstance(info.value.__cause__, IndexError)  # the law's own exception, for a debugger
-
-    def star_law(*args):
-        pass
-
-    with pytest.raises(ConfigError, match=r"Star.law: takes star_law\(\*args\); numba compiles no \*args"):
-
-        @dataclass(frozen=True)
-        class Star(Controller):
-            name: ClassVar[str] = "star"
-            law: ClassVar = star_law
 
 
 def test_a_law_that_writes_its_inputs_is_refused_and_one_that_writes_no_force_gives_none():
-    from dataclasses import dataclass, field
-    from typing import ClassVar
 
-    from par4.control import Controller, LinearGains
     from par4.errors import ConfigError
-
-    def make(law_fn, name):
-        return dataclass(frozen=True)(
-            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
-                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
-        )
 
     # writing the state would corrupt the compiled run: refused at its start, where the inputs are read-only
     with pytest.raises(ConfigError, match=r"StateWriting: .*state_writing_law writes into one of its inputs"):
-        simulate(Scenario(controller=make(state_writing_law, "StateWriting")()), duration=0.001)
+        simulate(Scenario(controller=make_user_controller(state_writing_law, "StateWriting")()), duration=0.001)
     # a law that writes nothing into F (it returns its force, or rebinds F) runs with F zeroed before each call:
     # no force, the same on every run, never the memory's last contents
     for law_fn, name in ((returning_law, "Returning"), (rebinding_law, "Rebinding")):
-        runs = [simulate(Scenario(controller=make(law_fn, name)()), duration=0.002) for _ in range(2)]
+        runs = [simulate(Scenario(controller=make_user_controller(law_fn, name)()), duration=0.002) for _ in range(2)]
         assert all(r.metrics().peak_torque == 0.0 for r in runs), name
         np.testing.assert_array_equal(runs[0].X, runs[1].X)
 
 
 def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypatch, capsys):
-    from dataclasses import dataclass, field
+    from dataclasses import dataclass
     from typing import ClassVar
 
     from par4.cli import main
-    from par4.control import Controller, LinearGains
+    from par4.control import Controller
     from par4.errors import ConfigError
 
     def law5(t, X, V, g, F):
         pass
 
-    with pytest.raises(ConfigError, match=r"Bad.law: takes law5\(t, X, V, g, F\); par4 calls law\(t, X, V, Xr, Vr"):
+    def star_law(*args):
+        pass
 
-        @dataclass(frozen=True)
-        class Bad(Controller):
-            name: ClassVar[str] = "bad"
-            law: ClassVar = law5
+    # refused when the class is defined: the wrong arity, and *args (which numba's inliner cannot take)
+    for law_fn, words in ((law5, r"takes law5\(t, X, V, g, F\); par4 calls law\(t, X, V, Xr, Vr"),
+                          (star_law, r"takes star_law\(\*args\); numba compiles no \*args")):
+        with pytest.raises(ConfigError, match=rf"Bad.law: {words}"):
 
-    def make(law_fn, name):
-        return dataclass(frozen=True)(
-            type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
-                default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
-        )
+            @dataclass(frozen=True)
+            class Bad(Controller):
+                name: ClassVar[str] = "bad"
+                law: ClassVar = law_fn
 
     # compiled code would read past g without a word; plain Python says IndexError, refused before the run
     with pytest.raises(ConfigError, match=r"PastGains: .*past_the_gains_law failed .*IndexError.*g has 2 rows"):
-        simulate(Scenario(controller=make(past_the_gains_law, "PastGains")()), duration=0.001)
+        simulate(Scenario(controller=make_user_controller(past_the_gains_law, "PastGains")()), duration=0.001)
     # what numba cannot compile: one line that names the law and says how par4 calls it
     with pytest.raises(ConfigError, match=r"untyped_law: numba cannot compile it: .*helper_not_compiled.*@njit"):
-        simulate(Scenario(controller=make(untyped_law, "Untyped")()), duration=0.001)
+        simulate(Scenario(controller=make_user_controller(untyped_law, "Untyped")()), duration=0.001)
     # in an ensemble, each of its samples is an entry with the refusal; the other groups keep their runs
     from par4.simulation.ensemble import run_ensemble
 
-    bad = Scenario(controller=make(untyped_law, "Untyped")()).replace(duration=0.001)
+    bad = Scenario(controller=make_user_controller(untyped_law, "Untyped")()).replace(duration=0.001)
     entries = run_ensemble([bad, bad.replace(start=(-0.148, 0.0, -0.53)), Scenario().replace(duration=0.001)])
     assert all(isinstance(e, ConfigError) and "untyped_law" in str(e) for e in entries[:2])
     assert entries[2].status == "completed"
     # a law that Python cannot run but numba can (an @overload) is not refused: only IndexError is
-    assert simulate(Scenario(controller=make(overloaded_law, "Overloaded")()), duration=0.002).status == "completed"
+    overloaded = Scenario(controller=make_user_controller(overloaded_law, "Overloaded")())
+    assert simulate(overloaded, duration=0.002).status == "completed"
     # a law that needs reference counting runs (the loop compiled again with it), as NAPD's law
-    a = simulate(Scenario(controller=make(dict_law, "DictPD")()), duration=0.002)
+    a = simulate(Scenario(controller=make_user_controller(dict_law, "DictPD")()), duration=0.002)
     b = simulate(Scenario(controller=make_controller("napd")), duration=0.002)
     np.testing.assert_array_equal(a.X, b.X)
     # and from the command line: exit 2 and one line, no traceback

@@ -448,19 +448,26 @@ def _check_copies(kind: str, samples: int, distributions, where: str = "study.sa
 
 def _check_keys(spec: StudySpec) -> None:
     """Build every controller's base scenario and apply each key once, so that bad keys fail before any run."""
+    plant_varies = any(k in ("simulation.plant", "plant") for k in spec.grid)
+    mujoco_keys = [
+        (where, k)
+        for where, k in [*(("distributions", d.key) for d in spec.distributions), *(("grid", k) for k in spec.grid)]
+        if k.startswith("mujoco.")
+    ]
+    # each grid value must build a scenario in some cell (a value may be valid only with another key's:
+    # distribution = "preload" with a preload): a value that fails in every cell it is in is refused here;
+    # a combination that fails is a refused row of its own, with its inputs
+    cells = spec.grid_cells()
+    if len(cells) > _CHECKED_CELLS:  # a large grid: each value with the other keys at their first values
+        cells = [{**cells[0], k: v} for k, vals in spec.grid.items() for v in vals]
     for label in spec.controllers:
         sc = build_scenario(spec.scenario, label)
-        plant_varies = any(k in ("simulation.plant", "plant") for k in spec.grid)
-        if sc.settings.plant != "mujoco" and not plant_varies:
-            for where, k in [
-                *(("distributions", d.key) for d in spec.distributions),
-                *(("grid", k) for k in spec.grid),
-            ]:
-                if k.startswith("mujoco."):
-                    raise ConfigError(
-                        f'{where}.{k}: a MuJoCo option has no effect without plant = "mujoco" '
-                        '(set [scenario.simulation] plant = "mujoco")'
-                    )
+        if mujoco_keys and sc.settings.plant != "mujoco" and not plant_varies:
+            where, k = mujoco_keys[0]
+            raise ConfigError(
+                f'{where}.{k}: a MuJoCo option has no effect without plant = "mujoco" '
+                '(set [scenario.simulation] plant = "mujoco")'
+            )
         for d in spec.distributions:
             base = get_value(sc, d.key, label)
             try:
@@ -469,29 +476,23 @@ def _check_keys(spec: StudySpec) -> None:
                 raise ConfigError(f"distributions.{d.key}: {exc}") from None
             except (TypeError, ValueError) as exc:
                 raise ConfigError(f"distributions.{d.key}: {type(exc).__name__}: {exc}") from None
-        # each grid value must build a scenario in some cell (a value may be valid only with another key's:
-        # distribution = "preload" with a preload): a value that fails in every cell it is in is refused here;
-        # a combination that fails is a refused row of its own, with its inputs
-        cells = spec.grid_cells()
-        if len(cells) > _CHECKED_CELLS:  # a large grid: each value with the other keys at their first values
-            cells = [{**cells[0], k: v} for k, vals in spec.grid.items() for v in vals]
-        failed: dict = {}
+        works: set = set()  # (key, value) pairs that build in some cell
+        why: dict = {}  # (key, value) -> the first failure of a cell it is in
         for cell in cells:
-            c = sc
+            c, err = sc, None
             try:
                 for k, v in cell.items():
                     c = set_value(c, k, tuple(v) if isinstance(v, list) else v, label)
-                ok = True
             except ConfigError as exc:
-                ok, why = False, exc
-            for k, v in cell.items():
-                entry = failed.setdefault((k, repr(v)), [True, None])
-                entry[0] = entry[0] and not ok
-                if not ok and entry[1] is None:
-                    entry[1] = why
-        for (k, v), (every, why) in failed.items():
-            if every:
-                raise ConfigError(f"grid.{k} = {v}: no cell it is in builds a scenario ({why})")
+                err = exc
+            for kv in ((k, repr(v)) for k, v in cell.items()):
+                if err is None:
+                    works.add(kv)
+                else:
+                    why.setdefault(kv, err)
+        for (k, v), err in why.items():
+            if (k, v) not in works:
+                raise ConfigError(f"grid.{k} = {v}: no cell it is in builds a scenario ({err})")
 
 
 #: Grids of up to this many cells have every cell checked when the spec is read (about 70 us a cell and
