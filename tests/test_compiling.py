@@ -232,3 +232,55 @@ def test_lane_width_follows_the_targets_avx512(monkeypatch):
     assert lane_width() == 8
     monkeypatch.setattr(config, "CPU_FEATURES", "+avx2,-avx512f,+fma", raising=False)
     assert lane_width() == 0
+
+
+def test_local_arrays_hold_what_a_compiled_loop_writes_into_them():
+    """local_vector and local_matrix: C-contiguous float64 arrays of a literal shape on the stack.
+
+    Reused by each iteration of a loop (a law inlined into it reads and writes
+    them), they hold what was written, and an array-valued law sees them as
+    ordinary arrays (shape, strides, a row of a matrix, np.sum).
+    """
+    from numba import njit
+
+    from par4.compiling import local_matrix, local_vector
+
+    @njit(_nrt=False)
+    def fill(A, out):
+        v, m = local_vector(3), local_matrix(2, 3)
+        for b in range(A.shape[1]):
+            for r in range(3):
+                v[r] = A[r, b]
+                m[0, r], m[1, r] = 2.0 * A[r, b], -A[r, b]
+            out[0, b] = v[0] * m[0, 1] + m[1, 2]  # elements of each
+            out[1, b] = m.shape[0] * 10 + m.shape[1] + v.shape[0] * 100
+            out[2, b] = m.strides[0] + m.strides[1] / 100.0 + v.strides[0] / 10000.0
+            out[3, b] = m[1].sum()
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(3, 17))
+    out = np.empty((4, 17))
+    fill(A, out)
+    np.testing.assert_array_equal(out[0], A[0] * 2.0 * A[1] - A[2])
+    np.testing.assert_array_equal(out[1], 323.0)
+    np.testing.assert_array_equal(out[2], 24.0 + 0.08 + 0.0008)
+    np.testing.assert_allclose(out[3], -A.sum(axis=0), rtol=1e-15)
+
+
+def test_a_local_array_needs_a_literal_positive_size():
+    from numba import njit
+    from numba.core.errors import TypingError
+
+    from par4.compiling import local_vector
+
+    @njit
+    def sized(n):
+        return local_vector(n)[0]
+
+    @njit
+    def empty():
+        return local_vector(0).shape[0]
+
+    for f, args in ((sized, (3,)), (empty, ())):
+        with pytest.raises(TypingError):
+            f(*args)

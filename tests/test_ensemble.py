@@ -159,6 +159,7 @@ def test_lockstep_runs_a_users_controller_and_any_number_of_arms(monkeypatch):
 _VECTORISED = """
 import re
 from par4.simulation.ensemble import run_ensemble
+from par4.simulation import kernels
 from par4.simulation.lockstep import lane_pinv, lane_stage, lane_terms
 from par4.simulation.scenario import Scenario
 
@@ -168,6 +169,8 @@ from par4.compiling import lane_width
 reg = "zmm" if lane_width() == 8 else "ymm"
 for f in (lane_terms, lane_stage, lane_pinv):
     print(f.__name__, [len(re.findall(r"vdivpd\\s+%" + reg, a)) for a in f.inspect_asm().values()])
+command = kernels.lockstep_for(s.controller.law).__globals__["lane_command"]  # the one compiled for s
+print("lane_command", [len(re.findall(r"vsubpd\\s+%" + reg, a)) for a in command.inspect_asm().values()])
 """
 
 
@@ -177,7 +180,9 @@ def test_the_kernel_runs_the_vectorised_lane_functions(tmp_path):
     They vectorise only under par4.compiling.unrolling (their arm loops
     unrolled), which the kernel enters before its first call for an arm
     count: 256-bit (or, with AVX-512, 512-bit) divisions in each one's assembly (none when compiled
-    outside it), and no second compilation for another argument type.
+    outside it), and no second compilation for another argument type.  APD's law, called on copies
+    of each sample's columns on the stack (lane_command), vectorises too: its errors are vector
+    subtractions.
     """
     import ast
     import os
@@ -187,7 +192,7 @@ def test_the_kernel_runs_the_vectorised_lane_functions(tmp_path):
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", _VECTORISED], env=env, capture_output=True, text=True, check=True)
     counts = {line.split()[0]: ast.literal_eval(line.split(" ", 1)[1]) for line in out.stdout.splitlines()}
-    assert set(counts) == {"lane_terms", "lane_stage", "lane_pinv"}, out.stdout
+    assert set(counts) == {"lane_terms", "lane_stage", "lane_pinv", "lane_command"}, out.stdout
     for name, per_signature in counts.items():
         assert len(per_signature) == 1 and per_signature[0] > 0, (name, per_signature)
 

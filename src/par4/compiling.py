@@ -62,7 +62,16 @@ import textwrap
 from contextlib import contextmanager
 from typing import Any
 
-__all__ = ["install", "installed", "unrolling", "lane_width", "scalar_law", "is_scalar_law"]
+__all__ = [
+    "install",
+    "installed",
+    "unrolling",
+    "lane_width",
+    "scalar_law",
+    "is_scalar_law",
+    "local_vector",
+    "local_matrix",
+]
 
 _BLOCKWISE_COPY = """\
         for block_label, block in the_ir.blocks.items():
@@ -105,6 +114,80 @@ def scalar_law(fn):
 def is_scalar_law(d) -> bool:
     """Whether a numba function was made by :func:`scalar_law`."""
     return id(d) in _SCALAR_LAWS
+
+
+def _local_array(shape: tuple[int, ...]):
+    """The code of a C-contiguous float64 array of a fixed shape on the compiled function's stack."""
+    from numba.core import cgutils, types
+    from numba.np.arrayobj import make_array, populate_array
+
+    arrty = types.Array(types.float64, len(shape), "C")
+    size = 1
+    for d in shape:
+        size *= d
+    strides = [8 * size // shape[0]] if len(shape) == 2 else []
+    strides.append(8)
+
+    def codegen(context, builder, signature, args):
+        ary = make_array(arrty)(context, builder)
+        data = cgutils.alloca_once(builder, context.get_data_type(types.float64), size=size)  # in the entry block
+        intp = lambda v: context.get_constant(types.intp, v)  # noqa: E731
+        populate_array(
+            ary,
+            data=data,
+            shape=[intp(d) for d in shape],
+            strides=[intp(s) for s in strides],
+            itemsize=intp(8),
+            meminfo=None,
+        )
+        return ary._getvalue()
+
+    return arrty, codegen
+
+
+def _literal_ints(*args) -> tuple[int, ...] | None:
+    from numba.core import types
+
+    if all(isinstance(a, types.IntegerLiteral) and a.literal_value > 0 for a in args):
+        return tuple(a.literal_value for a in args)
+    return None
+
+
+def _define_local_arrays():
+    from numba.extending import intrinsic
+
+    @intrinsic
+    def local_vector(typingctx, n):
+        """local_vector(n): a float64 array of n elements (a literal) on the compiled function's stack.
+
+        For the values a loop over the samples hands to a law that is
+        inlined into it (:func:`par4.simulation.lockstep.lane_command`): the
+        array lives as long as the compiled function, its storage is reused
+        by each iteration, and once the law's loops are unrolled LLVM keeps
+        its elements in registers, so the loop vectorises as if the law had
+        been written on scalars.  No allocation and no reference counting;
+        its contents start undefined, and it must not outlive the function
+        (a law only reads and writes its arguments).  Compiled code only.
+        """
+        shape = _literal_ints(n)
+        if shape is None:
+            return None
+        arrty, codegen = _local_array(shape)
+        return arrty(n), codegen
+
+    @intrinsic
+    def local_matrix(typingctx, n, k):
+        """local_matrix(n, k): a C-contiguous (n, k) float64 array on the stack, as :func:`local_vector`."""
+        shape = _literal_ints(n, k)
+        if shape is None:
+            return None
+        arrty, codegen = _local_array(shape)
+        return arrty(n, k), codegen
+
+    return local_vector, local_matrix
+
+
+local_vector, local_matrix = _define_local_arrays()
 
 
 def installed() -> tuple[str, ...]:

@@ -5,17 +5,18 @@ The state of the samples of a chunk is held as arrays over the samples
 a loop over the samples whose body composes the model's scalar laws
 (:func:`par4.model.terms.closure`, :func:`~par4.model.terms.elbows_out_cs`,
 :func:`~par4.model.terms.arm_row`, :func:`~par4.model.terms.cofactor_solve`)
-without a branch or a call, so LLVM vectorises it: four (AVX2) samples per
-instruction.  Under a held command an RK4 stage is one such loop
-(:func:`lane_stage`: the terms, their checks and X'' of a sample in
-registers); at a controller sample the terms are stored for the law
-(:func:`lane_terms`).  The metrics are the single run's per-axis and
+without a branch or a call, so LLVM vectorises it: four (AVX2) or eight
+(AVX-512) samples per instruction.  Under a held command an RK4 stage is
+one such loop (:func:`lane_stage`: the terms, their checks and X'' of a
+sample in registers); at a controller sample the terms are stored for the
+law (:func:`lane_terms`).  The metrics are the single run's per-axis and
 per-motor updates in loops over the samples (:func:`lane_metrics`), and so
 are eq (18) and the saturation (:func:`lane_pinv`, :func:`lane_saturate`).
 The controller's law (and a distribution other than eq (18)) is the
-function the single run calls, called for each sample on its columns
-(``X[:, b]``, ``J[:, :, b]``): a user's law is any code, and ANPD's ``pow``
-has no vector version here.
+function the single run calls, called for each sample on copies of its
+columns held on the stack (:func:`lane_command`): a user's law is any
+code; where it calls nothing without a vector version (APD does; ANPD's
+``pow`` has none here) its loop over the samples vectorises too.
 
 A sample's arithmetic is the single run's operation for operation (the
 same formulas in the same order, IEEE arithmetic without contraction), so
@@ -40,6 +41,7 @@ from functools import cache
 import numpy as np
 from numba import njit
 
+from par4.compiling import local_matrix, local_vector
 from par4.control.saturation import limited_torque
 from par4.model.terms import (
     EQ15_ZERO,
@@ -303,7 +305,7 @@ def lane_accel(J, M, C, V, tau, rhs, acc, L):
 
 
 @njit(**LANE_OPTIONS)
-def lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L):
+def lane_metrics(k, dt, cs, X, tau_cmd, tau, R, live, metrics, prev, satd, L):
     """Sample k added to the metrics of each running sample, as ``loop.accumulate_metrics`` (its laws).
 
     The same per-axis and per-motor updates (:func:`par4.simulation.loop.error_metrics`,
@@ -316,7 +318,7 @@ def lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev,
             s2, iae, ise, emax, ae, e2 = error_metrics(
                 k,
                 dt,
-                refs[ri[b], row, r] - X[r, b],
+                R[r, b] - X[r, b],
                 metrics[r, b],
                 metrics[3 + r, b],
                 metrics[6 + r, b],
@@ -404,31 +406,53 @@ def lane_saturate(sat, cs, tau_cmd, tau, peak, L):
             tau[i, b] = limited_torque(sat[b], cs[6, b], peak[b], tau_cmd[i, b])
 
 
-def lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, peak, arms, L):
-    """The law, the distribution and the saturation of each sample (as ``loop.command``).
+@njit(**LANE_OPTIONS)
+def lane_reference(refs, ri, row, R, L):
+    """R[:, b] = row ``row`` of sample b's reference table (X_d, X_d', X_d''), for L samples.
 
-    The law runs per sample on its columns (``X[:, b]``, ...); eq (18), the
-    default distribution, and the saturation run over the samples
-    (:func:`lane_pinv`, :func:`lane_saturate`); another distribution runs
-    per sample.  ``PINV`` (bound per kernel) says which.
+    The tables (R, rows, 9) are gathered once a sample, so that the law's
+    and the metrics' loops over the samples read the reference in order (a
+    vector gather in those loops costs more, and its cost changed from one
+    process to the next with where the arrays happened to lie).
     """
     for b in range(L):
-        ref = refs[ri[b]]
-        F[0, b] = 0.0  # as loop.command: an unwritten component is 0
-        F[1, b] = 0.0
-        F[2, b] = 0.0
-        LAW(
-            t,
-            X[:, b],
-            V[:, b],
-            ref[row, 0:3],
-            ref[row, 3:6],
-            ref[row, 6:9],
-            M[:, :, b],
-            C[:, :, b],
-            g[:, :, b],
-            F[:, b],
-        )
+        k = ri[b]
+        for j in range(9):
+            R[j, b] = refs[k, row, j]
+
+
+def lane_command(cs, g, sat, t, X, V, R, J, M, C, F, tau_cmd, tau, peak, arms, L):
+    """The law, the distribution and the saturation of each sample (as ``loop.command``).
+
+    The law runs per sample on copies of its columns (``X[:, b]``, ``M[:, :,
+    b]``, the reference's row, ...) held in arrays on the stack
+    (:func:`par4.compiling.local_vector`): inlined, the law's loads and
+    stores then stay in registers and the loop over the samples vectorises
+    where the law calls no function without a vector version (APD's and
+    CTC's do; ANPD's ``pow`` does not).  The copies are the same values, so
+    the law's arithmetic is unchanged.  Eq (18), the default distribution,
+    and the saturation run over the samples (:func:`lane_pinv`,
+    :func:`lane_saturate`); another distribution runs per sample.  ``PINV``
+    (bound per kernel) says which.
+    """
+    x, v, xr, vr, ar, f = (
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+    )
+    m, c = local_matrix(3, 3), local_matrix(3, 3)
+    for b in range(L):
+        for r in range(3):
+            x[r], v[r] = X[r, b], V[r, b]
+            xr[r], vr[r], ar[r] = R[r, b], R[3 + r, b], R[6 + r, b]
+            f[r] = 0.0  # as loop.command: an unwritten component is 0
+            for j in range(3):
+                m[r, j], c[r, j] = M[r, j, b], C[r, j, b]
+        LAW(t, x, v, xr, vr, ar, m, c, g[:, :, b], f)
+        F[0, b], F[1, b], F[2, b] = f[0], f[1], f[2]
         if not PINV:
             DISTRIBUTE(J[:, :, b], F[:, b], cs[6, b], cs[9, b], tau_cmd[:, b])
     if PINV:
@@ -445,7 +469,7 @@ def lockstep_body(
     samples[b], codes[b] and info[:, b] (t, X (3), arm, value) as the single
     run does.  ``metrics`` (N_METRICS + 2m, L) and ``prev`` (6, L) accumulate.
     """
-    Xs, Vs, J, M, C, code, arm, val, satd, peak, F, tau_cmd, tau, rhs, acc, kx, kv = work
+    Xs, Vs, J, M, C, code, arm, val, satd, peak, F, tau_cmd, tau, rhs, acc, kx, kv, R = work
     k = n * 0
     while k <= n:
         t = k * dt
@@ -455,10 +479,11 @@ def lockstep_body(
         lane_terms(geo, cs, X, V, J, M, C, code, arm, val, arms, L)
         if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
             return k
+        lane_reference(refs, ri, row, R, L)
         if hold == 0 or k % hold == 0:
-            lane_command(cs, g, sat, t, X, V, refs, ri, row, J, M, C, F, tau_cmd, tau, peak, arms, L)
+            lane_command(cs, g, sat, t, X, V, R, J, M, C, F, tau_cmd, tau, peak, arms, L)
         lane_accel(J, M, C, V, tau, rhs, acc, L)
-        lane_metrics(k, dt, cs, X, tau_cmd, tau, refs, ri, row, live, metrics, prev, satd, L)
+        lane_metrics(k, dt, cs, X, tau_cmd, tau, R, live, metrics, prev, satd, L)
         if k == n:
             for b in range(L):
                 if live[b] != 0:
@@ -480,8 +505,8 @@ def lockstep_body(
                         Vs[r, b] = V[r, b] + h * kv[s - 1, r, b]
                 lane_terms(geo, cs, Xs, Vs, J, M, C, code, arm, val, arms, L)
                 stop_lanes(live, code, arm, val, k + 1, t + h, Xs, samples, codes, info, L)
-                srow = row + (1 if s < 3 else 2)
-                lane_command(cs, g, sat, t + h, Xs, Vs, refs, ri, srow, J, M, C, F, tau_cmd, tau, peak, arms, L)
+                lane_reference(refs, ri, row + (1 if s < 3 else 2), R, L)
+                lane_command(cs, g, sat, t + h, Xs, Vs, R, J, M, C, F, tau_cmd, tau, peak, arms, L)
                 lane_accel(J, M, C, Vs, tau, rhs, acc, L)
                 for r in range(3):
                     for b in range(L):
@@ -547,6 +572,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         np.empty((3, L)),
         np.empty((4, 3, L)),
         np.empty((4, 3, L)),
+        np.empty((9, L)),
     )
     live = np.ones(L, dtype=np.int64)
     met = np.zeros((nm, L))
