@@ -26,7 +26,7 @@ from par4.errors import fmt_vector as _fmt
 from par4.model.kinematics import check_trajectory
 from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
-from par4.simulation.kernels import check_law, loop_for
+from par4.simulation.kernels import check_law, interpreted, loop_for
 from par4.simulation.loop import N_METRICS, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
@@ -407,15 +407,28 @@ def run_metrics(r: RunOutput, n_motors: int) -> Metrics:
 
 def _warn_if_ill_conditioned(scenario: Scenario) -> None:
     """A SingularityWarning when J_m is ill-conditioned at the run's start (cond > COND_WARN): nearly parallel
-    motor axes, say, which the reference check (rank) lets through and which leave the plate a weak direction."""
+    motor axes, say, which the reference check (rank) lets through and which leave the plate a weak direction.
+
+    J_m comes from the model's terms run as Python (:func:`par4.simulation.kernels.interpreted`): one pose
+    does not need them compiled, and compiling the kinematics' batch functions for it cost a cold run about
+    1 s (measured in docs/performance.md)."""
     import warnings
 
     from par4.errors import SingularityWarning
-    from par4.model.kinematics import COND_WARN, condition_number, jacobian
+    from par4.model.kinematics import COND_WARN, condition_number
+    from par4.model.terms import model_terms
 
+    r = scenario.robot
+    m = r.n
+    geo, c = geometry(r), constants(r)
+    J = np.empty((m, 3))
     try:
         X0, _ = initial_state(scenario)
-        cond = condition_number(jacobian(scenario.robot, X0))
+        e3, em, e33 = np.zeros(3), np.empty(m), np.empty((3, 3))
+        args = (X0, e3, np.empty((2, m)), em, em.copy(), J, np.empty((m, 3)), e33, e33.copy(), em.copy(), np.zeros(2))
+        if interpreted(model_terms)(geo, c[0], c[1], c[2], c[3], c[4], c[5], *args, False) != 0:
+            return  # the run itself says what went wrong at its start
+        cond = condition_number(J)
     except (ValueError, ArithmeticError):  # the run itself says what went wrong at its start
         return
     if cond > COND_WARN:
