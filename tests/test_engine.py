@@ -384,18 +384,38 @@ def test_bad_controller_specs_are_refused():
 
 
 def test_kernel_cache_is_used_by_a_new_process(tmp_path):
+    """A second process loads the kernel; the first, cold, compiles the kernel and the reference check only.
+
+    The modules of the functions compiled at the top level are printed: the
+    loop (par4.simulation.loop), the reference check and its scalar laws
+    (par4.model.terms), never the kinematics' batch functions (a check of
+    the start that compiled them cost a cold run about 1 s).
+    """
     code = (
+        "from numba.core import event\n"
+        "mods, depth = set(), [0]\n"
+        "class Top(event.Listener):\n"
+        "    def on_start(self, e): depth[0] += 1\n"
+        "    def on_end(self, e):\n"
+        "        depth[0] -= 1\n"
+        "        if depth[0] == 0: mods.add(e.data['dispatcher'].py_func.__module__)\n"
+        "event.register('numba:compile', Top())\n"
         "from par4.simulation import simulate, Scenario\n"
         "from par4.control import make_controller\n"
         "from par4.simulation import kernels\n"
         "simulate(Scenario(controller=make_controller('napd')), duration=0.001)\n"
         "f = list(kernels._loops.values())[0]\n"
-        "print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))\n"
+        "print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()), *sorted(mods))\n"
     )
     env = {"NUMBA_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
     first = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     second = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
-    assert first.stdout.split() == ["0", "1"], first.stdout + first.stderr
+    hits, misses, *modules = first.stdout.split()
+    assert (hits, misses) == ("0", "1"), first.stdout + first.stderr
+    assert "par4.model.kinematics" not in modules and set(modules) <= {
+        "par4.model.terms",
+        "par4.simulation.loop",
+    }, modules
     assert second.stdout.split() == ["1", "0"], second.stdout + second.stderr
 
 
