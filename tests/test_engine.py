@@ -386,10 +386,10 @@ def test_bad_controller_specs_are_refused():
 def test_kernel_cache_is_used_by_a_new_process(tmp_path):
     """A second process loads the kernel; the first, cold, compiles the kernel and the reference check only.
 
-    The modules of the functions compiled at the top level are printed: the
-    loop (par4.simulation.loop), the reference check and its scalar laws
-    (par4.model.terms), never the kinematics' batch functions (a check of
-    the start that compiled them cost a cold run about 1 s).
+    The functions compiled at the top level are printed (a callee compiled
+    for one of them is not): the loop and the reference check, never the
+    kinematics' batch functions nor a law the start's conditioning check
+    runs as Python (compiling them for that check cost a cold run about 1 s).
     """
     code = (
         "from numba.core import event\n"
@@ -398,7 +398,8 @@ def test_kernel_cache_is_used_by_a_new_process(tmp_path):
         "    def on_start(self, e): depth[0] += 1\n"
         "    def on_end(self, e):\n"
         "        depth[0] -= 1\n"
-        "        if depth[0] == 0: mods.add(e.data['dispatcher'].py_func.__module__)\n"
+        "        f = e.data['dispatcher'].py_func\n"
+        "        if depth[0] == 0: mods.add(f.__module__ + ':' + f.__name__.split('__')[0])\n"
         "event.register('numba:compile', Top())\n"
         "from par4.simulation import simulate, Scenario\n"
         "from par4.control import make_controller\n"
@@ -412,10 +413,7 @@ def test_kernel_cache_is_used_by_a_new_process(tmp_path):
     second = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
     hits, misses, *modules = first.stdout.split()
     assert (hits, misses) == ("0", "1"), first.stdout + first.stderr
-    assert "par4.model.kinematics" not in modules and set(modules) <= {
-        "par4.model.terms",
-        "par4.simulation.loop",
-    }, modules
+    assert modules == ["par4.model.terms:first_unreachable", "par4.simulation.loop:loop_body"], modules
     assert second.stdout.split() == ["1", "0"], second.stdout + second.stderr
 
 

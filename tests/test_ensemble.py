@@ -3,6 +3,7 @@
 from dataclasses import replace
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 
@@ -31,9 +32,12 @@ def _samples(ctrl="apd"):
     return out
 
 
-def _same(a, b):
+def _same(a, b, rtol=0.0):
     assert a.status == b.status and a.samples == b.samples and a.message == b.message
-    np.testing.assert_array_equal(a.metrics, b.metrics)
+    if rtol:
+        np.testing.assert_allclose(a.metrics, b.metrics, rtol=rtol)
+    else:
+        np.testing.assert_array_equal(a.metrics, b.metrics)
 
 
 @pytest.mark.parametrize("ctrl", ["apd", "anpd"])
@@ -129,11 +133,16 @@ def test_a_law_that_allocates_runs_single_and_in_the_ensemble():
 # ---- the lockstep kernel: samples advanced together, vectorised --------------------------------
 
 
+#: Lockstep against the single run: bit for bit, or the issue's 1e-12 relative where numba vectorises a
+#: law's transcendental functions with SVML (par4.simulation.lockstep's notes; not the case here).
+SINGLE_RTOL = 1e-12 if numba.config.USING_SVML else 0.0
+
+
 def _lockstep_vs_single(scs, **kw):
     ens = run_ensemble(scs, kernel="lockstep", **kw)
     for sc, r in zip(scs, ens):
         assert r.arrays is None
-        _same(r, run_arrays(sc))
+        _same(r, run_arrays(sc), rtol=SINGLE_RTOL)
     return ens
 
 
@@ -158,19 +167,29 @@ def test_lockstep_runs_a_users_controller_and_any_number_of_arms(monkeypatch):
 
 _VECTORISED = """
 import re
+from par4.control import make_controller
 from par4.simulation.ensemble import run_ensemble
 from par4.simulation import kernels
 from par4.simulation.lockstep import lane_pinv, lane_stage, lane_terms
 from par4.simulation.scenario import Scenario
 
-s = Scenario().replace(duration=1e-3)
+s = Scenario(controller=make_controller("apd")).replace(duration=1e-3)
 run_ensemble([s.replace(start=(-0.15 + 1e-4 * i, 0.0, -0.53)) for i in range(4)], kernel="lockstep")
 from par4.compiling import lane_width
 reg = "zmm" if lane_width() == 8 else "ymm"
 for f in (lane_terms, lane_stage, lane_pinv):
     print(f.__name__, [len(re.findall(r"vdivpd\\s+%" + reg, a)) for a in f.inspect_asm().values()])
+
+
+def own_body(asm, name):
+    # the instructions of the function itself, not of the callees linked into its module
+    start = re.search(r"^(_ZN4par4\\S*" + name + r"\\S*):$", asm, re.M)
+    return asm[start.end() : asm.index(".Lfunc_end", start.end())]
+
+
 command = kernels.lockstep_for(s.controller.law).__globals__["lane_command"]  # the one compiled for s
-print("lane_command", [len(re.findall(r"vsubpd\\s+%" + reg, a)) for a in command.inspect_asm().values()])
+vector = r"v(sub|mul)pd\\s+[^\\n]*%[yz]mm"
+print("lane_command", [len(re.findall(vector, own_body(a, "lane_command"))) for a in command.inspect_asm().values()])
 """
 
 

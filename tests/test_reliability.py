@@ -418,6 +418,25 @@ def test_a_damaged_run_file_and_a_file_as_plot_out_are_named(tmp_path, capsys):
     assert "not a par4 run's series file (BadZipFile)" in capsys.readouterr().err
 
 
+def test_the_starts_conditioning_check_is_silent_where_the_run_refuses_the_start():
+    """Starts the model cannot take (overflowing, at an arm's centre) raise the run's own error, no NumPy warning.
+
+    The check of cond(J_m) at the start runs the model's terms as Python, where
+    NumPy scalars warn on overflow and division by 0; under warnings-as-errors
+    the user still gets the run's words, not a RuntimeWarning.
+    """
+    import warnings
+
+    from par4.errors import UnreachablePoseError
+
+    r = Scenario().robot
+    for start in ((1e200, 0.0, 0.0), (r.R_b - r.R_tp, 0.0, 0.0)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            with pytest.raises(UnreachablePoseError, match="simulation.start"):
+                simulate(Scenario(), duration=0.001, start=start)
+
+
 def test_nearly_parallel_motor_axes_run_with_a_warning_in_words(tmp_path, capsys):
     # one degree apart passes the reference check (rank 3) but leaves cond(J_m) at 3e4: said, not silent
     robot = tmp_path / "near.toml"

@@ -145,11 +145,19 @@ def _local_array(shape: tuple[int, ...]):
     return arrty, codegen
 
 
+#: The most elements a local array may have (32 KiB of the stack): they are for a law's few values.
+LOCAL_ARRAY_MAX = 4096
+
+
 def _literal_ints(*args) -> tuple[int, ...] | None:
     from numba.core import types
 
     if all(isinstance(a, types.IntegerLiteral) and a.literal_value > 0 for a in args):
-        return tuple(a.literal_value for a in args)
+        shape = tuple(a.literal_value for a in args)
+        size = 1
+        for d in shape:
+            size *= d
+        return shape if size <= LOCAL_ARRAY_MAX else None
     return None
 
 
@@ -167,7 +175,9 @@ def _define_local_arrays():
         its elements in registers, so the loop vectorises as if the law had
         been written on scalars.  No allocation and no reference counting;
         its contents start undefined, and it must not outlive the function
-        (a law only reads and writes its arguments).  Compiled code only.
+        (a law only reads and writes its arguments: returning one to Python
+        would hand back freed stack memory).  At most
+        :data:`LOCAL_ARRAY_MAX` elements.  Compiled code only.
         """
         shape = _literal_ints(n)
         if shape is None:

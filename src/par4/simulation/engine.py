@@ -411,7 +411,9 @@ def _warn_if_ill_conditioned(scenario: Scenario) -> None:
 
     J_m comes from the model's terms run as Python (:func:`par4.simulation.kernels.interpreted`): one pose
     does not need them compiled, and compiling the kinematics' batch functions for it cost a cold run about
-    1 s (measured in docs/performance.md)."""
+    1 s (measured in docs/performance.md).  A start the terms refuse (not finite, out of reach, singular)
+    gets no warning here: the run stops there with its status and words.  NumPy's floating-point warnings
+    are off while they run, as in the compiled code (a start at 1e200 m overflows; the run says so)."""
     import warnings
 
     from par4.errors import SingularityWarning
@@ -426,9 +428,10 @@ def _warn_if_ill_conditioned(scenario: Scenario) -> None:
         X0, _ = initial_state(scenario)
         e3, em, e33 = np.zeros(3), np.empty(m), np.empty((3, 3))
         args = (X0, e3, np.empty((2, m)), em, em.copy(), J, np.empty((m, 3)), e33, e33.copy(), em.copy(), np.zeros(2))
-        if interpreted(model_terms)(geo, c[0], c[1], c[2], c[3], c[4], c[5], *args, False) != 0:
-            return  # the run itself says what went wrong at its start
-        cond = condition_number(J)
+        with np.errstate(all="ignore"):
+            if interpreted(model_terms)(geo, c[0], c[1], c[2], c[3], c[4], c[5], *args, False) != 0:
+                return  # the run itself says what went wrong at its start
+            cond = condition_number(J)
     except (ValueError, ArithmeticError):  # the run itself says what went wrong at its start
         return
     if cond > COND_WARN:

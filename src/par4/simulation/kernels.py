@@ -68,20 +68,39 @@ def _sources_digest() -> str:
 _PAR4_DIGEST = _sources_digest()
 
 _interp_cache: dict[int, object] = {}
+_building: set[int] = set()  # the dispatchers whose interpreted copies are being built
+_placeholders: list[tuple[dict, str, int]] = []  # (globals, name, key): entries that got a placeholder
 
 
 def interpreted(obj):
     """The Python-interpreted version of a numba function, its callees interpreted too.
 
     Module-level globals that are numba functions, or par4 modules holding
-    them, are replaced recursively; anything else is kept.
+    them, are replaced recursively; anything else is kept.  A function met
+    again while its own copy is being built (a module's functions refer to
+    each other) gets a placeholder, which is replaced by the finished copy
+    once the outermost call is done, so that nothing compiled is left in
+    the copies.
     """
     if isinstance(obj, Dispatcher):
         key = id(obj)
         if key not in _interp_cache:
+            outermost = not _building
             py = obj.py_func
             _interp_cache[key] = py  # break cycles while the copy is built
-            _interp_cache[key] = _with_globals(py, _interpreted_globals(py.__globals__), py.__name__)
+            _building.add(key)
+            try:
+                _interp_cache[key] = _with_globals(py, _interpreted_globals(py.__globals__), py.__name__)
+            except BaseException:
+                del _interp_cache[key]
+                raise
+            finally:
+                _building.discard(key)
+                if outermost:
+                    for g, name, k in _placeholders:
+                        if k in _interp_cache:
+                            g[name] = _interp_cache[k]
+                    _placeholders.clear()
         return _interp_cache[key]
     if isinstance(obj, types.FunctionType):
         return _with_globals(obj, _interpreted_globals(obj.__globals__), obj.__name__)
@@ -99,6 +118,8 @@ def _module_proxy(modname: str):
     for k, v in vars(mod).items():
         if isinstance(v, Dispatcher):
             setattr(proxy, k, interpreted(v))
+            if id(v) in _building:
+                _placeholders.append((vars(proxy), k, id(v)))
     return proxy
 
 
@@ -107,6 +128,8 @@ def _interpreted_globals(g: dict) -> dict:
     for k, v in g.items():
         if isinstance(v, Dispatcher):
             out[k] = interpreted(v)
+            if id(v) in _building:
+                _placeholders.append((out, k, id(v)))
         elif isinstance(v, types.ModuleType) and v.__name__.startswith("par4."):
             out[k] = _module_proxy(v.__name__)
         else:

@@ -22,6 +22,14 @@ A sample's arithmetic is the single run's operation for operation (the
 same formulas in the same order, IEEE arithmetic without contraction), so
 every sample equals :func:`par4.simulation.engine.simulate` on its scenario
 bit for bit, whatever the batch size, the chunking or the thread count.
+Where numba uses Intel's SVML (with Intel's ``intel-cmplr-lib-rt``
+installed, which par4 does not install), LLVM may turn a law's
+transcendental functions in a vectorised loop into SVML calls, which round
+differently from the scalar libm calls of the single run: a sample then
+agrees with its single run to the issue's 1e-12 relative on a non-chaotic
+run, not bit for bit (the tests allow that there; not measured on this
+machine, whose numba has no SVML).
+
 A sample that stops (not finite, unreachable, singular, too fast) keeps its
 status, sample count and the words of its stop; its lanes go on computing
 on its frozen state, masked, until every sample of the chunk has stopped or
@@ -68,6 +76,7 @@ __all__ = [
     "lane_stage",
     "lane_accel",
     "lane_command",
+    "lane_reference",
     "lane_pinv",
     "lane_saturate",
     "lane_metrics",
