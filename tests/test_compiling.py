@@ -267,7 +267,7 @@ def test_local_arrays_hold_what_a_compiled_loop_writes_into_them():
     np.testing.assert_allclose(out[3], -A.sum(axis=0), rtol=1e-15)
 
 
-def test_a_local_array_needs_a_literal_positive_size():
+def test_a_local_array_needs_a_literal_positive_bounded_size():
     from numba import njit
     from numba.core.errors import TypingError
 
@@ -281,6 +281,10 @@ def test_a_local_array_needs_a_literal_positive_size():
     def empty():
         return local_vector(0).shape[0]
 
-    for f, args in ((sized, (3,)), (empty, ())):
+    @njit
+    def huge():  # more than LOCAL_ARRAY_MAX elements: refused rather than a stack overflow
+        return local_vector(5000).shape[0]
+
+    for f, args in ((sized, (3,)), (empty, ()), (huge, ())):
         with pytest.raises(TypingError):
             f(*args)
