@@ -163,12 +163,18 @@ def test_custom_controller_by_import_path_in_toml_cli_compare_and_batch(tmp_path
     monkeypatch.chdir(ROOT)
     path = "examples.custom_controller:SlidingPD"
     cfg = tmp_path / "s.toml"
-    cfg.write_text(f'[simulation]\nduration = 0.01\n\n[controllers."{path}"]\nks = 12.0\n\n'
-                   f'[compare]\ncontrollers = ["apd", "{path}"]\n')
+    cfg.write_text(
+        f'[simulation]\nduration = 0.01\n\n[controllers."{path}"]\nks = 12.0\n\n'
+        f'[compare]\ncontrollers = ["apd", "{path}"]\n'
+    )
     assert main(["simulate", "--controller", path, "--config", str(cfg), "--json"]) == 0
     assert main(["compare", "--config", str(cfg), "--json"]) == 0
-    assert main(["batch", "--config", str(cfg), "--grid", f"controller=apd,{path}", "--workers", "1",
-                 "--duration", "0.005"]) == 0
+    assert (
+        main(
+            ["batch", "--config", str(cfg), "--grid", f"controller=apd,{path}", "--workers", "1", "--duration", "0.005"]
+        )
+        == 0
+    )
     from par4.simulation.scenario import load_scenario_file
 
     loaded = load_scenario_file(cfg)
@@ -252,8 +258,17 @@ def make_user_controller(law_fn, name):
     from par4.control import Controller, LinearGains
 
     return dataclass(frozen=True)(
-        type(name, (Controller,), {"__annotations__": {"gains": LinearGains}, "gains": field(
-            default_factory=LinearGains), "name": name.lower(), "law": law_fn, "__module__": __name__})
+        type(
+            name,
+            (Controller,),
+            {
+                "__annotations__": {"gains": LinearGains},
+                "gains": field(default_factory=LinearGains),
+                "name": name.lower(),
+                "law": law_fn,
+                "__module__": __name__,
+            },
+        )
     )
 
 
@@ -328,8 +343,10 @@ def test_a_users_law_that_cannot_run_is_refused_with_its_name(tmp_path, monkeypa
         pass
 
     # refused when the class is defined: the wrong arity, and *args (which numba's inliner cannot take)
-    for law_fn, words in ((law5, r"takes law5\(t, X, V, g, F\); par4 calls law\(t, X, V, Xr, Vr"),
-                          (star_law, r"takes star_law\(\*args\); numba compiles no \*args")):
+    for law_fn, words in (
+        (law5, r"takes law5\(t, X, V, g, F\); par4 calls law\(t, X, V, Xr, Vr"),
+        (star_law, r"takes star_law\(\*args\); numba compiles no \*args"),
+    ):
         with pytest.raises(ConfigError, match=rf"Bad.law: {words}"):
 
             @dataclass(frozen=True)
@@ -543,11 +560,49 @@ def test_a_cached_kernel_is_not_reused_for_a_law_whose_module_constant_changed(t
     env = {**os.environ, "PYTHONPATH": str(tmp_path), "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
 
     def run(*argv):
-        out = subprocess.run([sys.executable, "-c", _RUN_GLOBAL, *argv], capture_output=True, text=True, env=env,
-                             timeout=300)
+        out = subprocess.run(
+            [sys.executable, "-c", _RUN_GLOBAL, *argv], capture_output=True, text=True, env=env, timeout=300
+        )
         assert out.returncode == 0, out.stderr
         compiled, reference = out.stdout.split()
         assert compiled == reference  # the compiled kernel computes what the module says now
         return compiled
 
     assert run("1e3") != run()  # the second process must not load the first one's kernel
+
+
+_FAULTS = """
+import resource
+from par4.control import make_controller
+from par4.simulation import Scenario
+from par4.simulation.engine import run_arrays
+sc = Scenario(controller=make_controller("apd"))
+run_arrays(sc.replace(duration=1e-3))
+out = []
+for i in range(5):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    run_arrays(sc)
+    out.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(*out[2:])
+"""
+
+
+def test_a_run_reuses_the_pages_of_the_last_runs_series():
+    """With glibc, a process's later runs fault no output page in again (budget.keep_freed_memory).
+
+    Without the tuning (PAR4_MALLOC_TUNING=0) each 1 s run of the paper's
+    scenario faults its 3 MB of series in anew, about 650 pages.
+    """
+    if not os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc"):
+        pytest.skip("the allocator tuning is glibc's")
+
+    def faults(**env):
+        p = subprocess.run(
+            [sys.executable, "-c", _FAULTS], capture_output=True, text=True, check=True, env={**os.environ, **env}
+        )
+        return [int(v) for v in p.stdout.split()]
+
+    tuned, untuned = faults(), faults(PAR4_MALLOC_TUNING="0")
+    if min(untuned) < 100:
+        pytest.skip(f"this C library keeps the pages without the tuning too ({untuned} faults a run)")
+    assert max(tuned) <= 20 and max(tuned) * 4 < min(untuned), (tuned, untuned)

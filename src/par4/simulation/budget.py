@@ -24,7 +24,17 @@ import time
 
 from par4.errors import ConfigError
 
-__all__ = ["estimate_bytes", "available_memory", "default_budget", "check_budget", "DEFAULT_FRACTION", "SERIES_COLUMNS"]
+__all__ = [
+    "estimate_bytes",
+    "available_memory",
+    "default_budget",
+    "check_budget",
+    "keep_freed_memory",
+    "DEFAULT_FRACTION",
+    "SERIES_COLUMNS",
+    "MMAP_THRESHOLD",
+    "TRIM_THRESHOLD",
+]
 
 #: Fraction of the available memory one run may use by default.
 DEFAULT_FRACTION = 0.5
@@ -35,6 +45,50 @@ SERIES_COLUMNS = 1 + 6 * 3 + 4 * 4 + 2
 _LIST_BYTES_PER_SAMPLE = 1500
 
 _cache: tuple[float, int] | None = None
+
+#: glibc malloc's thresholds that :func:`keep_freed_memory` sets: allocations below MMAP_THRESHOLD come from
+#: the heap (32 MiB, the largest glibc accepts on 64-bit), whose freed top is given back to the system only
+#: above TRIM_THRESHOLD.
+MMAP_THRESHOLD = 32 * 2**20
+TRIM_THRESHOLD = 256 * 2**20
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters
+_tuned: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep a run's freed series for the next run (once per process); whether it applies.
+
+    A run's recorded series (37 float64 columns a sample: 3 MB for a 1 s run
+    at 10 kHz) are new NumPy arrays each time.  glibc serves an array above
+    its mmap threshold (128 KiB at first) with fresh pages, and gives the
+    heap's freed top back to the system above its trim threshold, so each run
+    of a process that does little else faults all of its output pages in
+    again: about 800 page faults for the paper's scenario, 0.07 us a step
+    (0.57 against 0.49 us, docs/performance.md).  With the thresholds at
+    :data:`MMAP_THRESHOLD` and :data:`TRIM_THRESHOLD` the pages stay mapped
+    and the next run reuses them.  The process then keeps up to
+    TRIM_THRESHOLD bytes of freed memory, which its later allocations reuse.
+    Only where the C library is glibc; ``PAR4_MALLOC_TUNING=0`` in the
+    environment leaves the allocator as it is.
+    """
+    global _tuned
+    if _tuned is None:
+        _tuned = False
+        try:
+            glibc = os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+        except (AttributeError, ValueError, OSError):  # not glibc (macOS, musl, Windows)
+            glibc = False
+        if glibc and os.environ.get("PAR4_MALLOC_TUNING", "1") != "0":
+            import ctypes
+
+            try:
+                mallopt = ctypes.CDLL(None).mallopt
+                _tuned = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
+                    mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+                )
+            except (OSError, AttributeError):
+                _tuned = False
+    return _tuned
 
 
 def available_memory() -> int:
