@@ -593,7 +593,7 @@ def test_a_run_reuses_the_pages_of_the_last_runs_series():
     Without the tuning (PAR4_MALLOC_TUNING=0) each 1 s run of the paper's
     scenario faults its 3 MB of series in anew, about 650 pages.
     """
-    if not os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc"):
+    if not (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc"):
         pytest.skip("the allocator tuning is glibc's")
 
     def faults(**env):

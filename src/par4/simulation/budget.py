@@ -75,7 +75,7 @@ def keep_freed_memory() -> bool:
     if _tuned is None:
         _tuned = False
         try:
-            glibc = os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+            glibc = (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc")
         except (AttributeError, ValueError, OSError):  # not glibc (macOS, musl, Windows)
             glibc = False
         if glibc and os.environ.get("PAR4_MALLOC_TUNING", "1") != "0":
