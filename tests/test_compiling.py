@@ -42,7 +42,8 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
     fixed, plain = _run(tmp_path, "1"), _run(tmp_path, "0")
     assert plain["installed"] == []
     if numba.__version__.startswith("0.68."):
-        assert fixed["installed"] == ["one_copy", "ir_cache", "flag_values"]  # the numba whose source par4 knows
+        # the numba whose source par4 knows
+        assert fixed["installed"] == ["one_copy", "ir_cache", "flag_values", "fewer_collections"]
     assert fixed["values"] == plain["values"]  # bit for bit, cold compilations in fresh processes
 
 
@@ -288,3 +289,40 @@ def test_a_local_array_needs_a_literal_positive_bounded_size():
     for f, args in ((sized, (3,)), (empty, ()), (huge, ())):
         with pytest.raises(TypingError):
             f(*args)
+
+
+def test_the_collector_runs_less_during_a_compilation_and_as_before_after_it():
+    """While numba compiles the young generation's threshold is COMPILE_GC_THRESHOLD; afterwards the process's own."""
+    import gc
+
+    from numba import njit
+    from numba.core import event
+
+    from par4 import compiling
+
+    assert "fewer_collections" in compiling.install()
+    seen = []
+
+    class Watch(event.Listener):  # registered after par4's: sees the threshold par4 set at the start
+        def on_start(self, ev):
+            seen.append(gc.get_threshold()[0])
+
+        def on_end(self, ev):
+            pass
+
+    watch = Watch()
+    event.register("numba:compile", watch)
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(1234, *before[1:])
+
+        @njit
+        def f(x):
+            return x + 1
+
+        assert f(1) == 2
+        assert seen and seen[0] == compiling.COMPILE_GC_THRESHOLD, seen
+        assert gc.get_threshold()[0] == 1234  # the process's own, put back
+    finally:
+        event.unregister("numba:compile", watch)
+        gc.set_threshold(*before)

@@ -201,7 +201,8 @@ local_vector, local_matrix = _define_local_arrays()
 
 
 def installed() -> tuple[str, ...]:
-    """The fixes in place: ``"one_copy"``, ``"ir_cache"``, ``"flag_values"`` (none where numba's source differs)."""
+    """The fixes in place: ``"one_copy"``, ``"ir_cache"``, ``"flag_values"`` (none where numba's source differs),
+    ``"fewer_collections"``."""
     return tuple(_installed)
 
 
@@ -236,6 +237,8 @@ def install() -> tuple[str, ...]:
         _installed.append("ir_cache")
     if _install_flag_values():
         _installed.append("flag_values")
+    if _collect_less_while_compiling():
+        _installed.append("fewer_collections")
     return installed()
 
 
@@ -354,6 +357,50 @@ def _clear_after_compiling() -> bool:
                 _ir_cache.clear()
 
     event.register("numba:compile", _ClearWhenDone())
+    return True
+
+
+#: Python's young-generation threshold while numba compiles (:func:`_collect_less_while_compiling`).
+COMPILE_GC_THRESHOLD = 200_000
+
+
+def _collect_less_while_compiling() -> bool:
+    """Python's cyclic collector run less often while numba compiles; False where numba has no such events.
+
+    A compilation allocates millions of small objects (IR, types, LLVM
+    wrappers), and with Python's default threshold (700 allocations) the
+    collector walks the young generation thousands of times: about 6 % of a
+    cold ``par4 simulate`` (5.38-5.43 s against 5.70-5.78 s, three rounds,
+    docs/performance.md).  From the start of the outermost compilation to
+    its end the young generation's threshold is :data:`COMPILE_GC_THRESHOLD`;
+    then the process's own thresholds are put back.  Nothing is kept longer
+    than the compilation, and reference counting frees what is not in a cycle
+    as before.
+    """
+    try:
+        import gc
+
+        from numba.core import event
+    except ImportError:  # pragma: no cover
+        return False
+
+    class _FewerCollections(event.Listener):
+        depth = 0
+        saved: tuple[int, ...] | None = None
+
+        def on_start(self, ev):
+            if self.depth == 0:
+                self.saved = gc.get_threshold()
+                gc.set_threshold(max(self.saved[0], COMPILE_GC_THRESHOLD), *self.saved[1:])
+            self.depth += 1
+
+        def on_end(self, ev):
+            self.depth = max(0, self.depth - 1)
+            if self.depth == 0 and self.saved is not None:
+                gc.set_threshold(*self.saved)
+                self.saved = None
+
+    event.register("numba:compile", _FewerCollections())
     return True
 
 
