@@ -1,4 +1,4 @@
-"""Faster compilation of par4's kernels: three fixes to numba, applied where numba's source is the one known.
+"""Faster compilation of par4's kernels: three fixes to numba where numba's source is the one known, and a fourth.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
@@ -29,12 +29,20 @@ cold compilation on things that do not depend on the code compiled:
   :func:`install` builds the same dict from the options' storage and keeps
   the hash (numba's own value) per class.
 
+* **Collecting garbage at Python's default rate.**  A compilation
+  allocates millions of small objects, and the cyclic collector walked its
+  young generation thousands of times; :func:`install` raises that
+  generation's threshold for the duration of each outermost compilation
+  (numba's ``numba:compile`` events) and puts the process's own back after
+  it (``"fewer_collections"``; it does not depend on numba's source).
+
 The compiled code is the same (the tests hold every kernel bit for bit to
 the interpreted engine and to each other); only the compiler's own work
 shrinks: a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
-interleaved, in ``docs/performance.md``).  Each fix is applied only if numba's function has
-exactly the source par4 knows (that of numba 0.68); with a numba whose source
-differs, par4 compiles the same kernels as slowly as before.
+interleaved, in ``docs/performance.md``), and 6-8 % more from the collector.
+Each of the first three is applied only if numba's function has exactly the
+source par4 knows (that of numba 0.68); with a numba whose source differs,
+par4 compiles the same kernels as slowly as before, less the collector's share.
 :mod:`par4.model.terms` installs them when it is imported, before anything
 compiles.
 
