@@ -326,3 +326,23 @@ def test_the_collector_runs_less_during_a_compilation_and_as_before_after_it():
     finally:
         event.unregister("numba:compile", watch)
         gc.set_threshold(*before)
+
+
+def test_fewer_collections_nests_and_restores_on_error():
+    import gc
+
+    from par4.compiling import COMPILE_GC_THRESHOLD, fewer_collections
+
+    before = gc.get_threshold()
+    try:
+        gc.set_threshold(900, *before[1:])
+        with pytest.raises(KeyError):
+            with fewer_collections():
+                assert gc.get_threshold()[0] == COMPILE_GC_THRESHOLD
+                with fewer_collections():
+                    pass
+                assert gc.get_threshold()[0] == COMPILE_GC_THRESHOLD  # the inner block leaves it to the outer
+                raise KeyError("stop")
+        assert gc.get_threshold() == (900, *before[1:])
+    finally:
+        gc.set_threshold(*before)

@@ -368,45 +368,69 @@ def _clear_after_compiling() -> bool:
     return True
 
 
-#: Python's young-generation threshold while numba compiles (:func:`_collect_less_while_compiling`).
+#: Python's young-generation threshold while numba compiles, or while a study schedules its runs
+#: (:func:`fewer_collections`).
 COMPILE_GC_THRESHOLD = 200_000
+
+_collect_depth = [0]
+_collect_saved: list = [None]
+
+
+@contextmanager
+def fewer_collections():
+    """Python's cyclic collector run less often inside the block (blocks may nest; the outermost restores).
+
+    For work that allocates millions of short-lived objects and no lasting
+    cycles: a numba compilation (IR, types, LLVM wrappers), a study's
+    scheduling (Dask's messages, the rows).  With Python's default
+    young-generation threshold (700 allocations) the collector walked them
+    thousands of times: about 6 % of a cold ``par4 simulate`` and 7 % of a
+    1,000-run study on Dask (docs/performance.md).  Inside the block the
+    threshold is :data:`COMPILE_GC_THRESHOLD`; when the outermost block
+    ends the process's own thresholds are put back.  Reference counting
+    frees what is not in a cycle as before, and the collector still runs.
+    """
+    import gc
+
+    if _collect_depth[0] == 0:
+        saved = gc.get_threshold()
+        _collect_saved[0] = saved
+        gc.set_threshold(max(saved[0], COMPILE_GC_THRESHOLD), *saved[1:])
+    _collect_depth[0] += 1
+    try:
+        yield
+    finally:
+        _collect_depth[0] -= 1
+        if _collect_depth[0] == 0 and _collect_saved[0] is not None:
+            gc.set_threshold(*_collect_saved[0])
+            _collect_saved[0] = None
 
 
 def _collect_less_while_compiling() -> bool:
-    """Python's cyclic collector run less often while numba compiles; False where numba has no such events.
+    """:func:`fewer_collections` from the start of each outermost numba compilation to its end.
 
-    A compilation allocates millions of small objects (IR, types, LLVM
-    wrappers), and with Python's default threshold (700 allocations) the
-    collector walks the young generation thousands of times: about 6 % of a
-    cold ``par4 simulate`` (5.38-5.43 s against 5.70-5.78 s, three rounds,
-    docs/performance.md).  From the start of the outermost compilation to
-    its end the young generation's threshold is :data:`COMPILE_GC_THRESHOLD`;
-    then the process's own thresholds are put back.  Nothing is kept longer
-    than the compilation, and reference counting frees what is not in a cycle
-    as before.
+    False where numba has no compile events.
     """
     try:
-        import gc
-
         from numba.core import event
     except ImportError:  # pragma: no cover
         return False
 
     class _FewerCollections(event.Listener):
         depth = 0
-        saved: tuple[int, ...] | None = None
+        block = None
 
         def on_start(self, ev):
             if self.depth == 0:
-                self.saved = gc.get_threshold()
-                gc.set_threshold(max(self.saved[0], COMPILE_GC_THRESHOLD), *self.saved[1:])
+                self.block = fewer_collections()
+                self.block.__enter__()
             self.depth += 1
 
         def on_end(self, ev):
             self.depth = max(0, self.depth - 1)
-            if self.depth == 0 and self.saved is not None:
-                gc.set_threshold(*self.saved)
-                self.saved = None
+            if self.depth == 0 and self.block is not None:
+                block, self.block = self.block, None
+                block.__exit__(None, None, None)
 
     event.register("numba:compile", _FewerCollections())
     return True

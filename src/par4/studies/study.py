@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from par4.compiling import fewer_collections
 from par4.errors import ConfigError
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
@@ -88,7 +89,9 @@ def run_study(
     store = StudyStore(out)
     store.open(spec, resume=resume)
     try:
-        return _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
+        with fewer_collections():  # the scheduling's short-lived objects (par4.compiling.fewer_collections)
+            opts = (workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
+            return _run_opened(spec, store, *opts)
     except Exception:
         with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
             store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
