@@ -894,13 +894,17 @@ def run() -> None:
     ``PAR4_FAST_EXIT=0``; an exception out of :func:`main` (a bug) exits the
     usual way too, with its traceback, and so does a run under a profiler or
     a tracer (``python -m cProfile -o ...``), which writes its output after
-    the command returns.
+    the command returns.  The command runs inside
+    :func:`par4.compiling.fewer_collections`: its process is par4's own.
     """
     import atexit
     import os
     import threading
 
-    code = main()
+    from par4.compiling import fewer_collections
+
+    with fewer_collections():  # the command's process: the collector every 200,000 allocations, not 700
+        code = main()
     others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
     watched = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile -o, trace: they write after us
     if others or watched or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
