@@ -365,3 +365,20 @@ def test_a_profiled_command_exits_the_usual_way(tmp_path):
                        capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert p.returncode == 0, p.stderr
     assert "[simulation]" in p.stdout and prof.stat().st_size > 0
+
+
+def test_the_par4_command_runs_with_fewer_collections(monkeypatch):
+    """cli.run (the console entry) runs the command inside compiling.fewer_collections, and returns its status."""
+    import gc
+
+    from par4 import cli
+    from par4.compiling import COMPILE_GC_THRESHOLD
+
+    seen = []
+    monkeypatch.setenv("PAR4_FAST_EXIT", "0")  # sys.exit, not os._exit: the test process goes on
+    monkeypatch.setattr(cli, "main", lambda: seen.append(gc.get_threshold()[0]) or 3)
+    before = gc.get_threshold()
+    with pytest.raises(SystemExit) as info:
+        cli.run()
+    assert info.value.code == 3 and seen == [max(before[0], COMPILE_GC_THRESHOLD)]
+    assert gc.get_threshold() == before

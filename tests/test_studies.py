@@ -641,3 +641,21 @@ def test_the_report_table_fits_a_long_controller_label():
     rows = [ln for ln in format_statistics(stats).splitlines() if ln.startswith("  ")]
     cols = {ln.index(" n") if "controller" in ln else ln.index(" 2 ") for ln in rows}  # the n column, every row
     assert len(cols) == 1, rows
+
+
+def test_a_study_runs_with_fewer_collections_and_restores_the_collector(tmp_path):
+    """The study's own process collects garbage every COMPILE_GC_THRESHOLD allocations while it runs, as before after."""
+    import gc
+
+    from par4.compiling import COMPILE_GC_THRESHOLD
+
+    before = gc.get_threshold()
+    seen = []
+    try:
+        gc.set_threshold(800, *before[1:])
+        run_study(small_ensemble(samples=2, duration=0.01), tmp_path / "s", executor="inline",
+                  on_chunk=lambda phase, key, rows: seen.append(gc.get_threshold()[0]))
+        assert seen and set(seen) == {COMPILE_GC_THRESHOLD}, seen
+        assert gc.get_threshold()[0] == 800
+    finally:
+        gc.set_threshold(*before)

@@ -372,8 +372,27 @@ def _clear_after_compiling() -> bool:
 #: (:func:`fewer_collections`).
 COMPILE_GC_THRESHOLD = 200_000
 
-_collect_depth = [0]
-_collect_saved: list = [None]
+_collect_depth = 0  # blocks of fewer collections open (the outermost saves and restores the thresholds)
+_collect_saved: tuple[int, ...] = ()
+
+
+def _collect_less() -> None:
+    global _collect_depth, _collect_saved
+    import gc
+
+    if _collect_depth == 0:
+        _collect_saved = gc.get_threshold()
+        gc.set_threshold(max(_collect_saved[0], COMPILE_GC_THRESHOLD), *_collect_saved[1:])
+    _collect_depth += 1
+
+
+def _collect_as_before() -> None:
+    global _collect_depth
+    import gc
+
+    _collect_depth = max(0, _collect_depth - 1)
+    if _collect_depth == 0 and _collect_saved:
+        gc.set_threshold(*_collect_saved)
 
 
 @contextmanager
@@ -390,24 +409,15 @@ def fewer_collections():
     ends the process's own thresholds are put back.  Reference counting
     frees what is not in a cycle as before, and the collector still runs.
     """
-    import gc
-
-    if _collect_depth[0] == 0:
-        saved = gc.get_threshold()
-        _collect_saved[0] = saved
-        gc.set_threshold(max(saved[0], COMPILE_GC_THRESHOLD), *saved[1:])
-    _collect_depth[0] += 1
+    _collect_less()
     try:
         yield
     finally:
-        _collect_depth[0] -= 1
-        if _collect_depth[0] == 0 and _collect_saved[0] is not None:
-            gc.set_threshold(*_collect_saved[0])
-            _collect_saved[0] = None
+        _collect_as_before()
 
 
 def _collect_less_while_compiling() -> bool:
-    """:func:`fewer_collections` from the start of each outermost numba compilation to its end.
+    """The block of :func:`fewer_collections` around each numba compilation (nested ones share the outermost's).
 
     False where numba has no compile events.
     """
@@ -417,20 +427,11 @@ def _collect_less_while_compiling() -> bool:
         return False
 
     class _FewerCollections(event.Listener):
-        depth = 0
-        block = None
-
         def on_start(self, ev):
-            if self.depth == 0:
-                self.block = fewer_collections()
-                self.block.__enter__()
-            self.depth += 1
+            _collect_less()
 
         def on_end(self, ev):
-            self.depth = max(0, self.depth - 1)
-            if self.depth == 0 and self.block is not None:
-                block, self.block = self.block, None
-                block.__exit__(None, None, None)
+            _collect_as_before()
 
     event.register("numba:compile", _FewerCollections())
     return True
