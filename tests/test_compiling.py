@@ -43,8 +43,43 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
     assert plain["installed"] == []
     if numba.__version__.startswith("0.68."):
         # the numba whose source par4 knows
-        assert fixed["installed"] == ["one_copy", "ir_cache", "flag_values", "fewer_collections"]
+        assert fixed["installed"] == ["one_copy", "no_second_copy", "ir_cache", "flag_values", "fewer_collections"]
     assert fixed["values"] == plain["values"]  # bit for bit, cold compilations in fresh processes
+
+
+def test_the_second_copy_is_dropped_only_where_numbas_callers_discard_it(monkeypatch):
+    from par4 import compiling
+
+    if not numba.__version__.startswith("0.68."):
+        pytest.skip("the check reads numba 0.68's source")
+    assert compiling._copy_is_discarded()
+    # a caller that keeps the copy (a pattern par4 does not know) turns the fix off
+    monkeypatch.setitem(compiling._INLINER_CALLERS, "numba.core.typed_passes", "kept = inline_worker.inline_ir(")
+    assert not compiling._copy_is_discarded()
+
+
+def test_flags_compare_as_their_full_values():
+    """The faster __eq__ of numba's flags agrees with comparing every option's value (numba's own test)."""
+    from numba.core.compiler import Flags
+
+    from par4 import compiling
+
+    if "flag_values" not in compiling.install():
+        pytest.skip("numba's flags have a source par4 does not know")
+    names = sorted(Flags.options)
+    bools = [k for k in names if isinstance(Flags.options[k].default, bool)]
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        a, b = Flags(), Flags()
+        for f in (a, b):
+            for k in rng.choice(bools, size=int(rng.integers(0, 6)), replace=False):
+                default = Flags.options[k].default
+                setattr(f, k, (not default) if rng.random() < 0.5 else default)  # the default stored, or not
+        full = {k: getattr(a, k) for k in names} == {k: getattr(b, k) for k in names}
+        assert (a == b) is full
+        assert (a != b) is not full
+        if full:
+            assert hash(a) == hash(b)
 
 
 def test_install_is_idempotent():
@@ -80,7 +115,6 @@ def test_a_function_inlined_at_several_sites_stays_correct(sites):
 
         expect = caller.py_func(2.5)
     assert caller(2.5) == expect
-
 
 
 @scalar_law

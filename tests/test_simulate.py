@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.linalg import expm
 
 from par4.control import ANPD, APD, NANPD, make_controller
@@ -240,3 +242,39 @@ def test_a_trajectory_whose_evaluate_gives_the_wrong_shapes_is_refused_in_words(
         simulate(Scenario(trajectory=TwoColumns()), duration=0.01)
     with pytest.raises(ConfigError, match=r"OneArray: .* must return three arrays"):
         simulate(Scenario(trajectory=OneArray()), duration=0.01)
+
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.one_of(st.floats(), st.sampled_from([0.0, -0.0, 5e-324, 1e16, 1e-5, 0.0001, 2.0**53])),
+        min_size=6,
+        max_size=60,
+    ),
+    st.integers(1, 6),
+    st.booleans(),
+)
+def test_series_csv_rows_are_the_text_csv_writer_writes(values, width, integers):
+    """timeseries.csv's rows, joined per block, are byte for byte csv.writer's rows of repr(float)."""
+    import csv
+    import io
+
+    from par4.simulation import results
+
+    n = len(values) // width
+    table = np.array(values[: n * width], dtype=float).reshape(n, width)
+    if integers:  # an integer table is written as its floats
+        table = np.nan_to_num(table, nan=0.0, posinf=1e15, neginf=-1e15).clip(-1e15, 1e15).astype(np.int64)
+    expect = io.StringIO(newline="")
+    w = csv.writer(expect)
+    for row in table:
+        w.writerow([repr(float(v)) for v in row])
+    for block in (4, results.CSV_BLOCK_ROWS):  # several blocks and a short last one, or one
+        got = io.StringIO(newline="")
+        old, results.CSV_BLOCK_ROWS = results.CSV_BLOCK_ROWS, block
+        try:
+            results.write_csv_rows(got, table)
+        finally:
+            results.CSV_BLOCK_ROWS = old
+        assert got.getvalue() == expect.getvalue()

@@ -87,6 +87,15 @@ _BLOCKWISE_COPY = """\
             kernel_copy.blocks[block_label] = new_block
 """
 _ONE_COPY = "        kernel_copy.blocks = copy.deepcopy(the_ir.blocks)\n"
+#: The second copy ``inline_ir`` makes, "an unmutated copy of the callee_ir to return", which numba's two callers
+#: of the inliner (:data:`_INLINER_CALLERS`) discard.
+_UNUSED_COPY = "    callee_ir_original = copy_ir(callee_ir)\n"
+_NO_UNUSED_COPY = "    callee_ir_original = None  # par4: numba's callers discard this copy (compiling.py)\n"
+#: numba's modules that call the inliner, and the one way each calls it (whitespace aside): the copy is discarded.
+_INLINER_CALLERS = {
+    "numba.core.untyped_passes": "_, _, _, new_blocks = inline_worker.inline_function(",
+    "numba.core.typed_passes": "_, _, _, new_blocks = inline_worker.inline_ir(",
+}
 
 _INLINE_FUNCTION_BODY = """\
 callee_ir = self.run_untyped_passes(function)
@@ -236,10 +245,15 @@ def install() -> tuple[str, ...]:
         namespace: dict = {}
         # the same number of lines, placed at numba's own line numbers (tracebacks and getsource read right)
         fixed = "\n" * (first - 1) + src.replace(_BLOCKWISE_COPY, _ONE_COPY + "\n\n")
+        no_second_copy = _UNUSED_COPY in fixed and _copy_is_discarded()
+        if no_second_copy:
+            fixed = fixed.replace(_UNUSED_COPY, _NO_UNUSED_COPY)
         code = compile(fixed, icc.__file__, "exec")
         exec(code, vars(icc), namespace)  # noqa: S102 - numba's own function, one statement changed
         worker.inline_ir = namespace["inline_ir"]  # type: ignore[method-assign]
         _installed.append("one_copy")
+        if no_second_copy:
+            _installed.append("no_second_copy")
     if copies_input and _body(worker.inline_function) == _INLINE_FUNCTION_BODY and _clear_after_compiling():
         worker.inline_function = _caching_inline_function  # type: ignore[method-assign]
         _installed.append("ir_cache")
@@ -254,6 +268,31 @@ _VALUES_BODY = "return {k: getattr(self, k) for k in self.options}\n"
 _HASH_BODY = "return hash(tuple(sorted(self.values())))\n"
 _GETTER_BODY = "return self._values.get(name, option.default)\n"
 _EQ_BODY = "if isinstance(other, TargetConfig):\nreturn self.values() == other.values()\nelse:\nreturn NotImplemented\n"
+
+
+def _copy_is_discarded() -> bool:
+    """Whether each of numba's calls to the inliner discards the copy of the callee's IR it returns first.
+
+    ``InlineWorker.inline_ir`` returns (an unmutated copy of the callee's IR,
+    its blocks, the variables, the new blocks); numba's two callers
+    (:data:`_INLINER_CALLERS`) keep only the new blocks, so the copy, a
+    second ``deepcopy`` of the callee at every inlined call site, is made
+    for nothing (about 3 % of a cold ``par4 simulate``).  True where every
+    call in those modules is written as par4 knows it.
+    """
+    import importlib
+    import re
+
+    for modname, call in _INLINER_CALLERS.items():
+        try:
+            src = inspect.getsource(importlib.import_module(modname))
+        except (ImportError, OSError, TypeError):  # pragma: no cover
+            return False
+        flat = " ".join(src.replace("\\\n", " ").split())
+        calls = len(re.findall(r"\.inline_(?:function|ir)\(", flat))
+        if calls == 0 or flat.count(" ".join(call.split())) != calls:
+            return False
+    return True
 
 
 def _install_flag_values() -> bool:
@@ -301,8 +340,18 @@ def _install_flag_values() -> bool:
 
     def __eq__(self, other):
         if isinstance(other, tc.TargetConfig):
-            if type(self) is type(other) and self._values == other._values:
-                return True  # the same options stored: the same values
+            if type(self) is type(other):
+                a, b = self._values, other._values
+                if a == b:
+                    return True  # the same options stored: the same values
+                options = self.options
+                if all(k in options for k in a) and all(k in options for k in b):
+                    for k in a.keys() | b.keys():  # an option stored in neither has its default in both
+                        d = options[k].default
+                        x, y = a.get(k, d), b.get(k, d)
+                        if not (x is y or x == y):  # dict equality's test
+                            return False
+                    return True
             return self.values() == other.values()
         return NotImplemented
 
