@@ -43,7 +43,14 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
     assert plain["installed"] == []
     if numba.__version__.startswith("0.68."):
         # the numba whose source par4 knows
-        assert fixed["installed"] == ["one_copy", "no_second_copy", "ir_cache", "flag_values", "fewer_collections"]
+        assert fixed["installed"] == [
+            "one_copy",
+            "no_second_copy",
+            "ir_cache",
+            "flag_values",
+            "optimise_once",
+            "fewer_collections",
+        ]
     assert fixed["values"] == plain["values"]  # bit for bit, cold compilations in fresh processes
 
 
@@ -80,6 +87,38 @@ def test_flags_compare_as_their_full_values():
         assert (a != b) is not full
         if full:
             assert hash(a) == hash(b)
+
+
+ONCE_SCRIPT = r"""
+import json, os, sys
+from par4 import compiling
+if sys.argv[1] == "off":
+    compiling.optimise_once = lambda qualname: None  # before the kernels module binds it
+from par4.control import make_controller
+from par4.simulation.engine import run_arrays
+from par4.simulation.scenario import Scenario, Settings
+sc = Scenario(controller=make_controller("anpd"), settings=Settings(duration=0.05))
+r = run_arrays(sc)
+vals = [float(v).hex() for a in r.arrays.values() for v in a.ravel()] + [float(v).hex() for v in r.metrics]
+print(json.dumps({"once": sorted(compiling._OPTIMISED_ONCE), "values": vals}))
+"""
+
+
+def test_a_kernel_optimised_once_computes_the_same_numbers(tmp_path):
+    """The single-run kernel without LLVM's function passes (optimise_once) gives the series bit for bit."""
+    from par4 import compiling
+
+    if "optimise_once" not in compiling.install():
+        pytest.skip("numba's codegen has a source par4 does not know")
+    out = {}
+    for how in ("on", "off"):
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / how)}
+        res = subprocess.run(
+            [sys.executable, "-c", ONCE_SCRIPT, how], capture_output=True, text=True, env=env, check=True
+        )
+        out[how] = json.loads(res.stdout.strip().splitlines()[-1])
+    assert [n.split("__")[0] for n in out["on"]["once"]] == ["loop_body"] and out["off"]["once"] == []
+    assert out["on"]["values"] == out["off"]["values"]
 
 
 def test_install_is_idempotent():

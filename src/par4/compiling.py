@@ -1,4 +1,4 @@
-"""Faster compilation of par4's kernels: three fixes to numba where numba's source is the one known, and a fourth.
+"""Faster compilation of par4's kernels: five fixes to numba where numba's source is the one known, and a sixth.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
@@ -11,6 +11,10 @@ cold compilation on things that do not depend on the code compiled:
   once per block: blocks x variables, a million ``ir.Var`` copies for the
   loop.  :func:`install` copies the blocks in one ``deepcopy`` (one memo), so
   the scope is copied once and shared by the blocks, as in the original IR.
+  It then copies the callee once more, "an unmutated copy to return",
+  which both of numba's callers of the inliner discard; :func:`install`
+  leaves that copy out where their source shows they discard it
+  (``"no_second_copy"``).
 * **Running the callee's untyped pipeline at every call site.**
   ``InlineWorker.inline_function`` compiles the callee's bytecode to IR
   again for each site (the model terms are inlined at three sites, the law
@@ -26,8 +30,17 @@ cold compilation on things that do not depend on the code compiled:
   call's implementation in a cache keyed by the flags; each lookup builds a
   dict of all their options through the options' properties, three times
   (about 2 million property calls for a cold single-run kernel).
-  :func:`install` builds the same dict from the options' storage and keeps
-  the hash (numba's own value) per class.
+  :func:`install` builds the same dict from the options' storage, keeps
+  the hash (numba's own value) per class, and compares two flags of one
+  class by the options either stores, each against its default elsewhere.
+
+* **Optimising the single-run kernel twice.**  LLVM's function passes run
+  on each function as numba adds its IR, then the module pipelines on the
+  whole once the callees are linked in.  For the single-run kernel, one
+  large function with every callee inlined and no reference counts, the
+  first round is redundant; :func:`optimise_once` marks it, and the module
+  pipelines alone optimise it (``"optimise_once"``: the same numbers, the
+  same speed, 0.15-0.2 s less of a cold ``par4 simulate``).
 
 * **Collecting garbage at Python's default rate.**  A compilation
   allocates millions of small objects, and the cyclic collector walked its
@@ -36,11 +49,15 @@ cold compilation on things that do not depend on the code compiled:
   (numba's ``numba:compile`` events) and puts the process's own back after
   it (``"fewer_collections"``; it does not depend on numba's source).
 
-The compiled code is the same (the tests hold every kernel bit for bit to
-the interpreted engine and to each other); only the compiler's own work
-shrinks: a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
-interleaved, in ``docs/performance.md``), and 6-8 % more from the collector.
-Each of the first three is applied only if numba's function has exactly the
+The compiled code is the same, but for the single-run kernel's under
+``"optimise_once"``, whose numbers are (the tests hold every kernel bit for
+bit to the interpreted engine and to each other, and that kernel to itself
+compiled with the function passes); only the compiler's own work shrinks:
+a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
+interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
+another 7-8 % from the second copy, the flags' comparison and the single
+optimisation (the third session of 2026-12-14).
+Each of the first five is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
 par4 compiles the same kernels as slowly as before, less the collector's share.
 :mod:`par4.model.terms` installs them when it is imported, before anything
@@ -79,6 +96,7 @@ __all__ = [
     "is_scalar_law",
     "local_vector",
     "local_matrix",
+    "optimise_once",
 ]
 
 _BLOCKWISE_COPY = """\
@@ -218,8 +236,8 @@ local_vector, local_matrix = _define_local_arrays()
 
 
 def installed() -> tuple[str, ...]:
-    """The fixes in place: ``"one_copy"``, ``"ir_cache"``, ``"flag_values"`` (none where numba's source differs),
-    ``"fewer_collections"``."""
+    """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
+    ``"optimise_once"`` (none where numba's source differs), ``"fewer_collections"``."""
     return tuple(_installed)
 
 
@@ -259,6 +277,8 @@ def install() -> tuple[str, ...]:
         _installed.append("ir_cache")
     if _install_flag_values():
         _installed.append("flag_values")
+    if _install_optimise_once():
+        _installed.append("optimise_once")
     if _collect_less_while_compiling():
         _installed.append("fewer_collections")
     return installed()
@@ -268,6 +288,62 @@ _VALUES_BODY = "return {k: getattr(self, k) for k in self.options}\n"
 _HASH_BODY = "return hash(tuple(sorted(self.values())))\n"
 _GETTER_BODY = "return self._values.get(name, option.default)\n"
 _EQ_BODY = "if isinstance(other, TargetConfig):\nreturn self.values() == other.values()\nelse:\nreturn NotImplemented\n"
+
+
+_OPTIMIZE_FUNCTIONS_BODY = """\
+# Enforce data layout to enable layout-specific optimizations
+ll_module.data_layout = self._codegen._data_layout
+for func in ll_module.functions:
+# Run function-level optimizations to reduce memory usage and improve
+# module-level optimization.
+fpm, pb = self._codegen._function_pass_manager()
+k = f"Function passes on {func.name!r}"
+with self._recorded_timings.record(k, pb):
+fpm.run(func, pb)
+"""
+
+#: The qualified names of the functions whose LLVM IR numba optimises once (:func:`optimise_once`).
+_OPTIMISED_ONCE: set[str] = set()
+
+
+def optimise_once(qualname: str) -> None:
+    """Have numba optimise the LLVM IR of the function named ``qualname`` once, in its final module.
+
+    numba runs LLVM's function passes on each function as its IR is added to
+    a library, then, once the callees are linked in, the cheap and the full
+    module pipelines on the whole (``CPUCodeLibrary._optimize_functions`` and
+    ``_optimize_final_module``).  For a kernel whose callees are all inlined
+    and that counts no references (the single-run ``loop_body``,
+    :func:`par4.simulation.kernels.loop_for`), the first round works on the
+    one large function the module pipelines then optimise again: 0.45-0.5 s
+    of LLVM in a cold ``par4 simulate``, for the same numbers and the same
+    speed (measured in ``docs/performance.md``; ``tests/test_compiling.py``
+    holds a kernel compiled both ways to the same results).  Applies where
+    the ``"optimise_once"`` fix is installed.
+    """
+    _OPTIMISED_ONCE.add(qualname)
+
+
+def _install_optimise_once() -> bool:
+    """numba's function passes skipped for the libraries of :data:`_OPTIMISED_ONCE` (their module passes run)."""
+    try:
+        from numba.core import codegen
+    except ImportError:  # pragma: no cover
+        return False
+    cls = codegen.CPUCodeLibrary
+    if _body(cls._optimize_functions) != _OPTIMIZE_FUNCTIONS_BODY:
+        return False
+    numbas = cls._optimize_functions
+
+    def _optimize_functions(self, ll_module):
+        """numba's function passes, except for a library to be optimised once (par4.compiling.optimise_once)."""
+        if self.name in _OPTIMISED_ONCE:
+            ll_module.data_layout = self._codegen._data_layout  # what numba's sets before its passes
+            return None
+        return numbas(self, ll_module)
+
+    cls._optimize_functions = _optimize_functions  # type: ignore[method-assign]
+    return True
 
 
 def _copy_is_discarded() -> bool:

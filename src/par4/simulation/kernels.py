@@ -33,7 +33,7 @@ from numba import njit
 from numba.core.dispatcher import Dispatcher
 from numba.core.errors import NumbaError, UnsupportedBytecodeError
 
-from par4.compiling import is_scalar_law, unrolling
+from par4.compiling import is_scalar_law, optimise_once, unrolling
 from par4.control.distribution import DISTRIBUTIONS
 from par4.errors import ConfigError, LawError
 from par4.model import terms as _terms_module
@@ -378,6 +378,8 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
             opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
             if fn.__name__ == "loop_body" and not nrt:
                 opts["_nrt"] = False
+                if jit_all:
+                    optimise_once(name)  # every callee inlined, no reference counts: LLVM's module passes alone
             made[fn.__name__] = njit(**opts)(copy) if jit else copy  # type: ignore[call-overload]
         g.update(made)
         if jit_all:
