@@ -55,7 +55,7 @@ bit to the interpreted engine and to each other, and that kernel to itself
 compiled with the function passes); only the compiler's own work shrinks:
 a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
 interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
-another 7-8 % from the second copy, the flags' comparison and the single
+another 5-10 % from the second copy, the flags' comparison and the single
 optimisation (the third session of 2026-12-14).
 Each of the first five is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
