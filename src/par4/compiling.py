@@ -421,13 +421,14 @@ def _install_flag_values() -> bool:
                 if a == b:
                     return True  # the same options stored: the same values
                 options = self.options
-                if all(k in options for k in a) and all(k in options for k in b):
-                    for k in a.keys() | b.keys():  # an option stored in neither has its default in both
-                        d = options[k].default
-                        x, y = a.get(k, d), b.get(k, d)
-                        if not (x is y or x == y):  # dict equality's test
-                            return False
-                    return True
+                for k in a.keys() | b.keys():  # an option stored in neither has its default in both
+                    o = options.get(k)
+                    if o is None:  # not an option of the class: numba's comparison
+                        return self.values() == other.values()
+                    x, y = a.get(k, o.default), b.get(k, o.default)
+                    if not (x is y or x == y):  # dict equality's test
+                        return False
+                return True
             return self.values() == other.values()
         return NotImplemented
 
