@@ -1,5 +1,6 @@
 """par4.compiling: numba's inliner made faster compiles the same code."""
 
+import functools
 import json
 import os
 import subprocess
@@ -8,6 +9,8 @@ import sys
 import numba
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from par4.compiling import scalar_law
 
@@ -48,6 +51,7 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
             "no_second_copy",
             "ir_cache",
             "flag_values",
+            "bit_set_liveness",
             "optimise_once",
             "fewer_collections",
         ]
@@ -87,6 +91,86 @@ def test_flags_compare_as_their_full_values():
         assert (a != b) is not full
         if full:
             assert hash(a) == hash(b)
+
+
+@functools.cache
+def _numbas_live_map():
+    """numba's own compute_live_map, from a fresh copy of its module (par4 replaces the one numba uses)."""
+    import importlib.util
+
+    from par4 import compiling
+
+    if "bit_set_liveness" not in compiling.install():
+        pytest.skip("numba's compute_live_map has a source par4 does not know")
+    spec = importlib.util.find_spec("numba.core.analysis")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.compute_live_map is not compiling._live_map
+    return mod.compute_live_map
+
+
+@st.composite
+def _cfgs(draw):
+    """A random control-flow graph (back edges, self loops, unreachable blocks) with random uses and defines."""
+    n = draw(st.integers(1, 12))
+    nodes = sorted(draw(st.sets(st.integers(0, 200), min_size=n, max_size=n)))
+    names = [f"v{i}" for i in range(draw(st.integers(1, 30)))]
+    edges = draw(st.lists(st.tuples(st.sampled_from(nodes), st.sampled_from(nodes)), max_size=3 * n))
+    use = {k: set(draw(st.lists(st.sampled_from(names), max_size=8))) for k in nodes}
+    define = {k: set(draw(st.lists(st.sampled_from(names), max_size=8))) for k in nodes}
+    return nodes, edges, use, define
+
+
+@settings(max_examples=300, deadline=None)
+@given(_cfgs())
+def test_bit_set_liveness_is_numbas_liveness(graph):
+    """The variables live at each block's entry, on bits, are numba's sets, key for key and in the same order."""
+    from numba.core.controlflow import CFGraph
+
+    from par4 import compiling
+
+    nodes, edges, use, define = graph
+    cfg = CFGraph()
+    for k in nodes:
+        cfg.add_node(k)
+    for a, b in edges:
+        cfg.add_edge(a, b)
+    cfg.set_entry_point(nodes[0])
+    cfg.process()
+    blocks = {k: None for k in nodes}  # numba's function reads only the blocks' keys
+    expected = _numbas_live_map()(cfg, blocks, use, define)
+    got = compiling._live_map(cfg, blocks, use, define)
+    assert got == expected and list(got) == list(expected)
+
+
+def test_bit_set_liveness_on_a_kernels_ir():
+    """On the IR of a real function (loops, branches, inlined callees): the same live sets as numba's."""
+    from numba.core import analysis
+    from numba.core.compiler import run_frontend
+
+    from par4 import compiling
+
+    numbas = _numbas_live_map()
+    assert analysis.compute_live_map is compiling._live_map  # what numba's passes now call
+
+    def f(a, n):
+        s = 0.0
+        for i in range(n):
+            x = a[i]
+            if x > 0:
+                for j in range(i):
+                    s += x * j
+            else:
+                while s > 1.0:
+                    s *= 0.5
+        return s
+
+    ir = run_frontend(f)
+    cfg = analysis.compute_cfg_from_blocks(ir.blocks)
+    ud = analysis.compute_use_defs(ir.blocks)
+    expected = numbas(cfg, ir.blocks, ud.usemap, ud.defmap)
+    assert compiling._live_map(cfg, ir.blocks, ud.usemap, ud.defmap) == expected
+    assert sum(map(len, expected.values())) > 10
 
 
 ONCE_SCRIPT = r"""

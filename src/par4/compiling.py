@@ -1,4 +1,4 @@
-"""Faster compilation of par4's kernels: five fixes to numba where numba's source is the one known, and a sixth.
+"""Faster compilation of par4's kernels: six fixes to numba where numba's source is the one known, and a seventh.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
@@ -34,6 +34,15 @@ cold compilation on things that do not depend on the code compiled:
   the hash (numba's own value) per class, and compares two flags of one
   class by the options either stores, each against its default elsewhere.
 
+* **Liveness on sets of names.**  numba's ``compute_live_map`` (which
+  variables must be alive at the entry of each block, run at every
+  analysis of a function's IR) unions Python sets of variable names to a
+  fix point; for the single-run kernel, 2,000 variables reach each of its
+  170 blocks, six analyses of 0.05 s each.  :func:`install` computes the
+  same fix points on bit sets (one integer per block) and returns the same
+  sets (``"bit_set_liveness"``: 0.34 s -> 0.035 s of a cold ``par4
+  simulate``).
+
 * **Optimising the single-run kernel twice.**  LLVM's function passes run
   on each function as numba adds its IR, then the module pipelines on the
   whole once the callees are linked in.  For the single-run kernel, one
@@ -56,8 +65,9 @@ compiled with the function passes); only the compiler's own work shrinks:
 a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
 interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
 another 5-10 % from the second copy, the flags' comparison and the single
-optimisation (the third session of 2026-12-14).
-Each of the first five is applied only if numba's function has exactly the
+optimisation (the third session of 2026-12-14), 7 % from the liveness on bits
+(the fourth).
+Each of the first six is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
 par4 compiles the same kernels as slowly as before, less the collector's share.
 :mod:`par4.model.terms` installs them when it is imported, before anything
@@ -237,7 +247,7 @@ local_vector, local_matrix = _define_local_arrays()
 
 def installed() -> tuple[str, ...]:
     """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
-    ``"optimise_once"`` (none where numba's source differs), ``"fewer_collections"``."""
+    ``"bit_set_liveness"``, ``"optimise_once"`` (none where numba's source differs), ``"fewer_collections"``."""
     return tuple(_installed)
 
 
@@ -277,6 +287,8 @@ def install() -> tuple[str, ...]:
         _installed.append("ir_cache")
     if _install_flag_values():
         _installed.append("flag_values")
+    if _install_bit_set_liveness():
+        _installed.append("bit_set_liveness")
     if _install_optimise_once():
         _installed.append("optimise_once")
     if _collect_less_while_compiling():
@@ -435,6 +447,104 @@ def _install_flag_values() -> bool:
     cls.values = values  # type: ignore[method-assign]
     cls.__hash__ = __hash__  # type: ignore[method-assign]
     cls.__eq__ = __eq__  # type: ignore[method-assign]
+    return True
+
+
+#: sha256 of the source of numba's ``analysis.compute_live_map`` (numba 0.68) that :func:`_live_map` computes.
+_LIVE_MAP_SOURCE = "713c4c094977e93b7ade48a478eb9b94168786ad9b440906b8e95b7fc0487a2a"
+
+
+def _live_map(cfg, blocks, var_use_map, var_def_map):
+    """numba's ``compute_live_map`` on bit sets: the variables that must be alive at the entry of each block.
+
+    The same two fix points as numba's (the variables defined or used on
+    some path into a block; then each block's uses, pushed back to its
+    predecessors where they reach them and are not defined there), over the
+    same topological order and edges, each set of variable names held as
+    the bits of one integer.  Both iterations grow their sets until a pass
+    changes nothing, from the same start, so both end at the same least
+    fix point; the result is the same dict (keys in the blocks' order) of
+    the same sets.  numba's sets of all the variables that reach a block
+    (two thousand of them in each of the single-run kernel's 170 blocks,
+    at every analysis of its IR) made this 0.34 s of a cold ``par4
+    simulate``; on bits it is 0.035 s.
+    """
+    index: dict[str, int] = {}
+
+    def bits(names) -> int:
+        m = 0
+        for v in names:
+            i = index.get(v)
+            if i is None:
+                i = index[v] = len(index)
+            m |= 1 << i
+        return m
+
+    use = {k: bits(v) for k, v in var_use_map.items()}
+    defs = {k: bits(v) for k, v in var_def_map.items()}
+    topo = cfg.topo_order()
+    succs = {k: [s for s, _ in cfg.successors(k)] for k in topo}
+    preds = {k: [p for p, _ in cfg.predecessors(k)] for k in topo}
+    reach: dict = {}  # block -> the variables defined or used on some path into it (numba's def_reach_map)
+    changed = True
+    while changed:
+        changed = False
+        for k in topo:
+            old = reach.get(k, 0)
+            r = old | defs[k] | use[k]
+            if r != old:
+                reach[k], changed = r, True
+            for s in succs[k]:
+                old = reach.get(s, 0)
+                if old | r != old:
+                    reach[s], changed = old | r, True
+    live = {k: use[k] for k in blocks}
+    changed = True
+    while changed:
+        changed = False
+        for k in reversed(topo):
+            for p in preds[k]:
+                old = live[p]
+                new = old | (live[k] & reach.get(p, 0) & ~defs[p])
+                if new != old:
+                    live[p], changed = new, True
+    names = list(index)  # bit i is names[i]
+    out = {}
+    for k, m in live.items():
+        found = set()
+        if m:
+            r = bin(m)[:1:-1]  # bit i at r[i]
+            i = r.find("1")
+            while i >= 0:
+                found.add(names[i])
+                i = r.find("1", i + 1)
+        out[k] = found
+    return out
+
+
+def _install_bit_set_liveness() -> bool:
+    """:func:`_live_map` in place of numba's ``compute_live_map``, where numba's has the source par4 knows.
+
+    Replaced in ``numba.core.analysis`` and in every numba module loaded that
+    imported it by name (later imports read the replacement).
+    """
+    import hashlib
+    import sys
+
+    try:
+        from numba.core import analysis
+    except ImportError:  # pragma: no cover
+        return False
+    numbas = analysis.compute_live_map
+    try:
+        src = inspect.getsource(numbas)
+    except (OSError, TypeError):  # pragma: no cover
+        return False
+    if hashlib.sha256(src.encode()).hexdigest() != _LIVE_MAP_SOURCE:
+        return False
+    for name, mod in list(sys.modules.items()):
+        if name.startswith("numba.") and getattr(mod, "compute_live_map", None) is numbas:
+            mod.compute_live_map = _live_map  # type: ignore[attr-defined]
     return True
 
 
