@@ -1,5 +1,6 @@
 """par4.compiling: numba's inliner made faster compiles the same code."""
 
+import contextlib
 import functools
 import json
 import os
@@ -171,6 +172,82 @@ def test_bit_set_liveness_on_a_kernels_ir():
     expected = numbas(cfg, ir.blocks, ud.usemap, ud.defmap)
     assert compiling._live_map(cfg, ir.blocks, ud.usemap, ud.defmap) == expected
     assert sum(map(len, expected.values())) > 10
+
+
+@contextlib.contextmanager
+def _numbas_list_vars():
+    """numba's own Inst._rec_list_vars in place inside the block."""
+    from numba.core import ir
+
+    from par4 import compiling
+
+    if "direct_list_vars" not in compiling.install():
+        pytest.skip("numba's Inst._rec_list_vars has a source par4 does not know")
+    fixed = ir.Inst._rec_list_vars
+    ir.Inst._rec_list_vars = compiling._numbas_own["Inst._rec_list_vars"]
+    try:
+        yield
+    finally:
+        ir.Inst._rec_list_vars = fixed
+
+
+def test_direct_list_vars_lists_numbas_variables_on_a_kernels_ir():
+    """Every statement of the single-run loop's IR lists the same variables, in the same order, as with numba's."""
+    from numba.core.compiler import run_frontend
+
+    from par4.simulation import loop
+
+    ir = run_frontend(loop.loop_body)
+    stmts = [st for b in ir.blocks.values() for st in b.body]
+    got = [[id(v) for v in st.list_vars()] for st in stmts]
+    with _numbas_list_vars():
+        expected = [[id(v) for v in st.list_vars()] for st in stmts]
+    assert got == expected and len(stmts) > 200 and sum(map(len, got)) > 500
+
+
+def _values(draw, depth=0):
+    from numba.core import ir
+
+    loc = ir.Loc("f.py", 1)
+    scope = ir.Scope(None, loc)
+    leaf = st.one_of(
+        st.builds(lambda n: ir.Var(scope, f"v{n}", loc), st.integers(0, 9)),
+        st.builds(lambda x: ir.Const(x, loc), st.integers()),
+        st.just(loc),
+        st.integers(),
+        st.text(max_size=3),
+        st.none(),
+        st.just(len),
+        st.just(ir.UNDEFINED),
+    )
+    if depth >= 3:
+        return draw(leaf)
+    kids = st.lists(st.deferred(lambda: st.composite(lambda d: _values(d, depth + 1))()), max_size=4)
+    kind = draw(st.integers(0, 4))
+    if kind == 0:
+        return draw(leaf)
+    items = draw(kids)
+    if kind == 1:
+        return items
+    if kind == 2:
+        return tuple(items)
+    if kind == 3:
+        return {f"k{i}": v for i, v in enumerate(items)}
+    return ir.Expr.build_tuple(items=items, loc=loc)  # an instruction holding the values
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_direct_list_vars_walks_nested_values_as_numba_does(data):
+    from numba.core import ir
+
+    val = data.draw(st.composite(_values)())
+    loc = ir.Loc("f.py", 1)
+    stmt = ir.Assign(value=ir.Const(0, loc), target=ir.Var(ir.Scope(None, loc), "t", loc), loc=loc)
+    got = [id(v) for v in stmt._rec_list_vars(val)]
+    with _numbas_list_vars():
+        expected = [id(v) for v in stmt._rec_list_vars(val)]
+    assert got == expected
 
 
 ONCE_SCRIPT = r"""

@@ -289,6 +289,8 @@ def install() -> tuple[str, ...]:
         _installed.append("flag_values")
     if _install_bit_set_liveness():
         _installed.append("bit_set_liveness")
+    if _install_direct_list_vars():
+        _installed.append("direct_list_vars")
     if _install_optimise_once():
         _installed.append("optimise_once")
     if _collect_less_while_compiling():
@@ -546,6 +548,77 @@ def _install_bit_set_liveness() -> bool:
         if name.startswith("numba.") and getattr(mod, "compute_live_map", None) is numbas:
             mod.compute_live_map = _live_map  # type: ignore[attr-defined]
     return True
+
+
+_REC_LIST_VARS_BODY = (
+    "if isinstance(val, Var):\nreturn [val]\nelif isinstance(val, Inst):\nreturn val.list_vars()\n"
+    "elif isinstance(val, (list, tuple)):\nlst = []\nfor v in val:\nlst.extend(self._rec_list_vars(v))\n"
+    "return lst\nelif isinstance(val, dict):\nlst = []\nfor v in val.values():\n"
+    "lst.extend(self._rec_list_vars(v))\nreturn lst\nelse:\nreturn []\n"
+)
+
+
+def _install_direct_list_vars() -> bool:
+    """numba's ``Inst._rec_list_vars`` (the variables an IR statement reads or writes) without a call per field.
+
+    numba's walks every field of a statement (its location, its constants,
+    the functions it calls) through a recursive call with four
+    ``isinstance`` tests, to find the ``ir.Var`` among them: 576,000 calls
+    in a cold ``par4 simulate``, for the liveness and use-def analyses of
+    every pass.  The replacement looks at each item of a list, tuple or
+    dict itself: a variable is kept and a value of a type that holds no
+    variable (exactly ``ir.Loc``, ``ir.Const``, a number, a string, a
+    builtin function...) skipped, with no call; anything else goes through
+    the recursion as before.  The same variables in the same order.
+    Installed where numba's method has the source par4 knows.
+    """
+    import types
+
+    try:
+        from numba.core import ir
+    except ImportError:  # pragma: no cover
+        return False
+    if _body(ir.Inst._rec_list_vars) != _REC_LIST_VARS_BODY:
+        return False
+    Var, Inst, Expr = ir.Var, ir.Inst, ir.Expr
+    # exact types whose values numba's walk returns [] for: neither Var, Inst, list, tuple nor dict
+    leaves = frozenset(
+        {ir.Loc, ir.Const, ir.Arg, ir.Global, ir.FreeVar, ir.UndefinedType, str, int, float, bool, complex}
+        | {bytes, type(None), types.BuiltinFunctionType, types.FunctionType}
+    )
+
+    def _rec_list_vars(self, val):
+        """A recursive helper used to implement list_vars() in subclasses (par4: no call per plain field)."""
+        if isinstance(val, Var):
+            return [val]
+        elif isinstance(val, Inst):
+            return val.list_vars()
+        elif isinstance(val, (list, tuple)):
+            items = val
+        elif isinstance(val, dict):
+            items = val.values()
+        else:
+            return []
+        lst = []
+        for v in items:
+            t = type(v)
+            if t is Var:
+                lst.append(v)
+            elif t in leaves:
+                continue
+            elif t is Expr:
+                lst.extend(v.list_vars())
+            else:
+                lst.extend(self._rec_list_vars(v))
+        return lst
+
+    _numbas_own["Inst._rec_list_vars"] = ir.Inst._rec_list_vars
+    ir.Inst._rec_list_vars = _rec_list_vars  # type: ignore[method-assign]
+    return True
+
+
+#: numba's own functions that a fix replaced, by name (for the tests that hold the two to the same results).
+_numbas_own: dict[str, Any] = {}
 
 
 def _body(f) -> str:
