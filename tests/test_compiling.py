@@ -53,6 +53,7 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
             "ir_cache",
             "flag_values",
             "bit_set_liveness",
+            "direct_list_vars",
             "optimise_once",
             "fewer_collections",
         ]

@@ -1,4 +1,4 @@
-"""Faster compilation of par4's kernels: six fixes to numba where numba's source is the one known, and a seventh.
+"""Faster compilation of par4's kernels: seven fixes to numba where numba's source is the one known, and an eighth.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
@@ -41,7 +41,9 @@ cold compilation on things that do not depend on the code compiled:
   170 blocks, six analyses of 0.05 s each.  :func:`install` computes the
   same fix points on bit sets (one integer per block) and returns the same
   sets (``"bit_set_liveness"``: 0.34 s -> 0.035 s of a cold ``par4
-  simulate``).
+  simulate``).  The statements' lists of their variables, which every such
+  analysis reads, are found without a recursive call for each plain field
+  of a statement (``"direct_list_vars"``: 0.1 s).
 
 * **Optimising the single-run kernel twice.**  LLVM's function passes run
   on each function as numba adds its IR, then the module pipelines on the
@@ -65,9 +67,9 @@ compiled with the function passes); only the compiler's own work shrinks:
 a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
 interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
 another 5-10 % from the second copy, the flags' comparison and the single
-optimisation (the third session of 2026-12-14), 7 % from the liveness on bits
-(the fourth).
-Each of the first six is applied only if numba's function has exactly the
+optimisation (the third session of 2026-12-14), 8-10 % from the liveness on bits
+and the direct lists of variables (the fourth).
+Each of the first seven is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
 par4 compiles the same kernels as slowly as before, less the collector's share.
 :mod:`par4.model.terms` installs them when it is imported, before anything
@@ -247,7 +249,8 @@ local_vector, local_matrix = _define_local_arrays()
 
 def installed() -> tuple[str, ...]:
     """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
-    ``"bit_set_liveness"``, ``"optimise_once"`` (none where numba's source differs), ``"fewer_collections"``."""
+    ``"bit_set_liveness"``, ``"direct_list_vars"``, ``"optimise_once"`` (none where numba's source differs),
+    ``"fewer_collections"``."""
     return tuple(_installed)
 
 
