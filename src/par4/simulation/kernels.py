@@ -376,6 +376,8 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
             # passes each array as a 7-word struct), and loop_body, which allocates nothing, runs without
             # reference counting (_nrt=False): the atomic reference-count updates were most of a step
             opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
+            if fn.__name__ == "loop_body":
+                opts["no_cfunc_wrapper"] = True  # called from Python, never as a first-class function value
             if fn.__name__ == "loop_body" and not nrt:
                 opts["_nrt"] = False
                 if jit_all:
