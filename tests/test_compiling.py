@@ -54,6 +54,7 @@ def test_the_fixed_inliner_compiles_the_same_numbers_as_numbas_own(tmp_path):
             "flag_values",
             "bit_set_liveness",
             "direct_list_vars",
+            "light_blas_check",
             "optimise_once",
             "fewer_collections",
         ]
@@ -249,6 +250,54 @@ def test_direct_list_vars_walks_nested_values_as_numba_does(data):
     with _numbas_list_vars():
         expected = [id(v) for v in stmt._rec_list_vars(val)]
     assert got == expected
+
+
+BLAS_SCRIPT = r"""
+import json, sys
+import numpy as np
+from numba import njit
+from par4 import compiling
+import par4.model.terms  # installs the fixes
+f = njit(lambda x: x + 1.0)
+f(1.0)  # numba loads its registries: arraymath's check of BLAS runs
+out = {"installed": list(compiling.installed()), "scipy_linalg_after_compile": "scipy.linalg" in sys.modules}
+import numba.np.arraymath as am
+out["have_blas"] = am._HAVE_BLAS
+dot = njit(lambda a, b: np.dot(a, b))
+a = np.arange(6.0).reshape(2, 3)
+out["dot_ok"] = bool(np.array_equal(dot(a, a.T), a @ a.T))  # numba's linear algebra: its own check, scipy imported
+out["scipy_linalg_after_dot"] = "scipy.linalg" in sys.modules
+print(json.dumps(out))
+"""
+
+
+def test_numbas_blas_check_at_load_does_not_import_scipy_linalg(tmp_path):
+    """numba loads its registries without scipy.linalg; np.dot still compiles (and then imports it) and agrees."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "c")}
+    res = subprocess.run([sys.executable, "-c", BLAS_SCRIPT], capture_output=True, text=True, env=env, check=True)
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    if "light_blas_check" not in out["installed"]:
+        pytest.skip("numba's BLAS check has a source par4 does not know")
+    assert out["scipy_linalg_after_compile"] is False
+    assert out["have_blas"] is True  # what numba's own check finds here (scipy is a dependency of par4)
+    assert out["dot_ok"] and out["scipy_linalg_after_dot"]
+
+
+def test_the_blas_module_is_looked_for_where_scipy_is(tmp_path, monkeypatch):
+    import importlib.machinery
+    import importlib.util
+
+    from par4 import compiling
+
+    assert compiling._blas_module_present()  # the scipy installed here has it
+    fake = tmp_path / "scipy"
+    (fake / "linalg").mkdir(parents=True)
+    spec = importlib.machinery.ModuleSpec("scipy", None, is_package=True)
+    spec.submodule_search_locations = [str(fake)]
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: spec if name == "scipy" else None)
+    assert not compiling._blas_module_present()
+    (fake / "linalg" / f"cython_blas{importlib.machinery.EXTENSION_SUFFIXES[0]}").write_bytes(b"")
+    assert compiling._blas_module_present()
 
 
 ONCE_SCRIPT = r"""

@@ -95,8 +95,10 @@ from __future__ import annotations
 
 import inspect
 import os
+import sys
 import textwrap
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 __all__ = [
@@ -294,6 +296,8 @@ def install() -> tuple[str, ...]:
         _installed.append("bit_set_liveness")
     if _install_direct_list_vars():
         _installed.append("direct_list_vars")
+    if _install_light_blas_check():
+        _installed.append("light_blas_check")
     if _install_optimise_once():
         _installed.append("optimise_once")
     if _collect_less_while_compiling():
@@ -622,6 +626,127 @@ def _install_direct_list_vars() -> bool:
 
 #: numba's own functions that a fix replaced, by name (for the tests that hold the two to the same results).
 _numbas_own: dict[str, Any] = {}
+
+
+_ENSURE_BLAS_BODY = (
+    'try:\nimport scipy.linalg.cython_blas\nexcept ImportError:\nraise ImportError("scipy 0.16+ is required for '
+    'linear algebra")\n_check_lapack_int_width()\n'
+)
+_CHECK_BLAS_SOURCE = """\
+def _check_blas():
+    # Checks if a BLAS is available so e.g. dot will work
+    try:
+        ensure_blas()
+    except ImportError:
+        return False
+    return True
+
+
+_HAVE_BLAS = _check_blas()
+"""
+
+
+def _blas_module_present() -> bool:
+    """Whether scipy's ``scipy.linalg.cython_blas`` is there to import (its file), without importing scipy.linalg."""
+    import importlib.machinery
+    import importlib.util
+    from pathlib import Path
+
+    try:
+        spec = importlib.util.find_spec("scipy")
+    except (ImportError, ValueError):
+        return False
+    if spec is None or not spec.submodule_search_locations:
+        return False
+    suffixes = importlib.machinery.EXTENSION_SUFFIXES + importlib.machinery.SOURCE_SUFFIXES
+    dirs = spec.submodule_search_locations
+    return any((Path(d) / "linalg" / f"cython_blas{sfx}").is_file() for d in dirs for sfx in suffixes)
+
+
+def _light_blas_check(linalg) -> None:
+    """numba's ``ensure_blas`` answering the import-time check of ``numba.np.arraymath`` without importing scipy.linalg.
+
+    ``numba.np.arraymath`` sets ``_HAVE_BLAS = _check_blas()`` when numba
+    first loads its registries (the first compilation, or the first kernel
+    loaded from the cache, in any process): ``ensure_blas()`` imports
+    ``scipy.linalg.cython_blas``, and with it all of ``scipy.linalg`` (0.16-
+    0.23 s, nothing of which par4 uses), only to learn whether it could.
+    That one call is answered by whether the module's file is there, with
+    numba's own check of its integer width; every other call (typing
+    ``np.dot`` and numba's linear algebra) is numba's, which imports it.
+    """
+    numbas = linalg.ensure_blas
+
+    def ensure_blas():
+        """numba's ``ensure_blas`` (par4: arraymath's check at import looks for the module without importing it)."""
+        caller = sys._getframe(1)
+        if caller.f_code.co_name == "_check_blas" and caller.f_globals.get("__name__") == "numba.np.arraymath":
+            if not _blas_module_present():
+                raise ImportError("scipy 0.16+ is required for linear algebra")
+            linalg._check_lapack_int_width()
+            return
+        numbas()
+
+    _numbas_own["linalg.ensure_blas"] = numbas
+    linalg.ensure_blas = ensure_blas
+
+
+class _PatchAfterImport:
+    """A finder that lets module ``name`` be imported as usual, then calls ``then(module)`` (once, then it leaves)."""
+
+    def __init__(self, name: str, then):
+        self.name, self.then = name, then
+
+    def find_spec(self, name, path=None, target=None):
+        if name != self.name:
+            return None
+        import importlib.util
+
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
+            return spec
+        loader, then = spec.loader, self.then
+
+        class _Loader:
+            def create_module(self, spec):
+                return loader.create_module(spec)
+
+            def exec_module(self, module):
+                loader.exec_module(module)
+                then(module)
+
+        spec.loader = _Loader()  # type: ignore[assignment]
+        return spec
+
+
+def _install_light_blas_check() -> bool:
+    """:func:`_light_blas_check` in ``numba.np.linalg``, now or once it is imported, where numba's source is known."""
+    import importlib.util
+
+    if "numba.np.arraymath" in sys.modules:  # its check has run
+        return False
+    try:
+        spec = importlib.util.find_spec("numba.np.arraymath")
+        src = Path(spec.origin).read_text() if spec is not None and spec.origin else ""
+    except (ImportError, OSError, ValueError):  # pragma: no cover
+        return False
+    # the check as par4 knows it, and arraymath's only use of ensure_blas (its import and the check)
+    if _CHECK_BLAS_SOURCE not in src or src.count("ensure_blas") != 2:
+        return False
+
+    def patch(linalg) -> None:
+        if _body(linalg.ensure_blas) == _ENSURE_BLAS_BODY and hasattr(linalg, "_check_lapack_int_width"):
+            _light_blas_check(linalg)
+        elif "light_blas_check" in _installed:  # a numba.np.linalg par4 does not know: numba's check stays
+            _installed.remove("light_blas_check")
+
+    linalg = sys.modules.get("numba.np.linalg")
+    if linalg is not None:
+        patch(linalg)
+        return "linalg.ensure_blas" in _numbas_own
+    sys.meta_path.insert(0, _PatchAfterImport("numba.np.linalg", patch))  # type: ignore[arg-type]
+    return True
 
 
 def _body(f) -> str:
