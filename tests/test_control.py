@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from par4.control import (
@@ -241,3 +241,11 @@ def test_derived_gain_rows_that_are_not_finite_are_named():
     with pytest.raises(ConfigError, match=r"Derived.derived\(\): row 0 = \[nan, 0.0, 0.0\] is not finite"):
         Derived().packed()
     assert np.isfinite(make_controller("anpd", {"preset": "paper-literal"}).packed_gains()).all()
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.floats(0.0, 3.0), st.one_of(st.just(0.0), st.floats(1e-12, 50.0)))
+def test_the_gains_slopes_from_python_are_the_compiled_laws_bits(alpha, delta):
+    """NonlinearGains.derived() runs fal_slope and fal_corner as Python: the same bits as compiled (libm's pow)."""
+    for f in (laws.fal_slope, laws.fal_corner):
+        assert f.py_func(alpha, delta).hex() == f(alpha, delta).hex()

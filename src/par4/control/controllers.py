@@ -189,14 +189,17 @@ class NonlinearGains(Gains):
     def derived(self) -> list[tuple[float, float, float]]:
         """fal's slopes inside the linear regions and Phi's corner (``laws.fal_slope``, ``laws.fal_corner``).
 
-        Computed by the same compiled functions the laws would call (the same
-        ``pow``, so the same bits), once per gains instead of at every sample.
+        Computed once per gains instead of at every sample, by the laws'
+        own Python (``py_func``: libm's ``pow``, which the compiled laws call
+        too, so the same bits, tests/test_control.py; compiling the two for a
+        call from Python took 0.06 s of a cold run).
         """
         a1, a2, d1, d2 = self.alpha1, self.alpha2, self.delta1, self.delta2
+        slope, corner = laws.fal_slope.py_func, laws.fal_corner.py_func
         return [
-            tuple(laws.fal_slope(a, d) for a, d in zip(a1, d1)),
-            tuple(laws.fal_slope(a, d) for a, d in zip(a2, d2)),
-            tuple(laws.fal_corner(a, d) for a, d in zip(a1, d1)),
+            tuple(slope(a, d) for a, d in zip(a1, d1)),
+            tuple(slope(a, d) for a, d in zip(a2, d2)),
+            tuple(corner(a, d) for a, d in zip(a1, d1)),
         ]
 
     def _rows(self) -> list:
