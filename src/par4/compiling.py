@@ -1,4 +1,4 @@
-"""Faster compilation of par4's kernels: seven fixes to numba where numba's source is the one known, and an eighth.
+"""Faster compilation of par4's kernels: eight fixes to numba where numba's source is the one known, and a ninth.
 
 par4's closed loop is one numba kernel with every law, model term and plant
 hook inlined at numba's IR level (``inline="always"``: a call passes each
@@ -45,6 +45,15 @@ cold compilation on things that do not depend on the code compiled:
   analysis reads, are found without a recursive call for each plain field
   of a statement (``"direct_list_vars"``: 0.1 s).
 
+* **Importing scipy.linalg to learn that it could be.**  When numba first
+  loads its registries (the first compilation, or the first kernel loaded
+  from the cache, in any process), ``numba.np.arraymath`` checks for BLAS
+  by importing ``scipy.linalg.cython_blas``: all of ``scipy.linalg``,
+  0.16-0.23 s, of which par4 uses nothing.  :func:`install` answers that
+  one check by looking for the module's file, with numba's own check of
+  its integer width (``"light_blas_check"``); numba's linear algebra still
+  runs numba's check, which imports it.
+
 * **Optimising the single-run kernel twice.**  LLVM's function passes run
   on each function as numba adds its IR, then the module pipelines on the
   whole once the callees are linked in.  For the single-run kernel, one
@@ -68,8 +77,8 @@ a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
 interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
 another 5-10 % from the second copy, the flags' comparison and the single
 optimisation (the third session of 2026-12-14), 8-10 % from the liveness on bits
-and the direct lists of variables (the fourth).
-Each of the first seven is applied only if numba's function has exactly the
+and the direct lists of variables and 4 % from the BLAS check (the fourth).
+Each of the first eight is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
 par4 compiles the same kernels as slowly as before, less the collector's share.
 :mod:`par4.model.terms` installs them when it is imported, before anything
@@ -251,8 +260,8 @@ local_vector, local_matrix = _define_local_arrays()
 
 def installed() -> tuple[str, ...]:
     """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
-    ``"bit_set_liveness"``, ``"direct_list_vars"``, ``"optimise_once"`` (none where numba's source differs),
-    ``"fewer_collections"``."""
+    ``"bit_set_liveness"``, ``"direct_list_vars"``, ``"light_blas_check"``, ``"optimise_once"`` (none where
+    numba's source differs), ``"fewer_collections"``."""
     return tuple(_installed)
 
 
