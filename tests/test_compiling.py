@@ -258,9 +258,13 @@ import numpy as np
 from numba import njit
 from par4 import compiling
 import par4.model.terms  # installs the fixes
+import importlib.util
+importlib.util.find_spec("numba.np.linalg")  # a search that imports nothing leaves the fix waiting
+pending = "light_blas_check" in compiling.installed()
 f = njit(lambda x: x + 1.0)
 f(1.0)  # numba loads its registries: arraymath's check of BLAS runs
 out = {"installed": list(compiling.installed()), "scipy_linalg_after_compile": "scipy.linalg" in sys.modules}
+out["pending"] = pending
 import numba.np.arraymath as am
 out["have_blas"] = am._HAVE_BLAS
 dot = njit(lambda a, b: np.dot(a, b))
@@ -273,14 +277,18 @@ print(json.dumps(out))
 
 def test_numbas_blas_check_at_load_does_not_import_scipy_linalg(tmp_path):
     """numba loads its registries without scipy.linalg; np.dot still compiles (and then imports it) and agrees."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "c")}
-    res = subprocess.run([sys.executable, "-c", BLAS_SCRIPT], capture_output=True, text=True, env=env, check=True)
-    out = json.loads(res.stdout.strip().splitlines()[-1])
-    if "light_blas_check" not in out["installed"]:
+    out = {}
+    for fixes in ("1", "0"):
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / fixes), "PAR4_NUMBA_FIXES": fixes}
+        res = subprocess.run([sys.executable, "-c", BLAS_SCRIPT], capture_output=True, text=True, env=env, check=True)
+        out[fixes] = json.loads(res.stdout.strip().splitlines()[-1])
+    fixed, numbas = out["1"], out["0"]
+    if "light_blas_check" not in fixed["installed"]:
         pytest.skip("numba's BLAS check has a source par4 does not know")
-    assert out["scipy_linalg_after_compile"] is False
-    assert out["have_blas"] is True  # what numba's own check finds here (scipy is a dependency of par4)
-    assert out["dot_ok"] and out["scipy_linalg_after_dot"]
+    assert fixed["pending"] and fixed["scipy_linalg_after_compile"] is False
+    assert numbas["scipy_linalg_after_compile"] is True  # numba's own check imports it
+    assert fixed["have_blas"] == numbas["have_blas"]  # and finds what par4's finds
+    assert fixed["dot_ok"] and fixed["scipy_linalg_after_dot"] and numbas["dot_ok"]
 
 
 def test_the_blas_module_is_looked_for_where_scipy_is(tmp_path, monkeypatch):

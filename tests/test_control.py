@@ -244,8 +244,18 @@ def test_derived_gain_rows_that_are_not_finite_are_named():
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.floats(0.0, 3.0), st.one_of(st.just(0.0), st.floats(1e-12, 50.0)))
+@given(
+    st.floats(0.0, 3.0),
+    st.one_of(st.just(0.0), st.floats(1e-12, 50.0), st.floats(0.0, 1e300), st.floats(0.0, 1e-300)),
+)
 def test_the_gains_slopes_from_python_are_the_compiled_laws_bits(alpha, delta):
     """NonlinearGains.derived() runs fal_slope and fal_corner as Python: the same bits as compiled (libm's pow)."""
+    from par4.control.controllers import _as_compiled
+
     for f in (laws.fal_slope, laws.fal_corner):
-        assert f.py_func(alpha, delta).hex() == f(alpha, delta).hex()
+        assert _as_compiled(f)(alpha, delta).hex() == f(alpha, delta).hex()
+
+
+def test_gains_whose_slopes_overflow_are_refused_by_name():
+    with pytest.raises(ConfigError, match="not finite"):
+        NonlinearGains(alpha1=(2.0, 2.0, 2.0), delta1=(1e200, 0.01, 0.01)).packed()

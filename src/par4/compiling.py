@@ -37,8 +37,8 @@ cold compilation on things that do not depend on the code compiled:
 * **Liveness on sets of names.**  numba's ``compute_live_map`` (which
   variables must be alive at the entry of each block, run at every
   analysis of a function's IR) unions Python sets of variable names to a
-  fix point; for the single-run kernel, 2,000 variables reach each of its
-  170 blocks, six analyses of 0.05 s each.  :func:`install` computes the
+  fix point; for the single-run kernel, 2,200 variables reach each of its
+  166-191 blocks, six analyses of 0.05 s each.  :func:`install` computes the
   same fix points on bit sets (one integer per block) and returns the same
   sets (``"bit_set_liveness"``: 0.34 s -> 0.035 s of a cold ``par4
   simulate``).  The statements' lists of their variables, which every such
@@ -258,11 +258,20 @@ def _define_local_arrays():
 local_vector, local_matrix = _define_local_arrays()
 
 
+#: numba's own functions that a fix replaced, by name (for the tests that hold the two to the same results).
+_numbas_own: dict[str, Any] = {}
+
+
 def installed() -> tuple[str, ...]:
     """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
     ``"bit_set_liveness"``, ``"direct_list_vars"``, ``"light_blas_check"``, ``"optimise_once"`` (none where
-    numba's source differs), ``"fewer_collections"``."""
-    return tuple(_installed)
+    numba's source differs), ``"fewer_collections"``.
+
+    ``"light_blas_check"`` is listed while it is in place or waiting for
+    ``numba.np.linalg`` to be imported (it is patched then), not where that
+    module was imported without it.
+    """
+    return tuple(f for f in _installed if f != "light_blas_check" or _light_blas_check_holds())
 
 
 def install() -> tuple[str, ...]:
@@ -483,7 +492,7 @@ def _live_map(cfg, blocks, var_use_map, var_def_map):
     changes nothing, from the same start, so both end at the same least
     fix point; the result is the same dict (keys in the blocks' order) of
     the same sets.  numba's sets of all the variables that reach a block
-    (two thousand of them in each of the single-run kernel's 170 blocks,
+    (2,200 of them in each of the single-run kernel's 166-191 blocks,
     at every analysis of its IR) made this 0.34 s of a cold ``par4
     simulate``; on bits it is 0.035 s.
     """
@@ -547,7 +556,6 @@ def _install_bit_set_liveness() -> bool:
     imported it by name (later imports read the replacement).
     """
     import hashlib
-    import sys
 
     try:
         from numba.core import analysis
@@ -633,10 +641,6 @@ def _install_direct_list_vars() -> bool:
     return True
 
 
-#: numba's own functions that a fix replaced, by name (for the tests that hold the two to the same results).
-_numbas_own: dict[str, Any] = {}
-
-
 _ENSURE_BLAS_BODY = (
     'try:\nimport scipy.linalg.cython_blas\nexcept ImportError:\nraise ImportError("scipy 0.16+ is required for '
     'linear algebra")\n_check_lapack_int_width()\n'
@@ -659,7 +663,6 @@ def _blas_module_present() -> bool:
     """Whether scipy's ``scipy.linalg.cython_blas`` is there to import (its file), without importing scipy.linalg."""
     import importlib.machinery
     import importlib.util
-    from pathlib import Path
 
     try:
         spec = importlib.util.find_spec("scipy")
@@ -683,6 +686,10 @@ def _light_blas_check(linalg) -> None:
     That one call is answered by whether the module's file is there, with
     numba's own check of its integer width; every other call (typing
     ``np.dot`` and numba's linear algebra) is numba's, which imports it.
+    Where the file is there but cannot be imported (a broken scipy), numba
+    would have set ``_HAVE_BLAS`` False and used its own inner product in
+    ``np.correlate`` and ``np.convolve``; here those fail to compile with
+    numba's "scipy 0.16+ is required for linear algebra" instead.
     """
     numbas = linalg.ensure_blas
 
@@ -701,32 +708,54 @@ def _light_blas_check(linalg) -> None:
 
 
 class _PatchAfterImport:
-    """A finder that lets module ``name`` be imported as usual, then calls ``then(module)`` (once, then it leaves)."""
+    """A finder that lets module ``name`` be imported as usual, then calls ``then(module)``.
+
+    It stays first on ``sys.meta_path`` until the module has been executed
+    (a ``find_spec`` that imports nothing leaves it there), then leaves.
+    """
 
     def __init__(self, name: str, then):
-        self.name, self.then = name, then
+        self.name, self.then, self._finding = name, then, False
 
     def find_spec(self, name, path=None, target=None):
-        if name != self.name:
+        if name != self.name or self._finding:
             return None
         import importlib.util
 
-        sys.meta_path.remove(self)
-        spec = importlib.util.find_spec(name)
+        self._finding = True  # the search below asks the finders again: this one declines
+        try:
+            spec = importlib.util.find_spec(name)
+        finally:
+            self._finding = False
         if spec is None or spec.loader is None or not hasattr(spec.loader, "exec_module"):
-            return spec
-        loader, then = spec.loader, self.then
+            return None  # imported as usual, unpatched (installed() then does not list the fix)
+        loader, finder = spec.loader, self
 
         class _Loader:
+            """The module's own loader, which calls ``then`` once the module has been executed."""
+
             def create_module(self, spec):
                 return loader.create_module(spec)
 
             def exec_module(self, module):
                 loader.exec_module(module)
-                then(module)
+                if finder in sys.meta_path:
+                    sys.meta_path.remove(finder)
+                finder.then(module)
+
+            def __getattr__(self, attr):  # get_source, get_code, is_package...: the loader's own
+                return getattr(loader, attr)
 
         spec.loader = _Loader()  # type: ignore[assignment]
         return spec
+
+
+def _light_blas_check_holds() -> bool:
+    """Whether numba's BLAS check is par4's (patched), or will be (numba.np.linalg not imported, the finder waiting)."""
+    if "linalg.ensure_blas" in _numbas_own:
+        return True
+    waiting = any(isinstance(f, _PatchAfterImport) and f.name == "numba.np.linalg" for f in sys.meta_path)
+    return waiting and "numba.np.linalg" not in sys.modules
 
 
 def _install_light_blas_check() -> bool:
@@ -747,8 +776,6 @@ def _install_light_blas_check() -> bool:
     def patch(linalg) -> None:
         if _body(linalg.ensure_blas) == _ENSURE_BLAS_BODY and hasattr(linalg, "_check_lapack_int_width"):
             _light_blas_check(linalg)
-        elif "light_blas_check" in _installed:  # a numba.np.linalg par4 does not know: numba's check stays
-            _installed.remove("light_blas_check")
 
     linalg = sys.modules.get("numba.np.linalg")
     if linalg is not None:

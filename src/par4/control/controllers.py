@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import importlib
 import inspect
+import math
 import sys
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -151,6 +152,24 @@ class LinearGains(Gains):
     limits: ClassVar = {"kp": {"positive": True}, "kd": {"positive": True}}
 
 
+def _as_compiled(law):
+    """A scalar law of two floats run as Python, with the compiled law's overflow: inf, where Python raises.
+
+    ``x ** y`` of floats raises ``OverflowError`` where libm's ``pow``, which
+    both call, returns inf (``NonlinearGains`` then reports the derived row
+    as not finite, naming the gains).
+    """
+    f = law.py_func
+
+    def run(a, d):
+        try:
+            return f(a, d)
+        except OverflowError:
+            return math.inf
+
+    return run
+
+
 @dataclass(frozen=True)
 class NonlinearGains(Gains):
     """Gains of the nonlinear PD, eqs (24)-(27): K_p(e) e = k_p fal(e, alpha1, delta1).
@@ -191,11 +210,11 @@ class NonlinearGains(Gains):
 
         Computed once per gains instead of at every sample, by the laws'
         own Python (``py_func``: libm's ``pow``, which the compiled laws call
-        too, so the same bits, tests/test_control.py; compiling the two for a
-        call from Python took 0.06 s of a cold run).
+        too, so the same bits, inf where it overflows, tests/test_control.py;
+        compiling the two for a call from Python took 0.06 s of a cold run).
         """
         a1, a2, d1, d2 = self.alpha1, self.alpha2, self.delta1, self.delta2
-        slope, corner = laws.fal_slope.py_func, laws.fal_corner.py_func
+        slope, corner = _as_compiled(laws.fal_slope), _as_compiled(laws.fal_corner)
         return [
             tuple(slope(a, d) for a, d in zip(a1, d1)),
             tuple(slope(a, d) for a, d in zip(a2, d2)),

@@ -528,7 +528,7 @@ def pinv_torques(J, F, tau):
         tau[i] = J[i, 0] * y0 + J[i, 1] * y1 + J[i, 2] * y2
 
 
-@njit(cache=True, error_model="numpy", no_cfunc_wrapper=True)  # type: ignore[call-overload]  # never a value
+@njit(cache=True, error_model="numpy")
 def first_unreachable(geo, consts, ref, n):
     """Index of the first grid sample (rows 0, 2, ..., 2n of ``ref``) the robot cannot serve, or -1.
 
