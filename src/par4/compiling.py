@@ -308,18 +308,16 @@ def install() -> tuple[str, ...]:
     if copies_input and _body(worker.inline_function) == _INLINE_FUNCTION_BODY and _clear_after_compiling():
         worker.inline_function = _caching_inline_function  # type: ignore[method-assign]
         _installed.append("ir_cache")
-    if _install_flag_values():
-        _installed.append("flag_values")
-    if _install_bit_set_liveness():
-        _installed.append("bit_set_liveness")
-    if _install_direct_list_vars():
-        _installed.append("direct_list_vars")
-    if _install_light_blas_check():
-        _installed.append("light_blas_check")
-    if _install_optimise_once():
-        _installed.append("optimise_once")
-    if _collect_less_while_compiling():
-        _installed.append("fewer_collections")
+    for name, fix in (
+        ("flag_values", _install_flag_values),
+        ("bit_set_liveness", _install_bit_set_liveness),
+        ("direct_list_vars", _install_direct_list_vars),
+        ("light_blas_check", _install_light_blas_check),
+        ("optimise_once", _install_optimise_once),
+        ("fewer_collections", _collect_less_while_compiling),
+    ):
+        if fix():
+            _installed.append(name)
     return installed()
 
 

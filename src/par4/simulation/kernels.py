@@ -378,10 +378,10 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
             opts = {"cache": True, "error_model": "numpy", "inline": "always" if jit_all and not outer else "never"}
             if fn.__name__ == "loop_body":
                 opts["no_cfunc_wrapper"] = True  # called from Python, never as a first-class function value
-            if fn.__name__ == "loop_body" and not nrt:
-                opts["_nrt"] = False
-                if jit_all:
-                    optimise_once(name)  # every callee inlined, no reference counts: LLVM's module passes alone
+                if not nrt:
+                    opts["_nrt"] = False
+                    if jit_all:
+                        optimise_once(name)  # every callee inlined, no reference counts: LLVM's module passes alone
             made[fn.__name__] = njit(**opts)(copy) if jit else copy  # type: ignore[call-overload]
         g.update(made)
         if jit_all:
