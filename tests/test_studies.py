@@ -428,6 +428,30 @@ def test_shipped_tune_gives_each_controller_the_same_budget_and_writes_runnable_
                  "--duration", "0.01"]) == 0
 
 
+def test_shipped_mujoco_tune_is_the_realism_studys_every_option_with_a_noise_seed_per_start(tmp_path):
+    from par4.studies.runner import unit_scenario
+    from par4.studies.validation import REALISM_VARIANTS
+
+    spec = load_study(EXAMPLES / "tune_mujoco.toml")
+    plain = load_study(EXAMPLES / "tune.toml")
+    assert spec.tune == plain.tune | {"evaluate": spec.tune["evaluate"]}  # the same budget, search and objective
+    base = spec.base_scenario("anpd")
+    assert base.settings.plant == "mujoco"
+    everything = dict(REALISM_VARIANTS)["all together"]
+    assert {k: getattr(base.mujoco, k) for k in everything if k != "seed"} == {
+        k: v for k, v in everything.items() if k != "seed"}
+    scs = [unit_scenario(spec, ("tune", 0, i, "apd", 0, None))[1] for i in (0, 1)]
+    assert scs[0].mujoco.seed != scs[1].mujoco.seed and scs[0].settings.start != scs[1].settings.start
+    small = replace(spec, controllers=("apd", "ctc"),
+                    scenario={**spec.scenario, "simulation": {**spec.scenario["simulation"], "duration": 0.003}},
+                    tune={**spec.tune, "ensemble": 1, "evaluate": 1, "batch": 2,
+                          "space": {k: spec.tune["space"][k] for k in ("apd", "ctc")}})
+    out = run_study(small, tmp_path / "t", samples=2, executor="inline")
+    df = load(out)
+    assert set(df.status) == {"completed"} and len(df) == 6
+    assert set(json.loads((out / "best" / "best.json").read_text())) == {"apd", "ctc"}
+
+
 def test_tune_resume_after_an_interrupt_equals_an_uninterrupted_campaign(tmp_path):
     spec = load_study(EXAMPLES / "tune.toml")
     spec = replace(spec, controllers=("apd", "nanpd"),
