@@ -94,7 +94,7 @@ def test_summary_of_a_known_sample():
     assert s["n"] == 4 and s["mean"] == 2.5 and s["median"] == 2.5
     assert s["std"] == pytest.approx(np.std([1, 2, 3, 4], ddof=1))
     assert 1.0 <= s["mean_ci"][0] <= 2.5 <= s["mean_ci"][1] <= 4.0
-    assert summarize([5.0])["mean_ci"] == [5.0, 5.0]
+    assert all(math.isnan(v) for v in summarize([5.0])["mean_ci"])  # one value: no interval
 
 
 def test_wilson_interval_closed_form():

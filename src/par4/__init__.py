@@ -17,7 +17,6 @@ The pieces, each in its own module:
 
 import os as _os
 from ctypes.util import find_library as _find_library
-from importlib.metadata import PackageNotFoundError, version
 
 # Headless rendering for MuJoCo: it reads MUJOCO_GL when it is first imported.
 # Without a display, use OSMesa (software, from Debian's libosmesa6) where it
@@ -27,10 +26,6 @@ if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
     _os.environ["MUJOCO_GL"] = _gl
     _os.environ.setdefault("PYOPENGL_PLATFORM", _gl)
 
-try:
-    __version__ = version("par4")
-except PackageNotFoundError:  # running from a source tree
-    __version__ = "0.1.0"
 
 from par4.errors import (  # noqa: E402
     ConfigError,
@@ -40,7 +35,34 @@ from par4.errors import (  # noqa: E402
     SingularPoseError,
     UnreachablePoseError,
 )
-from par4.model.robot import DEFAULT_ROBOT, Robot  # noqa: E402
+
+
+def __getattr__(name: str):
+    """``par4.Robot``, ``par4.DEFAULT_ROBOT`` and ``par4.__version__``, made on first use (PEP 562).
+
+    ``import par4`` then costs neither NumPy nor importlib.metadata: the ``par4`` command imports what a
+    command needs inside it, where a Ctrl-C is answered as an interruption
+    (exit status 130), not with a traceback from an import.
+    """
+    if name in ("Robot", "DEFAULT_ROBOT"):
+        from par4.model import robot
+
+        return getattr(robot, name)
+    if name == "__version__":  # importlib.metadata: 0.05-0.09 s to import
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            v = version("par4")
+        except PackageNotFoundError:  # running from a source tree
+            v = "0.1.0"
+        globals()["__version__"] = v
+        return v
+    raise AttributeError(f"module 'par4' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | {"Robot", "DEFAULT_ROBOT", "__version__"})
+
 
 __all__ = [
     "__version__",

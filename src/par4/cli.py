@@ -9,8 +9,10 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["main"]
 
@@ -21,6 +23,8 @@ class CLIError(Exception):
 
 def parse_vector(text: str, name: str, n: int = 3) -> np.ndarray:
     """Parse "a,b,c" into n finite floats, naming the option on failure."""
+    import numpy as np
+
     parts = [p.strip() for p in text.split(",")]
     if len(parts) != n:
         raise CLIError(f"{name} {text!r}: expected {n} comma-separated numbers, got {len(parts)}")
@@ -43,6 +47,8 @@ def _load_robot(spec):
 
 
 def _inspect(args) -> int:
+    import numpy as np
+
     from par4.model import dynamics, kinematics
 
     X = parse_vector(args.pose, "--pose")
@@ -901,10 +907,17 @@ def run() -> None:
     import os
     import threading
 
-    from par4.compiling import fewer_collections
+    try:
+        from par4.compiling import fewer_collections
 
-    with fewer_collections():  # the command's process: the collector every 200,000 allocations, not 700
-        code = main()
+        with fewer_collections():  # the command's process: the collector every 200,000 allocations, not 700
+            code = main()
+    except KeyboardInterrupt:  # a Ctrl-C before main's own answer to it is in place: the same answer
+        import signal
+
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        print("interrupted", file=sys.stderr)
+        code = 130
     others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
     watched = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile -o, trace: they write after us
     if others or watched or os.environ.get("PAR4_FAST_EXIT", "1") == "0":

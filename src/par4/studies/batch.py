@@ -75,9 +75,10 @@ METRIC_COLUMNS = (
 )
 
 
-def apply_change(sc: Scenario, key: str, value: Any) -> Scenario:
+def apply_change(sc: Scenario, key: str, value: Any, *, what: str = "grid key") -> Scenario:
     """One variant: ``key`` is ``controller``, ``controller.<gain>``, ``robot.<field>``,
-    ``simulation.<setting>`` (or a bare setting name), or ``trajectory.<field>``."""
+    ``simulation.<setting>`` (or a bare setting name), or ``trajectory.<field>``; ``what`` names the
+    key in a refusal (``grid key``, as of ``par4 batch``)."""
     head, _, tail = key.partition(".")
     if head == "controller" and not tail:
         return replace(sc, controller=make_controller(value))
@@ -85,24 +86,29 @@ def apply_change(sc: Scenario, key: str, value: Any) -> Scenario:
         ctrl = sc.controller
         gains = {f.name: getattr(ctrl.gains, f.name) for f in fields(ctrl.gains)}
         if tail not in gains:
-            raise ConfigError(f"grid key {key!r}: {ctrl.name} has no gain {tail!r}; it has {', '.join(gains)}")
+            raise ConfigError(f"{what} {key!r}: {ctrl.name} has no gain {tail!r}; it has {', '.join(gains)}")
         # by its class: a user's controller need not be registered under its name
         return replace(sc, controller=make_controller(type(ctrl), {**gains, tail: value}))
     if head == "robot":
-        if tail not in {f.name for f in fields(Robot)}:
-            raise ConfigError(f"grid key {key!r}: unknown robot field {tail!r}")
+        known = [f.name for f in fields(Robot)]
+        if tail not in known:
+            raise ConfigError(f"{what} {key!r}: unknown robot field {tail!r}; accepted: {', '.join(known)}")
         return replace(sc, robot=replace(sc.robot, **{tail: value}))
     if head == "trajectory":
-        if tail not in {f.name for f in fields(sc.trajectory)}:
-            raise ConfigError(f"grid key {key!r}: unknown field {tail!r} of trajectory {sc.trajectory.name}")
+        known = [f.name for f in fields(sc.trajectory)]
+        if tail not in known:
+            raise ConfigError(
+                f"{what} {key!r}: unknown field {tail!r} of trajectory {sc.trajectory.name}; "
+                f"accepted: {', '.join(known)}"
+            )
         return replace(sc, trajectory=replace(sc.trajectory, **{tail: value}))
     name = tail if head == "simulation" else key
     if name not in {f.name for f in fields(Settings)}:
         raise ConfigError(
-            f"grid key {key!r}: unknown; use controller, controller.<gain>, robot.<field>, "
+            f"{what} {key!r}: unknown; use controller, controller.<gain>, robot.<field>, "
             "trajectory.<field> or simulation.<setting>"
         )
-    if name == "start" and value is not None:
+    if name == "start" and value is not None and np.ndim(value) > 0:  # a single number: Settings refuses it
         value = tuple(value)
     return replace(sc, settings=replace(sc.settings, **{name: value}))
 

@@ -23,6 +23,7 @@ def study_run(args) -> int:
     workspace), 2 when some were refused (as ``par4 batch``; a tuning study: 0), 130 when interrupted
     (every finished chunk kept)."""
     from par4.studies.runner import StudyInterrupted
+    from par4.studies.storage import StudyStore
     from par4.studies.study import run_study, stored_statuses
 
     if args.workers is not None and args.scheduler:
@@ -46,8 +47,8 @@ def study_run(args) -> int:
         if counts:
             print("runs: " + ", ".join(f"{n} {st}" for st, n in counts.most_common()), file=sys.stderr)
         print(f"wrote {out}/ (study.json, rows/*.parquet); par4 study report {out}", file=sys.stderr)
-    if not counts:
-        return 0
+    if not counts or StudyStore(out).read_spec()["spec"]["study"]["kind"] == "tune":
+        return 0  # a tuning study's stopped or refused trials are scored, not failures of the study
     if counts.get("refused") or counts.get("error"):
         return 2
     return 0 if set(counts) <= {"completed"} else 1

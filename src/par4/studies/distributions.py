@@ -107,8 +107,13 @@ class Distribution:
             return draw
         if base is None:
             raise ConfigError(
-                f"distributions.{self.key}.mode = {self.mode!r}: the base scenario has no value "
-                "there; accepted: absolute"
+                f"distributions.{self.key}.mode = {self.mode!r}: {self.key} is not set in the base scenario "
+                "(None), so there is nothing to draw around; give it a value in [scenario], or accepted: absolute"
+            )
+        if isinstance(base, (str, bytes, bool)):
+            raise ConfigError(
+                f"distributions.{self.key}.mode = {self.mode!r}: {self.key} = {base!r} in the base scenario is "
+                "not a number; accepted: absolute"
             )
         b = np.asarray(base, dtype=float)
         v = b + draw if self.mode == "offset" else b * (1.0 + draw)

@@ -68,6 +68,7 @@ class Progress:
                 file=self.stream,
                 dynamic_ncols=True,
                 smoothing=0.1,
+                postfix=self._status_text() or None,  # a resumed study's stored counts, from the first draw
             )
         else:
             self._line(force=True)
@@ -102,8 +103,9 @@ class Progress:
         if self.quiet:
             return
         if self._bar is not None:
-            self._bar.update(len(statuses))
+            # the counts first: update() redraws the bar (at most every 0.1 s), counts and all
             self._bar.set_postfix_str(self._status_text(), refresh=False)
+            self._bar.update(len(statuses))
         else:
             self._line(force=self.done >= self.total)
 

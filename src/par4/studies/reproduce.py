@@ -586,6 +586,8 @@ def _improvement_text(df, baseline: str, better: str, metric: str) -> str:
     imp = imp[np.isfinite(imp)]
     if not len(imp):
         return "n/a"
+    if len(imp) < 2:  # one pair: no interval
+        return f"{np.median(imp):.1f} [n/a]"
     lo, hi = bootstrap_ci(imp, "median", seed=1)
     return f"{np.median(imp):.1f} [{lo:.1f}, {hi:.1f}]"
 
@@ -603,11 +605,17 @@ def _variant_rows(label: str, d: Path) -> tuple[list, list, list]:
         c = g["controllers"][n]
         m = c["metrics"]["rmse"]
         bad = {k: v for k, v in c["status"].items() if k != "completed"}
-        cv = m["std"] / m["mean"] if m["n"] > 1 and m["mean"] > 0 else 0.0
-        cells.append(
-            f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
-            f", {100 * cv:.0f} %" + (f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else "")
-        )
+        stopped = f" ({', '.join(f'{v} {k}' for k, v in bad.items())})" if bad else ""
+        if m["n"] == 0:  # no run completed: nothing to summarise
+            cells.append("n/a" + stopped)
+        elif m["n"] == 1:  # one value: no interval, no spread
+            cells.append(f"{m['median'] * 1e3:.4g} [n/a], n/a" + stopped)
+        else:
+            cv = m["std"] / m["mean"] if m["mean"] > 0 else 0.0
+            cells.append(
+                f"{m['median'] * 1e3:.4g} [{m['median_ci'][0] * 1e3:.4g}, {m['median_ci'][1] * 1e3:.4g}]"
+                f", {100 * cv:.0f} %" + stopped
+            )
     pairs = {(p["a"], p["b"]): p for p in g["pairs"]}
     t3 = pairs[("apd", "anpd")]["metrics"]["rmse"]
     t4 = pairs[("anpd", "nanpd")]["metrics"]["rmse_xz"]

@@ -322,23 +322,51 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-class _no_sigint:
-    """Ignore SIGINT in this block (in the main thread; elsewhere a no-op)."""
+class _sigint_deferred:
+    """Hold SIGINT off in this block; a Ctrl-C that lands in it is raised, as KeyboardInterrupt, when it ends.
+
+    While a local cluster starts, its workers must not see a Ctrl-C (this
+    process stops them in order) and this process must not lose one:
+    ignoring the signal (``SIG_IGN``) discarded a Ctrl-C typed then, and the
+    study ran to its end.  So in the block SIGINT's handler records it (the
+    signal may land on any thread that does not block it: OpenBLAS's, for
+    one), and this thread blocks it, so that the processes started in the
+    block inherit it blocked (a spawned worker keeps a signal mask across
+    ``exec``, not a handler) as do the threads (a Ctrl-C reaches the main
+    thread only).  Where SIGINT was ignored by whoever started this process
+    (``cmd &``), it stays ignored.  Outside the main thread the block does
+    nothing: Python delivers signals to the main thread only.
+    """
 
     def __enter__(self):
         import signal
 
+        self.hit = False
+        self.old_handler = self.old_mask = None
         try:
-            self.old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+            self.old_handler = signal.signal(signal.SIGINT, self._record)
         except ValueError:  # not the main thread
-            self.old = None
+            return self
+        if self.old_handler is signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if hasattr(signal, "pthread_sigmask"):
+            self.old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         return self
 
-    def __exit__(self, *exc):
+    def _record(self, signum, frame) -> None:
+        self.hit = True
+
+    def __exit__(self, exc_type, *exc):
         import signal
 
-        if self.old is not None:
-            signal.signal(signal.SIGINT, self.old)
+        if self.old_mask is not None:
+            if hasattr(signal, "sigtimedwait") and signal.sigtimedwait({signal.SIGINT}, 0) is not None:
+                self.hit = True  # one sent to this thread while it was blocked: taken here, not raised twice
+            signal.pthread_sigmask(signal.SIG_SETMASK, self.old_mask)
+        if self.old_handler is not None:
+            signal.signal(signal.SIGINT, self.old_handler)
+            if self.hit and exc_type is None and self.old_handler is not signal.SIG_IGN:
+                raise KeyboardInterrupt
         return False
 
 
@@ -452,6 +480,7 @@ class _Dask:
 
         self.cluster = None
         if scheduler:
+            _check_greets(scheduler)
             try:
                 self.client = Client(scheduler, timeout=30)
             except OSError as exc:
@@ -460,7 +489,15 @@ class _Dask:
                 raise ConfigError(
                     f"--scheduler {scheduler!r}: not a scheduler address ({exc}); expected tcp://HOST:PORT"
                 ) from None
-            _check_workers(self.client, scheduler)
+            except MemoryError:  # what it sent, read as a Dask message, announced exabytes
+                raise ConfigError(
+                    f"--scheduler {scheduler!r}: not a Dask scheduler (what it sent is not Dask's protocol)"
+                ) from None
+            try:
+                _check_workers(self.client, scheduler)
+            except BaseException:
+                self.client.close()
+                raise
             self.workers = max(1, sum(self.client.nthreads().values()))
         else:
             import dask
@@ -472,10 +509,11 @@ class _Dask:
             method = "fork" if fork and _can_fork() else "spawn"
             if method == "fork":
                 _warm()  # load the compiled kernel once: forked workers inherit it (spawned ones load it each)
-            # workers ignore Ctrl-C (they inherit this while they start): this process stops them in order
+            # workers never see Ctrl-C (they inherit it held off while they start): this process stops them
+            # in order; a Ctrl-C while the cluster starts stops it, then interrupts the study
             config = {"distributed.worker.multiprocessing-method": method, **LOCAL_CLUSTER_CONFIG}
             try:
-                with dask.config.set(config), _no_sigint():
+                with dask.config.set(config), _sigint_deferred():
                     self.cluster = LocalCluster(
                         n_workers=n,
                         threads_per_worker=1,
@@ -483,6 +521,10 @@ class _Dask:
                         dashboard_address=":0",
                         silence_logs=logging.ERROR,
                     )
+            except KeyboardInterrupt:  # held off while the cluster started, raised as the block ended
+                if self.cluster is not None:
+                    self.cluster.close()
+                raise
             except (RuntimeError, OSError, TimeoutError) as exc:
                 hint = (
                     '; a script that runs a study must do so under if __name__ == "__main__": (spawned workers '
@@ -528,6 +570,52 @@ class _Dask:
             self.cluster.close()
 
 
+#: Seconds a ``tcp://`` scheduler has to greet a new connection (:func:`_check_greets`).
+GREETING_TIMEOUT = 10.0
+#: Seconds a study waits for a first worker to join a scheduler that has none (:func:`_check_workers`).
+WORKER_WAIT = 30.0
+
+
+def _check_greets(scheduler: str) -> None:
+    """Refuse a ``tcp://`` address where nothing greets a new connection: something, but not a Dask scheduler.
+
+    A Dask scheduler writes its handshake as soon as it accepts a
+    connection.  A service that waits for its client to speak first (a web
+    server, a Dask dashboard's port) would leave Dask's client waiting on
+    it past its own timeout, for ever; this says so within
+    :data:`GREETING_TIMEOUT`.  A refused or unreachable address, and other
+    protocols (``tls://``, ``inproc://``), are left to Dask's client and its
+    own words.
+    """
+    import socket
+    from urllib.parse import urlsplit
+
+    if not scheduler.startswith("tcp://"):
+        return
+    try:
+        parts = urlsplit(scheduler)
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        return  # dask's parse of the address names the problem
+    if not host or port is None:
+        return
+    try:
+        with socket.create_connection((host, port), timeout=GREETING_TIMEOUT) as sock:
+            sock.settimeout(GREETING_TIMEOUT)
+            try:
+                greeted = bool(sock.recv(1))
+            except TimeoutError:
+                greeted = False
+    except OSError:
+        return  # refused, unreachable, timed out: Dask's client retries and reports it
+    if not greeted:
+        raise ConfigError(
+            f"--scheduler {scheduler!r}: not a Dask scheduler (a service answers there but sent nothing in "
+            f"{GREETING_TIMEOUT:g} s; a scheduler greets each connection); expected the address a `dask scheduler` "
+            "prints, tcp://HOST:PORT (its default port is 8786; 8787 is its dashboard)"
+        )
+
+
 def _quiet_logs() -> None:
     """Log only CRITICAL from dask's loggers in this process (a local worker about to be stopped)."""
     logging.getLogger("distributed").setLevel(logging.CRITICAL)
@@ -540,9 +628,21 @@ def _par4_version() -> str:
 
 
 def _check_workers(client, scheduler: str) -> None:
-    """Refuse a cluster whose workers run another par4 (their rows would not be this par4's)."""
+    """Refuse a cluster with no worker (after :data:`WORKER_WAIT` s), or whose workers run another par4.
+
+    A study's tasks would wait for ever on a scheduler no worker has joined;
+    rows from another par4 would not be this par4's.
+    """
     from par4 import __version__
 
+    if not client.nthreads():
+        try:
+            client.wait_for_workers(1, timeout=WORKER_WAIT)
+        except (TimeoutError, OSError):
+            raise ConfigError(
+                f"--scheduler {scheduler!r}: no worker has joined it (waited {WORKER_WAIT:g} s); start one where "
+                f"par4 is installed: dask worker {scheduler}"
+            ) from None
     try:
         versions = client.run(_par4_version)
     except Exception as exc:  # noqa: BLE001 - a worker without par4 fails here

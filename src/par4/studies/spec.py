@@ -173,8 +173,7 @@ class StudySpec:
         """The spec with another size (``--samples``): ensemble size, or trials per controller for tune."""
         if n is None:
             return self
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ConfigError(f"samples = {n!r}: expected an integer >= 1")
+        _check_samples(n)
         if self.kind == "tune":
             return replace(self, tune={**self.tune, "trials": n})
         _check_copies(self.kind, n, self.distributions, where="--samples")
@@ -252,7 +251,7 @@ def build_scenario(tables: dict, label: str):
     for k in sim:
         if k not in known:
             raise ConfigError(f"scenario.simulation.{k}: unknown key; accepted: {', '.join(sorted(known))}")
-    if sim.get("start") is not None:
+    if isinstance(sim.get("start"), list):  # anything else: Settings refuses it
         sim["start"] = tuple(sim["start"])
     settings = Settings(**sim)
     ctable = dict(tables.get("controllers", {}).get(label, {}))
@@ -264,14 +263,131 @@ def build_scenario(tables: dict, label: str):
 
 # ---- keys ------------------------------------------------------------------
 
+#: The forms of a scenario key, for messages.
+_KEY_FORMS = (
+    "controller.<gain>, controllers.<label>.<gain>, robot.<field>, trajectory.<field>, simulation.<setting>, "
+    "mujoco.<option>, or KEY[i] for one element of a vector (simulation.start[0])"
+)
+_BRACKETS = re.compile(r"^(.*)\[([^\[\]]*)\]$")
+
 
 def _split(key: str):
     m = _INDEX.match(key)
     return (m.group(1), int(m.group(2))) if m else (key, None)
 
 
+def _check_element(where: str, base: str, v, idx: int, gain: bool) -> None:
+    """Refuse element ``idx`` of ``base``'s value ``v`` where it has none (a ConfigError naming ``where``).
+
+    A vector has ``len(v)`` elements; a single-number gain is per axis (x, y, z), 3 elements; any other
+    single value takes no index.
+    """
+    if v is None:
+        head = base.partition(".")[0]
+        table = head if head in ("robot", "trajectory", "simulation", "mujoco") else "simulation"
+        if head.startswith("controller"):
+            table = "controllers.<label>"
+        raise ConfigError(
+            f"{where}: {base} is not set in the base scenario (None), so it has no element {idx}; "
+            f"give it a value in [scenario.{table}], or use the key {base}"
+        )
+    if isinstance(v, (str, bytes, bool)) or (np.ndim(v) == 0 and not gain):
+        raise ConfigError(f"{where}: {base} = {v!r} is a single value and takes no index; use the key {base}")
+    n = 3 if np.ndim(v) == 0 else len(v)
+    if idx >= n:
+        raise ConfigError(
+            f"{where}: index {idx} is out of range; {base} has {n} elements, {base}[0] to {base}[{n - 1}]"
+        )
+
+
+def _check_key(
+    sc, key: str, label: str, controllers, where: str, what: str = "key", elements: bool = True, scenarios=None
+) -> None:
+    """Refuse a scenario key that names nothing in ``sc`` (the scenario of controller ``label``).
+
+    Parameters
+    ----------
+    sc : Scenario
+    key : str
+        The key: ``controller.<gain>``, ``controllers.<label>.<gain>``, ``robot.<field>``, ...,
+        ``KEY[i]`` (see :func:`get_value`).
+    label : str
+        The controller label ``sc`` was built for (``controllers.<label>.<gain>`` of another label
+        is not checked against it).
+    controllers : sequence of str
+        The study's controller labels.
+    where : str
+        The input, for the message (``distributions.simulation.start[7]``).
+    what : str
+        What the key is, for the message (``distribution key``, ``grid key``).
+    elements : bool
+        Check that the value has the element ``KEY[i]`` names (off where another key sets the value).
+    scenarios : dict, optional
+        label -> scenario of every controller, to name those that have a gain ``sc``'s has not.
+    """
+    base, idx = _split(key)
+    if "[" in base or "]" in base:
+        m = _BRACKETS.match(key)
+        if m and "[" not in m.group(1) and "]" not in m.group(1):
+            raise ConfigError(
+                f"{where}: index {m.group(2)!r} of {m.group(1)}: expected a whole number >= 0 ({m.group(1)}[0])"
+            )
+        raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
+    head, _, tail = base.partition(".")
+    gain, one = False, head == "controllers"
+    if head == "controllers":
+        lab, _, g = tail.partition(".")
+        if not lab or not g or "." in g:
+            raise ConfigError(f"{where}: unknown {what} {key!r}; one controller's gain is controllers.<label>.<gain>")
+        if lab not in controllers:
+            raise ConfigError(
+                f"{where}: {lab!r} is not a label of study.controllers ({', '.join(controllers)}); "
+                "controllers.<label>.<gain> sets a gain of one of them"
+            )
+        if lab != label:
+            return
+        head, tail = "controller", g
+    if head == "controller" and tail:
+        gains = [f.name for f in fields(sc.controller.gains)]
+        if tail not in gains:
+            name = sc.controller.name if sc.controller.name == label else f"{label} ({sc.controller.name})"
+            have = [lab for lab, c in (scenarios or {}).items() if tail in {f.name for f in fields(c.controller.gains)}]
+            has = "has" if len(have) == 1 else "have"
+            hint = "" if one or not have else f"; {', '.join(have)} {has} it: controllers.{have[0]}.{tail} sets one's"
+            raise ConfigError(f"{where}: unknown {what}; {name} has no gain {tail!r}; it has {', '.join(gains)}{hint}")
+        v, gain = getattr(sc.controller.gains, tail), True
+    elif head == "controller":
+        v = sc.controller.name
+    else:
+        parts = {
+            "robot": (sc.robot, "robot field", "field"),
+            "trajectory": (sc.trajectory, f"field of trajectory {sc.trajectory.name}", "field"),
+            "mujoco": (sc.mujoco, "MuJoCo option", "option"),
+            "simulation": (sc.settings, "simulation setting", "setting"),
+        }
+        known_settings = [f.name for f in fields(sc.settings)]
+        if head not in parts or not tail:  # a bare setting name (duration), or not a key at all
+            if tail or base not in known_settings:
+                raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
+            head, tail = "simulation", base
+        part, kind, placeholder = parts[head]
+        known = [f.name for f in fields(part)]
+        if tail not in known:
+            raise ConfigError(
+                f"{where}: unknown {what}; there is no {kind} {tail!r}; accepted: {head}.<{placeholder}> "
+                f"with one of {', '.join(sorted(known))}"
+            )
+        v = getattr(part, tail)
+    if idx is not None and elements:
+        _check_element(where, base, v, idx, gain)
+
+
 def get_value(sc, key: str, label: str | None = None):
-    """The value of a scenario key (``KEY[i]`` gives one element); None where it has none."""
+    """The value of a scenario key (``KEY[i]`` gives one element); None where it has none.
+
+    An element the value has not (an index past its end, an index of a single value) is a
+    ConfigError naming the key.
+    """
     base, idx = _split(key)
     head, _, tail = base.partition(".")
     if head == "controllers":
@@ -290,15 +406,21 @@ def get_value(sc, key: str, label: str | None = None):
     else:
         v = getattr(sc.settings, tail if head == "simulation" else base, None)
     if idx is not None and v is not None:
-        v = v[idx]
+        _check_element(key, base, v, idx, gain=head == "controller" and bool(tail))
+        v = v[idx] if np.ndim(v) else v  # a single-number gain is the same on every axis
     return v
 
 
 def set_value(sc, key: str, value, label: str | None = None):
-    """The scenario with a key set; ``controllers.<label>.<gain>`` applies to that label only."""
+    """The scenario with a key set; ``controllers.<label>.<gain>`` applies to that label only.
+
+    A key that names nothing, or an element its value has not, is a ConfigError naming the key.
+    """
     from par4.studies.batch import apply_change
 
     base, idx = _split(key)
+    if "[" in base or "]" in base:
+        raise ConfigError(f"{key}: unknown key; accepted: {_KEY_FORMS}")
     head, _, tail = base.partition(".")
     if head == "controllers":
         lab, _, gain = tail.partition(".")
@@ -307,11 +429,8 @@ def set_value(sc, key: str, value, label: str | None = None):
         base, head, tail = f"controller.{gain}", "controller", gain
     if idx is not None:
         cur = get_value(sc, base)
-        if cur is None:
-            raise ConfigError(f"{key}: {base} has no value to take element {idx} of")
-        cur = list(np.broadcast_to(np.asarray(cur, dtype=float), (max(3, idx + 1),)) if np.ndim(cur) == 0 else cur)
-        if idx >= len(cur):
-            raise ConfigError(f"{key}: {base} has {len(cur)} elements")
+        _check_element(key, base, cur, idx, gain=head == "controller" and bool(tail))
+        cur = list(np.broadcast_to(np.asarray(cur, dtype=float), (3,)) if np.ndim(cur) == 0 else cur)
         cur[idx] = value
         value = tuple(float(v) for v in cur)
     if head == "mujoco":
@@ -319,7 +438,7 @@ def set_value(sc, key: str, value, label: str | None = None):
         if tail not in known:
             raise ConfigError(f"{key}: unknown MuJoCo option; accepted: {', '.join(sorted(known))}")
         return replace(sc, mujoco=replace(sc.mujoco, **{tail: value}))
-    return apply_change(sc, base, value)
+    return apply_change(sc, base, value, what="key")
 
 
 # ---- parsing ---------------------------------------------------------------
@@ -340,7 +459,7 @@ def _int(where, v, lo=0):
     return v
 
 
-def parse_study(data: dict, where: Path | None = None) -> StudySpec:
+def parse_study(data: dict, where: Path | None = None, *, samples: int | None = None) -> StudySpec:
     """Check a spec given as a dict (a parsed TOML file) and build its :class:`StudySpec`.
 
     Parameters
@@ -349,12 +468,19 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
         The spec's tables.
     where : Path, optional
         The spec file's folder, against which ``scenario.file`` is resolved.
+    samples : int, optional
+        Another size (``--samples``, see :meth:`StudySpec.with_samples`), given here so that the
+        spec is checked with the size it runs with: a spec without distributions and
+        ``samples = 100`` is accepted with ``samples=1``.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"study spec = {data!r}: expected tables [study], [scenario], ...")
     for k in data:
         if k not in _TOP:
             raise ConfigError(f"{k}: unknown table of the study spec; accepted: {', '.join(sorted(_TOP))}")
+    for k in ("study", "scenario", "grid", "tune"):  # a table each ([distributions]: below, with its form)
+        if not isinstance(data.get(k, {}), dict):
+            raise ConfigError(f"{k} = {data[k]!r}: expected a table [{k}]")
     st = dict(data.get("study", {}))
     for k in st:
         if k not in _STUDY_KEYS:
@@ -363,7 +489,10 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     if kind not in KINDS:
         raise ConfigError(f"study.kind = {kind!r}: choose one of {', '.join(KINDS)}")
     seed = _int("study.seed", st.get("seed", 0))
-    samples = _int("study.samples", st.get("samples", 1 if kind == "grid" else 100), 1)
+    own_samples = _int("study.samples", st.get("samples", 1 if kind == "grid" else 100), 1)
+    if samples is not None:
+        _check_samples(samples)
+    copies_where = "--samples" if samples is not None else "study.samples" if "samples" in st else _DEFAULT_SAMPLES
     chunk = st.get("chunk_size")
     if chunk is not None:
         chunk = _int("study.chunk_size", chunk, 1)
@@ -386,6 +515,9 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
         raw = read_toml(p, "scenario")
         raw = {k: v for k, v in raw.items() if k in _SCENARIO_KEYS}
         sc = _merge(raw, sc)
+    for k in ("trajectory", "simulation", "mujoco"):  # a table each (robot: Robot.from_dict says so)
+        if not isinstance(sc.get(k, {}), dict):
+            raise ConfigError(f"scenario.{k} = {sc[k]!r}: expected a table [scenario.{k}]")
     ctables = sc.get("controllers", {})
     if not isinstance(ctables, dict) or not all(isinstance(v, dict) for v in ctables.values()):
         raise ConfigError(f"scenario.controllers = {ctables!r}: expected tables [scenario.controllers.LABEL]")
@@ -403,7 +535,7 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     if not isinstance(dists, dict):
         raise ConfigError(f'distributions = {dists!r}: expected tables [distributions."KEY"]')
     dist_objs = tuple(parse_distribution(k, v) for k, v in dists.items())
-    _check_copies(kind, samples, dist_objs)
+    _check_copies(kind, own_samples if samples is None else samples, dist_objs, where=copies_where)
 
     grid = data.get("grid", {})
     if grid and kind != "grid":
@@ -420,7 +552,7 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
         kind=kind,
         name=str(st.get("name", "study")),
         seed=seed,
-        samples=samples,
+        samples=own_samples,
         controllers=tuple(controllers),
         metrics=tuple(metrics),
         chunk_size=chunk,
@@ -433,45 +565,92 @@ def parse_study(data: dict, where: Path | None = None) -> StudySpec:
     if kind == "tune":
         spec = replace(spec, tune=check_tune(spec))
     _check_keys(spec)
-    return spec
+    return spec.with_samples(samples)
+
+
+def _check_samples(n) -> None:
+    """Refuse a size (``--samples``) that is not an integer >= 1."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"samples = {n!r}: expected an integer >= 1")
+
+
+#: ``where`` of :func:`_check_copies` for a spec that gives no ``study.samples``.
+_DEFAULT_SAMPLES = "default"
 
 
 def _check_copies(kind: str, samples: int, distributions, where: str = "study.samples") -> None:
     """Refuse several samples of a grid or ensemble with nothing to sample: par4's runs are deterministic, so the
-    samples would be copies of one run, and statistics over them would treat copies as independent draws."""
+    samples would be copies of one run, and statistics over them would treat copies as independent draws.
+
+    ``where`` is the input the number came from: ``study.samples``, ``--samples`` or
+    :data:`_DEFAULT_SAMPLES` (the spec gives none)."""
     if kind != "tune" and samples > 1 and not distributions:
+        what = (
+            f"study.samples = {samples} (the default of a spec without it)"
+            if where == _DEFAULT_SAMPLES
+            else f"{where} = {samples}"
+        )
+        one = "--samples 1" if where == "--samples" else "samples = 1 in [study] or --samples 1"
         raise ConfigError(
-            f"{where} = {samples}: with no [distributions] every sample is the same run (the runs are "
-            "deterministic); give distributions to sample over (a start nudged by 1e-9 m, say), or samples = 1"
+            f"{what}: with no [distributions] every sample is the same run (the runs are "
+            f"deterministic); give distributions to sample over (a start nudged by 1e-9 m, say), or {one}"
         )
 
 
+def _plant_may_be_mujoco(spec: StudySpec) -> bool:
+    """Whether a grid axis or a distribution over ``simulation.plant`` can make the plant ``mujoco``."""
+    plant = ("simulation.plant", "plant")
+    return any(k in plant and "mujoco" in v for k, v in spec.grid.items()) or any(
+        d.key in plant and d.dist == "choice" and "mujoco" in d.params["values"] for d in spec.distributions
+    )
+
+
 def _check_keys(spec: StudySpec) -> None:
-    """Build every controller's base scenario and apply each key once, so that bad keys fail before any run."""
-    plant_varies = any(k in ("simulation.plant", "plant") for k in spec.grid)
-    mujoco_keys = [
-        (where, k)
-        for where, k in [*(("distributions", d.key) for d in spec.distributions), *(("grid", k) for k in spec.grid)]
-        if k.startswith("mujoco.")
+    """Build every controller's base scenario and apply each key once, so that bad keys fail before any run.
+
+    First every key is looked up (an unknown key, or an element its value has not, is refused with
+    the forms a key takes), then the MuJoCo options are checked against the plant, then each key is
+    applied once.
+    """
+    # what sets a MuJoCo option: with another plant it would be silently ignored
+    mujoco = [
+        *(f"scenario.mujoco.{k} = {v!r}" for k, v in spec.scenario.get("mujoco", {}).items()),
+        *(f"distributions.{d.key}" for d in spec.distributions if d.key.startswith("mujoco.")),
+        *(f"grid.{k}" for k in spec.grid if k.startswith("mujoco.")),
+        *(
+            f"tune.space.{label}.{k}"
+            for label, table in spec.tune.get("space", {}).items()
+            for k in table
+            if space_key(k).startswith("mujoco.")
+        ),
     ]
+    plant_varies = _plant_may_be_mujoco(spec)
     # each grid value must build a scenario in some cell (a value may be valid only with another key's:
     # distribution = "preload" with a preload): a value that fails in every cell it is in is refused here;
     # a combination that fails is a refused row of its own, with its inputs
     cells = spec.grid_cells()
     if len(cells) > _CHECKED_CELLS:  # a large grid: each value with the other keys at their first values
         cells = [{**cells[0], k: v} for k, vals in spec.grid.items() for v in vals]
-    for label in spec.controllers:
-        sc = build_scenario(spec.scenario, label)
-        if mujoco_keys and sc.settings.plant != "mujoco" and not plant_varies:
-            where, k = mujoco_keys[0]
-            raise ConfigError(
-                f'{where}.{k}: a MuJoCo option has no effect without plant = "mujoco" '
-                '(set [scenario.simulation] plant = "mujoco")'
-            )
+    scenarios = {label: build_scenario(spec.scenario, label) for label in spec.controllers}
+    for label, sc in scenarios.items():  # every key of every controller, before the plant and the values
         for d in spec.distributions:
-            base = get_value(sc, d.key, label)
+            where = f"distributions.{d.key}"
+            _check_key(sc, d.key, label, spec.controllers, where, "distribution key", scenarios=scenarios)
+        for k in spec.grid:  # an element of a key another axis sets is checked in the cells
+            own = _split(k)[0] not in spec.grid
+            _check_key(sc, k, label, spec.controllers, f"grid.{k}", "grid key", elements=own, scenarios=scenarios)
+    if mujoco and any(sc.settings.plant != "mujoco" for sc in scenarios.values()) and not plant_varies:
+        raise ConfigError(
+            f'{mujoco[0]}: a MuJoCo option has no effect without plant = "mujoco" '
+            '(set [scenario.simulation] plant = "mujoco")'
+        )
+    for label, sc in scenarios.items():
+        for d in spec.distributions:
+            if d.key.startswith("controllers.") and d.key.split(".")[1] != label:
+                continue  # another controller's gain (as the runs draw it, for every controller)
+            value = d.value(d.draw(np.random.default_rng(0)), get_value(sc, d.key, label))
             try:
-                set_value(sc, d.key, d.value(d.draw(np.random.default_rng(0)), base), label)
+                set_value(sc, d.key, value, label)
             except ConfigError as exc:
                 raise ConfigError(f"distributions.{d.key}: {exc}") from None
             except (TypeError, ValueError) as exc:
@@ -501,10 +680,10 @@ def _check_keys(spec: StudySpec) -> None:
 _CHECKED_CELLS = 256
 
 
-def load_study(path: str | Path) -> StudySpec:
-    """Read and check a study spec TOML file."""
+def load_study(path: str | Path, *, samples: int | None = None) -> StudySpec:
+    """Read and check a study spec TOML file; ``samples`` as in :func:`parse_study`."""
     p = Path(path)
-    return parse_study(read_toml(p, "study spec"), p.parent)
+    return parse_study(read_toml(p, "study spec"), p.parent, samples=samples)
 
 
 # ---- the [tune] table ----------------------------------------------------
@@ -609,6 +788,13 @@ def check_tune(spec) -> dict:
                 raise ConfigError(
                     f"{w}: low = {lo!r}, high = {hi!r}: expected low < high" + (", low > 0" if log else "")
                 )
+            key = space_key(k)
+            if key.startswith("controllers.") and key.split(".")[1] != label:
+                raise ConfigError(
+                    f"{w}: the search space of {label} tunes {label}'s gains; give that key in "
+                    f"[tune.space.{key.split('.')[1]}] as its gain name"
+                )
+            _check_key(sc, key, label, spec.controllers, w, "search-space key")
             try:
                 set_value(sc, space_key(k), lo, label)
                 set_value(sc, space_key(k), hi, label)

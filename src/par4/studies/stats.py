@@ -14,7 +14,14 @@ being better:
 - a verdict: "A better" when the win rate's interval lies above 1/2 and the
   improvement's interval above 0, "B better" when both lie on the other side,
   and "not distinguishable" otherwise: when an interval contains no difference.
-  Where no sample completed on both sides, the win rate's interval decides alone.
+  Where fewer than two samples completed on both sides (no interval of the
+  improvement), the win rate's interval decides alone; that of a single
+  sample always contains 1/2, so one pair is "not distinguishable".
+
+The standard deviation and the bootstrap intervals need two values: of one
+(one completed run, one sample where both completed) they are undefined,
+NaN here (null in JSON, ``n/a`` in the text), and so is the improvement in
+percent where B's metric is 0 on every sample.
 
 Every bootstrap is seeded, so a report is a pure function of its rows.
 """
@@ -63,7 +70,9 @@ def bootstrap_ci(
 
     Returns
     -------
-    (low, high); (nan, nan) for an empty sample, (x, x) for one value.
+    (low, high); (nan, nan) for an empty sample, (x, x) for one value (the
+    bootstrap distribution of one value: :func:`summarize` and
+    :func:`paired_comparison` give no interval for fewer than two).
     """
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
@@ -118,18 +127,26 @@ def _median_interval(xs: np.ndarray, confidence: float) -> tuple[float, float]:
 
 
 def summarize(x, *, n_boot: int = 2000, confidence: float = 0.95, seed: int = 0) -> dict:
-    """n, mean, median, std (ddof = 1), and bootstrap intervals of the mean and the median."""
+    """n, mean, median, std (ddof = 1), and bootstrap intervals of the mean and the median.
+
+    Of one value the std and the intervals are NaN (undefined: one value has
+    no spread, and resampling it gives the value again, not an interval); of
+    none, everything but ``n``.
+    """
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)]
     n = len(x)
+    nan = math.nan
     if n == 0:
-        nan = math.nan
         return {"n": 0, "mean": nan, "median": nan, "std": nan, "mean_ci": [nan, nan], "median_ci": [nan, nan]}
+    if n == 1:
+        v = float(x[0])
+        return {"n": 1, "mean": v, "median": v, "std": nan, "mean_ci": [nan, nan], "median_ci": [nan, nan]}
     return {
         "n": int(n),
         "mean": float(np.mean(x)),
         "median": float(np.median(x)),
-        "std": float(np.std(x, ddof=1)) if n > 1 else 0.0,
+        "std": float(np.std(x, ddof=1)),
         "mean_ci": list(bootstrap_ci(x, "mean", n_boot=n_boot, confidence=confidence, seed=seed)),
         "median_ci": list(bootstrap_ci(x, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1)),
     }
@@ -165,6 +182,8 @@ def paired_comparison(
         ``n``, ``n_both_completed``, ``win_rate``, ``win_rate_ci``,
         ``median_improvement``, ``median_improvement_ci`` (B - A),
         ``median_improvement_pct``, ``median_improvement_pct_ci``, ``verdict``.
+        An interval of fewer than two values is ``[nan, nan]`` (undefined), and
+        so is a median of none (the percent where B's metric is 0 on every pair).
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if a.shape != b.shape:
@@ -183,14 +202,18 @@ def paired_comparison(
         pct = (100.0 * (b - a) / b)[both]
     pct = pct[np.isfinite(pct)]
     med = float(np.median(d)) if len(d) else math.nan
-    med_ci = bootstrap_ci(d, "median", n_boot=n_boot, confidence=confidence, seed=seed)
+    undefined = (math.nan, math.nan)  # the interval of fewer than two values
+    med_ci = bootstrap_ci(d, "median", n_boot=n_boot, confidence=confidence, seed=seed) if len(d) > 1 else undefined
     medp = float(np.median(pct)) if len(pct) else math.nan
-    medp_ci = bootstrap_ci(pct, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1)
-    if not len(d):  # no sample where both completed: completing decides alone
-        med_ci = (math.inf, math.inf) if rate_ci[0] > 0.5 else (-math.inf, -math.inf) if rate_ci[1] < 0.5 else med_ci
-    if rate_ci[0] > 0.5 and med_ci[0] > 0:
+    medp_ci = (
+        bootstrap_ci(pct, "median", n_boot=n_boot, confidence=confidence, seed=seed + 1) if len(pct) > 1 else undefined
+    )
+    decide = med_ci
+    if len(d) < 2:  # no interval of the improvement (fewer than two samples where both completed): the win rate decides
+        decide = (math.inf, math.inf) if rate_ci[0] > 0.5 else (-math.inf, -math.inf) if rate_ci[1] < 0.5 else med_ci
+    if rate_ci[0] > 0.5 and decide[0] > 0:
         verdict = "A better"
-    elif rate_ci[1] < 0.5 and med_ci[1] < 0:
+    elif rate_ci[1] < 0.5 and decide[1] < 0:
         verdict = "B better"
     else:
         verdict = "not distinguishable"
@@ -200,7 +223,7 @@ def paired_comparison(
         "win_rate": rate,
         "win_rate_ci": list(rate_ci),
         "median_improvement": med,
-        "median_improvement_ci": list(med_ci) if len(d) else [math.nan, math.nan],
+        "median_improvement_ci": list(med_ci),
         "median_improvement_pct": medp,
         "median_improvement_pct_ci": list(medp_ci),
         "verdict": verdict,
@@ -292,8 +315,24 @@ def _plain(v):
     return v
 
 
+def _undefined(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
 def _g(x) -> str:
-    return "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.4g}"
+    """A figure, or ``n/a`` where it is undefined (NaN in the statistics, null in JSON)."""
+    return "n/a" if _undefined(x) else f"{x:.4g}"
+
+
+def _ci(ci, scale: float = 1.0, fmt=_g, undefined: str = "n/a") -> str:
+    """An interval ``[low, high]``, or ``undefined`` where it is (of fewer than two values)."""
+    if _undefined(ci[0]) or _undefined(ci[1]):
+        return undefined
+    return f"[{fmt(scale * ci[0])}, {fmt(scale * ci[1])}]"
+
+
+def _pct1(x) -> str:
+    return f"{x:.1f}"
 
 
 def format_statistics(stats: dict) -> str:
@@ -320,8 +359,7 @@ def format_statistics(stats: dict) -> str:
             )
             for c, d in grp["controllers"].items():
                 s = d["metrics"][m]
-                ci = f"[{_g(s['mean_ci'][0])}, {_g(s['mean_ci'][1])}]"
-                cm = f"[{_g(s['median_ci'][0])}, {_g(s['median_ci'][1])}]"
+                ci, cm = _ci(s["mean_ci"]), _ci(s["median_ci"])
                 lines.append(
                     f"  {c:<{w}} {s['n']:>5} {_g(s['mean']):>11} {_g(s['median']):>11} {_g(s['std']):>11} "
                     f"{ci:>25} {cm:>25}"
@@ -332,12 +370,14 @@ def format_statistics(stats: dict) -> str:
             for p in grp["pairs"]:
                 for m, r in p["metrics"].items():
                     v = r["verdict"].replace("A better", f"{p['a']} better").replace("B better", f"{p['b']} better")
+                    na = "[n/a]"  # an undefined interval (of fewer than two values)
+                    win = "n/a" if _undefined(r["win_rate"]) else f"{100 * r['win_rate']:.1f} %"
+                    win_ci = _ci(r["win_rate_ci"], 100.0, _pct1, na)
+                    imp_ci = _ci(r["median_improvement_ci"], undefined=na)
+                    pct, pct_ci = r["median_improvement_pct"], _ci(r["median_improvement_pct_ci"], undefined=na)
+                    pct_text = "n/a" if _undefined(pct) else f"{_g(pct)} % {pct_ci}"  # n/a: B's metric 0 on every pair
                     lines.append(
-                        f"  {p['a']} vs {p['b']}, {m}: {p['a']} lower in {100 * r['win_rate']:.1f} % "
-                        f"[{100 * r['win_rate_ci'][0]:.1f}, {100 * r['win_rate_ci'][1]:.1f}] of {r['n']}; "
-                        f"median improvement {_g(r['median_improvement'])} "
-                        f"[{_g(r['median_improvement_ci'][0])}, {_g(r['median_improvement_ci'][1])}], "
-                        f"{_g(r['median_improvement_pct'])} % [{_g(r['median_improvement_pct_ci'][0])}, "
-                        f"{_g(r['median_improvement_pct_ci'][1])}] -> {v}"
+                        f"  {p['a']} vs {p['b']}, {m}: {p['a']} lower in {win} {win_ci} of {r['n']}; "
+                        f"median improvement {_g(r['median_improvement'])} {imp_ci}, {pct_text} -> {v}"
                     )
     return "\n".join(lines)

@@ -81,9 +81,9 @@ def run_study(
     """
 
     if isinstance(spec, (str, Path)):
-        spec = load_study(spec)
+        spec = load_study(spec, samples=samples)
     elif isinstance(spec, dict):
-        spec = parse_study(spec)
+        spec = parse_study(spec, samples=samples)
     spec = spec.with_samples(samples)
     _refuse_in_a_starting_worker()
     store = StudyStore(out)
@@ -99,12 +99,14 @@ def run_study(
 
 
 def stored_statuses(out: str | Path):
-    """How many of a grid's or an ensemble's stored runs ended in each status (a Counter); None for a tuning study."""
+    """How many of a study's stored runs ended in each status (a Counter); a tuning study's: trials and evaluation."""
     store = StudyStore(out)
     kind = store.read_spec()["spec"]["study"]["kind"]
-    if kind == "tune":
-        return None
-    return store.status_counts("grid" if kind == "grid" else "ensemble")
+    phases = ("tune", "evaluate") if kind == "tune" else ("grid",) if kind == "grid" else ("ensemble",)
+    counts = store.status_counts(phases[0])
+    for phase in phases[1:]:
+        counts.update(store.status_counts(phase))
+    return counts
 
 
 def _refuse_in_a_starting_worker() -> None:

@@ -194,7 +194,9 @@ def run_tune(
     done_keys = store.done("tune")
     ev_done = _evaluate_done(store, spec) if tune["evaluate"] else set()
     already = len(done_keys) * E + len(ev_done) * n_ctrl
-    progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream)
+    # a resumed campaign's counts start from its stored runs' statuses, as a resumed ensemble's do
+    stored = (store.status_counts("tune") + store.status_counts("evaluate")) if already else None
+    progress = Progress(total, done=already, label=spec.name, quiet=quiet, stream=progress_stream, counts=stored)
     shared = not isinstance(executor, str)  # the caller's executor (see run_study): kept running
     ex = None if not shared else executor
 
