@@ -150,6 +150,24 @@ def test_options_with_no_effect_are_refused(capsys, argv, pattern):
     assert pattern in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("plants, refused", [(["model"], True), (["model", "mujoco"], False)])
+def test_mujoco_options_in_a_batch_matter_only_where_a_grid_axis_runs_mujoco(tmp_path, capsys, plants, refused):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[simulation]\nduration = 0.002\n[mujoco]\ndelay = 2\n[grid]\n\"simulation.plant\" = {plants!r}\n"
+                   .replace("'", '"'))
+    argv = ["batch", "--config", str(cfg), "--out", str(tmp_path / "b")]
+    if refused:
+        assert main(argv) == 2
+        assert '[mujoco] options in the scenario file have no effect without plant = "mujoco"' in capsys.readouterr().err
+        assert not (tmp_path / "b").exists()
+    else:  # refused or not, never for the MuJoCo options
+        main(argv)
+        assert "no effect" not in capsys.readouterr().err
+    plant_axis = "--grid=simulation.plant=" + ",".join(plants)
+    assert (main(["batch", "--controller", "apd", "--duration", "0.002", "--mujoco", "delay=2", plant_axis]) == 2) \
+        == refused
+
+
 def test_scenario_file_errors_name_the_key_as_the_file_writes_it():
     from par4.simulation.scenario import parse_scenario
 

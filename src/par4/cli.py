@@ -150,8 +150,13 @@ def _refuse_no_ops(args, sim, cfg):
                     f"{opt} {getattr(args, key)!r}: has no effect with --method {method} (an adaptive "
                     "method always uses continuous control on the NumPy engine); remove it or use rk4"
                 )
-    axes = [g.partition("=")[0].strip() for g in getattr(args, "grid", None) or []] + list((cfg or {}).get("grid", {}))
-    if sim.get("plant", "model") != "mujoco" and not {"plant", "simulation.plant"} & set(axes):
+    # the plants a grid runs: an axis over the plant that includes "mujoco" makes MuJoCo options matter
+    plants = [v for k, vals in (cfg or {}).get("grid", {}).items() if k in ("plant", "simulation.plant") for v in vals]
+    for g in getattr(args, "grid", None) or []:
+        key, _, vals = g.partition("=")
+        if key.strip() in ("plant", "simulation.plant"):
+            plants += [v.strip() for v in vals.split(",")]
+    if sim.get("plant", "model") != "mujoco" and "mujoco" not in plants:
         if getattr(args, "mujoco", None):
             raise CLIError(f"--mujoco {args.mujoco[0]!r}: has no effect without --plant mujoco")
         if cfg and cfg["mujoco"] != type(cfg["mujoco"])():

@@ -14,6 +14,7 @@ has finished, so an interrupted study keeps every chunk it finished and
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections import Counter
@@ -49,8 +50,25 @@ class StudyStore:
         return self.spec_path.exists()
 
     def read_spec(self) -> dict:
-        """The stored ``study.json``."""
-        return json.loads(self.spec_path.read_text())
+        """The stored ``study.json``: a study's, or a ConfigError that names the file and what is wrong with it."""
+        where = str(self.spec_path)
+        try:
+            stored = json.loads(self.spec_path.read_text())
+        except OSError as exc:
+            raise ConfigError(f"{where}: cannot read it ({exc.strerror or exc})") from None
+        except (ValueError, UnicodeDecodeError) as exc:  # JSONDecodeError is a ValueError
+            raise ConfigError(
+                f"{where}: not a study's study.json ({exc}); it is written by par4 study run: restore it, "
+                "or run the study again into a new directory"
+            ) from None
+        spec = stored.get("spec") if isinstance(stored, dict) else None
+        study = spec.get("study") if isinstance(spec, dict) else None
+        if not (isinstance(study, dict) and {"kind", "controllers", "samples"} <= set(study)):
+            raise ConfigError(
+                f"{where}: not a study's study.json (no spec with its [study] kind, controllers and samples); "
+                "it is written by par4 study run: restore it, or run the study again into a new directory"
+            )
+        return stored
 
     def open(self, spec, *, resume: bool) -> None:
         """Create the study's files, or check that a resumed study has the same spec.
@@ -108,9 +126,22 @@ class StudyStore:
                 self.dir.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise ConfigError(f"--out {str(self.dir)!r}: cannot create it ({exc.strerror or exc})") from None
-            self._write_spec(spec)
-            self.created = True
-        self.rows_dir.mkdir(exist_ok=True)
+            try:
+                self._write_spec(spec)
+                self.created = True
+                self.rows_dir.mkdir(exist_ok=True)
+            except OSError as exc:
+                if self.created:
+                    self.discard()
+                elif self.made_dir:
+                    with contextlib.suppress(OSError):
+                        self.dir.rmdir()
+                raise ConfigError(f"--out {str(self.dir)!r}: cannot write there ({exc.strerror or exc})") from None
+            return
+        try:
+            self.rows_dir.mkdir(exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"--out {str(self.dir)!r}: cannot write there ({exc.strerror or exc})") from None
 
     #: Whether :meth:`open` created the study (rather than finding it to resume), and its directory.
     created = made_dir = False
@@ -183,8 +214,18 @@ class StudyStore:
         names = list(dict.fromkeys(k for r in rows for k in r))
         table = pa.table({k: _column([r.get(k) for r in rows]) for k in names})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        pq.write_table(table, tmp)
-        os.replace(tmp, path)
+        try:
+            pq.write_table(table, tmp)
+            os.replace(tmp, path)
+        except OSError as exc:  # a full disk, a directory made read-only: the study stops, what is stored stays
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            reason = getattr(exc, "strerror", None) or " ".join(str(exc).split())
+            raise ConfigError(
+                f"--out {str(self.dir)!r}: cannot store the rows of chunk {phase}-{key} in {str(self.rows_dir)!r} "
+                f"({reason}); the chunks stored before it are kept: make the directory writable and run the "
+                "same command with --resume"
+            ) from None
         return path
 
     def status_counts(self, phase: str) -> Counter:
