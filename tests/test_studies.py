@@ -450,6 +450,11 @@ def test_shipped_mujoco_tune_is_the_realism_studys_every_option_with_a_noise_see
     df = load(out)
     assert set(df.status) == {"completed"} and len(df) == 6
     assert set(json.loads((out / "best" / "best.json").read_text())) == {"apd", "ctc"}
+    fal = load_study(EXAMPLES / "tune_mujoco_fal.toml")  # the same study, fal's widths searched too
+    widths = {"delta1": {"low": 1e-5, "high": 1e-2, "log": True}, "delta2": {"low": 1e-3, "high": 1.0, "log": True}}
+    assert fal.tune["space"] == {k: v | widths if k in ("anpd", "nanpd") else v for k, v in spec.tune["space"].items()}
+    assert (fal.scenario, fal.distributions, fal.seed, fal.controllers) == (
+        spec.scenario, spec.distributions, spec.seed, spec.controllers)
 
 
 def test_tune_resume_after_an_interrupt_equals_an_uninterrupted_campaign(tmp_path):
