@@ -144,3 +144,20 @@ def test_the_command_line_module_imports_without_numpy():
     code = "import sys, par4.cli, par4; assert 'numpy' not in sys.modules, 'numpy'; print(par4.__version__)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--samples", "0"], "--samples 0: expected an integer >= 1"),
+    (["--samples", "-3"], "--samples -3: expected an integer >= 1"),
+    (["--workers", "0"], "--workers 0: expected an integer >= 1"),
+])
+def test_study_run_names_its_options_as_typed(tmp_path, capsys, argv, message):
+    from par4.cli import main
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('[study]\nkind = "ensemble"\nsamples = 2\ncontrollers = ["apd"]\n'
+                    '[distributions."mujoco.seed"]\ndist = "integers"\nlow = 0\nhigh = 9\n'
+                    '[scenario.simulation]\nplant = "mujoco"\nduration = 0.002\n')
+    assert main(["study", "run", str(spec), "--out", str(tmp_path / "o"), *argv]) == 2
+    assert capsys.readouterr().err.strip() == f"par4 study: error: {message}"
+    assert not (tmp_path / "o").exists()

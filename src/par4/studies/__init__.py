@@ -16,7 +16,7 @@ def load(directory):
 
 
 def run_study(spec, out, **options):
-    """Run a study spec and store its rows under ``out`` (see :func:`par4.studies.runner.run_study`)."""
+    """Run a study spec and store its rows under ``out`` (see :func:`par4.studies.study.run_study`)."""
     from par4.studies.study import run_study as _run
 
     return _run(spec, out, **options)

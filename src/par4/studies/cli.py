@@ -4,7 +4,7 @@
 
     par4 study run SPEC.toml --out DIR [--samples N] [--workers N | --scheduler ADDRESS] [--resume] [--quiet]
     par4 study report DIR [--json]
-    par4 study reproduce [--out DIR] [--samples N]
+    par4 study reproduce [--out DIR] [--samples N] [--workers N | --scheduler ADDRESS] [--quiet]
 
 Registered by :func:`add_commands` on the ``par4`` parser.
 """
@@ -26,6 +26,10 @@ def study_run(args) -> int:
     from par4.studies.storage import StudyStore
     from par4.studies.study import run_study, stored_statuses
 
+    if args.samples is not None and args.samples < 1:
+        raise ValueError(f"--samples {args.samples}: expected an integer >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: expected an integer >= 1")
     if args.workers is not None and args.scheduler:
         raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
     try:
@@ -98,9 +102,19 @@ def add_commands(subparsers) -> None:
 
 
 def study_reproduce(args) -> int:
-    """``par4 study reproduce``: the assumption study's variants as ensembles of nudged starts."""
+    """``par4 study reproduce``: the assumption study's variants as ensembles of nudged starts.
+
+    Its options are checked before anything runs or is written, as ``par4 study run``'s: a refused
+    command prints one error line and leaves no directory behind."""
+    from par4.errors import ConfigError
     from par4.studies.reproduce import ensemble_study
 
+    if args.samples < 1:
+        raise ConfigError(f"--samples {args.samples}: expected an integer >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers {args.workers}: expected an integer >= 1")
+    if args.workers is not None and args.scheduler:
+        raise ConfigError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
     md = ensemble_study(
         args.out,
         samples=args.samples,
@@ -111,5 +125,5 @@ def study_reproduce(args) -> int:
     )
     if not args.quiet:
         print(md)
-    print(f"wrote {args.out}/ensembles.md", file=sys.stderr)
+        print(f"wrote {args.out}/ensembles.md", file=sys.stderr)
     return 0

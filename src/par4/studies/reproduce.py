@@ -15,6 +15,7 @@ import numpy as np
 
 from par4 import __version__
 from par4.control import fal, make_controller
+from par4.errors import ConfigError
 from par4.io import dumps
 from par4.simulation import simulate
 from par4.simulation.results import improvement
@@ -508,7 +509,7 @@ def ensemble_study(
     samples : int
         Nudged starts per variant.
     workers, scheduler
-        As for :func:`par4.studies.runner.run_study`.
+        As for :func:`par4.studies.study.run_study`.
     resume : bool
         Keep the runs of variants already (partly) done in ``out``.
     quiet : bool
@@ -518,34 +519,60 @@ def ensemble_study(
     fork_workers : bool
         Fork the local cluster's workers (see :func:`par4.studies.study.run_study`).  One
         cluster runs every variant.
+
+    Raises
+    ------
+    ConfigError
+        Before anything is written or any progress shown: for ``samples`` or ``workers``
+        below 1; for an ``out`` that is a file, or a non-empty directory that is not this
+        function's own (one that holds a variant's study in the variant's sub-directory:
+        run again, it resumes, or grows with more ``samples``); for a local cluster that
+        does not start or a ``scheduler`` that cannot be used (the executor starts before
+        the first variant when one has runs left).  A refused call leaves no directory behind.
     """
-    from par4.studies.runner import LazyExecutor, StudyInterrupted
+    from par4.studies.runner import LazyExecutor, StudyInterrupted, make_executor
+    from par4.studies.spec import parse_study
     from par4.studies.storage import StudyStore
     from par4.studies.study import run_study
 
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+        raise ConfigError(f"samples = {samples!r}: expected an integer >= 1")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ConfigError(f"workers = {workers!r}: expected an integer >= 1")
     out = Path(out)
+    _check_ensembles_dir(out)
     rows, claims = [], []
     names = None
-    specs = [(label, spec) for label, spec in ensemble_specs(samples) if variants is None or label in variants]
-    # one cluster for every variant: a local cluster's start (spawned workers import par4 and load its
-    # kernels: 1-2 s each time on 2 cores) was most of a small reproduction's time; started only if a
-    # variant has runs left
-    ex = LazyExecutor("dask", workers=workers, scheduler=scheduler, fork=fork_workers)
+    specs = [
+        (label, parse_study(spec)) for label, spec in ensemble_specs(samples) if variants is None or label in variants
+    ]
+    made = _missing_dirs(out)  # removed again if the call is refused with them still empty
     try:
-        for label, spec in specs:
-            d = out / _slug(label)
-            try:
-                run_study(spec, d, resume=resume and StudyStore(d).exists(), quiet=quiet, executor=ex)
-            except StudyInterrupted as exc:  # this command resumes by itself: say so rather than "--resume"
-                raise KeyboardInterrupt(
-                    f"{exc.done} of {exc.total} runs of {label!r} stored in {exc.directory}; "
-                    "run the same command again to continue"
-                ) from None
-            names, cells, claim_row = _variant_rows(label, d)
-            rows.append(cells)
-            claims.append(claim_row)
-    finally:
-        ex.close()
+        # one cluster for every variant: a local cluster's start (spawned workers import par4 and load its
+        # kernels: 1-2 s each time on 2 cores) was most of a small reproduction's time.  Started before the
+        # first variant when one has runs left, so that a refused --workers or --scheduler says only its
+        # error, before any progress line or directory; never when every variant is stored
+        opts = {"workers": workers, "scheduler": scheduler, "fork": fork_workers}
+        left = _runs_left(out, specs)
+        ex = make_executor("dask", **opts) if left else LazyExecutor("dask", **opts)
+        try:
+            for label, spec in specs:
+                d = out / _slug(label)
+                try:
+                    run_study(spec, d, resume=resume and StudyStore(d).exists(), quiet=quiet, executor=ex)
+                except StudyInterrupted as exc:  # this command resumes by itself: say so rather than "--resume"
+                    raise KeyboardInterrupt(
+                        f"{exc.done} of {exc.total} runs of {label!r} stored in {exc.directory}; "
+                        "run the same command again to continue"
+                    ) from None
+                names, cells, claim_row = _variant_rows(label, d)
+                rows.append(cells)
+                claims.append(claim_row)
+        finally:
+            ex.close()
+    except BaseException:
+        _remove_empty(made)
+        raise
     head = ["assumption"] + [f"{n.upper()} RMSE [mm]: median [95 % CI], CV" for n in (names or [])]
     t1 = _table(rows, head)
     t2 = _table(
@@ -571,6 +598,104 @@ def ensemble_study(
     out.mkdir(parents=True, exist_ok=True)
     (out / "ensembles.md").write_text(md)
     return md
+
+
+def _holds_variant_study(d: Path) -> bool:
+    """Whether directory ``d`` holds a study of one of the variants, in its own sub-directory."""
+    from par4.studies.storage import StudyStore
+
+    slugs = {_slug(label) for label in ASSUMPTIONS}
+    try:
+        return any(c.name in slugs and c.is_dir() and StudyStore(c).exists() for c in d.iterdir())
+    except OSError:
+        return False
+
+
+def _check_ensembles_dir(out: str | Path) -> None:
+    """Refuse an output directory for :func:`ensemble_study` that is not new, empty or its own.
+
+    Its own: a directory that holds a study of one of the variants in the
+    variant's sub-directory (``par4 study reproduce`` wrote it; run again, it
+    resumes, or grows with more samples).  Anything else is refused, as
+    ``par4 study run`` refuses a non-empty directory that holds no study: a
+    file, a study of ``par4 study run``, a folder of other files.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``--out``, the path and what is accepted.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {str(out)!r}: exists and is not a directory; choose a directory")
+    if not out.is_dir():
+        return
+    try:
+        empty = not any(out.iterdir())
+    except OSError as exc:
+        raise ConfigError(f"--out {str(out)!r}: cannot read it ({exc.strerror or exc})") from None
+    if empty or _holds_variant_study(out):
+        return
+    accepted = "choose a new or empty directory, or one that par4 study reproduce wrote"
+    if (out / "study.json").exists():
+        raise ConfigError(
+            f"--out {str(out)!r}: the directory holds one study (as par4 study run writes), not the "
+            f"reproduction's ensembles (one study per variant in its own sub-directory); {accepted}"
+        )
+    hint = ""
+    if _holds_variant_study(out / "ensembles"):  # par4 reproduce --study's output: its ensembles are in ensembles/
+        hint = f" (its ensembles/ is one: --out {str(out / 'ensembles')!r})"
+    raise ConfigError(
+        f"--out {str(out)!r}: the directory is not empty and holds none of the reproduction's ensembles "
+        f"(one study per variant in its own sub-directory); {accepted}{hint}"
+    )
+
+
+def _missing_dirs(out: Path) -> list[Path]:
+    """``out`` and those of its parents that do not exist, deepest first."""
+    missing = []
+    p = out
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    return missing
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    """Remove the directories (deepest first) while they are empty: what a refused call made, and only that."""
+    for d in dirs:
+        try:
+            d.rmdir()
+        except OSError:  # not empty (runs stored: kept, resumable) or gone
+            return
+
+
+def _runs_left(out: Path, specs) -> bool:
+    """Whether any variant's study in ``out`` has runs to do (new, grown, another spec, or interrupted).
+
+    Raises ConfigError for a ``samples`` below that of a variant stored there (a study grows but does
+    not shrink), before any executor starts: in this command's words (no ``--resume`` to name).
+    """
+    from par4.studies.runner import done_pairs, plan_chunks
+    from par4.studies.storage import StudyStore
+
+    for label, spec in specs:
+        store = StudyStore(out / _slug(label))
+        if store.exists():
+            stored = store.read_spec()
+            n = stored["spec"]["study"]["samples"]
+            if stored.get("growth_digest") == spec.growth_digest() and spec.samples < n:
+                raise ConfigError(
+                    f"--samples {spec.samples}: {str(out)!r} holds the variants' ensembles of {n} samples; "
+                    f"they grow but do not shrink: give --samples {n} or more, or another --out"
+                )
+    for label, spec in specs:
+        store = StudyStore(out / _slug(label))
+        if not store.exists() or store.read_spec().get("digest") != spec.digest():
+            return True
+        if plan_chunks(spec, done_pairs(store, spec)):
+            return True
+    return False
 
 
 def _improvement_text(df, baseline: str, better: str, metric: str) -> str:
