@@ -43,6 +43,22 @@ def test_a_ctrl_c_while_the_local_cluster_starts_interrupts_and_stops_it(monkeyp
         runner.make_executor("dask", workers=1)
     assert started and started[0].status.name == "closed"
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())  # this thread's mask restored
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def _sigint_blocked() -> bool:
+    return signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+
+
+def test_spawned_workers_never_see_a_ctrl_c(tmp_path):
+    """They start with SIGINT blocked, though multiprocessing's resource tracker unblocks it where it starts."""
+    ex = runner.make_executor("dask", workers=2)  # spawned: this test process has other threads
+    try:
+        assert set(ex.client.run(_sigint_blocked).values()) == {True}
+        assert len(ex.client.run(_sigint_blocked)) == 2
+    finally:
+        ex.close()
+    assert not _sigint_blocked()
 
 
 class _Server:
@@ -87,6 +103,16 @@ def test_a_service_that_never_speaks_first_is_refused_in_time_and_leaves_no_stud
     assert not (tmp_path / "s").exists()
 
 
+def test_host_and_port_without_a_scheme_are_probed_too(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "GREETING_TIMEOUT", 0.5)
+    server = _Server()
+    try:
+        with pytest.raises(ConfigError, match="not a Dask scheduler .*tls://HOST:PORT for one that speaks TLS"):
+            run_study(_spec(), tmp_path / "s", scheduler=server.address.removeprefix("tcp://"))
+    finally:
+        server.close()
+
+
 def test_a_service_that_speaks_another_protocol_is_refused_by_name_not_as_out_of_memory(tmp_path):
     server = _Server(b"SSH-2.0-OpenSSH_9.2\r\n" * 8)
     try:
@@ -98,22 +124,23 @@ def test_a_service_that_speaks_another_protocol_is_refused_by_name_not_as_out_of
 
 
 def test_a_scheduler_no_worker_has_joined_is_refused_after_a_wait(tmp_path, monkeypatch):
+    import json
+
     monkeypatch.setattr(runner, "WORKER_WAIT", 1.0)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    addr = f"tcp://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                             "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    file = tmp_path / "scheduler.json"  # the port it chose (port 0: no race for a free one)
+    proc = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
+                             "--no-dashboard", "--scheduler-file", str(file)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=tmp_path)
     try:
-        for _ in range(240):  # until it listens
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        for _ in range(240):  # until it has written its address
+            if file.exists() and file.read_text().strip():
                 break
-            except OSError:
-                time.sleep(0.25)
+            time.sleep(0.25)
+        addr = json.loads(file.read_text())["address"]
         with pytest.raises(ConfigError, match=r"no worker has joined it \(waited 1 s\); start one .*dask worker"):
             run_study(_spec(), tmp_path / "s", scheduler=addr)
+        with pytest.raises(ConfigError, match="no worker has joined"):  # HOST:PORT, without tcp://, as Dask takes it
+            run_study(_spec(), tmp_path / "s", scheduler=addr.removeprefix("tcp://"))
     finally:
         proc.send_signal(signal.SIGINT)
         try:
@@ -132,11 +159,13 @@ def test_a_ctrl_c_before_the_command_handles_it_exits_130_without_a_traceback(mo
 
     monkeypatch.setattr(par4.compiling, "fewer_collections", interrupted)
     monkeypatch.setenv("PAR4_FAST_EXIT", "0")  # exit through SystemExit, which pytest can catch
-    with pytest.raises(SystemExit) as exit_:
-        par4.cli.run()
+    try:
+        with pytest.raises(SystemExit) as exit_:
+            par4.cli.run()
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # run() ignores a second Ctrl-C
     assert exit_.value.code == 130
     assert capsys.readouterr().err.strip() == "interrupted"
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def test_the_command_line_module_imports_without_numpy():

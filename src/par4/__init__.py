@@ -17,6 +17,7 @@ The pieces, each in its own module:
 
 import os as _os
 from ctypes.util import find_library as _find_library
+from typing import TYPE_CHECKING
 
 # Headless rendering for MuJoCo: it reads MUJOCO_GL when it is first imported.
 # Without a display, use OSMesa (software, from Debian's libosmesa6) where it
@@ -35,6 +36,11 @@ from par4.errors import (  # noqa: E402
     SingularPoseError,
     UnreachablePoseError,
 )
+
+if TYPE_CHECKING:  # what __getattr__ gives, typed for mypy and editors
+    from par4.model.robot import DEFAULT_ROBOT, Robot
+
+    __version__: str
 
 
 def __getattr__(name: str):

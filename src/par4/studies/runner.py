@@ -333,20 +333,24 @@ class _sigint_deferred:
     one), and this thread blocks it, so that the processes started in the
     block inherit it blocked (a spawned worker keeps a signal mask across
     ``exec``, not a handler) as do the threads (a Ctrl-C reaches the main
-    thread only).  Where SIGINT was ignored by whoever started this process
-    (``cmd &``), it stays ignored.  Outside the main thread the block does
+    thread only).  multiprocessing's resource tracker, started on first
+    need by a thread that spawns, unblocks SIGINT in that thread: the
+    cluster's start runs it beforehand (:func:`_resource_tracker_running`).
+    Where SIGINT was ignored by whoever started this process (``cmd &``),
+    it stays ignored.  Outside the main thread the block does
     nothing: Python delivers signals to the main thread only.
     """
 
     def __enter__(self):
         import signal
 
-        self.hit = False
+        self.hit = self.active = False
         self.old_handler = self.old_mask = None
         try:
             self.old_handler = signal.signal(signal.SIGINT, self._record)
         except ValueError:  # not the main thread
             return self
+        self.active = True
         if self.old_handler is signal.SIG_IGN:
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         if hasattr(signal, "pthread_sigmask"):
@@ -363,11 +367,31 @@ class _sigint_deferred:
             if hasattr(signal, "sigtimedwait") and signal.sigtimedwait({signal.SIGINT}, 0) is not None:
                 self.hit = True  # one sent to this thread while it was blocked: taken here, not raised twice
             signal.pthread_sigmask(signal.SIG_SETMASK, self.old_mask)
-        if self.old_handler is not None:
-            signal.signal(signal.SIGINT, self.old_handler)
+        if self.active:  # the handler before (None: one installed from C, put back as Python's default)
+            old = self.old_handler if self.old_handler is not None else signal.default_int_handler
+            signal.signal(signal.SIGINT, old)
             if self.hit and exc_type is None and self.old_handler is not signal.SIG_IGN:
                 raise KeyboardInterrupt
         return False
+
+
+def _resource_tracker_running() -> None:
+    """Start multiprocessing's resource tracker now, in this thread, if it is not running.
+
+    Spawning a process starts it on first need, and its start unblocks SIGINT
+    (and SIGTERM) in the thread that starts it (``pthread_sigmask(SIG_UNBLOCK)``
+    in ``resource_tracker.ensure_running``, Python 3.11): a local cluster's
+    event-loop thread, whose spawned workers would then see a Ctrl-C (a
+    traceback from each) while :class:`_sigint_deferred` held it off.  Started
+    here, outside that block, the later calls find it running and leave the
+    signal mask alone.
+    """
+    from multiprocessing import resource_tracker
+
+    try:
+        resource_tracker.ensure_running()
+    except Exception:  # noqa: BLE001 - without it, the workers may only see a Ctrl-C
+        pass
 
 
 def _can_fork() -> bool:
@@ -512,6 +536,8 @@ class _Dask:
             # workers never see Ctrl-C (they inherit it held off while they start): this process stops them
             # in order; a Ctrl-C while the cluster starts stops it, then interrupts the study
             config = {"distributed.worker.multiprocessing-method": method, **LOCAL_CLUSTER_CONFIG}
+            if method == "spawn":
+                _resource_tracker_running()
             try:
                 with dask.config.set(config), _sigint_deferred():
                     self.cluster = LocalCluster(
@@ -570,8 +596,9 @@ class _Dask:
             self.cluster.close()
 
 
-#: Seconds a ``tcp://`` scheduler has to greet a new connection (:func:`_check_greets`).
-GREETING_TIMEOUT = 10.0
+#: Seconds a ``tcp://`` scheduler has to greet a new connection (:func:`_check_greets`): Dask's client's own
+#: connection timeout, so that no scheduler it would reach is refused.
+GREETING_TIMEOUT = 30.0
 #: Seconds a study waits for a first worker to join a scheduler that has none (:func:`_check_workers`).
 WORKER_WAIT = 30.0
 
@@ -590,10 +617,14 @@ def _check_greets(scheduler: str) -> None:
     import socket
     from urllib.parse import urlsplit
 
-    if not scheduler.startswith("tcp://"):
+    if "://" not in scheduler:  # HOST:PORT is tcp to Dask
+        scheduler_url = f"tcp://{scheduler}"
+    elif scheduler.startswith("tcp://"):
+        scheduler_url = scheduler
+    else:
         return
     try:
-        parts = urlsplit(scheduler)
+        parts = urlsplit(scheduler_url)
         host, port = parts.hostname, parts.port
     except ValueError:
         return  # dask's parse of the address names the problem
@@ -612,7 +643,8 @@ def _check_greets(scheduler: str) -> None:
         raise ConfigError(
             f"--scheduler {scheduler!r}: not a Dask scheduler (a service answers there but sent nothing in "
             f"{GREETING_TIMEOUT:g} s; a scheduler greets each connection); expected the address a `dask scheduler` "
-            "prints, tcp://HOST:PORT (its default port is 8786; 8787 is its dashboard)"
+            "prints, tcp://HOST:PORT (its default port is 8786; 8787 is its dashboard), or tls://HOST:PORT for one "
+            "that speaks TLS"
         )
 
 
