@@ -125,18 +125,20 @@ def _scenario(args, controller_name=None):
         sim["start"] = tuple(parse_vector(args.start, "--start"))
     _refuse_no_ops(args, sim, cfg)
     settings = Settings(**sim)
-    controller_name = controller_name or (cfg and cfg.get("controller")) or None
-    gains = (cfg["gains"] if cfg else {}).get(controller_name, {}) if controller_name else {}
+    controller_name = controller_name or (cfg and cfg.get("controller")) or "anpd"
+    # the file's [controllers.NAME] gains apply whenever NAME runs, the default controller included
+    gains = (cfg["gains"] if cfg else {}).get(controller_name, {})
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
-    ctrl = make_controller(controller_name or "anpd", gains)
+    ctrl = make_controller(controller_name, gains)
     from par4.plants.mujoco import MujocoOptions, options_from_pairs
 
     mj = cfg["mujoco"] if cfg else MujocoOptions()
     if getattr(args, "mujoco", None):
-        # options given on the command line override those of the file
-        given, default = options_from_pairs(args.mujoco).to_dict(), MujocoOptions().to_dict()
-        mj = replace(mj, **{k: v for k, v in given.items() if v != default[k]})
+        # each option given on the command line replaces the file's, its default value included (gravity=0)
+        given = options_from_pairs(args.mujoco).to_dict()
+        named = {p.partition("=")[0].strip() for p in args.mujoco}
+        mj = replace(mj, **{k: v for k, v in given.items() if k in named})
     return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings, mujoco=mj), cfg
 
 
@@ -292,7 +294,8 @@ def _batch(args) -> int:
         raise CLIError("par4 batch needs at least one --grid KEY=V1,V2,... (or a [grid] table in --config)")
     if "controller" not in axes and args.controller_name:
         base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
-    items = grid(base, axes)
+    # a controller axis builds each controller with the file's [controllers.NAME] gains, as a single run would
+    items = grid(base, axes, gains=cfg["gains"] if cfg else None)
     _check_report(args)
     if args.resume and not args.out:
         raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
@@ -352,6 +355,8 @@ def _validate(args) -> int:
     from par4.io import atomic_directory
     from par4.studies.validation import validate
 
+    if args.states < 1:
+        raise CLIError(f"--states {args.states}: expected an integer >= 1 (random states for the acceleration check)")
     with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
         validate(tmp, n_states=args.states, realism=args.realism, verbose=True)
     print(
@@ -652,17 +657,28 @@ def _check_outputs(args) -> None:
 
 
 def _check_report(args) -> None:
+    """Refuse a --report that cannot be written, before anything runs."""
     if getattr(args, "report", None):
+        import os
+
         from par4.report.html import check_report_path
 
-        check_report_path(args.report)
+        p = check_report_path(args.report)
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise CLIError(f"--report {args.report!r}: its directory {str(parent)!r} does not exist; create it first")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise CLIError(f"--report {args.report!r}: cannot write in {str(parent)!r}; choose another place")
 
 
 def _write_report(args, source, quiet=False):
     if getattr(args, "report", None):
         from par4.report import write_report
 
-        p = write_report(source, args.report)
+        try:
+            p = write_report(source, args.report)
+        except OSError as exc:  # after the run: its --out, if any, is saved already
+            raise CLIError(f"--report {args.report!r}: cannot write it ({exc.strerror or exc})") from None
         print(f"wrote {p}", file=sys.stderr if quiet else sys.stdout)
 
 

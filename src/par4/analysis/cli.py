@@ -112,6 +112,10 @@ def _cycle(args) -> int:
         parent = Path(args.write_scenario).resolve().parent
         if not parent.is_dir():
             raise ConfigError(f"--write-scenario {args.write_scenario!r}: no directory {str(parent)!r} to write it in")
+        if Path(args.write_scenario).is_dir():
+            raise ConfigError(
+                f"--write-scenario {args.write_scenario!r}: is a directory; expected a file name (scenario.toml)"
+            )
         if args.gravity:
             raise ConfigError(
                 f"--gravity {args.gravity:g} with --write-scenario: the simplified model the scenario runs has no "

@@ -113,11 +113,14 @@ def apply_change(sc: Scenario, key: str, value: Any, *, what: str = "grid key") 
     return replace(sc, settings=replace(sc.settings, **{name: value}))
 
 
-def grid(base: Scenario, axes: dict[str, Sequence[Any]]) -> list[tuple[dict, Scenario]]:
+def grid(
+    base: Scenario, axes: dict[str, Sequence[Any]], *, gains: dict[str, dict] | None = None
+) -> list[tuple[dict, Scenario]]:
     """The Cartesian product of ``axes`` applied to ``base``: a list of (changes, scenario).
 
-    ``controller`` is applied first so that gain keys refer to the chosen controller.
-    Invalid combinations are kept as (changes, exception) and become failed rows.
+    ``controller`` is applied first so that gain keys refer to the chosen controller; ``gains``
+    (a scenario file's ``[controllers.NAME]`` tables, by name) are the gains each controller of
+    that axis starts from.  Invalid combinations are kept as (changes, exception) and become failed rows.
     """
     keys = sorted(axes, key=lambda k: (k != "controller",))
     out = []
@@ -126,6 +129,9 @@ def grid(base: Scenario, axes: dict[str, Sequence[Any]]) -> list[tuple[dict, Sce
         sc: Any = base
         try:
             for k, v in changes.items():
+                if k == "controller" and gains and isinstance(v, str) and gains.get(v):
+                    sc = replace(sc, controller=make_controller(v, gains[v]))
+                    continue
                 sc = apply_change(sc, k, v)
         except (ValueError, TypeError) as exc:
             sc = exc
