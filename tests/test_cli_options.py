@@ -68,3 +68,28 @@ def test_write_scenario_at_a_directory_is_refused(tmp_path, capsys):
     assert main(["cycle", "--write-scenario", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err
     assert f"--write-scenario {str(tmp_path / 'd')!r}: is a directory" in err and "Traceback" not in err
+
+
+def test_a_second_run_into_the_same_out_is_refused_at_once_and_the_first_keeps_its_result(tmp_path, capsys):
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "cc"
+    first = subprocess.Popen([sys.executable, "-m", "par4.cli", "simulate", "--engine", "reference", "--duration",
+                              "1.0", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lock = tmp_path / ".cc.lock"
+        for _ in range(400):  # until the first run has claimed its --out
+            if lock.exists() or first.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert first.poll() is None, "the first run ended before the second started: lengthen it"
+        t0 = time.perf_counter()
+        assert main(["simulate", "--duration", "0.01", "--out", str(out), "--overwrite"]) == 2
+        assert time.perf_counter() - t0 < 30
+        assert "another par4 process is writing this directory" in capsys.readouterr().err
+    finally:
+        _, err = first.communicate(timeout=600)
+    assert first.returncode == 0, err
+    assert (out / "metrics.json").exists() and (out / "scenario.toml").exists()

@@ -187,13 +187,21 @@ _HEADER = (
 def _simulate(args) -> int:
     from par4.simulation import simulate
 
+    import contextlib
+
+    from par4.io import output_lock
+
     sc, _ = _scenario(args, args.controller)
     _check_outputs(args)
-    res = simulate(sc)
-    summ = res.summary()
-    if args.out:
-        res.save(args.out, overwrite=args.overwrite)
-        summ["out"] = str(args.out)
+    # --out is claimed for the whole command: a second par4 writing it is refused now, not after this run
+    with output_lock(args.out) if args.out else contextlib.nullcontext():
+        if args.out:
+            _check_outputs(args)  # what another process may have written before the claim
+        res = simulate(sc)
+        summ = res.summary()
+        if args.out:
+            res.save(args.out, overwrite=args.overwrite)
+            summ["out"] = str(args.out)
     if args.json:
         from par4.io import dumps
 

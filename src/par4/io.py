@@ -129,10 +129,37 @@ def append_line(path: str | Path, line: str) -> None:
 
 @contextlib.contextmanager
 def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
-    """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it."""
+    """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it.
+
+    The lock is re-entrant within a process: a command that claims its
+    ``--out`` before a long run (so that a second par4 is refused at once,
+    not after the run) still saves through :func:`atomic_directory`.
+    """
+    path = Path(path)
+    key = str(path.resolve())
+    if key in _held_locks:
+        _held_locks[key] += 1
+        try:
+            yield
+        finally:
+            _held_locks[key] -= 1
+        return
+    with _exclusive_lock(path, what):
+        _held_locks[key] = 1
+        try:
+            yield
+        finally:
+            del _held_locks[key]
+
+
+#: Output locks this process holds (resolved path -> depth).
+_held_locks: dict[str, int] = {}
+
+
+@contextlib.contextmanager
+def _exclusive_lock(path: Path, what: str) -> Iterator[None]:
     import fcntl
 
-    path = Path(path)
     lock = path.parent / f".{path.name}.lock"
     while True:
         try:
