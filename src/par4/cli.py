@@ -185,11 +185,10 @@ _HEADER = (
 
 
 def _simulate(args) -> int:
-    from par4.simulation import simulate
-
     import contextlib
 
     from par4.io import output_lock
+    from par4.simulation import simulate
 
     sc, _ = _scenario(args, args.controller)
     _check_outputs(args)
