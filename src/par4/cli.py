@@ -501,7 +501,8 @@ def _add_run_options(sp, *, many=False):
         type=int,
         default=None,
         help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
-        "which are computed on every step either way",
+        "which are computed on every step either way (the run holds the full series while it runs: "
+        "--memory-budget counts it)",
     )
     sp.add_argument(
         "--memory-budget",
