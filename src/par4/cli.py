@@ -169,12 +169,15 @@ def _refuse_no_ops(args, sim, cfg):
 
 
 def _summary_line(name, summ, width=7):
-    m = {k: (v if v is not None else float("nan")) for k, v in summ["metrics"].items()}
-    m["max_abs_error"] = [float("nan") if v is None else v for v in summ["metrics"]["max_abs_error"]]
+    def cell(v, spec: str, scale: float = 1.0) -> str:  # an undefined metric (a run of fewer than two samples): n/a
+        w = int(spec.split(".")[0])
+        return f"{v * scale:{spec}}" if isinstance(v, (int, float)) and math.isfinite(v) else f"{'n/a':>{w}}"
+
+    m, e = summ["metrics"], summ["metrics"]["max_abs_error"]
     return (
-        f"{name:<{width}} {summ['status']:<15} {m['rmse']:>11.4e} {m['rmse_xz']:>11.4e} "
-        f"{m['max_abs_error'][0]:>10.3e} {m['max_abs_error'][2]:>10.3e} "
-        f"{m['peak_torque']:>9.2f} {100 * m['saturated_fraction']:>7.1f}"
+        f"{name:<{width}} {summ['status']:<15} {cell(m['rmse'], '11.4e')} {cell(m['rmse_xz'], '11.4e')} "
+        f"{cell(e[0], '10.3e')} {cell(e[2], '10.3e')} "
+        f"{cell(m['peak_torque'], '9.2f')} {cell(m['saturated_fraction'], '7.1f', 100)}"
     )
 
 
@@ -673,9 +676,11 @@ def _check_report(args) -> None:
 
         p = check_report_path(args.report)
         parent = p.parent if str(p.parent) else Path(".")
-        if not parent.is_dir():
+        out = getattr(args, "out", None)
+        made = out is not None and parent.resolve().is_relative_to(Path(out).resolve())  # the command writes --out
+        if not parent.is_dir() and not made:
             raise CLIError(f"--report {args.report!r}: its directory {str(parent)!r} does not exist; create it first")
-        if not os.access(parent, os.W_OK | os.X_OK):
+        if parent.is_dir() and not os.access(parent, os.W_OK | os.X_OK):
             raise CLIError(f"--report {args.report!r}: cannot write in {str(parent)!r}; choose another place")
 
 

@@ -61,10 +61,16 @@ def _stack(rows: int, titles, height_per: int = 190, **kw):
     return go, fig
 
 
+def _reference_run(runs: dict):
+    """The run whose reference is drawn: the first of those with the most samples (a run stopped at its
+    start has none to draw)."""
+    return max(runs.values(), key=lambda r: len(r.t))
+
+
 def fig_path(runs: dict):
     """Reference and actual plate position per axis [m]."""
     go, fig = _stack(3, [f"{a} [m]" for a in "xyz"])
-    first = next(iter(runs.values()))
+    first = _reference_run(runs)
     i0 = _idx(len(first.t))
     for a in range(3):
         fig.add_trace(
@@ -288,7 +294,7 @@ def fig_plane(runs: dict):
     """The path in the x-z plane: reference and actual."""
     go, _ = _go()
     fig = go.Figure()
-    first = next(iter(runs.values()))
+    first = _reference_run(runs)
     i0 = _idx(len(first.t))
     fig.add_trace(
         go.Scatter(

@@ -11,11 +11,12 @@ from __future__ import annotations
 import datetime as _dt
 import html
 import json
+import math
 import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from par4.io import write_atomic
+from par4.io import dumps, write_atomic
 from par4.report import animation, figures
 
 __all__ = ["build_report", "write_report", "check_report_path", "load_source"]
@@ -47,6 +48,23 @@ def _plotly_js() -> str:
 
 def _esc(x) -> str:
     return html.escape(str(x))
+
+
+#: The text of a figure that is undefined: None (JSON null: a run of fewer than two samples) or not finite.
+UNDEFINED = "n/a"
+
+
+def _num(v, spec: str = ".4e", scale: float = 1.0) -> str:
+    """A number formatted with ``spec`` (times ``scale``), or :data:`UNDEFINED` where it has no value.
+
+    The one formatting of a figure in the page (the runs' summary and a study's
+    table): None, NaN and +-inf read ``n/a``, as a saved run's ``null`` does.
+    """
+    try:
+        x = float(v)  # ints and NumPy scalars too
+    except (TypeError, ValueError):  # None
+        return UNDEFINED
+    return format(scale * x, spec) if math.isfinite(x) else UNDEFINED
 
 
 def _script_json(obj) -> str:
@@ -114,12 +132,12 @@ def _summary_table(runs: Mapping) -> str:
         m = s["metrics"]
         cls = "status-completed" if r.status == "completed" else "status-bad"
         cells = [f'<td class="l">{_esc(name)}</td>', f'<td class="l {cls}">{_esc(r.status)}</td>']
-        cells += [f"<td>{v:.4e}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
+        cells += [f"<td>{_num(v)}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
         cells += [
-            f"<td>{m['peak_torque']:.2f}</td>",
-            f"<td>{100 * m['saturated_fraction']:.1f}</td>",
+            f"<td>{_num(m['peak_torque'], '.2f')}</td>",
+            f"<td>{_num(m['saturated_fraction'], '.1f', 100)}</td>",
             f"<td>{s['samples']}</td>",
-            f"<td>{s['final_time']:.4g}</td>",
+            f"<td>{_num(s['final_time'], '.4g')}</td>",
         ]
         rows.append("<tr>" + "".join(cells) + "</tr>")
     msgs = "".join(f"<li><b>{_esc(n)}</b>: {_esc(r.message)}</li>" for n, r in runs.items() if r.message)
@@ -138,11 +156,11 @@ def _metrics_details(runs: Mapping) -> str:
     for name, r in runs.items():
         out.append(
             f"<details><summary>{_esc(name)}: metrics.json</summary><pre>"
-            f"{_esc(json.dumps(r.summary(), indent=2))}</pre></details>"
+            f"{_esc(dumps(r.summary(), indent=2))}</pre></details>"
         )
         out.append(
             f"<details><summary>{_esc(name)}: config.json</summary><pre>"
-            f"{_esc(json.dumps(r.config, indent=2))}</pre></details>"
+            f"{_esc(dumps(r.config, indent=2))}</pre></details>"
         )
     return "".join(out)
 
@@ -188,8 +206,8 @@ def _study_table(rows: list[dict], limit: int = 300) -> str:
         return "<p>No rows.</p>"
     cols = [c for c in rows[0] if c != "message"]
 
-    def cell(v):
-        return f"{v:.4e}" if isinstance(v, float) else _esc(v)
+    def cell(v):  # a figure, n/a where a run has none (a stopped or refused row's null)
+        return _num(v) if v is None or isinstance(v, float) else _esc(v)
 
     body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
     more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""
@@ -265,7 +283,7 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
         for anchor, heading, fig in figures.study_figures(rows):
             sections.append((anchor, heading, _figure_div(anchor, fig)))
         sections.append(("rows", "Runs", _study_table(rows)))
-        sections.append(("config", "Base configuration", f"<pre>{_esc(json.dumps(base, indent=2))}</pre>"))
+        sections.append(("config", "Base configuration", f"<pre>{_esc(dumps(base, indent=2))}</pre>"))
     for i, (heading, text) in enumerate(notes or []):
         sections.append((f"note{i}", heading, f"<pre>{_esc(text)}</pre>"))
     return _page(title, f"written by par4 {__version__} on {stamp}; self-contained, works offline", sections)

@@ -51,7 +51,7 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from par4.control import ANPD, SATURATION_MODES, make_controller, resolve_controller
+from par4.control import ANPD, SATURATION_MODES, Controller, make_controller, resolve_controller
 from par4.errors import ConfigError, read_toml
 from par4.errors import check_number as _num
 from par4.model.robot import ROBOTS, Robot, load_robot
@@ -235,23 +235,18 @@ class Scenario:
     mujoco: MujocoOptions = field(default_factory=MujocoOptions)
 
     def __post_init__(self):
+        _check_parts(self)
         s = self.settings
-        if (
-            isinstance(s, Settings)
-            and s.plant == "mujoco"
-            and isinstance(self.mujoco, MujocoOptions)
-            and self.mujoco.delay
-        ):
+        if s.plant == "mujoco" and self.mujoco.delay:
             period = s.dt if s.control_dt is None else s.control_dt
             if self.mujoco.delay * period >= s.duration:
                 raise ConfigError(
                     f"mujoco.delay = {self.mujoco.delay!r}: a delay of {self.mujoco.delay * period:.6g} s is not "
                     f"shorter than the run (duration = {s.duration!r}); no computed torque would be applied"
                 )
-        if isinstance(s, Settings):
-            from par4.simulation.budget import check_budget
+        from par4.simulation.budget import check_budget
 
-            check_budget(s, self.mujoco if s.plant == "mujoco" else None)
+        check_budget(s, self.mujoco if s.plant == "mujoco" else None)
 
     def replace(self, **changes) -> Scenario:
         """A copy with some parts replaced; ``settings`` keys may be given directly."""
@@ -273,6 +268,49 @@ class Scenario:
         if self.settings.plant == "mujoco":
             d["mujoco"] = self.mujoco.to_dict()
         return d
+
+
+def _check_parts(sc: Scenario) -> None:
+    """Each part of a scenario is of its kind: a ConfigError naming the field, the value and what it takes.
+
+    A name where an object belongs (``controller="apd"``), None, a class or a
+    plain table would otherwise fail later, inside the run, as an AttributeError.
+    """
+    c = sc.controller
+    if not isinstance(c, Controller) or type(c).laws()[0] is None:
+        if isinstance(c, type) and issubclass(c, Controller) and c.laws()[0] is not None:
+            hint = f"an instance, not the class: {c.__qualname__}() or par4.control.make_controller({c.key()!r})"
+        elif isinstance(c, Controller):
+            hint = "a controller with a law (a subclass of par4.control.Controller that sets law)"
+        else:
+            name = c.strip() if isinstance(c, str) and c.strip() else "anpd"
+            hint = f"a controller instance, such as par4.control.make_controller({name!r})"
+        raise ConfigError(f"Scenario.controller = {c!r}: expected {hint}")
+    r = sc.robot
+    if not isinstance(r, Robot):
+        example = repr(r) if isinstance(r, str) and r in ROBOTS else "'par4'"
+        hint = f"par4.model.robot.load_robot({example})"
+        if isinstance(r, dict):
+            hint = "par4.model.robot.Robot.from_dict(...)"
+        raise ConfigError(f"Scenario.robot = {r!r}: expected a par4.model.robot.Robot, such as {hint}")
+    tr = sc.trajectory
+    if isinstance(tr, type) or not callable(getattr(tr, "evaluate", None)):
+        name = tr if isinstance(tr, str) and tr.strip() else "sinusoid"
+        raise ConfigError(
+            f"Scenario.trajectory = {tr!r}: expected a trajectory, an object with evaluate(t) -> (X, V, A), "
+            f"such as par4.trajectories.make_trajectory({name!r})"
+        )
+    if not isinstance(sc.settings, Settings):
+        hint = "Settings(**...)" if isinstance(sc.settings, dict) else "Settings(duration=1.0)"
+        raise ConfigError(
+            f"Scenario.settings = {sc.settings!r}: expected a par4.simulation.Settings, such as {hint} "
+            "(or Scenario().replace(duration=...))"
+        )
+    if not isinstance(sc.mujoco, MujocoOptions):
+        hint = "MujocoOptions.from_dict(...)" if isinstance(sc.mujoco, dict) else "MujocoOptions()"
+        raise ConfigError(
+            f"Scenario.mujoco = {sc.mujoco!r}: expected a par4.plants.mujoco.MujocoOptions, such as {hint}"
+        )
 
 
 def _trajectory_dict(trajectory) -> dict:
