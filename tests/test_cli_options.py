@@ -93,3 +93,23 @@ def test_a_second_run_into_the_same_out_is_refused_at_once_and_the_first_keeps_i
         _, err = first.communicate(timeout=600)
     assert first.returncode == 0, err
     assert (out / "metrics.json").exists() and (out / "scenario.toml").exists()
+
+
+def test_plot_of_a_run_that_kept_no_samples_is_refused(tmp_path, capsys):
+    assert main(["simulate", "--duration", "0.01", "--record-every", "0", "--out", str(tmp_path / "r")]) == 0
+    capsys.readouterr()
+    assert main(["plot", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "the run kept no samples" in err and "nothing to plot" in err
+    assert not (tmp_path / "r" / "plots").exists()
+
+
+def test_resume_and_overwrite_on_another_batch_say_choose_one(tmp_path, capsys):
+    out = str(tmp_path / "b")
+    assert main(["batch", "--duration", "0.005", "--grid", "controller=apd", "--out", out]) == 0
+    capsys.readouterr()
+    argv = ["batch", "--duration", "0.005", "--grid", "controller=anpd", "--out", out, "--resume"]
+    assert main(argv) == 2
+    assert "or use --overwrite to start again" in capsys.readouterr().err
+    assert main([*argv, "--overwrite"]) == 2
+    assert "--resume and --overwrite: choose one" in capsys.readouterr().err

@@ -28,6 +28,11 @@ def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 
             f"run directory {str(d)!r}: no timeseries.npz (expected a directory written by par4 simulate --out)"
         )
     res = SimulationResult.load(d)
+    if len(res.t) == 0:
+        raise ValueError(
+            f"run directory {str(d)!r}: the run kept no samples (saved with --record-every 0, or stopped at t = 0); "
+            "nothing to plot: its metrics are in metrics.json"
+        )
     o = Path(out) if out else d / "plots"
     if o.exists() and not o.is_dir():
         raise FileExistsError(f"--out {str(o)!r}: exists and is not a directory; give a directory for the plots")

@@ -373,9 +373,13 @@ class _BatchDir:
                     f"--out {str(out)!r}: not a par4 batch directory (no fingerprint.json); cannot --resume it"
                 )
             if fp.read_text() != self.fp:
+                again = (
+                    "--resume and --overwrite: choose one (--overwrite starts the batch again)"
+                    if self.overwrite
+                    else "--resume needs the same command (or use --overwrite to start again)"
+                )
                 raise OutputError(
-                    f"--out {str(out)!r}: the batch saved there has another base scenario or grid; "
-                    "--resume needs the same command (or use --overwrite to start again)"
+                    f"--out {str(out)!r}: the batch saved there has another base scenario or grid; {again}"
                 )
             return _read_rows(out / _ROWS)
         check_output_dir(out, overwrite=self.overwrite)
