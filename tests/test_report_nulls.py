@@ -171,7 +171,7 @@ def test_report_of_a_run_with_nan_metrics(tmp_path, capsys):
 
 @pytest.mark.parametrize("value", [None, float("nan"), float("inf"), np.float64("nan")])
 def test_the_one_formatting_of_a_figure(value):
-    from par4.report.html import _num
+    from par4.io import format_number as _num
 
     assert _num(value) == "n/a"
     assert _num(np.float64(0.25), ".1f", 100) == "25.0" and _num(3, ".2f") == "3.00"

@@ -169,15 +169,13 @@ def _refuse_no_ops(args, sim, cfg):
 
 
 def _summary_line(name, summ, width=7):
-    def cell(v, spec: str, scale: float = 1.0) -> str:  # an undefined metric (a run of fewer than two samples): n/a
-        w = int(spec.split(".")[0])
-        return f"{v * scale:{spec}}" if isinstance(v, (int, float)) and math.isfinite(v) else f"{'n/a':>{w}}"
+    from par4.io import format_number as num  # n/a where a metric is undefined (fewer than two samples)
 
     m, e = summ["metrics"], summ["metrics"]["max_abs_error"]
     return (
-        f"{name:<{width}} {summ['status']:<15} {cell(m['rmse'], '11.4e')} {cell(m['rmse_xz'], '11.4e')} "
-        f"{cell(e[0], '10.3e')} {cell(e[2], '10.3e')} "
-        f"{cell(m['peak_torque'], '9.2f')} {cell(m['saturated_fraction'], '7.1f', 100)}"
+        f"{name:<{width}} {summ['status']:<15} {num(m['rmse'], '.4e'):>11} {num(m['rmse_xz'], '.4e'):>11} "
+        f"{num(e[0], '.3e'):>10} {num(e[2], '.3e'):>10} "
+        f"{num(m['peak_torque'], '.2f'):>9} {num(m['saturated_fraction'], '.1f', 100):>7}"
     )
 
 

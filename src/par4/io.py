@@ -127,6 +127,74 @@ def append_line(path: str | Path, line: str) -> None:
         os.close(fd)
 
 
+def format_number(v, spec: str = ".4g", scale: float = 1.0) -> str:
+    """A figure formatted with ``spec`` (times ``scale``), or ``n/a`` where it has no value.
+
+    The one text of an undefined figure (a run of fewer than two samples, a
+    metric that diverged): None, NaN and +-inf read ``n/a``, as :func:`dumps`
+    writes them ``null``.  Ints and NumPy scalars are figures too.
+    """
+    try:
+        x = float(v)
+    except (TypeError, ValueError):  # None
+        return "n/a"
+    return format(scale * x, spec) if math.isfinite(x) else "n/a"
+
+
+class sigint_deferred:
+    """Hold SIGINT off in this block; a Ctrl-C that lands in it is raised, as KeyboardInterrupt, when it ends.
+
+    For work that must happen whole or not at all (a batch's row saved and
+    counted) and for a study's local cluster as it starts, whose workers must
+    not see a Ctrl-C (the study stops them in order) while the study must not
+    lose one: ignoring the signal (``SIG_IGN``) discarded a Ctrl-C typed then,
+    and the study ran to its end.  So in the block SIGINT's handler records it (the
+    signal may land on any thread that does not block it: OpenBLAS's, for
+    one), and this thread blocks it, so that the processes started in the
+    block inherit it blocked (a spawned worker keeps a signal mask across
+    ``exec``, not a handler) as do the threads (a Ctrl-C reaches the main
+    thread only).  multiprocessing's resource tracker, started on first
+    need by a thread that spawns, unblocks SIGINT in that thread: a study's
+    cluster starts it beforehand (``par4.studies.runner``).
+    Where SIGINT was ignored by whoever started this process (``cmd &``),
+    it stays ignored.  Outside the main thread the block does
+    nothing: Python delivers signals to the main thread only.
+    """
+
+    def __enter__(self):
+        import signal
+
+        self.hit = self.active = False
+        self.old_handler = self.old_mask = None
+        try:
+            self.old_handler = signal.signal(signal.SIGINT, self._record)
+        except ValueError:  # not the main thread
+            return self
+        self.active = True
+        if self.old_handler is signal.SIG_IGN:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if hasattr(signal, "pthread_sigmask"):
+            self.old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        return self
+
+    def _record(self, signum, frame) -> None:
+        self.hit = True
+
+    def __exit__(self, exc_type, *exc):
+        import signal
+
+        if self.old_mask is not None:
+            if hasattr(signal, "sigtimedwait") and signal.sigtimedwait({signal.SIGINT}, 0) is not None:
+                self.hit = True  # one sent to this thread while it was blocked: taken here, not raised twice
+            signal.pthread_sigmask(signal.SIG_SETMASK, self.old_mask)
+        if self.active:  # the handler before (None: one installed from C, put back as Python's default)
+            old = self.old_handler if self.old_handler is not None else signal.default_int_handler
+            signal.signal(signal.SIGINT, old)
+            if self.hit and exc_type is None and self.old_handler is not signal.SIG_IGN:
+                raise KeyboardInterrupt
+        return False
+
+
 @contextlib.contextmanager
 def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it.

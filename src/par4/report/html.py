@@ -11,12 +11,11 @@ from __future__ import annotations
 import datetime as _dt
 import html
 import json
-import math
 import re
 from collections.abc import Mapping
 from pathlib import Path
 
-from par4.io import dumps, write_atomic
+from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
 
 __all__ = ["build_report", "write_report", "check_report_path", "load_source"]
@@ -48,23 +47,6 @@ def _plotly_js() -> str:
 
 def _esc(x) -> str:
     return html.escape(str(x))
-
-
-#: The text of a figure that is undefined: None (JSON null: a run of fewer than two samples) or not finite.
-UNDEFINED = "n/a"
-
-
-def _num(v, spec: str = ".4e", scale: float = 1.0) -> str:
-    """A number formatted with ``spec`` (times ``scale``), or :data:`UNDEFINED` where it has no value.
-
-    The one formatting of a figure in the page (the runs' summary and a study's
-    table): None, NaN and +-inf read ``n/a``, as a saved run's ``null`` does.
-    """
-    try:
-        x = float(v)  # ints and NumPy scalars too
-    except (TypeError, ValueError):  # None
-        return UNDEFINED
-    return format(scale * x, spec) if math.isfinite(x) else UNDEFINED
 
 
 def _script_json(obj) -> str:
@@ -132,12 +114,12 @@ def _summary_table(runs: Mapping) -> str:
         m = s["metrics"]
         cls = "status-completed" if r.status == "completed" else "status-bad"
         cells = [f'<td class="l">{_esc(name)}</td>', f'<td class="l {cls}">{_esc(r.status)}</td>']
-        cells += [f"<td>{_num(v)}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
+        cells += [f"<td>{format_number(v, '.4e')}</td>" for v in (m["rmse"], m["rmse_xz"], *m["max_abs_error"])]
         cells += [
-            f"<td>{_num(m['peak_torque'], '.2f')}</td>",
-            f"<td>{_num(m['saturated_fraction'], '.1f', 100)}</td>",
+            f"<td>{format_number(m['peak_torque'], '.2f')}</td>",
+            f"<td>{format_number(m['saturated_fraction'], '.1f', 100)}</td>",
             f"<td>{s['samples']}</td>",
-            f"<td>{_num(s['final_time'], '.4g')}</td>",
+            f"<td>{format_number(s['final_time'], '.4g')}</td>",
         ]
         rows.append("<tr>" + "".join(cells) + "</tr>")
     msgs = "".join(f"<li><b>{_esc(n)}</b>: {_esc(r.message)}</li>" for n, r in runs.items() if r.message)
@@ -207,7 +189,7 @@ def _study_table(rows: list[dict], limit: int = 300) -> str:
     cols = [c for c in rows[0] if c != "message"]
 
     def cell(v):  # a figure, n/a where a run has none (a stopped or refused row's null)
-        return _num(v) if v is None or isinstance(v, float) else _esc(v)
+        return format_number(v, ".4e") if v is None or isinstance(v, float) else _esc(v)
 
     body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
     more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""

@@ -42,6 +42,7 @@ from par4.io import (
     dumps,
     install_directory,
     output_lock,
+    sigint_deferred,
     temporary_sibling,
     write_atomic,
 )
@@ -408,19 +409,6 @@ class _BatchDir:
         write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
 
 
-@contextlib.contextmanager
-def _sigint_held():
-    """Defer SIGINT (delivered, as KeyboardInterrupt, when the block ends)."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
-
-
 def _run_pool(todo, workers, size, on_done):
     """Run ``todo`` on ``workers`` processes, calling ``on_done(row, result)`` as runs finish.
 
@@ -544,7 +532,7 @@ def run_batch(
 
         def on_done(row, res):
             # Ctrl-C is held off while a row is saved and counted: both happen or neither
-            with _sigint_held():
+            with sigint_deferred():
                 if bdir is not None:
                     bdir.append(row)
                 done[row["index"]] = row

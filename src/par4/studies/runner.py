@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from par4.errors import ConfigError
+from par4.io import sigint_deferred
 from par4.studies.distributions import sample_rng
 from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
 from par4.studies.storage import StudyStore
@@ -322,59 +323,6 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-class _sigint_deferred:
-    """Hold SIGINT off in this block; a Ctrl-C that lands in it is raised, as KeyboardInterrupt, when it ends.
-
-    While a local cluster starts, its workers must not see a Ctrl-C (this
-    process stops them in order) and this process must not lose one:
-    ignoring the signal (``SIG_IGN``) discarded a Ctrl-C typed then, and the
-    study ran to its end.  So in the block SIGINT's handler records it (the
-    signal may land on any thread that does not block it: OpenBLAS's, for
-    one), and this thread blocks it, so that the processes started in the
-    block inherit it blocked (a spawned worker keeps a signal mask across
-    ``exec``, not a handler) as do the threads (a Ctrl-C reaches the main
-    thread only).  multiprocessing's resource tracker, started on first
-    need by a thread that spawns, unblocks SIGINT in that thread: the
-    cluster's start runs it beforehand (:func:`_resource_tracker_running`).
-    Where SIGINT was ignored by whoever started this process (``cmd &``),
-    it stays ignored.  Outside the main thread the block does
-    nothing: Python delivers signals to the main thread only.
-    """
-
-    def __enter__(self):
-        import signal
-
-        self.hit = self.active = False
-        self.old_handler = self.old_mask = None
-        try:
-            self.old_handler = signal.signal(signal.SIGINT, self._record)
-        except ValueError:  # not the main thread
-            return self
-        self.active = True
-        if self.old_handler is signal.SIG_IGN:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        if hasattr(signal, "pthread_sigmask"):
-            self.old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        return self
-
-    def _record(self, signum, frame) -> None:
-        self.hit = True
-
-    def __exit__(self, exc_type, *exc):
-        import signal
-
-        if self.old_mask is not None:
-            if hasattr(signal, "sigtimedwait") and signal.sigtimedwait({signal.SIGINT}, 0) is not None:
-                self.hit = True  # one sent to this thread while it was blocked: taken here, not raised twice
-            signal.pthread_sigmask(signal.SIG_SETMASK, self.old_mask)
-        if self.active:  # the handler before (None: one installed from C, put back as Python's default)
-            old = self.old_handler if self.old_handler is not None else signal.default_int_handler
-            signal.signal(signal.SIGINT, old)
-            if self.hit and exc_type is None and self.old_handler is not signal.SIG_IGN:
-                raise KeyboardInterrupt
-        return False
-
-
 def _resource_tracker_running() -> None:
     """Start multiprocessing's resource tracker now, in this thread, if it is not running.
 
@@ -382,7 +330,7 @@ def _resource_tracker_running() -> None:
     (and SIGTERM) in the thread that starts it (``pthread_sigmask(SIG_UNBLOCK)``
     in ``resource_tracker.ensure_running``, Python 3.11): a local cluster's
     event-loop thread, whose spawned workers would then see a Ctrl-C (a
-    traceback from each) while :class:`_sigint_deferred` held it off.  Started
+    traceback from each) while :class:`par4.io.sigint_deferred` held it off.  Started
     here, outside that block, the later calls find it running and leave the
     signal mask alone.
     """
@@ -539,7 +487,7 @@ class _Dask:
             if method == "spawn":
                 _resource_tracker_running()
             try:
-                with dask.config.set(config), _sigint_deferred():
+                with dask.config.set(config), sigint_deferred():
                     self.cluster = LocalCluster(
                         n_workers=n,
                         threads_per_worker=1,
