@@ -3,7 +3,12 @@ import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 
+from par4 import compiling
 from par4.model.robot import Robot
+
+# The suite's process is par4's own, as the par4 command's is: it opts into numba's compile-time fixes
+# (a library user's process gets none; tests/test_side_effects.py checks that in fresh interpreters).
+compiling.install()
 
 settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
 settings.load_profile("ci")

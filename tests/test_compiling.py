@@ -19,6 +19,7 @@ SCRIPT = r"""
 import json, sys
 import numpy as np
 from par4 import compiling
+compiling.install()  # opt-in, as the par4 command does (PAR4_NUMBA_FIXES=0 still refuses)
 from par4.model.dynamics import mass_matrix, coriolis_matrix
 from par4.model.kinematics import joint_jacobians, inverse_kinematics
 from par4.model.robot import Robot
@@ -257,7 +258,7 @@ import json, sys
 import numpy as np
 from numba import njit
 from par4 import compiling
-import par4.model.terms  # installs the fixes
+compiling.install()
 import importlib.util
 importlib.util.find_spec("numba.np.linalg")  # a search that imports nothing leaves the fix waiting
 pending = "light_blas_check" in compiling.installed()
@@ -311,6 +312,7 @@ def test_the_blas_module_is_looked_for_where_scipy_is(tmp_path, monkeypatch):
 ONCE_SCRIPT = r"""
 import json, os, sys
 from par4 import compiling
+compiling.install()
 if sys.argv[1] == "off":
     compiling.optimise_once = lambda qualname: None  # before the kernels module binds it
 from par4.control import make_controller
@@ -404,6 +406,8 @@ TWINS = r"""
 import json, sys
 sys.path.insert(0, sys.argv[1])
 import test_compiling as t
+from par4 import compiling
+compiling.install()
 from par4.control import laws, make_controller
 from par4.model import terms
 from par4.simulation import kernels, simulate

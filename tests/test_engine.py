@@ -575,7 +575,9 @@ _FAULTS = """
 import resource
 from par4.control import make_controller
 from par4.simulation import Scenario
+from par4.simulation.budget import keep_freed_memory
 from par4.simulation.engine import run_arrays
+keep_freed_memory()  # opt-in, as the par4 command does (PAR4_MALLOC_TUNING=0 still refuses)
 sc = Scenario(controller=make_controller("apd"))
 run_arrays(sc.replace(duration=1e-3))
 out = []

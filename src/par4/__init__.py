@@ -15,20 +15,9 @@ The pieces, each in its own module:
 * :mod:`par4.plants.mujoco` -- the independent MuJoCo plant.
 """
 
-import os as _os
-from ctypes.util import find_library as _find_library
 from typing import TYPE_CHECKING
 
-# Headless rendering for MuJoCo: it reads MUJOCO_GL when it is first imported.
-# Without a display, use OSMesa (software, from Debian's libosmesa6) where it
-# is installed, EGL otherwise.  A value the user set is kept.
-if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
-    _gl = "osmesa" if _find_library("OSMesa") else "egl"
-    _os.environ["MUJOCO_GL"] = _gl
-    _os.environ.setdefault("PYOPENGL_PLATFORM", _gl)
-
-
-from par4.errors import (  # noqa: E402
+from par4.errors import (
     ConfigError,
     ForwardKinematicsError,
     SimulationError,

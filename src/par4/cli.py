@@ -820,6 +820,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             import os
 
             args.out = os.path.normpath(args.out)  # "run/" is run: the messages name run/still.png, not run//
+        _own_process(args)
         return int(args.func(args) or 0)
     except KeyboardInterrupt as exc:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback
@@ -840,6 +841,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         warnings.showwarning = shown
         guard.remove()
+
+
+#: Commands that compile or run no kernel: the par4 command leaves numba and the allocator alone for them.
+_NO_KERNEL_COMMANDS = frozenset({"config", "report", "plot"})
+
+
+def _own_process(args) -> None:
+    """What the ``par4`` command opts into, its process being par4's own (a library user's process gets neither).
+
+    numba's compile-time fixes (:func:`par4.compiling.install`: a cold
+    compilation about a fifth faster) and glibc's allocator keeping a run's
+    freed series for the next (:func:`par4.simulation.budget.keep_freed_memory`).
+    """
+    if getattr(args, "command", None) in _NO_KERNEL_COMMANDS:
+        return
+    from par4.compiling import install
+    from par4.simulation.budget import keep_freed_memory
+
+    install()
+    keep_freed_memory()
 
 
 def cmd_takes_runs(args) -> bool:

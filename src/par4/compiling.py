@@ -112,7 +112,11 @@ from typing import Any
 
 __all__ = [
     "install",
+    "uninstall",
+    "fixes",
     "installed",
+    "SUPPORTED_NUMBA",
+    "target_option",
     "unrolling",
     "lane_width",
     "scalar_law",
@@ -261,6 +265,40 @@ local_vector, local_matrix = _define_local_arrays()
 #: numba's own functions that a fix replaced, by name (for the tests that hold the two to the same results).
 _numbas_own: dict[str, Any] = {}
 
+#: How to put back what :func:`install` changed, newest last (:func:`uninstall` runs them in reverse).
+_undo: list[Any] = []
+
+#: The numba releases whose source the fixes were written against (``major.minor``); with any other,
+#: :func:`install` changes nothing.
+SUPPORTED_NUMBA = ((0, 68),)
+
+
+def _replace(owner: Any, name: str, new: Any) -> None:
+    """``setattr(owner, name, new)``, remembered so that :func:`uninstall` restores what was there."""
+    own = vars(owner)
+    had, old = name in own, own.get(name)
+    setattr(owner, name, new)
+
+    def undo() -> None:
+        if had:
+            setattr(owner, name, old)
+        elif name in vars(owner):
+            delattr(owner, name)
+
+    _undo.append(undo)
+
+
+def _numba_supported() -> bool:
+    try:
+        from numba import __version__ as v
+    except ImportError:  # pragma: no cover
+        return False
+    try:
+        major, minor = (int(x) for x in v.split(".")[:2])
+    except ValueError:  # pragma: no cover - a development version string
+        return False
+    return (major, minor) in SUPPORTED_NUMBA
+
 
 def installed() -> tuple[str, ...]:
     """The fixes in place: ``"one_copy"``, ``"no_second_copy"``, ``"ir_cache"``, ``"flag_values"``,
@@ -277,9 +315,17 @@ def installed() -> tuple[str, ...]:
 def install() -> tuple[str, ...]:
     """Apply the fixes that match this numba (idempotent); returns :func:`installed`.
 
-    ``PAR4_NUMBA_FIXES=0`` in the environment leaves numba as it is.
+    Opt-in: importing par4 or running a simulation applies none of them.  The
+    ``par4`` command calls this before it compiles anything, and so does the
+    test suite; a program that compiles par4's kernels often may too.  The
+    fixes change process-wide numba internals (every numba compilation in
+    the process goes through them, not only par4's) until :func:`uninstall`
+    puts numba's own back.  Only with the numba releases of
+    :data:`SUPPORTED_NUMBA`, and each only where numba's function has exactly
+    the source par4 knows.  ``PAR4_NUMBA_FIXES=0`` in the environment leaves
+    numba as it is.
     """
-    if _installed or os.environ.get("PAR4_NUMBA_FIXES") == "0":
+    if _installed or os.environ.get("PAR4_NUMBA_FIXES") == "0" or not _numba_supported():
         return installed()
     try:
         from numba.core import inline_closurecall as icc
@@ -301,12 +347,12 @@ def install() -> tuple[str, ...]:
             fixed = fixed.replace(_UNUSED_COPY, _NO_UNUSED_COPY)
         code = compile(fixed, icc.__file__, "exec")
         exec(code, vars(icc), namespace)  # noqa: S102 - numba's own function, one statement changed
-        worker.inline_ir = namespace["inline_ir"]  # type: ignore[method-assign]
+        _replace(worker, "inline_ir", namespace["inline_ir"])
         _installed.append("one_copy")
         if no_second_copy:
             _installed.append("no_second_copy")
     if copies_input and _body(worker.inline_function) == _INLINE_FUNCTION_BODY and _clear_after_compiling():
-        worker.inline_function = _caching_inline_function  # type: ignore[method-assign]
+        _replace(worker, "inline_function", _caching_inline_function)
         _installed.append("ir_cache")
     for name, fix in (
         ("flag_values", _install_flag_values),
@@ -319,6 +365,33 @@ def install() -> tuple[str, ...]:
         if fix():
             _installed.append(name)
     return installed()
+
+
+def uninstall() -> None:
+    """Put back everything :func:`install` replaced or registered (idempotent).
+
+    numba's functions, methods and compile-event listeners are numba's own
+    again, the finder that waited for ``numba.np.linalg`` is gone, and
+    :func:`installed` is empty.  Code compiled meanwhile stays compiled (it
+    is the same code).
+    """
+    while _undo:
+        _undo.pop()()
+    _installed.clear()
+    _numbas_own.clear()
+    _ir_cache.clear()
+
+
+@contextmanager
+def fixes():
+    """The fixes of :func:`install` inside the block only; what was in place before is kept after."""
+    had = bool(_installed)
+    install()
+    try:
+        yield installed()
+    finally:
+        if not had:
+            uninstall()
 
 
 _VALUES_BODY = "return {k: getattr(self, k) for k in self.options}\n"
@@ -379,7 +452,7 @@ def _install_optimise_once() -> bool:
             return None
         return numbas(self, ll_module)
 
-    cls._optimize_functions = _optimize_functions  # type: ignore[method-assign]
+    _replace(cls, "_optimize_functions", _optimize_functions)
     return True
 
 
@@ -469,9 +542,9 @@ def _install_flag_values() -> bool:
             return self.values() == other.values()
         return NotImplemented
 
-    cls.values = values  # type: ignore[method-assign]
-    cls.__hash__ = __hash__  # type: ignore[method-assign]
-    cls.__eq__ = __eq__  # type: ignore[method-assign]
+    _replace(cls, "values", values)
+    _replace(cls, "__hash__", __hash__)
+    _replace(cls, "__eq__", __eq__)
     return True
 
 
@@ -569,6 +642,13 @@ def _install_bit_set_liveness() -> bool:
     for name, mod in list(sys.modules.items()):
         if name.startswith("numba.") and getattr(mod, "compute_live_map", None) is numbas:
             mod.compute_live_map = _live_map  # type: ignore[attr-defined]
+
+    def undo() -> None:  # in every numba module that holds it, those imported since included
+        for name, mod in list(sys.modules.items()):
+            if name.startswith("numba.") and getattr(mod, "compute_live_map", None) is _live_map:
+                mod.compute_live_map = numbas  # type: ignore[attr-defined]
+
+    _undo.append(undo)
     return True
 
 
@@ -635,7 +715,7 @@ def _install_direct_list_vars() -> bool:
         return lst
 
     _numbas_own["Inst._rec_list_vars"] = ir.Inst._rec_list_vars
-    ir.Inst._rec_list_vars = _rec_list_vars  # type: ignore[method-assign]
+    _replace(ir.Inst, "_rec_list_vars", _rec_list_vars)
     return True
 
 
@@ -702,7 +782,7 @@ def _light_blas_check(linalg) -> None:
         numbas()
 
     _numbas_own["linalg.ensure_blas"] = numbas
-    linalg.ensure_blas = ensure_blas
+    _replace(linalg, "ensure_blas", ensure_blas)
 
 
 class _PatchAfterImport:
@@ -779,7 +859,9 @@ def _install_light_blas_check() -> bool:
     if linalg is not None:
         patch(linalg)
         return "linalg.ensure_blas" in _numbas_own
-    sys.meta_path.insert(0, _PatchAfterImport("numba.np.linalg", patch))  # type: ignore[arg-type]
+    finder = _PatchAfterImport("numba.np.linalg", patch)
+    sys.meta_path.insert(0, finder)  # type: ignore[arg-type]
+    _undo.append(lambda: sys.meta_path.remove(finder) if finder in sys.meta_path else None)  # type: ignore[arg-type]
     return True
 
 
@@ -817,6 +899,12 @@ def _caching_inline_function(self, caller_ir, block, i, function, arg_typs=None)
     return self.inline_ir(caller_ir, block, i, callee_ir, freevars, arg_typs=arg_typs)
 
 
+def _register_listener(event, listener) -> None:
+    """A listener of numba's compile events, unregistered by :func:`uninstall`."""
+    event.register("numba:compile", listener)
+    _undo.append(lambda: event.unregister("numba:compile", listener))
+
+
 def _clear_after_compiling() -> bool:
     """Empty the IR cache when the outermost compilation under way ends; False where numba has no such events."""
     try:
@@ -835,7 +923,7 @@ def _clear_after_compiling() -> bool:
             if self.depth == 0:
                 _ir_cache.clear()
 
-    event.register("numba:compile", _ClearWhenDone())
+    _register_listener(event, _ClearWhenDone())
     return True
 
 
@@ -904,7 +992,7 @@ def _collect_less_while_compiling() -> bool:
         def on_end(self, ev):
             _collect_as_before()
 
-    event.register("numba:compile", _FewerCollections())
+    _register_listener(event, _FewerCollections())
     return True
 
 
@@ -919,6 +1007,41 @@ _LLVM_DEFAULTS = {
     "vectorize-memory-check-threshold": 128,
     "force-vector-width": 0,
 }
+
+
+@contextmanager
+def target_option(name: str, flag: str):
+    """A decorator option ``name`` that sets numba's compiler flag ``flag``, known to numba inside the block only.
+
+    numba maps its decorator options (``@njit(nogil=True)``) to compiler flags
+    through the class ``numba.core.cpu.CPUTargetOptions``; some flags have no
+    option (``noalias``: the array arguments do not overlap).  Inside the
+    block, under numba's compiler lock, the class has a mapping for ``name``;
+    after it the class is as it was.  Options are read when a function is
+    compiled, not when one is loaded from numba's cache, so a function
+    decorated with ``name`` compiles inside such a block and loads anywhere.
+    Yields False (and maps nothing) where numba has no such flag.
+    """
+    try:
+        from numba.core.compiler import Flags
+        from numba.core.compiler_lock import global_compiler_lock
+        from numba.core.cpu import CPUTargetOptions
+        from numba.core.options import TargetOptions
+    except ImportError:  # pragma: no cover
+        yield False
+        return
+    if not hasattr(Flags, flag):  # pragma: no cover - another numba
+        yield False
+        return
+    with global_compiler_lock:
+        added = name not in vars(CPUTargetOptions)
+        if added:
+            setattr(CPUTargetOptions, name, TargetOptions.Mapping(flag))
+        try:
+            yield True
+        finally:
+            if added:
+                delattr(CPUTargetOptions, name)
 
 
 def lane_width() -> int:

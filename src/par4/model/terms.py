@@ -23,10 +23,7 @@ import math
 import numpy as np
 from numba import njit
 
-from par4.compiling import install as _install_compile_fixes
 from par4.compiling import scalar_law
-
-_install_compile_fixes()  # before anything here compiles (par4.compiling: numba's inliner, faster)
 
 __all__ = [
     "SINGULAR_JQ",

@@ -30,6 +30,7 @@ __all__ = [
     "default_budget",
     "check_budget",
     "keep_freed_memory",
+    "freed_memory_kept",
     "DEFAULT_FRACTION",
     "SERIES_COLUMNS",
     "MMAP_THRESHOLD",
@@ -70,6 +71,11 @@ def keep_freed_memory() -> bool:
     TRIM_THRESHOLD bytes of freed memory, which its later allocations reuse.
     Only where the C library is glibc; ``PAR4_MALLOC_TUNING=0`` in the
     environment leaves the allocator as it is.
+
+    Opt-in, as it changes the allocator of the whole process: the ``par4``
+    command calls it once before it runs anything; a library user who runs
+    many simulations in one process may call it too.  Nothing else in par4
+    does.
     """
     global _tuned
     if _tuned is None:
@@ -89,6 +95,11 @@ def keep_freed_memory() -> bool:
             except (OSError, AttributeError):
                 _tuned = False
     return _tuned
+
+
+def freed_memory_kept() -> bool:
+    """Whether :func:`keep_freed_memory` has tuned this process's allocator."""
+    return bool(_tuned)
 
 
 def available_memory() -> int:

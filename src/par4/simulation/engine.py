@@ -26,7 +26,6 @@ from par4.errors import fmt_vector as _fmt
 from par4.model.kinematics import check_trajectory
 from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
-from par4.simulation.budget import keep_freed_memory
 from par4.simulation.kernels import check_law, interpreted, loop_for
 from par4.simulation.loop import N_METRICS, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
@@ -336,7 +335,6 @@ def finish(
 
 def run_arrays(scenario: Scenario) -> RunOutput:
     """Run a scenario's loop into fresh buffers (no SimulationResult built)."""
-    keep_freed_memory()  # the next run's series reuse this one's pages (par4.simulation.budget)
     p = prepare(scenario)
     s, kind = scenario.settings, p.kind
     N = s.n_steps + 1

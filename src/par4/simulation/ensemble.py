@@ -37,7 +37,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
-from par4.simulation.budget import keep_freed_memory
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import COMPILE_ERRORS, ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
@@ -118,7 +117,6 @@ def run_group(
         In input order; ``arrays`` is None without ``keep_series``.
     """
     B = len(prepared)
-    keep_freed_memory()  # a group's series (and the next group's) reuse freed pages (par4.simulation.budget)
     p0 = prepared[0]
     s0 = p0.scenario.settings
     n, dt, m = s0.n_steps, s0.dt, p0.geo.shape[0]

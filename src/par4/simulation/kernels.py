@@ -33,7 +33,7 @@ from numba import njit
 from numba.core.dispatcher import Dispatcher
 from numba.core.errors import NumbaError, UnsupportedBytecodeError
 
-from par4.compiling import is_scalar_law, optimise_once, unrolling
+from par4.compiling import is_scalar_law, optimise_once, target_option, unrolling
 from par4.control.distribution import DISTRIBUTIONS
 from par4.errors import ConfigError, LawError
 from par4.model import terms as _terms_module
@@ -741,8 +741,11 @@ class _Unrolled:
     def __call__(self, *args):
         m = len(args[-2])
         if m not in self.ready:
-            with unrolling():
-                _lockstep_module.compile_lanes(m)
+            # the lane functions and the body compile (or load) with numba's noalias option mapped
+            with target_option(*_lockstep_module.NOALIAS):
+                with unrolling():
+                    _lockstep_module.compile_lanes(m)
+                self.body.compile(tuple(self.body.typeof_pyval(a) for a in args))
             self.ready.add(m)
         return self.body(*args)
 

@@ -49,7 +49,7 @@ from functools import cache
 import numpy as np
 from numba import njit
 
-from par4.compiling import local_matrix, local_vector
+from par4.compiling import local_matrix, local_vector, target_option
 from par4.control.saturation import limited_torque
 from par4.model.terms import (
     EQ15_ZERO,
@@ -100,20 +100,20 @@ def noalias_option() -> dict:
     """numba's ``noalias`` flag (array arguments do not overlap) as a decorator option, where numba has it.
 
     numba sets the flag itself on the bodies of its parallel loops but has no
-    decorator option for it, so par4 maps one.  Without it LLVM must check at
-    run time that the dozen arrays of a loop over the samples do not overlap,
-    gives up (too many checks) and leaves the loop scalar.  The lockstep
-    kernel's arrays are separate allocations, so the promise holds.
+    decorator option for it, so par4 maps one while it compiles the lockstep
+    functions (:func:`par4.compiling.target_option`, :data:`NOALIAS`): numba's
+    option table is as it was outside that block.  Without the flag LLVM
+    must check at run time that the dozen arrays of a loop over the samples
+    do not overlap, gives up (too many checks) and leaves the loop scalar.
+    The lockstep kernel's arrays are separate allocations, so the promise
+    holds.
     """
-    try:
-        from numba.core.cpu import CPUTargetOptions
-        from numba.core.options import TargetOptions
+    with target_option(*NOALIAS) as known:
+        return {NOALIAS[0]: True} if known else {}
 
-        if not hasattr(CPUTargetOptions, "par4_noalias"):
-            CPUTargetOptions.par4_noalias = TargetOptions.Mapping("noalias")  # type: ignore[attr-defined]
-        return {"par4_noalias": True}
-    except (ImportError, AttributeError):  # another numba: correct, only slower
-        return {}
+
+#: The decorator option :func:`noalias_option` maps, and numba's flag it sets.
+NOALIAS = ("par4_noalias", "noalias")
 
 
 #: How the loops over the samples compile: no reference counting, arrays that do not overlap.  They

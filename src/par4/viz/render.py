@@ -7,9 +7,13 @@ image's corner).  Only world geoms, lights and textures are added, so the
 copy has the plant's joints and its ``qpos`` layout; each pose is solved on
 the plant and copied across.
 
-par4 selects a headless OpenGL back-end itself (see ``par4/__init__.py``):
-OSMesa where Debian's ``libosmesa6`` is installed (``.ci/run`` installs it),
-EGL otherwise; set ``MUJOCO_GL`` yourself to override.
+The OpenGL back-end is ``MUJOCO_GL`` where it is set (``osmesa``, ``egl`` or
+``glfw``); otherwise GLFW where there is a display, OSMesa where Debian's
+``libosmesa6`` is installed (``.ci/run`` installs it), EGL otherwise.  par4
+makes its own offscreen context of that back-end (:class:`Offscreen`) instead
+of setting ``MUJOCO_GL`` for MuJoCo's ``Renderer``: the process's environment
+is left as it was (MuJoCo's OSMesa and EGL modules write ``PYOPENGL_PLATFORM``
+when they are imported; par4 puts the variable back as it found it).
 """
 
 from __future__ import annotations
@@ -21,7 +25,114 @@ import numpy as np
 
 from par4.model.robot import Robot
 
-__all__ = ["Scene", "render_pose", "render_still", "render_frames", "SCALE_BAR", "label_image", "robot_of"]
+__all__ = [
+    "Scene",
+    "Offscreen",
+    "gl_backend",
+    "render_pose",
+    "render_still",
+    "render_frames",
+    "SCALE_BAR",
+    "label_image",
+    "robot_of",
+]
+
+#: The back-ends :func:`gl_backend` chooses from, with the MuJoCo module that has each one's ``GLContext``.
+GL_BACKENDS = {"osmesa": "mujoco.osmesa", "egl": "mujoco.egl", "glfw": "mujoco.glfw"}
+
+
+def gl_backend() -> str:
+    """The OpenGL back-end to render with: ``MUJOCO_GL`` if set, else glfw with a display, osmesa, egl."""
+    import os
+    from ctypes.util import find_library
+
+    from par4.errors import ConfigError
+
+    chosen = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if chosen:
+        if chosen not in GL_BACKENDS:
+            raise ConfigError(f"MUJOCO_GL={chosen!r}: par4 renders with one of {', '.join(GL_BACKENDS)}")
+        return chosen
+    if os.environ.get("DISPLAY"):
+        return "glfw"
+    return "osmesa" if find_library("OSMesa") else "egl"
+
+
+def _gl_context_class(backend: str):
+    """``GLContext`` of MuJoCo's module for ``backend``, imported with ``PYOPENGL_PLATFORM`` put back after."""
+    import importlib
+    import os
+
+    saved = os.environ.get("PYOPENGL_PLATFORM")
+    try:
+        return importlib.import_module(GL_BACKENDS[backend]).GLContext
+    except (ImportError, AttributeError, OSError) as exc:
+        raise RuntimeError(
+            f"cannot render: MuJoCo's {backend} OpenGL back-end does not load ({exc}); install Debian's libosmesa6 "
+            "(software rendering) or set MUJOCO_GL to a back-end this machine has (osmesa, egl, glfw)"
+        ) from exc
+    finally:
+        if saved is None:
+            os.environ.pop("PYOPENGL_PLATFORM", None)
+        else:
+            os.environ["PYOPENGL_PLATFORM"] = saved
+
+
+class Offscreen:
+    """An offscreen MuJoCo renderer on a GL context par4 makes itself (:func:`gl_backend`).
+
+    The same calls as ``mujoco.Renderer`` for what par4 draws (``update_scene``
+    with a camera, ``render`` to an RGB array, ``close``), and the same
+    pixels: the scene, the context and the read-back are MuJoCo's
+    (``mjv_updateScene``, ``mjr_render``, ``mjr_readPixels``); only the GL
+    context is chosen here rather than from ``MUJOCO_GL`` at MuJoCo's import.
+    """
+
+    def __init__(self, model, height: int, width: int, max_geom: int = 10000):
+        import mujoco
+
+        if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
+            raise ValueError(
+                f"image {width}x{height} larger than the model's offscreen buffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
+        self._mj, self._model = mujoco, model
+        self.width, self.height = width, height
+        self._gl = _gl_context_class(gl_backend())(width, height)
+        self._gl.make_current()
+        self._scene = mujoco.MjvScene(model=model, maxgeom=max_geom)
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._context)
+
+    def update_scene(self, data, camera) -> None:
+        mj = self._mj
+        mj.mjv_updateScene(self._model, data, self._option, None, camera, mj.mjtCatBit.mjCAT_ALL.value, self._scene)
+
+    def render(self) -> np.ndarray:
+        """RGB image (height, width, 3), uint8, top row first."""
+        self._gl.make_current()
+        self._mj.mjr_render(self._rect, self._scene, self._context)
+        out = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self._mj.mjr_readPixels(out, None, self._rect, self._context)
+        return np.flipud(out)
+
+    def close(self) -> None:
+        if self._context is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._context = None
+        if self._gl is not None:
+            self._gl.free()
+            self._gl = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown: the context may be gone already
+            pass
+
 
 #: Length of the scale bar on the floor [m] (five alternating 10 cm blocks).
 SCALE_BAR = 0.5
@@ -107,7 +218,7 @@ class Scene:
             raise RuntimeError("the dressed model's joints differ from the plant's")
         self.data = mujoco.MjData(self.model)
         self.width, self.height, self.label = width, height, label
-        self.renderer = mujoco.Renderer(self.model, height, width)
+        self.renderer = Offscreen(self.model, height, width)
         self.camera = _camera(mujoco, self.robot)
 
     def render(self, X, V=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -161,7 +272,7 @@ def render_pose(plant, X, V=(0.0, 0.0, 0.0), width: int = 640, height: int = 480
 
     plant.reset(X, V)
     own = renderer is None
-    r = renderer or mujoco.Renderer(plant.model, height, width)
+    r = renderer or Offscreen(plant.model, height, width)
     try:
         r.update_scene(plant.data, camera=_camera(mujoco, plant.robot))
         return r.render().copy()
