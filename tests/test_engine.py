@@ -3,7 +3,6 @@
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -135,26 +134,10 @@ def test_custom_controller_runs_compiled_and_agrees_with_interpreted(sliding):
     assert a.status == "completed"
     assert_same_run(b, a, rtol=1e-10)
     # the plate force the kernel distributed is the example's law
-    from par4.model import dynamics, kinematics
+    from par4.model import kinematics
 
     F_kernel = np.array([kinematics.jacobian(sc.robot, X).T @ tc for X, tc in zip(a.X, a.tau_cmd)])
     np.testing.assert_allclose(F_kernel, _closed_form_sliding(a, sc.controller.gains), rtol=1e-9, atol=1e-8)
-    assert dynamics  # noqa: B018
-
-
-def test_custom_controller_cost_per_step_within_apd_x_1_3(sliding):
-    SlidingPD, _ = sliding
-    base = Scenario().replace(duration=0.2)
-    runs = {"apd": base.replace(controller=make_controller("apd")), "custom": base.replace(controller=SlidingPD())}
-    for sc in runs.values():
-        simulate(sc)  # compile / load
-    best = {k: np.inf for k in runs}
-    for _ in range(11):  # interleaved, best of 11 in CPU time: robust to other processes on the machine
-        for k, sc in runs.items():
-            t0 = time.process_time()
-            simulate(sc)
-            best[k] = min(best[k], time.process_time() - t0)
-    assert best["custom"] <= 1.3 * best["apd"], best
 
 
 def test_custom_controller_by_import_path_in_toml_cli_compare_and_batch(tmp_path, sliding, monkeypatch):

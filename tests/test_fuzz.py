@@ -144,4 +144,5 @@ def test_any_robot_is_built_or_refused(d):
     except ConfigError as exc:
         assert str(exc).startswith("robot")
         return
-    assert math.isfinite(r.I_tot) or True  # built: its derived values are numbers
+    # built: its derived values are finite numbers (a robot that overflows them must be refused instead)
+    assert all(math.isfinite(v) for v in (r.I_tot, r.M_tot, *r.alpha)), r

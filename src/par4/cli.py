@@ -348,6 +348,22 @@ def _batch(args) -> int:
     return 0 if set(counts) <= {"completed"} else 1
 
 
+def _warmup(args) -> int:
+    from par4.simulation.warmup import warm_up, warmup_steps
+
+    split = lambda text: [v.strip() for v in text.split(",") if v.strip()]  # noqa: E731
+    steps = warmup_steps(None if args.controllers is None else split(args.controllers), split(args.kernels))
+
+    def progress(i, n, step, seconds):
+        if not args.quiet:
+            print(f"[{i}/{n}] {step.label:<22} {seconds:6.1f} s", flush=True)
+
+    done = warm_up(steps, progress)
+    if not args.quiet:
+        print(f"{len(done)} kernels ready in {sum(s for _, s in done):.1f} s (numba's cache: later runs load them)")
+    return 0
+
+
 def _config_show(args) -> int:
     from par4.simulation.configfile import scenario_toml
 
@@ -583,6 +599,21 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     sp.add_argument("--series", action="store_true", help="also save every run's time series")
     sp.set_defaults(func=_batch)
+
+    sp = sub.add_parser(
+        "warmup",
+        help="compile the kernels once after an install (later runs load them from numba's cache)",
+    )
+    sp.add_argument(
+        "--controllers", default=None, help="comma-separated controllers (default: every built-in one)"
+    )
+    sp.add_argument(
+        "--kernels",
+        default="single,lockstep,mujoco",
+        help="comma-separated kinds: single (one run), lockstep (ensembles), mujoco (the MuJoCo plant's loop)",
+    )
+    sp.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    sp.set_defaults(func=_warmup)
 
     sp = sub.add_parser("config", help="print the effective scenario, every default filled in (TOML)")
     csub = sp.add_subparsers(dest="config_command", required=True)
