@@ -56,7 +56,7 @@ def dump(path: str) -> None:
     from par4.control import make_controller
     from par4.simulation import simulate
     from par4.simulation.scenario import Scenario
-    from par4.studies.reproduce import _variants
+    from par4.paper.reproduce import _variants
 
     rows = []
     for label, changes, preset in _variants():

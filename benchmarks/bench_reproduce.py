@@ -24,7 +24,7 @@ def main():
         cold = run(env, out)
         warm = run(env, out)
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import par4.simulation.engine, par4.studies.reproduce, matplotlib.pyplot"], check=True, env=env)
+        subprocess.run([sys.executable, "-c", "import par4.simulation.engine, par4.paper.reproduce, matplotlib.pyplot"], check=True, env=env)
         imports = time.perf_counter() - t0
     print(f"{'par4 reproduce':<40} {'s':>8}")
     print(f"{'cold (empty numba cache: compiles)':<40} {cold:>8.2f}")

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 MODULES = ["par4.model.robot", "par4.model.kinematics", "par4.model.dynamics", "par4.control", "par4.trajectories", "par4.simulation.scenario",
-           "par4.simulation.loop", "par4.simulation.kernels", "par4.simulation.results", "par4.simulation.engine", "par4.studies.batch", "par4.plants.mujoco", "par4.plants.base", "par4.plants.model", "par4.model.terms", "par4.control.laws", "par4.control.saturation", "par4.control.controllers", "par4.studies.validation",
-           "par4.viz.render", "par4.studies.reproduce", "par4.errors"]
+           "par4.simulation.loop", "par4.simulation.kernels", "par4.simulation.results", "par4.simulation.engine", "par4.studies.batch", "par4.plants.mujoco", "par4.plants.base", "par4.plants.model", "par4.model.terms", "par4.control.laws", "par4.control.saturation", "par4.control.controllers", "par4.paper.validation",
+           "par4.viz.render", "par4.paper.reproduce", "par4.errors"]
 
 
 @pytest.mark.parametrize("modname", MODULES)

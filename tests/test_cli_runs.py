@@ -167,7 +167,7 @@ def test_reproduce_end_to_end(tmp_path, capsys):
 
 def test_reproduce_study_runs_the_variants_as_ensembles(tmp_path, monkeypatch, capsys):
     """`par4 reproduce --study` runs the one-realisation study, then every variant as an ensemble of nudged starts."""
-    import par4.studies.reproduce as rp
+    import par4.paper.reproduce as rp
 
     calls = []
     monkeypatch.setattr(rp, "assumption_study", lambda **kw: "# assumptions\n")
@@ -181,7 +181,7 @@ def test_reproduce_study_runs_the_variants_as_ensembles(tmp_path, monkeypatch, c
 
 
 def test_ensemble_study_gives_intervals_and_verdicts(tmp_path):
-    from par4.studies.reproduce import ASSUMPTIONS, ensemble_study
+    from par4.paper.reproduce import ASSUMPTIONS, ensemble_study
 
     md = ensemble_study(tmp_path / "ens", samples=4, workers=1, variants=[ASSUMPTIONS[0], ASSUMPTIONS[2]])
     assert (tmp_path / "ens" / "ensembles.md").read_text() == md
@@ -192,7 +192,7 @@ def test_ensemble_study_gives_intervals_and_verdicts(tmp_path):
 def test_the_ensemble_study_runs_every_variant_on_one_cluster(tmp_path, monkeypatch):
     # one executor for all the variants, passed to each run_study, which leaves it running; closed at the end
     import par4.studies.runner as rn
-    from par4.studies.reproduce import ASSUMPTIONS, ensemble_study
+    from par4.paper.reproduce import ASSUMPTIONS, ensemble_study
     from par4.studies.storage import load
 
     made = []

@@ -12,7 +12,7 @@ from par4.model.robot import Robot
 from par4.plants.mujoco import MujocoOptions, MujocoPlant, build_mjcf, options_from_pairs
 from par4.simulation import simulate
 from par4.simulation.scenario import Scenario
-from par4.studies.validation import open_loop_agreement, random_states
+from par4.paper.validation import open_loop_agreement, random_states
 
 mujoco = pytest.importorskip("mujoco")
 
@@ -235,7 +235,7 @@ def test_a_mujoco_warning_stops_the_run_with_plant_error(tmp_path, monkeypatch):
 
 def test_the_acceleration_check_runs_for_a_three_arm_robot():
     from par4.model.robot import ROBOTS
-    from par4.studies.validation import acceleration_agreement
+    from par4.paper.validation import acceleration_agreement
 
     rel = acceleration_agreement(10, seed=3, robot=ROBOTS["delta3"])  # one torque per motor (was always four)
     assert rel.shape == (10,) and np.median(rel) < 2e-4

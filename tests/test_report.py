@@ -287,7 +287,7 @@ def test_a_run_that_stopped_early_still_reports(tmp_path):
 
 
 def test_reproduce_report_wiring(tmp_path, monkeypatch, capsys):
-    import par4.studies.reproduce as rep
+    import par4.paper.reproduce as rep
 
     short = lambda sc: simulate(sc, duration=0.02)  # noqa: E731 - the wiring, not the paper's 1 s runs
     monkeypatch.setattr(rep, "simulate", short)

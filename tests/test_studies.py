@@ -430,7 +430,7 @@ def test_shipped_tune_gives_each_controller_the_same_budget_and_writes_runnable_
 
 def test_shipped_mujoco_tune_is_the_realism_studys_every_option_with_a_noise_seed_per_start(tmp_path):
     from par4.studies.runner import unit_scenario
-    from par4.studies.validation import REALISM_VARIANTS
+    from par4.paper.validation import REALISM_VARIANTS
 
     spec = load_study(EXAMPLES / "tune_mujoco.toml")
     plain = load_study(EXAMPLES / "tune.toml")

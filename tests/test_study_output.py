@@ -228,7 +228,7 @@ def test_an_improvement_in_percent_of_a_zero_b_is_n_a():
 
 
 def test_the_ensembles_summary_of_a_controller_with_no_completed_run_says_n_a(tmp_path):
-    from par4.studies.reproduce import _variant_rows
+    from par4.paper.reproduce import _variant_rows
 
     d = run_study(tiny_ensemble(samples=2, start=[0.0, 0.0, -0.2]), tmp_path / "e", executor="inline")
     assert set(load(d)["status"]) != {"completed"}

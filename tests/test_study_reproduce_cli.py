@@ -6,7 +6,7 @@ import re
 
 import pytest
 
-import par4.studies.reproduce as rp
+import par4.paper.reproduce as rp
 import par4.studies.runner as runner
 from par4.cli import main
 from par4.studies.storage import load

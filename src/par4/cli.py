@@ -377,7 +377,7 @@ def _config_show(args) -> int:
 
 def _validate(args) -> int:
     from par4.io import atomic_directory
-    from par4.studies.validation import validate
+    from par4.paper.validation import validate
 
     if args.states < 1:
         raise CLIError(f"--states {args.states}: expected an integer >= 1 (random states for the acceleration check)")
@@ -440,7 +440,7 @@ def _render(args) -> int:
 def _reproduce(args) -> int:
     from par4.errors import ConfigError
     from par4.io import atomic_directory
-    from par4.studies.reproduce import reproduce
+    from par4.paper.reproduce import reproduce
 
     if args.samples < 0:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
@@ -604,9 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
         "warmup",
         help="compile the kernels once after an install (later runs load them from numba's cache)",
     )
-    sp.add_argument(
-        "--controllers", default=None, help="comma-separated controllers (default: every built-in one)"
-    )
+    sp.add_argument("--controllers", default=None, help="comma-separated controllers (default: every built-in one)")
     sp.add_argument(
         "--kernels",
         default="single,lockstep,mujoco",
@@ -666,9 +664,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_commands(sub)
     _add_report_commands(sub)
+    from par4.paper.commands import study_reproduce
     from par4.studies.cli import add_commands as _add_study_commands
 
-    _add_study_commands(sub)  # par4 study run | report
+    _add_study_commands(sub, reproduce=study_reproduce)  # par4 study run | report | reproduce
     return p
 
 

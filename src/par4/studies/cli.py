@@ -15,7 +15,7 @@ import sys
 
 from par4.io import dumps
 
-__all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
+__all__ = ["add_commands", "study_run", "study_report"]
 
 
 def study_run(args) -> int:
@@ -75,8 +75,11 @@ def study_report(args) -> int:
     return 0
 
 
-def add_commands(subparsers) -> None:
-    """Add ``study run`` and ``study report`` to the ``par4`` sub-command parsers."""
+def add_commands(subparsers, reproduce=None) -> None:
+    """Add ``study run``, ``study report`` and, with its handler ``reproduce``, ``study reproduce``.
+
+    ``study reproduce`` belongs to the paper's application (:mod:`par4.paper`), which the library does not
+    import: the ``par4`` command passes its handler in."""
     sp = subparsers.add_parser("study", help="grids, ensembles and tuning campaigns on Dask, with statistics")
     sub = sp.add_subparsers(dest="study_command", required=True)
     r = sub.add_parser("run", help="run a study spec (TOML); rows stream to DIR/rows/*.parquet")
@@ -92,38 +95,12 @@ def add_commands(subparsers) -> None:
     p.add_argument("dir", help="a study's output directory")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=study_report)
+    if reproduce is None:
+        return
     e = sub.add_parser("reproduce", help="the reproduction's assumption study as ensembles of nudged starts")
     e.add_argument("--out", default="reproduction/ensembles", help="output directory (reproduction/ensembles/)")
     e.add_argument("--samples", type=int, default=100, help="nudged starts per variant (100)")
     e.add_argument("--workers", type=int, default=None, help="processes of the local Dask cluster (all cores)")
     e.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     e.add_argument("--quiet", action="store_true", help="no progress output")
-    e.set_defaults(func=study_reproduce)
-
-
-def study_reproduce(args) -> int:
-    """``par4 study reproduce``: the assumption study's variants as ensembles of nudged starts.
-
-    Its options are checked before anything runs or is written, as ``par4 study run``'s: a refused
-    command prints one error line and leaves no directory behind."""
-    from par4.errors import ConfigError
-    from par4.studies.reproduce import ensemble_study
-
-    if args.samples < 1:
-        raise ConfigError(f"--samples {args.samples}: expected an integer >= 1")
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers {args.workers}: expected an integer >= 1")
-    if args.workers is not None and args.scheduler:
-        raise ConfigError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
-    md = ensemble_study(
-        args.out,
-        samples=args.samples,
-        workers=args.workers,
-        scheduler=args.scheduler,
-        quiet=args.quiet,
-        fork_workers=entry_process(),
-    )
-    if not args.quiet:
-        print(md)
-        print(f"wrote {args.out}/ensembles.md", file=sys.stderr)
-    return 0
+    e.set_defaults(func=reproduce)
