@@ -149,3 +149,33 @@ def test_numbas_own_inlining_and_analysis_tests_pass_under_the_fixes():
         timeout=900,
     )
     assert p.returncode == 0, p.stderr[-4000:]
+
+
+def test_the_public_namespace_is_lazy_and_complete():
+    """``import par4`` imports neither NumPy nor numba; each public name resolves to its module's object."""
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import json, sys, par4\n"
+            "light = not ({'numpy', 'numba'} & set(sys.modules))\n"
+            "names = sorted(set(par4.__all__) - {'__version__'})\n"
+            "ok = {n: getattr(par4, n) is getattr(sys.modules[par4._PUBLIC[n]],"
+            " par4._RENAMED.get(n, n)) for n in par4._PUBLIC}\n"
+            "print(json.dumps({'light': light, 'ok': ok, 'all': names, 'public': sorted(par4._PUBLIC)}))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    got = json.loads(out.stdout)
+    assert got["light"] and all(got["ok"].values())
+    errors = {
+        "ConfigError",
+        "ForwardKinematicsError",
+        "SimulationError",
+        "SingularityWarning",
+        "SingularPoseError",
+        "UnreachablePoseError",
+    }
+    assert set(got["all"]) == set(got["public"]) | errors

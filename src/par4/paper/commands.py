@@ -13,8 +13,8 @@ def study_reproduce(args) -> int:
     Its options are checked before anything runs or is written, as ``par4 study run``'s: a refused
     command prints one error line and leaves no directory behind."""
     from par4.errors import ConfigError
-    from par4.studies.cli import entry_process
     from par4.paper.reproduce import ensemble_study
+    from par4.studies.cli import entry_process
 
     if args.samples < 1:
         raise ConfigError(f"--samples {args.samples}: expected an integer >= 1")
