@@ -278,3 +278,37 @@ def test_series_csv_rows_are_the_text_csv_writer_writes(values, width, integers)
         finally:
             results.CSV_BLOCK_ROWS = old
         assert got.getvalue() == expect.getvalue()
+
+
+def test_the_reference_table_is_each_trajectorys_evaluate_bit_for_bit():
+    """The kernel's table (written by evaluate_into) holds what evaluate returns at its times, for every trajectory."""
+    from par4.simulation.engine import reference_table
+    from par4.trajectories import TRAJECTORIES
+
+    dt, n = 1e-3, 700
+    t = np.empty(2 * n + 3)
+    t[0::2] = np.arange(n + 2) * dt
+    t[1::2] = np.arange(n + 1) * dt + dt / 2
+    for cls in TRAJECTORIES.values():
+        tr = cls()
+        table = reference_table(tr, dt, n)
+        assert table.flags.c_contiguous and table.shape == (2 * n + 3, 9)
+        X, V, A = tr.evaluate(t)
+        np.testing.assert_array_equal(table, np.hstack([X, V, A]), err_msg=cls.name)
+
+        class Wrapped:  # a user's object with evaluate only: the checked, copied path
+            def evaluate(self, t, tr=tr):
+                return tr.evaluate(t)
+
+        np.testing.assert_array_equal(reference_table(Wrapped(), dt, n), table, err_msg=cls.name)
+
+
+def test_a_results_reference_series_are_read_only_views_of_the_shared_table():
+    res = simulate(Scenario(controller=APD()), duration=0.01)
+    for name in ("X_ref", "V_ref", "A_ref"):
+        a = getattr(res, name)
+        assert not a.flags.writeable
+        with pytest.raises(ValueError):
+            a[0, 0] = 1.0
+    again = simulate(Scenario(controller=APD()), duration=0.01)
+    np.testing.assert_array_equal(again.X_ref, res.X_ref)

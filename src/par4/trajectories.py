@@ -48,7 +48,24 @@ def _positive(name, value):
 
 
 class _Trajectory:
+    """A built-in trajectory: :meth:`evaluate_into` writes X, X', X'' into arrays the caller owns.
+
+    :meth:`evaluate` returns them as three new arrays; the simulation writes
+    them straight into the columns of its reference table (one pass, no
+    stacking), through the same code.
+    """
+
     name: ClassVar[str] = ""
+
+    def evaluate(self, t):
+        """(X, X', X'') at times t: three arrays of shape t.shape + (3,) [m, m/s, m/s^2]."""
+        t = np.asarray(t, dtype=float)
+        X, V, A = (np.empty(np.shape(t) + (3,)) for _ in range(3))
+        self.evaluate_into(t, X, V, A)
+        return X, V, A
+
+    def evaluate_into(self, t, X, V, A) -> None:  # each trajectory writes its own
+        raise NotImplementedError(f"{type(self).__name__} has no evaluate_into")
 
     def to_dict(self) -> dict:
         d: dict[str, Any] = {"name": self.name}
@@ -56,10 +73,6 @@ class _Trajectory:
             v = getattr(self, f.name)
             d[f.name] = list(v) if isinstance(v, tuple) else v
         return d
-
-
-def _stack(t, *cols):
-    return np.stack([np.broadcast_to(c, np.shape(t)) for c in cols], axis=-1)
 
 
 @dataclass(frozen=True)
@@ -82,18 +95,20 @@ class Sinusoid(_Trajectory):
         object.__setattr__(self, "phase", _finite("phase", self.phase))
         object.__setattr__(self, "centre", _point("centre", self.centre))
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
         w = 2 * math.pi * self.frequency
         th = w * t + self.phase
         cx, cy, cz = self.centre
         a = self.amplitude
-        zero = np.zeros_like(t)
         sin = np.sin(th)  # once, for X and A
-        X = _stack(t, cx + a * sin, cy + zero, cz + zero)
-        V = _stack(t, a * w * np.cos(th), zero, zero)
-        A = _stack(t, -a * w * w * sin, zero, zero)
-        return X, V, A
+        X[..., 0] = cx + a * sin
+        X[..., 1] = cy + 0.0  # + 0.0: a centre of -0.0 gives +0.0, as it always has
+        X[..., 2] = cz + 0.0
+        V[..., 0] = a * w * np.cos(th)
+        V[..., 1:] = 0.0
+        A[..., 0] = -a * w * w * sin
+        A[..., 1:] = 0.0
 
 
 @dataclass(frozen=True)
@@ -113,17 +128,21 @@ class Circle(_Trajectory):
         object.__setattr__(self, "frequency", _positive("frequency", self.frequency))
         object.__setattr__(self, "centre", _point("centre", self.centre))
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
         w = 2 * math.pi * self.frequency
         r = self.radius
         cx, cy, cz = self.centre
         c, s = np.cos(w * t), np.sin(w * t)
-        zero = np.zeros_like(t)
-        X = _stack(t, cx + r * c, cy + r * s, cz + zero)
-        V = _stack(t, -r * w * s, r * w * c, zero)
-        A = _stack(t, -r * w * w * c, -r * w * w * s, zero)
-        return X, V, A
+        X[..., 0] = cx + r * c
+        X[..., 1] = cy + r * s
+        X[..., 2] = cz + 0.0
+        V[..., 0] = -r * w * s
+        V[..., 1] = r * w * c
+        V[..., 2] = 0.0
+        A[..., 0] = -r * w * w * c
+        A[..., 1] = -r * w * w * s
+        A[..., 2] = 0.0
 
 
 def quintic(tau):
@@ -154,13 +173,15 @@ class PointToPoint(_Trajectory):
         object.__setattr__(self, "move_time", _positive("move_time", self.move_time))
         object.__setattr__(self, "t0", _finite("t0", self.t0))
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
         T = self.move_time
         s, ds, dds = quintic((t - self.t0) / T)
         a, b = np.array(self.start), np.array(self.end)
         D = b - a
-        return a + s[..., None] * D, (ds / T)[..., None] * D, (dds / T**2)[..., None] * D
+        X[...] = a + s[..., None] * D
+        V[...] = (ds / T)[..., None] * D
+        A[...] = (dds / T**2)[..., None] * D
 
 
 @dataclass(frozen=True)
@@ -200,7 +221,7 @@ class PickAndPlace(_Trajectory):
     def period(self) -> float:
         return 4 * self.vertical_time + 2 * self.horizontal_time
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
         pts, dur = self._corners()
         starts = np.concatenate([[0.0], np.cumsum(dur)[:-1]])
@@ -209,8 +230,9 @@ class PickAndPlace(_Trajectory):
         T = dur[seg]
         s, ds, dds = quintic((tc - starts[seg]) / T)
         D = pts[seg + 1] - pts[seg]
-        X = pts[seg] + s[..., None] * D
-        return X, (ds / T)[..., None] * D, (dds / T**2)[..., None] * D
+        X[...] = pts[seg] + s[..., None] * D
+        V[...] = (ds / T)[..., None] * D
+        A[...] = (dds / T**2)[..., None] * D
 
 
 @dataclass(frozen=True)
@@ -222,18 +244,16 @@ class Custom(_Trajectory):
     acceleration: Callable[[Any], Any]
     name: ClassVar[str] = "custom"
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
-        out = []
-        for f in (self.position, self.velocity, self.acceleration):
+        for f, out in ((self.position, X), (self.velocity, V), (self.acceleration, A)):
             v = np.asarray(f(t), dtype=float)
             if v.shape != np.shape(t) + (3,):
                 raise ConfigError(
                     f"custom trajectory: {f!r} returned shape {v.shape} for t of shape {np.shape(t)}; "
                     f"expected {np.shape(t) + (3,)}"
                 )
-            out.append(v)
-        return tuple(out)
+            out[...] = v
 
     def to_dict(self) -> dict:
         return {"name": self.name, "position": repr(self.position)}

@@ -30,6 +30,7 @@ from par4.simulation.kernels import check_law, interpreted, loop_for
 from par4.simulation.loop import N_METRICS, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
+from par4.trajectories import TRAJECTORIES, Custom
 
 __all__ = [
     "simulate",
@@ -55,14 +56,27 @@ __all__ = [
 STATUS_CODES = STOP_CODES
 
 
+#: The trajectories whose ``evaluate_into`` fills the reference table directly (par4's own, checked by its tests).
+_OWN_TRAJECTORIES = (*TRAJECTORIES.values(), Custom)
+
+
 def reference_table(trajectory, dt: float, n: int) -> np.ndarray:
-    """(2n + 3, 9): X, V, A at t = k dt (row 2k) and k dt + dt/2 (row 2k + 1)."""
+    """(2n + 3, 9): X, V, A at t = k dt (row 2k) and k dt + dt/2 (row 2k + 1).
+
+    par4's own trajectories write into the table's columns
+    (``evaluate_into``); any other trajectory's ``evaluate`` is checked and
+    copied in once.
+    """
     k = np.arange(n + 2, dtype=float)
     t = np.empty(2 * n + 3)
     t[0::2] = k * dt
     t[1::2] = k[:-1] * dt + dt / 2
-    X, V, A = _evaluated(trajectory, t)
-    return np.ascontiguousarray(np.hstack([X, V, A]))
+    table = np.empty((len(t), 9))
+    if type(trajectory) in _OWN_TRAJECTORIES:
+        trajectory.evaluate_into(t, table[:, 0:3], table[:, 3:6], table[:, 6:9])
+    else:
+        table[:, 0:3], table[:, 3:6], table[:, 6:9] = _evaluated(trajectory, t)
+    return table
 
 
 def _evaluated(trajectory, t: np.ndarray) -> tuple:
@@ -313,9 +327,10 @@ def finish(
     samples, code = int(samples), int(code)
     if out is not None:
         out = {k: v[:samples] for k, v in out.items()}
-        out["X_ref"] = ref[0 : 2 * samples : 2, 0:3].copy()
-        out["V_ref"] = ref[0 : 2 * samples : 2, 3:6].copy()
-        out["A_ref"] = ref[0 : 2 * samples : 2, 6:9].copy()
+        for name, cols in (("X_ref", slice(0, 3)), ("V_ref", slice(3, 6)), ("A_ref", slice(6, 9))):
+            view = ref[0 : 2 * samples : 2, cols]  # the sample times' rows: no copy
+            view.flags.writeable = False  # the table may be shared by later runs (ReferenceCache)
+            out[name] = view
     if code == 0:
         status, message = "completed", (kind.completed(scenario) if completed is None else completed)
     else:
