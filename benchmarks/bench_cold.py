@@ -1,6 +1,6 @@
 """What a process's first run costs, cold (empty numba cache) and cached, through the ``par4`` command and as a library.
 
-Usage: python benchmarks/bench_cold.py [--controller apd] [--rounds 2] [--skip-cold]
+Usage: python benchmarks/bench_cold.py [--controller apd] [--rounds 2] [--skip-cold] [--only NAME]
 
 Every figure is a fresh process timed from its start to its exit, with a
 NUMBA_CACHE_DIR of its own (empty for a cold figure, filled by the cold
@@ -10,7 +10,10 @@ process for the cached one):
   opts into ``par4.compiling.install()`` and ``budget.keep_freed_memory()``);
 * a library process, ``simulate(Scenario(controller=make_controller(C)),
   duration=0.01)`` after ``import par4``, which leaves numba as it is;
-* the same library process after ``par4.compiling.install()``.
+* the same library process after ``par4.compiling.install()``;
+* a library process's first lockstep ensemble (8 samples of 2 ms, started
+  at rest 0-1 mm around (-0.145, 0, -0.53) m), without and with
+  ``par4.compiling.install()``.
 
 Then the cached single run's cost per step in a library process (1 s of the
 paper's scenario, full recording, best of 9 in one process) without and with
@@ -35,6 +38,18 @@ if sys.argv[2] == "1":
     import par4.compiling
     par4.compiling.install()
 simulate(Scenario(controller=make_controller(sys.argv[1])), duration=0.01)
+"""
+
+LOCKSTEP = """
+import sys
+from par4.control import make_controller
+if sys.argv[2] == "1":
+    import par4.compiling
+    par4.compiling.install()
+from par4.simulation import Scenario
+from par4.simulation.ensemble import run_ensemble
+sc = Scenario(controller=make_controller(sys.argv[1])).replace(duration=2e-3)
+run_ensemble([sc.replace(start=(-0.145 + 1.25e-4 * i, 0.0, -0.53)) for i in range(8)], kernel="lockstep")
 """
 
 PER_STEP = """
@@ -65,10 +80,20 @@ def timed(cmd: list[str], cache: str) -> float:
 def commands(controller: str) -> dict[str, list[str]]:
     py = sys.executable
     return {
-        "par4 simulate (command)": [py, "-c", "from par4.cli import run; run()", "simulate", "--controller",
-                                    controller, "--duration", "0.01"],
+        "par4 simulate (command)": [
+            py,
+            "-c",
+            "from par4.cli import run; run()",
+            "simulate",
+            "--controller",
+            controller,
+            "--duration",
+            "0.01",
+        ],
         "library, numba as it is": [py, "-c", LIBRARY, controller, "0"],
         "library + compiling.install()": [py, "-c", LIBRARY, controller, "1"],
+        "library, lockstep ensemble": [py, "-c", LOCKSTEP, controller, "0"],
+        "library + install(), lockstep": [py, "-c", LOCKSTEP, controller, "1"],
     }
 
 
@@ -77,9 +102,12 @@ def main() -> None:
     ap.add_argument("--controller", default="apd")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--skip-cold", action="store_true", help="only the cached per-step figures")
+    ap.add_argument("--only", help="only the rows of the cold table whose name contains this (e.g. lockstep)")
     a = ap.parse_args()
     print(f"machine: {os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f}; controller {a.controller}\n")
     cmds = commands(a.controller)
+    if a.only:
+        cmds = {k: v for k, v in cmds.items() if a.only in k}
     if not a.skip_cold:
         times: dict[str, list[tuple[float, float]]] = {k: [] for k in cmds}
         for r in range(a.rounds):
@@ -95,6 +123,8 @@ def main() -> None:
             cached = ", ".join(f"{w:.2f}" for _, w in v)
             print(f"{k:<32} {cold:>14} {cached:>14}")
         print()
+    if a.only:
+        return
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "NUMBA_CACHE_DIR": cache}
         run = [sys.executable, "-c", PER_STEP, a.controller]
