@@ -652,7 +652,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--study",
         action="store_true",
         help="also run the assumption study of docs/reproduction.md: one run per variant, then every variant as an "
-        "ensemble of --samples nudged starts (intervals, paired win rates; about 20 s on 2 cores once compiled)",
+        "ensemble of --samples nudged starts (intervals, paired win rates)",
     )
     sp.add_argument(
         "--samples", type=int, default=100, help="nudged starts per variant with --study (100; 0: no ensembles)"
@@ -881,8 +881,8 @@ _NO_KERNEL_COMMANDS = frozenset({"config", "report", "plot"})
 def _own_process(args) -> None:
     """What the ``par4`` command opts into, its process being par4's own (a library user's process gets neither).
 
-    numba's compile-time fixes (:func:`par4.compiling.install`: a cold
-    compilation about a fifth faster) and glibc's allocator keeping a run's
+    numba's compile-time fixes (:func:`par4.compiling.install`: a faster cold
+    compilation) and glibc's allocator keeping a run's
     freed series for the next (:func:`par4.simulation.budget.keep_freed_memory`).
     """
     if getattr(args, "command", None) in _NO_KERNEL_COMMANDS:
@@ -974,10 +974,8 @@ def run() -> None:
     Once a command has returned, everything it wrote is closed (par4 writes
     through ``with`` blocks and atomic renames) and the exit handlers (Dask's,
     multiprocessing's, logging's) have run; what the interpreter would then
-    do is free every module, LLVM's compiled code among them: 0.14 s after
-    a ``par4 simulate`` whose kernel came from the cache, 0.27 s after one
-    that compiled it, 0.24-0.29 s after a study (measured on the 2-core CI
-    machine; a warm ``par4 simulate`` took 0.74 s in all).  So :func:`run`
+    do is free every module, LLVM's compiled code among them, a sizeable part
+    of a short command's time (docs/performance.md).  So :func:`run`
     runs the exit handlers, flushes the standard streams and leaves with
     ``os._exit``.  It exits the usual way where a thread other than daemons
     is still alive (its work might not be done) or where

@@ -38,18 +38,18 @@ cold compilation on things that do not depend on the code compiled:
   variables must be alive at the entry of each block, run at every
   analysis of a function's IR) unions Python sets of variable names to a
   fix point; for the single-run kernel, 2,200 variables reach each of its
-  166-191 blocks, six analyses of 0.05 s each.  :func:`install` computes the
+  166-191 blocks, at each of six analyses.  :func:`install` computes the
   same fix points on bit sets (one integer per block) and returns the same
-  sets (``"bit_set_liveness"``: 0.34 s -> 0.035 s of a cold ``par4
-  simulate``).  The statements' lists of their variables, which every such
+  sets (``"bit_set_liveness"``, a fraction of the time).
+  The statements' lists of their variables, which every such
   analysis reads, are found without a recursive call for each plain field
-  of a statement (``"direct_list_vars"``: 0.1 s).
+  of a statement (``"direct_list_vars"``).
 
 * **Importing scipy.linalg to learn that it could be.**  When numba first
   loads its registries (the first compilation, or the first kernel loaded
   from the cache, in any process), ``numba.np.arraymath`` checks for BLAS
   by importing ``scipy.linalg.cython_blas``: all of ``scipy.linalg``,
-  0.16-0.23 s, of which par4 uses nothing.  :func:`install` answers that
+  of which par4 uses nothing.  :func:`install` answers that
   one check by looking for the module's file, with numba's own check of
   its integer width (``"light_blas_check"``); numba's linear algebra still
   runs numba's check, which imports it.
@@ -60,7 +60,7 @@ cold compilation on things that do not depend on the code compiled:
   large function with every callee inlined and no reference counts, the
   first round is redundant; :func:`optimise_once` marks it, and the module
   pipelines alone optimise it (``"optimise_once"``: the same numbers, the
-  same speed, 0.15-0.2 s less of a cold ``par4 simulate``).
+  same speed, less of a cold ``par4 simulate``).
 
 * **Collecting garbage at Python's default rate.**  A compilation
   allocates millions of small objects, and the cyclic collector walked its
@@ -73,16 +73,13 @@ The compiled code is the same, but for the single-run kernel's under
 ``"optimise_once"``, whose numbers are (the tests hold every kernel bit for
 bit to the interpreted engine and to each other, and that kernel to itself
 compiled with the function passes); only the compiler's own work shrinks:
-a cold ``par4 simulate`` about 22 % faster (16.1-18.4 s -> 12.6-13.7 s,
-interleaved, in ``docs/performance.md``), 6-8 % more from the collector and
-another 5-10 % from the second copy, the flags' comparison and the single
-optimisation (the third session of 2026-12-14), 8-10 % from the liveness on bits
-and the direct lists of variables and 4 % from the BLAS check (the fourth).
+a cold ``par4 simulate`` is faster (the figures, and the script that
+measures them, are in ``docs/performance.md``).
 Each of the first eight is applied only if numba's function has exactly the
 source par4 knows (that of numba 0.68); with a numba whose source differs,
 par4 compiles the same kernels as slowly as before, less the collector's share.
-:mod:`par4.model.terms` installs them when it is imported, before anything
-compiles.
+They are opt-in: nothing in par4 installs them but the ``par4`` command
+(and the test suite), which call :func:`install` before anything compiles.
 
 :func:`unrolling` is the third thing here: a block in which LLVM's limits on
 unrolling and on run-time overlap checks are raised, so that the lockstep
@@ -425,8 +422,8 @@ def optimise_once(qualname: str) -> None:
     ``_optimize_final_module``).  For a kernel whose callees are all inlined
     and that counts no references (the single-run ``loop_body``,
     :func:`par4.simulation.kernels.loop_for`), the first round works on the
-    one large function the module pipelines then optimise again: 0.45-0.5 s
-    of LLVM in a cold ``par4 simulate``, for the same numbers and the same
+    one large function the module pipelines then optimise again: a large
+    share of LLVM's time in a cold ``par4 simulate``, for the same numbers and the same
     speed (measured in ``docs/performance.md``; ``tests/test_compiling.py``
     holds a kernel compiled both ways to the same results).  Applies where
     the ``"optimise_once"`` fix is installed.
@@ -463,7 +460,7 @@ def _copy_is_discarded() -> bool:
     its blocks, the variables, the new blocks); numba's two callers
     (:data:`_INLINER_CALLERS`) keep only the new blocks, so the copy, a
     second ``deepcopy`` of the callee at every inlined call site, is made
-    for nothing (about 3 % of a cold ``par4 simulate``).  True where every
+    for nothing.  True where every
     call in those modules is written as par4 knows it.
     """
     import importlib
@@ -564,8 +561,8 @@ def _live_map(cfg, blocks, var_use_map, var_def_map):
     fix point; the result is the same dict (keys in the blocks' order) of
     the same sets.  numba's sets of all the variables that reach a block
     (2,200 of them in each of the single-run kernel's 166-191 blocks,
-    at every analysis of its IR) made this 0.34 s of a cold ``par4
-    simulate``; on bits it is 0.035 s.
+    at every analysis of its IR) made this one of the larger costs of a cold ``par4
+    simulate``; on bits it is a small one.
     """
     index: dict[str, int] = {}
 
@@ -759,8 +756,8 @@ def _light_blas_check(linalg) -> None:
     ``numba.np.arraymath`` sets ``_HAVE_BLAS = _check_blas()`` when numba
     first loads its registries (the first compilation, or the first kernel
     loaded from the cache, in any process): ``ensure_blas()`` imports
-    ``scipy.linalg.cython_blas``, and with it all of ``scipy.linalg`` (0.16-
-    0.23 s, nothing of which par4 uses), only to learn whether it could.
+    ``scipy.linalg.cython_blas``, and with it all of ``scipy.linalg`` (nothing
+    of which par4 uses), only to learn whether it could.
     That one call is answered by whether the module's file is there, with
     numba's own check of its integer width; every other call (typing
     ``np.dot`` and numba's linear algebra) is numba's, which imports it.
@@ -962,8 +959,8 @@ def fewer_collections():
     cycles: a numba compilation (IR, types, LLVM wrappers), a study's
     scheduling (Dask's messages, the rows).  With Python's default
     young-generation threshold (700 allocations) the collector walked them
-    thousands of times: about 6 % of a cold ``par4 simulate`` and 7 % of a
-    1,000-run study on Dask (docs/performance.md).  Inside the block the
+    thousands of times, a visible share of a cold ``par4 simulate`` and of a
+    study on Dask (docs/performance.md).  Inside the block the
     threshold is :data:`COMPILE_GC_THRESHOLD`; when the outermost block
     ends the process's own thresholds are put back.  Reference counting
     frees what is not in a cycle as before, and the collector still runs.
@@ -1051,7 +1048,7 @@ def lane_width() -> int:
     and has no option to say otherwise for one function; forcing the loop
     vectoriser's width gives the lane loops 512-bit vectors (and 32 vector
     registers: the held stage spilled a third of its values at 256 bits),
-    5-9 % faster on this machine's one core.  0 elsewhere: LLVM's choice.
+    faster on one core (docs/performance.md).  0 elsewhere: LLVM's choice.
     The arithmetic of each sample is the same at any width (no value is
     combined across samples).
     """

@@ -262,7 +262,7 @@ def add_commands(sub) -> None:
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_cycle)
 
-    sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (30 s to a minute)")
+    sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md")
     sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--directions", type=_count(1, 100_000), default=200, help="random directions per pose (200)")

@@ -211,7 +211,7 @@ class NonlinearGains(Gains):
         Computed once per gains instead of at every sample, by the laws'
         own Python (``py_func``: libm's ``pow``, which the compiled laws call
         too, so the same bits, inf where it overflows, tests/test_control.py;
-        compiling the two for a call from Python took 0.06 s of a cold run).
+        compiling the two for a call from Python would lengthen a cold run).
         """
         a1, a2, d1, d2 = self.alpha1, self.alpha2, self.delta1, self.delta2
         slope, corner = _as_compiled(laws.fal_slope), _as_compiled(laws.fal_corner)

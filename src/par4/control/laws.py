@@ -74,7 +74,7 @@ def fal_power(ax, alpha):
     """ax^alpha for ax >= 0: libm's ``pow``, or the square root where alpha = 0.5.
 
     The square root is correctly rounded (``pow`` is within an ulp) and an
-    instruction rather than a call of about 20 ns; NumPy's ``power`` takes
+    instruction rather than a libm call; NumPy's ``power`` takes
     the same shortcut for that exponent.  alpha = 0.5 is the paper's alpha_2,
     so a saturated ANPD or NANPD run spends half its ``pow`` calls here.
     """

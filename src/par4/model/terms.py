@@ -256,7 +256,7 @@ def model_terms(geo, R_tp, R_b, l_A, l_B, I_tot, M_tot, X, V, q, qd, jdv, J, Jd,
     not written: J_m, M, q' and J_m' X' are.
 
     Inlined at numba's IR level: called as a function, its 18 array arguments
-    cost about 0.1 us a call, a quarter of a step.
+    would make each call a large share of a step.
     """
     n = geo.shape[0]
     inv_lab = 1.0 / (l_A * l_B)

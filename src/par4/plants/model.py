@@ -100,7 +100,7 @@ def model_check(plant, k, t):
 STAGE_TERMS = held_checked_terms
 #: Whether the kernel runs the law at every RK4 stage (continuous control, hold 0): bound per kernel with
 #: STAGE_TERMS.  A constant, so that numba drops the other branch before typing it: a held kernel does not
-#: compile the command at the stages (about 0.6 s of a cold compilation); the kernel refuses the other hold.
+#: compile the command at the stages (a shorter cold compilation); the kernel refuses the other hold.
 CONTINUOUS = False
 
 

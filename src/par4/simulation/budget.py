@@ -64,8 +64,8 @@ def keep_freed_memory() -> bool:
     its mmap threshold (128 KiB at first) with fresh pages, and gives the
     heap's freed top back to the system above its trim threshold, so each run
     of a process that does little else faults all of its output pages in
-    again: about 800 page faults for the paper's scenario, 0.07 us a step
-    (0.57 against 0.49 us, docs/performance.md).  With the thresholds at
+    again: several hundred page faults for the paper's scenario, a sizeable
+    share of a step (docs/performance.md).  With the thresholds at
     :data:`MMAP_THRESHOLD` and :data:`TRIM_THRESHOLD` the pages stay mapped
     and the next run reuses them.  The process then keeps up to
     TRIM_THRESHOLD bytes of freed memory, which its later allocations reuse.

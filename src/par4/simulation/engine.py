@@ -84,8 +84,8 @@ def _evaluated(trajectory, t: np.ndarray) -> tuple:
 class ReferenceCache:
     """The last checked reference tables of this process, by (robot, trajectory, dt, steps), up to ``max_bytes``.
 
-    A table and its reach check cost about 2 ms for a one-second run at
-    1e-4 s (a fifth of the run); scripts, ``compare``, grids and tuning run
+    A table and its reach check cost a sizeable share of a short run
+    (docs/performance.md); scripts, ``compare``, grids and tuning run
     one trajectory many times.  Only par4's own trajectories are kept (pure
     functions of their fields); a user's trajectory object is tabulated
     afresh every time.  The tables are shared with every later run of the
@@ -410,8 +410,8 @@ def _warn_if_ill_conditioned(scenario: Scenario) -> None:
     motor axes, say, which the reference check (rank) lets through and which leave the plate a weak direction.
 
     J_m comes from the model's terms run as Python (:func:`par4.simulation.kernels.interpreted`): one pose
-    does not need them compiled, and compiling the kinematics' batch functions for it cost a cold run about
-    1 s (measured in docs/performance.md).  A start the terms refuse (not finite, out of reach, singular)
+    does not need them compiled, and compiling the kinematics' batch functions for it would lengthen a cold
+    run.  A start the terms refuse (not finite, out of reach, singular)
     gets no warning here: the run stops there with its status and words.  NumPy's floating-point warnings
     are off while they run, as in the compiled code (a start at 1e200 m overflows; the run says so)."""
     import warnings

@@ -49,7 +49,7 @@ KERNELS = ("auto", "lockstep", "per-sample")
 #: Samples a lockstep chunk advances together (its buffers stay in the L2 cache).
 LOCKSTEP_CHUNK = 64
 #: Fewest samples of a group for which "auto" picks the lockstep kernel: with one sample its vector
-#: loops cost 1.8 us a step against 0.8 for the per-sample kernel; from 8 samples they cost half of it.
+#: loops cost more than the per-sample kernel; from 8 samples far less (docs/performance.md).
 LOCKSTEP_MIN = 4
 
 _SERIES = ("t", "X", "V", "A", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")

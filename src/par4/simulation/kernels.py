@@ -227,7 +227,7 @@ COMPILE_ERRORS = (NumbaError, UnsupportedBytecodeError)
 
 _twins: dict[int, object] = {}
 #: Options of a function called only from compiled code: numba builds no CPython or C entry point for it (it
-#: would unbox every argument; a twin's compilation 0.03-0.09 s instead of 0.05-0.15).
+#: would unbox every argument, and building it lengthens a twin's compilation).
 _CALLED_ONLY = {"no_cpython_wrapper": True, "no_cfunc_wrapper": True}
 _rebound_modules: dict[int, tuple[dict, dict]] = {}
 
@@ -248,7 +248,7 @@ def _called(d):
     A scalar law (:func:`par4.compiling.scalar_law`) becomes a copy compiled
     on its own (``<name>__called``): LLVM inlines it where it is called, so
     the instructions are the same, and numba types and lowers it once rather
-    than at every call site (a cold single-run kernel about 1 s faster).  A
+    than at every call site (a shorter cold compilation).  A
     twin has no Python entry point (``_CALLED_ONLY``): call it only from
     compiled code.  Another inlined function becomes a copy, still inlined,
     whose globals name the twins (:func:`_rebound`); any other function,
@@ -610,7 +610,7 @@ class _Entry(_Delegating):
     ``loop_body`` is then the whole kernel of a run; ``closed_loop``, which
     allocates the same buffers (:func:`~par4.simulation.loop.work_buffers`)
     inside numba, is compiled only where the per-sample ensemble kernel
-    calls it: about 1 s less of a cold compilation.  The buffers are the
+    calls it: a shorter cold compilation.  The buffers are the
     same arrays either way (C-contiguous float64), so are the results.
     """
 

@@ -26,7 +26,7 @@ Where numba uses Intel's SVML (with Intel's ``intel-cmplr-lib-rt``
 installed, which par4 does not install), LLVM may turn a law's
 transcendental functions in a vectorised loop into SVML calls, which round
 differently from the scalar libm calls of the single run: a sample then
-agrees with its single run to the issue's 1e-12 relative on a non-chaotic
+agrees with its single run to 1e-12 relative on a non-chaotic
 run, not bit for bit (the tests allow that there; not measured on this
 machine, whose numba has no SVML).
 
@@ -546,8 +546,8 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
     NumPy packs the chunk into the lanes' layout (samples innermost) and
     unpacks the figures; :func:`lockstep_body`, compiled without the GIL, runs
     it (:mod:`par4.simulation.ensemble` runs chunks on threads).  Packing in
-    NumPy rather than in numba saves compiling it (about 1.5 s of a cold
-    lockstep kernel); the values are the same copies.
+    NumPy rather than in numba saves compiling it (a shorter cold
+    compilation); the values are the same copies.
     """
     m = geo.shape[1]
     if len(arms) != m:

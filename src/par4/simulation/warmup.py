@@ -1,7 +1,7 @@
 """Compile (or load from numba's cache) the kernels a user will run, once, ahead of the first run.
 
 numba compiles each controller's closed loop the first time it runs in an
-installation (10-60 s each on a small machine) and caches it beside the
+installation (the cold compilation of docs/performance.md) and caches it beside the
 package; later processes load it in a fraction of a second.  :func:`warm_up`
 pays that first cost up front, as ``par4 warmup`` does after an install.
 """

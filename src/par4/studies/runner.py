@@ -430,9 +430,8 @@ class _Pool:
 #: processes share the machine's cores with the runs, and nobody looks at this cluster's dashboard, so the
 #: dashboard's bookkeeping is sparse.  The workers' statistical profiler (a stack sample every 10 ms) is off;
 #: the system monitors (CPU and memory of each process, every 0.5 s; the nannies' memory check, every
-#: 0.1 s) and the event loops' health checks (every 20 ms) run every second or few.  Measured on 2 cores,
-#: 4,000 runs, three interleaved repetitions: 4.86-5.01 s against 5.03-5.15 s with Dask's defaults
-#: (a process pool: 4.47-4.54 s).  The memory limit is unchanged; a nanny checks it every second
+#: 0.1 s) and the event loops' health checks (every 20 ms) run every second or few, which leaves the
+#: runs more of the cores than Dask's defaults do.  The memory limit is unchanged; a nanny checks it every second
 #: instead of every 0.1 s.
 LOCAL_CLUSTER_CONFIG = {
     "distributed.worker.profile.enabled": False,

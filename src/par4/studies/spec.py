@@ -674,7 +674,7 @@ def _check_keys(spec: StudySpec) -> None:
                 raise ConfigError(f"grid.{k} = {v}: no cell it is in builds a scenario ({err})")
 
 
-#: Grids of up to this many cells have every cell checked when the spec is read (about 70 us a cell and
+#: Grids of up to this many cells have every cell checked when the spec is read (a cost per cell and
 #: controller, each time a worker rebuilds the spec); larger ones have each value checked with the others'
 #: first values.
 _CHECKED_CELLS = 256
