@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from par4.cli import main
-from par4.errors import ConfigError
+from par4.errors import ConfigError, SimulationError, UnreachablePoseError
+from par4.io import OutputError
 from par4.simulation.results import SimulationResult
 from par4.simulation.scenario import load_scenario_file
 
@@ -286,20 +287,114 @@ def _par4(args, tmp_path, env=None, code=None):
     return subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path, env=e, timeout=300)
 
 
-@pytest.mark.parametrize("fast", ["1", "0"])
-def test_the_command_exits_with_everything_written(tmp_path, fast):
-    # run() leaves with os._exit after the exit handlers: what the command printed and saved is all there,
-    # the same as after the interpreter's usual teardown (PAR4_FAST_EXIT=0)
+def test_the_command_exits_with_everything_written(tmp_path):
+    # run() ends with the interpreter's ordinary exit: what the command printed and saved is all there
     d = tmp_path / "run"
-    p = _par4(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(d), "--json"], tmp_path,
-              {"PAR4_FAST_EXIT": fast})
+    p = _par4(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(d), "--json"], tmp_path)
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)  # the whole of stdout, flushed
     assert out["status"] == "completed"
     assert json.loads((d / "metrics.json").read_text())["metrics"]["rmse"] == out["metrics"]["rmse"]
     assert np.load(d / "timeseries.npz")["t"].size == 21
-    bad = _par4(["simulate", "--dt", "-1"], tmp_path, {"PAR4_FAST_EXIT": fast})
+    bad = _par4(["simulate", "--dt", "-1"], tmp_path)
     assert bad.returncode == 2 and "dt" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_the_command_leaves_through_the_interpreters_exit():
+    # no os._exit, no private atexit call: the exit handlers and the teardown are Python's own
+    import inspect
+
+    from par4 import cli
+
+    src = inspect.getsource(cli)
+    assert "os._exit" not in src and "_run_exitfuncs" not in src
+
+
+def _boom(args):
+    return {}["a defect"]  # a KeyError: an exception par4 does not raise on purpose
+
+
+def test_a_defect_is_one_line_exit_3_and_its_traceback_in_a_file(monkeypatch, capsys, tmp_path):
+    import tempfile
+
+    from par4 import cli
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(cli, "_config_show", _boom)
+    assert cli.main(["config", "show"]) == cli.EXIT_DEFECT == 3
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith("par4 config show: internal error (a defect in par4): KeyError: 'a defect'; traceback written to ")
+    path = Path(err.strip().rsplit("traceback written to ", 1)[1])
+    assert path.parent == tmp_path
+    text = path.read_text()
+    assert "Traceback (most recent call last)" in text and "_boom" in text and "KeyError: 'a defect'" in text
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [ValueError("numpy said so"), RuntimeError("a library's failure"), ArithmeticError("x"), TypeError("y")],
+)
+def test_a_builtin_exception_is_a_defect_not_bad_input(monkeypatch, capsys, tmp_path, exc):
+    import tempfile
+
+    from par4 import cli
+
+    def raises(args):
+        raise exc
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.setattr(cli, "_config_show", raises)
+    assert cli.main(["config", "show"]) == 3
+    assert "internal error (a defect in par4)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "exc",
+    [
+        ConfigError("simulation.dt = -1.0: expected a value > 0"),
+        SimulationError("the run could not start"),
+        UnreachablePoseError("pose out of reach"),
+        OutputError("--out 'x': another par4 process is writing"),
+    ],
+)
+def test_par4s_own_exceptions_are_one_line_exit_2(monkeypatch, capsys, exc):
+    from par4 import cli
+
+    def raises(args):
+        raise exc
+
+    monkeypatch.setattr(cli, "_config_show", raises)
+    assert cli.main(["config", "show"]) == cli.EXIT_BAD_INPUT == 2
+    err = capsys.readouterr().err
+    assert err == f"par4 config show: error: {exc}\n"
+
+
+def test_an_os_error_on_a_path_names_the_path_exit_2(monkeypatch, capsys, tmp_path):
+    import errno
+    import os
+
+    from par4 import cli
+
+    where = tmp_path / "rows.jsonl"
+
+    def raises(args):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(where))
+
+    monkeypatch.setattr(cli, "_config_show", raises)
+    assert cli.main(["config", "show"]) == 2
+    assert capsys.readouterr().err == f"par4 config show: error: {str(where)!r}: No space left on device\n"
+
+
+def test_the_exit_statuses_are_distinct_and_documented():
+    from par4 import cli
+
+    codes = [cli.EXIT_OK, cli.EXIT_STOPPED, cli.EXIT_BAD_INPUT, cli.EXIT_DEFECT, cli.EXIT_SIGINT, cli.EXIT_SIGTERM]
+    assert codes == [0, 1, 2, 3, 130, 143]
+    for doc in (Path(__file__).parents[1] / "README.md", Path(__file__).parents[1] / "docs" / "cli.md"):
+        text = doc.read_text()
+        for code in codes:
+            assert re.search(rf"\|\s*`?{code}`?\s*\|", text), (doc.name, code)
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
@@ -309,11 +404,12 @@ def test_the_command_fails_when_its_output_cannot_be_written(tmp_path):
     import subprocess
     import sys
 
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONUNBUFFERED", "PAR4_FAST_EXIT")}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     with open("/dev/full", "w") as full:
         p = subprocess.run([sys.executable, "-m", "par4.cli", "config", "show"], stdout=full,
                            stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env, timeout=300)
     assert p.returncode == 120 and "could not write the output" in p.stderr
+    assert "Exception ignored" not in p.stderr and "Traceback" not in p.stderr
 
 
 def test_a_reader_that_goes_away_ends_nothing(tmp_path):
@@ -375,7 +471,6 @@ def test_the_par4_command_runs_with_fewer_collections(monkeypatch):
     from par4.compiling import COMPILE_GC_THRESHOLD
 
     seen = []
-    monkeypatch.setenv("PAR4_FAST_EXIT", "0")  # sys.exit, not os._exit: the test process goes on
     monkeypatch.setattr(cli, "main", lambda: seen.append(gc.get_threshold()[0]) or 3)
     before = gc.get_threshold()
     with pytest.raises(SystemExit) as info:

@@ -158,7 +158,6 @@ def test_a_ctrl_c_before_the_command_handles_it_exits_130_without_a_traceback(mo
         raise KeyboardInterrupt
 
     monkeypatch.setattr(par4.compiling, "fewer_collections", interrupted)
-    monkeypatch.setenv("PAR4_FAST_EXIT", "0")  # exit through SystemExit, which pytest can catch
     try:
         with pytest.raises(SystemExit) as exit_:
             par4.cli.run()

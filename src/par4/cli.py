@@ -566,7 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
         "                                             vectors: x,y,z separated by ';' (quote it)\n"
         "\nexit status: 0 every run completed; 1 some run stopped early (diverged,\n"
         "left_workspace, ...); 2 some run was refused or failed, or the command was;\n"
-        "130 interrupted (the finished rows are kept in --out; rerun with --resume).",
+        "3 a defect in par4; 130 interrupted (143 by SIGTERM; the finished rows are\n"
+        "kept in --out; rerun with --resume).",
     )
     _add_run_options(sp, many=None)
     sp.add_argument(
@@ -797,9 +798,26 @@ def _join_negative_values(argv: list[str]) -> list[str]:
     return out
 
 
+#: The ``par4`` command's exit statuses.
+EXIT_OK = 0  #: every run completed
+EXIT_STOPPED = 1  #: some runs stopped early (diverged, singular, left the workspace)
+EXIT_BAD_INPUT = 2  #: refused: a bad option, file or value, or a file par4 cannot read or write
+EXIT_DEFECT = 3  #: a defect in par4: an exception it did not expect (its traceback goes to a file)
+EXIT_SIGINT = 130  #: interrupted by Ctrl-C (SIGINT); what finished is kept
+EXIT_SIGTERM = 143  #: terminated by SIGTERM, handled as Ctrl-C
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one command; exit status 0 (success), 1 (a run stopped early), 2 (refused), 130 (Ctrl-C)."""
-    import signal
+    """Run one command; its exit status (:data:`EXIT_OK` ... :data:`EXIT_SIGTERM`).
+
+    0: every run completed; 1: some run stopped early; 2: refused (par4's own
+    exceptions, :class:`par4.errors.Par4Error`, a file that cannot be read or
+    written, memory); 3: a defect in par4 (any other exception: one line
+    saying so, its traceback written to a file whose path is printed);
+    130 (SIGINT) or 143 (SIGTERM): interrupted, what finished kept.
+    """
+    from par4.errors import Par4Error
+    from par4.io import interrupt_status, sigterm_as_sigint
 
     args = None
     guard = _ReaderGone.install()
@@ -810,36 +828,97 @@ def main(argv: Sequence[str] | None = None) -> int:
         cmd = getattr(args, "command", None) or "par4"
         print(f"par4 {cmd}: warning: {message}", file=sys.stderr if file is None else file)
 
+    def command() -> str:
+        return getattr(args, "command", None) or "par4"
+
     warnings.showwarning = show
     try:
-        parser = build_parser()
-        args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
-        if extra:  # the subcommand's usage, not the top level's, says what it accepts
-            getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
-        if isinstance(getattr(args, "out", None), str) and args.out:
-            import os
+        with sigterm_as_sigint():
+            parser = build_parser()
+            args, extra = parser.parse_known_args(_join_negative_values(sys.argv[1:] if argv is None else list(argv)))
+            if extra:  # the subcommand's usage, not the top level's, says what it accepts
+                getattr(args, "_parser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
+            if isinstance(getattr(args, "out", None), str) and args.out:
+                import os
 
-            args.out = os.path.normpath(args.out)  # "run/" is run: the messages name run/still.png, not run//
-        return int(args.func(args) or 0)
+                args.out = os.path.normpath(args.out)  # "run/" is run: the messages name run/still.png, not run//
+            return int(args.func(args) or 0)
     except KeyboardInterrupt as exc:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not turn into a traceback
+        _ignore_interrupts()  # a second Ctrl-C or SIGTERM must not turn into a traceback
         print(f"interrupted: {exc}" if str(exc) else "interrupted", file=sys.stderr)
         sys.stderr.flush()
-        return 130
-    except (CLIError, ValueError, RuntimeError, OSError, ArithmeticError, MemoryError) as exc:
-        msg = " ".join(str(exc).split()) or type(exc).__name__
-        if isinstance(exc, MemoryError):
-            msg = (
-                "out of memory; shorten the run, lengthen dt or lower --memory-budget"
-                if cmd_takes_runs(args)
-                else "out of memory; ask for less (fewer points, directions or samples)"
-            )
-        cmd = getattr(args, "command", None) or "par4"
-        print(f"par4 {cmd}: error: {msg}", file=sys.stderr)
-        return 2
+        return interrupt_status()
+    except (CLIError, Par4Error) as exc:
+        print(f"par4 {command()}: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:  # a file the command reads or writes: the path and the reason
+        print(f"par4 {command()}: error: {_os_error_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        msg = (
+            "out of memory; shorten the run, lengthen dt or lower --memory-budget"
+            if cmd_takes_runs(args)
+            else "out of memory; ask for less (fewer points, directions or samples)"
+        )
+        print(f"par4 {command()}: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:  # noqa: BLE001 - anything else is a defect of par4: said so, with its traceback
+        where = _write_traceback(exc)
+        saved = f"traceback written to {where}" if where else "its traceback could not be written to a file"
+        print(
+            f"par4 {command()}: internal error (a defect in par4): {type(exc).__name__}: {_one_line(exc)}; {saved}",
+            file=sys.stderr,
+        )
+        return EXIT_DEFECT
     finally:
         warnings.showwarning = shown
         guard.remove()
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _os_error_line(exc: OSError) -> str:
+    """An OSError as one line: the path it concerns (both, for a rename) and the reason."""
+    reason = exc.strerror or _one_line(exc)
+    paths = [p for p in (exc.filename, exc.filename2) if p is not None]
+    if not paths or exc.strerror is None:  # par4's own words, or no path to name
+        return _one_line(exc)
+    return f"{' -> '.join(repr(str(p)) for p in paths)}: {reason}"
+
+
+def _ignore_interrupts() -> None:
+    import signal
+
+    for sig in (signal.SIGINT, getattr(signal, "SIGTERM", None)):
+        if sig is not None:
+            try:
+                signal.signal(sig, signal.SIG_IGN)
+            except ValueError:  # not the main thread (main() called from a thread)
+                pass
+
+
+def _write_traceback(exc: BaseException) -> str | None:
+    """Write ``exc``'s traceback (with the command line and par4's version) to a new file; its path, or None."""
+    import os
+    import tempfile
+    import traceback
+
+    from par4 import __version__
+
+    text = (
+        f"par4 {__version__}, Python {sys.version.split()[0]}\n"
+        f"command: {' '.join(sys.argv)}\n\n"
+        + "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    )
+    try:
+        fd, path = tempfile.mkstemp(prefix="par4-traceback-", suffix=".txt")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+    except OSError:
+        return None
+    return path
 
 
 def cmd_takes_runs(args) -> bool:
@@ -917,52 +996,29 @@ class _ReaderGone:
 
 
 def run() -> None:
-    """The ``par4`` command: :func:`main`, then the process ends without the interpreter's teardown.
+    """The ``par4`` command: :func:`main` inside :func:`par4.compiling.fewer_collections`, then an ordinary exit.
 
-    Once a command has returned, everything it wrote is closed (par4 writes
-    through ``with`` blocks and atomic renames) and the exit handlers (Dask's,
-    multiprocessing's, logging's) have run; what the interpreter would then
-    do is free every module, LLVM's compiled code among them: 0.14 s after
-    a ``par4 simulate`` whose kernel came from the cache, 0.27 s after one
-    that compiled it, 0.24-0.29 s after a study (measured on the 2-core CI
-    machine; a warm ``par4 simulate`` took 0.74 s in all).  So :func:`run`
-    runs the exit handlers, flushes the standard streams and leaves with
-    ``os._exit``.  It exits the usual way where a thread other than daemons
-    is still alive (its work might not be done) or where
-    ``PAR4_FAST_EXIT=0``; an exception out of :func:`main` (a bug) exits the
-    usual way too, with its traceback, and so does a run under a profiler or
-    a tracer (``python -m cProfile -o ...``), which writes its output after
-    the command returns.  The command runs inside
-    :func:`par4.compiling.fewer_collections`: its process is par4's own.
+    The standard output is flushed before the interpreter's exit: one that
+    cannot be written (a full disk) is said in one line, with exit status
+    120, as Python's own exit gives, without Python's report of the failed flush.
     """
-    import atexit
-    import os
-    import threading
-
     try:
         from par4.compiling import fewer_collections
 
         with fewer_collections():  # the command's process: the collector every 200,000 allocations, not 700
             code = main()
-    except KeyboardInterrupt:  # a Ctrl-C before main's own answer to it is in place: the same answer
-        import signal
+    except KeyboardInterrupt:  # a signal before main's own answer to it is in place: the same answer
+        from par4.io import interrupt_status
 
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        _ignore_interrupts()
         print("interrupted", file=sys.stderr)
-        code = 130
-    others = [t for t in threading.enumerate() if t is not threading.main_thread() and t.is_alive() and not t.daemon]
-    watched = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile -o, trace: they write after us
-    if others or watched or os.environ.get("PAR4_FAST_EXIT", "1") == "0":
-        sys.exit(code)
-    atexit._run_exitfuncs()
-    _flush_c_streams()
-    for stream in (sys.stdout, sys.stderr):
-        if stream is None:  # started with the descriptor closed (par4 ... >&-)
-            continue
+        code = interrupt_status()
+    stream = sys.stdout
+    if stream is not None:
         try:
             stream.flush()
         except BrokenPipeError:  # par4 ... | head: the reader has gone, nothing is lost
-            pass
+            _drop_stdout()
         except ValueError:  # closed from Python: nothing left to write, as Python's own exit treats it
             pass
         except OSError as exc:  # a full disk, an I/O error: fail as Python's own exit would (status 120)
@@ -970,21 +1026,20 @@ def run() -> None:
                 print(f"par4: error: could not write the output ({exc})", file=sys.__stderr__, flush=True)
             except (OSError, ValueError, AttributeError):
                 pass
-            os._exit(120)
-    os._exit(code)
+            _drop_stdout()
+            code = 120
+    sys.exit(code)
 
 
-def _flush_c_streams() -> None:
-    """Flush C's stdio buffers (what C libraries printed: MuJoCo's warnings go through printf); POSIX only."""
+def _drop_stdout() -> None:
+    """Point the standard output's descriptor at the null device: what its buffer holds (unwritable) goes there."""
     import os
 
-    if os.name != "posix":
-        return
     try:
-        import ctypes
-
-        ctypes.CDLL(None).fflush(None)
-    except Exception:  # noqa: BLE001 - best effort: no libc to call
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, sys.stdout.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):
         pass
 
 

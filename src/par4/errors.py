@@ -1,6 +1,7 @@
 """The few exceptions and warnings par4 raises, each a subclass of a built-in."""
 
 __all__ = [
+    "Par4Error",
     "ConfigError",
     "UnreachablePoseError",
     "SingularPoseError",
@@ -8,6 +9,7 @@ __all__ = [
     "ForwardKinematicsError",
     "SimulationError",
     "LawError",
+    "InputFileError",
 ]
 
 
@@ -31,12 +33,22 @@ def check_number(where: str, value, *, positive: bool = False, nonneg: bool = Fa
     return float(value)
 
 
-class LawError(RuntimeError):
+class Par4Error(Exception):
+    """The base of par4's own exceptions: an input, a file or a run that par4 refuses, in words.
+
+    Each also derives from the built-in it refines (``ConfigError`` is a
+    ``ValueError``), so ``except ValueError`` still catches it.  The
+    ``par4`` command prints one of these as one line and exits with status 2;
+    any other exception out of a command is a defect of par4 (status 3).
+    """
+
+
+class LawError(Par4Error, RuntimeError):
     """A user's controller law raised while a run ran it (as plain Python, ``--engine reference``); the
     law's own exception is the cause."""
 
 
-class ConfigError(ValueError):
+class ConfigError(Par4Error, ValueError):
     """A parameter, gain, option or file value is not acceptable.
 
     The message names the input (with its path in a file), the value and what
@@ -44,7 +56,7 @@ class ConfigError(ValueError):
     """
 
 
-class UnreachablePoseError(ValueError):
+class UnreachablePoseError(Par4Error, ValueError):
     """A plate pose that at least one arm cannot reach."""
 
     def __init__(self, message: str, pose=None, arm: int | None = None):
@@ -53,7 +65,7 @@ class UnreachablePoseError(ValueError):
         self.arm = arm
 
 
-class SingularPoseError(ValueError):
+class SingularPoseError(Par4Error, ValueError):
     """A pose at (or numerically at) a kinematic singularity."""
 
     def __init__(self, message: str, pose=None, condition: float | None = None):
@@ -62,15 +74,19 @@ class SingularPoseError(ValueError):
         self.condition = condition
 
 
+class InputFileError(Par4Error, FileNotFoundError):
+    """A file or directory given as an input that is missing or is not what the command reads."""
+
+
 class SingularityWarning(UserWarning):
     """A pose close to a singularity: J_m is ill-conditioned."""
 
 
-class ForwardKinematicsError(ValueError):
+class ForwardKinematicsError(Par4Error, ValueError):
     """Joint angles that no plate pose satisfies (or Newton did not converge)."""
 
 
-class SimulationError(RuntimeError):
+class SimulationError(Par4Error, RuntimeError):
     """A simulation could not be set up or run."""
 
 

@@ -43,6 +43,8 @@ __all__ = [
     "dumps",
     "sanitize",
     "append_line",
+    "interrupt_status",
+    "sigterm_as_sigint",
 ]
 
 
@@ -193,6 +195,53 @@ class sigint_deferred:
             if self.hit and exc_type is None and self.old_handler is not signal.SIG_IGN:
                 raise KeyboardInterrupt
         return False
+
+
+#: The signals that have interrupted this process's command, in order (see :func:`sigterm_as_sigint`).
+_interrupts: list[int] = []
+
+
+def interrupt_status() -> int:
+    """The exit status of an interrupted command: 143 if a SIGTERM interrupted it, else 130 (Ctrl-C)."""
+    import signal
+
+    term = getattr(signal, "SIGTERM", None)
+    return 128 + (term if term is not None and term in _interrupts else signal.SIGINT)
+
+
+@contextlib.contextmanager
+def sigterm_as_sigint() -> Iterator[None]:
+    """In this block a SIGTERM acts as a Ctrl-C: whatever handles SIGINT at that moment handles it.
+
+    So a command stopped by ``kill`` (a scheduler's time limit, a service
+    manager) ends as one stopped by Ctrl-C: what finished is kept, a study
+    or batch stops resumably, and :func:`interrupt_status` then gives 143.
+    Where SIGINT has no Python handler (ignored, by ``cmd &``), a SIGTERM
+    raises KeyboardInterrupt.  Outside the main thread the block does nothing.
+    """
+    import signal
+
+    term = getattr(signal, "SIGTERM", None)
+
+    def on_term(signum, frame):
+        _interrupts.append(signum)
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler):
+            handler(signal.SIGINT, frame)
+        else:
+            raise KeyboardInterrupt
+
+    old = None
+    try:
+        if term is not None and signal.getsignal(term) is not signal.SIG_IGN:  # ignored by our starter: kept so
+            old = signal.signal(term, on_term)
+    except ValueError:  # not the main thread
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None:
+            signal.signal(term, old)
 
 
 @contextlib.contextmanager

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
+from par4.errors import ConfigError, InputFileError
 
 __all__ = ["build_report", "write_report", "check_report_path", "load_source"]
 
@@ -63,7 +64,7 @@ def load_source(path: str | Path):
 
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"report source {str(p)!r}: no such file or directory")
+        raise InputFileError(f"report source {str(p)!r}: no such file or directory")
     if p.is_file() and p.suffix == ".npz":
         res = SimulationResult.load(p)
         return "runs", {_name(res, p.parent.name): res}
@@ -77,7 +78,7 @@ def load_source(path: str | Path):
         subs = sorted(d for d in p.iterdir() if (d / "timeseries.npz").exists())
         if subs:
             return "runs", {d.name: SimulationResult.load(d) for d in subs}
-    raise ValueError(
+    raise ConfigError(
         f"report source {str(p)!r}: expected a run directory (timeseries.npz), a directory of runs "
         "(par4 compare --out) or a batch directory (batch.json)"
     )
@@ -286,7 +287,7 @@ def check_report_path(path: str | Path) -> Path:
     """The report's path, refused before anything runs if it cannot be a report file (returns it as a Path)."""
     p = Path(path)
     if p.suffix.lower() not in (".html", ".htm"):
-        raise ValueError(f"report file {str(p)!r}: expected a name ending in .html")
+        raise ConfigError(f"report file {str(p)!r}: expected a name ending in .html")
     if p.is_dir():
-        raise ValueError(f"report file {str(p)!r}: is a directory; expected a file name ending in .html")
+        raise ConfigError(f"report file {str(p)!r}: is a directory; expected a file name ending in .html")
     return p

@@ -8,6 +8,7 @@ from pathlib import Path
 from par4.io import write_atomic
 from par4.simulation import plots
 from par4.simulation.results import SimulationResult
+from par4.errors import ConfigError, InputFileError
 
 __all__ = ["plot_run_dir"]
 
@@ -24,18 +25,18 @@ def plot_run_dir(run_dir: str | Path, out: str | Path | None = None, dpi: int = 
     """
     d = Path(run_dir)
     if not (d / "timeseries.npz").exists():
-        raise FileNotFoundError(
+        raise InputFileError(
             f"run directory {str(d)!r}: no timeseries.npz (expected a directory written by par4 simulate --out)"
         )
     res = SimulationResult.load(d)
     if len(res.t) == 0:
-        raise ValueError(
+        raise ConfigError(
             f"run directory {str(d)!r}: the run kept no samples (saved with --record-every 0, or stopped at t = 0); "
             "nothing to plot: its metrics are in metrics.json"
         )
     o = Path(out) if out else d / "plots"
     if o.exists() and not o.is_dir():
-        raise FileExistsError(f"--out {str(o)!r}: exists and is not a directory; give a directory for the plots")
+        raise ConfigError(f"--out {str(o)!r}: exists and is not a directory; give a directory for the plots")
     o.mkdir(parents=True, exist_ok=True)
     import matplotlib.pyplot as plt
 

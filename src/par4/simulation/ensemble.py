@@ -42,6 +42,7 @@ from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, r
 from par4.simulation.kernels import COMPILE_ERRORS, ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
+from par4.errors import ConfigError
 
 __all__ = ["run_ensemble", "run_together", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK", "LOCKSTEP_MIN"]
 
@@ -145,12 +146,12 @@ def run_group(
     X0 = _packed([p.X0 for p in prepared])
     V0 = _packed([p.V0 for p in prepared])
     if kernel not in KERNELS:
-        raise ValueError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
+        raise ConfigError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
     if len({int(h) == 0 for h in hold}) > 1:  # ensemble_key groups by the hold
-        raise ValueError("samples of one group: continuous control (hold 0) and held commands do not mix")
+        raise ConfigError("samples of one group: continuous control (hold 0) and held commands do not mix")
     lockstep = lockstep_applies(prepared, keep_series)
     if kernel == "lockstep" and not lockstep:
-        raise ValueError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
+        raise ConfigError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
     lockstep = lockstep and (kernel == "lockstep" or (kernel == "auto" and B >= LOCKSTEP_MIN))
     nt = threads or numba.get_num_threads()
     if lockstep:

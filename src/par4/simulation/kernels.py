@@ -339,7 +339,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
     jit_all = mode == "compiled"
     jit_helpers = mode in ("compiled", "hybrid")
     if jit_all and not plant.compiled:
-        raise ValueError(f"plant {plant.name!r} cannot run compiled; use mode 'hybrid'")
+        raise ConfigError(f"plant {plant.name!r} cannot run compiled; use mode 'hybrid'")
 
     def prepare(f):
         return f if mode != "interpreted" else interpreted(f)
@@ -668,7 +668,7 @@ def ensemble_for(law, potential, plant, distribution=None, continuous: bool = Fa
     compiled constructor ``PLANT_NEW``, compiled with ``parallel=True``.
     """
     if plant.new is None or not plant.compiled:
-        raise ValueError(f"plant {plant.name!r} has no compiled constructor: it cannot run in the ensemble kernel")
+        raise ConfigError(f"plant {plant.name!r} has no compiled constructor: it cannot run in the ensemble kernel")
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
     continuous = bool(continuous)

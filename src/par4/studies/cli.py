@@ -21,17 +21,17 @@ __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 def study_run(args) -> int:
     """``par4 study run``: 0 when every run completed, 1 when some stopped (diverged, singular, left the
     workspace), 2 when some were refused (as ``par4 batch``; a tuning study: 0), 130 when interrupted
-    (every finished chunk kept)."""
+    (143 by SIGTERM; every finished chunk kept)."""
     from par4.studies.runner import StudyInterrupted
     from par4.studies.storage import StudyStore
     from par4.studies.study import run_study, stored_statuses
 
     if args.samples is not None and args.samples < 1:
-        raise ValueError(f"--samples {args.samples}: expected an integer >= 1")
+        raise ConfigError(f"--samples {args.samples}: expected an integer >= 1")
     if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers {args.workers}: expected an integer >= 1")
+        raise ConfigError(f"--workers {args.workers}: expected an integer >= 1")
     if args.workers is not None and args.scheduler:
-        raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
+        raise ConfigError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
     try:
         out = run_study(
             args.spec,
@@ -44,8 +44,10 @@ def study_run(args) -> int:
             fork_workers=entry_process(),
         )
     except StudyInterrupted as exc:
+        from par4.io import interrupt_status
+
         print(f"par4 study run: {exc}", file=sys.stderr)
-        return 130
+        return interrupt_status()
     counts = stored_statuses(out)
     if not args.quiet:
         if counts:

@@ -32,6 +32,7 @@ import math
 from statistics import NormalDist
 
 import numpy as np
+from par4.errors import ConfigError
 
 __all__ = [
     "bootstrap_ci",
@@ -84,7 +85,7 @@ def bootstrap_ci(
     if stat == "median":
         return _median_interval(np.sort(x), confidence)
     if stat != "mean":
-        raise ValueError(f"stat = {stat!r}: choose mean or median")
+        raise ConfigError(f"stat = {stat!r}: choose mean or median")
     fn = np.mean
     rng = np.random.default_rng(seed)
     per = max(1, _BLOCK // n)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from par4.viz.render import Scene, label_image, robot_of
+from par4.errors import ConfigError
 
 __all__ = ["write_video", "FORMATS"]
 
@@ -53,13 +54,13 @@ def write_video(
     p = Path(path)
     ext = p.suffix.lower()
     if ext not in FORMATS:
-        raise ValueError(f"video file {str(p)!r}: expected a name ending in {' or '.join(FORMATS)}")
+        raise ConfigError(f"video file {str(p)!r}: expected a name ending in {' or '.join(FORMATS)}")
     if not (isinstance(fps, int) and fps > 0):
-        raise ValueError(f"fps = {fps!r}: expected a positive integer")
+        raise ConfigError(f"fps = {fps!r}: expected a positive integer")
     if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
-        raise ValueError(f"speed = {speed!r}: expected a positive number")
+        raise ConfigError(f"speed = {speed!r}: expected a positive number")
     if len(result.t) == 0:
-        raise ValueError("result has no samples: nothing to film")
+        raise ConfigError("result has no samples: nothing to film")
     if ext == ".mp4":
         width, height = width + width % 2, height + height % 2
     span = float(result.t[-1] - result.t[0])
