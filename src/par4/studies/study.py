@@ -15,6 +15,7 @@ from typing import Any
 
 from par4.compiling import fewer_collections
 from par4.errors import ConfigError
+from par4.io import output_lock
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
 from par4.studies.spec import StudySpec, load_study, parse_study
@@ -87,15 +88,25 @@ def run_study(
     spec = spec.with_samples(samples)
     _refuse_in_a_starting_worker()
     store = StudyStore(out)
-    store.open(spec, resume=resume)
-    try:
-        with fewer_collections():  # the scheduling's short-lived objects (par4.compiling.fewer_collections)
-            opts = (workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
-            return _run_opened(spec, store, *opts)
-    except Exception:
-        with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
-            store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
-        raise
+    # one writer at a time: a second par4 on this --out is refused at once (the lock simulate and batch hold)
+    with output_lock(_lock_path(out)):
+        store.open(spec, resume=resume)
+        try:
+            with fewer_collections():  # the scheduling's short-lived objects (par4.compiling.fewer_collections)
+                opts = (workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
+                return _run_opened(spec, store, *opts)
+        except Exception:
+            with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
+                store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
+            raise
+
+
+def _lock_path(out: str | Path) -> Path:
+    """The path whose writer's lock guards study directory ``out`` (``.`` is its absolute path: a name to lock)."""
+    import os
+
+    p = Path(out)
+    return p if p.name else Path(os.path.abspath(p))
 
 
 def stored_statuses(out: str | Path):
