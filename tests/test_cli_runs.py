@@ -228,10 +228,10 @@ def test_the_ensemble_study_runs_every_variant_on_one_cluster(tmp_path, monkeypa
 
 
 def test_a_failed_study_leaves_no_task_on_a_callers_executor(tmp_path):
+    import pyarrow.parquet  # noqa: F401 - imported now, so the first chunk's write does not wait for it
+
     from par4.studies.runner import make_executor
     from par4.studies.study import run_study
-
-    import pyarrow.parquet  # noqa: F401 - imported now, so the first chunk's write does not wait for it
 
     # 200 chunks of one 1-s run each (about 1.5 s of work on one worker); the callback fails at the first
     spec = {
@@ -324,7 +324,9 @@ def test_a_defect_is_one_line_exit_3_and_its_traceback_in_a_file(monkeypatch, ca
     assert cli.main(["config", "show"]) == cli.EXIT_DEFECT == 3
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1, err
-    assert err.startswith("par4 config show: internal error (a defect in par4): KeyError: 'a defect'; traceback written to ")
+    assert err.startswith(
+        "par4 config show: internal error (a defect in par4): KeyError: 'a defect'; traceback written to "
+    )
     path = Path(err.strip().rsplit("traceback written to ", 1)[1])
     assert path.parent == tmp_path
     text = path.read_text()

@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from par4.io import OutputError
@@ -13,8 +14,14 @@ from par4.studies import load, run_study
 
 def _spec(samples=4, controllers=("apd",), chunk=2, **tables):
     spec = {
-        "study": {"kind": "ensemble", "name": "t", "seed": 1, "samples": samples, "controllers": list(controllers),
-                  "chunk_size": chunk},
+        "study": {
+            "kind": "ensemble",
+            "name": "t",
+            "seed": 1,
+            "samples": samples,
+            "controllers": list(controllers),
+            "chunk_size": chunk,
+        },
         "scenario": {"simulation": {"duration": 0.002, "start": [-0.15, 0.0, -0.53]}},
         "distributions": {"simulation.start[0]": {"dist": "uniform", "low": -1e-9, "high": 1e-9, "mode": "offset"}},
     }
@@ -61,3 +68,202 @@ def test_a_second_writer_of_a_study_directory_is_refused_and_writes_nothing(tmp_
         assert not out.exists()
     run_study(_spec(samples=6), out, executor="inline", resume=resume)  # the lock gone: it runs
     assert len(load(out)) == 6
+
+
+# ---- every row is what ran: one input per value ------------------------------
+
+from par4.errors import ConfigError  # noqa: E402
+from par4.studies.spec import parse_study  # noqa: E402
+
+NUDGE = {"dist": "uniform", "low": -1e-6, "high": 1e-6, "mode": "offset"}
+
+
+def _grid(**tables):
+    spec = _spec(samples=2, controllers=("apd", "anpd"), **tables)
+    spec["study"]["kind"] = "grid"
+    return spec
+
+
+@pytest.mark.parametrize(
+    ("tables", "first", "second"),
+    [
+        (
+            {"distributions": {"simulation.start": NUDGE, "simulation.start[0]": NUDGE}},
+            "distributions.simulation.start",
+            "distributions.simulation.start[0]",
+        ),
+        (
+            {
+                "distributions": {
+                    "controller.kp": {"dist": "uniform", "low": 1e4, "high": 2e4},
+                    "controllers.apd.kp": {"dist": "uniform", "low": 1e4, "high": 2e4},
+                }
+            },
+            "distributions.controller.kp",
+            "distributions.controllers.apd.kp",
+        ),
+        (
+            {"distributions": {"start": NUDGE, "simulation.start[1]": NUDGE}},
+            "distributions.start",
+            "distributions.simulation.start[1]",
+        ),
+    ],
+)
+def test_two_draws_of_one_value_are_refused_naming_both(tables, first, second):
+    spec = _spec(controllers=("apd", "anpd"))
+    spec.update(tables)
+    with pytest.raises(ConfigError) as info:
+        parse_study(spec)
+    assert first in str(info.value) and second in str(info.value) and "keep one" in str(info.value)
+
+
+def test_a_grid_axis_and_a_distribution_on_one_key_are_refused_naming_both():
+    spec = _grid(
+        grid={"controller.kp": [1e4, 2e4]},
+        distributions={"controller.kp": {"dist": "uniform", "low": 1e4, "high": 2e4}},
+    )
+    with pytest.raises(ConfigError, match=r"grid\.controller\.kp and distributions\.controller\.kp: both set"):
+        parse_study(spec)
+    spec = _grid(
+        grid={"simulation.start": [[-0.15, 0.0, -0.53], [-0.14, 0.0, -0.53]]},
+        distributions={"simulation.start[2]": NUDGE},
+    )
+    with pytest.raises(ConfigError, match=r"grid\.simulation\.start and distributions\.simulation\.start\[2\]"):
+        parse_study(spec)
+
+
+def test_different_elements_and_different_controllers_gains_are_accepted():
+    parse_study(_spec(distributions={"simulation.start[0]": NUDGE, "simulation.start[1]": NUDGE}))
+    gain = {"dist": "uniform", "low": 1e4, "high": 2e4}
+    parse_study(
+        _spec(controllers=("apd", "anpd"), distributions={"controllers.apd.kp": gain, "controllers.anpd.kp": gain})
+    )
+
+
+def test_a_distribution_over_the_controller_is_refused():
+    spec = _spec(controllers=("apd", "anpd"))
+    spec["distributions"] = {"controller": {"dist": "choice", "values": ["apd", "anpd"]}}
+    with pytest.raises(
+        ConfigError,
+        match=r"^distributions\.controller: the controller is not drawn or swept; "
+        r"list the controllers in study\.controllers",
+    ):
+        parse_study(spec)
+
+
+def test_a_base_file_is_checked_as_simulate_config_checks_it(tmp_path):
+    (tmp_path / "base.toml").write_text("[simulaton]\nduration = 0.5\n")
+    spec = _spec()
+    spec["scenario"] = {"file": "base.toml", "simulation": {"duration": 0.002, "start": [-0.15, 0.0, -0.53]}}
+    with pytest.raises(ConfigError, match=r"scenario\.file '.*base\.toml': simulaton: unknown key"):
+        parse_study(spec, tmp_path)
+    (tmp_path / "base.toml").write_text("[simulation]\nduration = 0.5\n")
+    assert parse_study(spec, tmp_path).scenario["simulation"]["duration"] == 0.002
+
+
+@pytest.mark.parametrize("value", [5, 1.5, True, ["base.toml"], ""])
+def test_a_base_file_that_is_not_a_path_is_refused_by_name(value):
+    spec = _spec()
+    spec["scenario"] = {"file": value}
+    with pytest.raises(ConfigError, match=r"^scenario\.file = .*: expected the path of a scenario file"):
+        parse_study(spec)
+
+
+# ---- every row is what ran: random specs -------------------------------------
+
+import json  # noqa: E402
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from par4.studies.runner import _simulate  # noqa: E402
+from par4.studies.spec import build_scenario, get_value, set_value  # noqa: E402
+
+#: Keys a random spec draws or sweeps, each with a distribution and two grid values.
+POOL = {
+    "simulation.start": (
+        {"dist": "uniform", "low": -1e-4, "high": 1e-4, "mode": "offset"},
+        [[-0.15, 0.0, -0.53], [-0.145, 0.0, -0.53]],
+    ),
+    "simulation.start[0]": ({"dist": "normal", "mean": 0.0, "std": 1e-4, "mode": "offset"}, [-0.15, -0.14]),
+    "simulation.start[2]": ({"dist": "uniform", "low": -1e-4, "high": 1e-4, "mode": "offset"}, [-0.53, -0.52]),
+    "controller.kp": ({"dist": "uniform", "low": -0.2, "high": 0.2, "mode": "relative"}, [1e4, 3e4]),
+    "controllers.apd.kp": ({"dist": "loguniform", "low": 1e4, "high": 4e4}, [1.5e4, 2.5e4]),
+    "controllers.anpd.kd": ({"dist": "uniform", "low": 4e3, "high": 6e3}, [4.5e3, 5.5e3]),
+    "simulation.duration": ({"dist": "uniform", "low": 0.001, "high": 0.003}, [0.001, 0.002]),
+}
+
+
+def _value_of(key):
+    """(label or None for every controller, the value's key, element or None) of a key in POOL: the oracle."""
+    base, _, idx = key.partition("[")
+    lab = None
+    if base.startswith("controllers."):
+        _, lab, gain = base.split(".")
+        base = f"controller.{gain}"
+    return lab, base, int(idx[:-1]) if idx else None
+
+
+def _clash(a, b):
+    (la, ba, ia), (lb, bb, ib) = _value_of(a), _value_of(b)
+    return ba == bb and (la is None or lb is None or la == lb) and (ia is None or ib is None or ia == ib)
+
+
+def _missing(v):
+    return v is None or (isinstance(v, float) and np.isnan(v))
+
+
+def _cell_value(v):
+    return tuple(json.loads(v)) if isinstance(v, str) and v.startswith("[") else v
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    drawn=st.lists(st.sampled_from(sorted(POOL)), max_size=3, unique=True),
+    swept=st.lists(st.sampled_from(sorted(POOL)), max_size=2, unique=True),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_every_stored_row_is_the_scenario_that_ran(tmp_path_factory, drawn, swept, seed):
+    kind = "grid" if swept else "ensemble"
+    spec = {
+        "study": {
+            "kind": kind,
+            "name": "random",
+            "seed": seed,
+            "samples": 2 if drawn else 1,
+            "controllers": ["apd", "anpd"],
+        },
+        "scenario": {"simulation": {"duration": 0.002, "start": [-0.15, 0.0, -0.53]}},
+    }
+    if drawn:
+        spec["distributions"] = {k: POOL[k][0] for k in drawn}
+    if swept:
+        spec["grid"] = {k: POOL[k][1] for k in swept}
+    setters = [*swept, *drawn] if swept else drawn
+    clashes = [(a, b) for i, a in enumerate(setters) for b in setters[i + 1 :] if _clash(a, b)]
+    if clashes:
+        with pytest.raises(ConfigError) as info:
+            parse_study(spec)
+        msg = str(info.value)
+        assert any(a in msg and b in msg for a, b in clashes), msg
+        return
+    checked = parse_study(spec)
+    rows = load(run_study(spec, tmp_path_factory.mktemp("s") / "s", executor="inline"))
+    assert len(rows) == len(checked.grid_cells()) * checked.samples * 2
+    for r in rows.to_dict("records"):
+        # the row's inputs alone, applied to the base scenario, give the run again: the same metrics
+        sc = build_scenario(checked.scenario, r["controller"])
+        given_ = [k for k in setters if not _missing(r.get(k))]  # another controller's gain: no input here
+        for k in given_:
+            sc = set_value(sc, k, _cell_value(r[k]), r["controller"])
+        for k in given_:
+            assert np.allclose(
+                np.asarray(get_value(sc, k, r["controller"]), float),
+                np.asarray(_cell_value(r[k]), float),
+                rtol=0,
+                atol=0,
+            )
+        again = _simulate(sc)
+        assert again["status"] == r["status"]
+        for m in ("rmse", "peak_torque", "rmse_x"):
+            assert again[m] == r[m] or (np.isnan(again[m]) and np.isnan(r[m])), (k, m)

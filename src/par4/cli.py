@@ -907,10 +907,8 @@ def _write_traceback(exc: BaseException) -> str | None:
 
     from par4 import __version__
 
-    text = (
-        f"par4 {__version__}, Python {sys.version.split()[0]}\n"
-        f"command: {' '.join(sys.argv)}\n\n"
-        + "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+    text = f"par4 {__version__}, Python {sys.version.split()[0]}\ncommand: {' '.join(sys.argv)}\n\n" + "".join(
+        traceback.format_exception(type(exc), exc, exc.__traceback__)
     )
     try:
         fd, path = tempfile.mkstemp(prefix="par4-traceback-", suffix=".txt")

@@ -15,9 +15,9 @@ import re
 from collections.abc import Mapping
 from pathlib import Path
 
+from par4.errors import ConfigError, InputFileError
 from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
-from par4.errors import ConfigError, InputFileError
 
 __all__ = ["build_report", "write_report", "check_report_path", "load_source"]
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+from par4.errors import ConfigError, InputFileError
 from par4.io import write_atomic
 from par4.simulation import plots
 from par4.simulation.results import SimulationResult
-from par4.errors import ConfigError, InputFileError
 
 __all__ = ["plot_run_dir"]
 

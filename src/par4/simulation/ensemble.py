@@ -37,12 +37,12 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
+from par4.errors import ConfigError
 from par4.simulation.budget import keep_freed_memory
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import COMPILE_ERRORS, ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
 from par4.simulation.scenario import Scenario
-from par4.errors import ConfigError
 
 __all__ = ["run_ensemble", "run_together", "ensemble_key", "run_group", "KERNELS", "LOCKSTEP_CHUNK", "LOCKSTEP_MIN"]
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import sys
 
+from par4.errors import ConfigError
 from par4.io import dumps
 
 __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]

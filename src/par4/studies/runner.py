@@ -29,6 +29,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from par4.errors import ConfigError
 from par4.io import sigint_deferred
 from par4.studies.distributions import sample_rng
@@ -149,9 +151,37 @@ def unit_scenario(spec: StudySpec, unit: tuple, shared: dict | None = None) -> t
                 row[d.key] = _cell(value)
                 if applies:
                     sc = set_value(sc, d.key, value, label)
+        _read_back(row, sc, label, [*cell, *(gains or {}), *(d.key for d in spec.distributions)])
     except Exception as exc:  # noqa: BLE001 - refused below, with its words
         return row, exc
     return row, sc
+
+
+def _read_back(row: dict, sc, label: str, keys) -> None:
+    """Each input of the row as the scenario that runs holds it (not as it was asked for).
+
+    A value that reads back equal keeps the cell it was asked as (an integer gain stays an integer, a
+    scalar gain stays a scalar where its axes are equal); one that differs is replaced by what runs.
+    """
+    for k in keys:
+        if row.get(k) is None and k.startswith("controllers.") and k.split(".")[1] != label:
+            continue  # another controller's gain: not this run's input
+        got = get_value(sc, k, label)
+        if got is not None and np.ndim(got) > 0 and not isinstance(row.get(k), str):
+            flat = np.ravel(np.asarray(got, dtype=float))
+            if flat.size and np.all(flat == flat[0]):  # a per-axis gain given as one number
+                got = float(flat[0])
+        asked = row.get(k)
+        asked_v = json.loads(asked) if isinstance(asked, str) and asked.startswith("[") else asked
+        if not _same(asked_v, got):
+            row[k] = _cell(got)
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)))
+    except (TypeError, ValueError):
+        return a == b
 
 
 def _failed(row: dict, exc: BaseException) -> dict:

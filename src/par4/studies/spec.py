@@ -509,10 +509,16 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
         if k not in _SCENARIO_KEYS:
             raise ConfigError(f"scenario.{k}: unknown key; accepted: {', '.join(sorted(_SCENARIO_KEYS))}")
     if "file" in sc:
-        p = Path(sc.pop("file"))
+        f = sc.pop("file")
+        if not isinstance(f, str) or not f:
+            raise ConfigError(
+                f"scenario.file = {f!r}: expected the path of a scenario file, a string "
+                '(file = "base.toml", relative to the spec)'
+            )
+        p = Path(f)
         if not p.is_absolute() and where is not None:
             p = where / p
-        raw = read_toml(p, "scenario")
+        raw = _read_base_file(p)
         raw = {k: v for k, v in raw.items() if k in _SCENARIO_KEYS}
         sc = _merge(raw, sc)
     for k in ("trajectory", "simulation", "mujoco"):  # a table each (robot: Robot.from_dict says so)
@@ -566,6 +572,18 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
         spec = replace(spec, tune=check_tune(spec))
     _check_keys(spec)
     return spec.with_samples(samples)
+
+
+def _read_base_file(path: Path) -> dict:
+    """The tables of a study's base scenario file, checked as ``par4 simulate --config`` checks it."""
+    from par4.simulation.scenario import parse_scenario
+
+    raw = read_toml(path, "scenario")
+    try:
+        parse_scenario(raw)
+    except ConfigError as exc:
+        raise ConfigError(f"scenario.file {str(path)!r}: {exc}") from None
+    return raw
 
 
 def _check_samples(n) -> None:
@@ -639,6 +657,7 @@ def _check_keys(spec: StudySpec) -> None:
         for k in spec.grid:  # an element of a key another axis sets is checked in the cells
             own = _split(k)[0] not in spec.grid
             _check_key(sc, k, label, spec.controllers, f"grid.{k}", "grid key", elements=own, scenarios=scenarios)
+    _check_one_setter(spec)
     if mujoco and any(sc.settings.plant != "mujoco" for sc in scenarios.values()) and not plant_varies:
         raise ConfigError(
             f'{mujoco[0]}: a MuJoCo option has no effect without plant = "mujoco" '
@@ -672,6 +691,61 @@ def _check_keys(spec: StudySpec) -> None:
         for (k, v), err in why.items():
             if (k, v) not in works:
                 raise ConfigError(f"grid.{k} = {v}: no cell it is in builds a scenario ({err})")
+
+
+def _setters(spec: StudySpec) -> list[tuple[str, str]]:
+    """(input, scenario key) of everything in a spec that sets a value per run: grid axes, distributions,
+    search spaces."""
+    out = [(f"grid.{k}", k) for k in spec.grid]
+    out += [(f"distributions.{d.key}", d.key) for d in spec.distributions]
+    for label, table in spec.tune.get("space", {}).items():
+        for k in table:
+            key = space_key(k)
+            if key.startswith("controller."):  # a search space tunes its own controller's gain
+                key = f"controllers.{label}.{key.partition('.')[2]}"
+            out.append((f"tune.space.{label}.{k}", key))
+    return out
+
+
+def _targets(key: str, controllers) -> list[tuple[str, str, int | None]]:
+    """What a (checked) key sets: (controller label, the value's canonical key, element or None for all)."""
+    base, idx = _split(key)
+    head, _, tail = base.partition(".")
+    if head == "controllers":
+        lab, _, gain = tail.partition(".")
+        return [(lab, f"controller.{gain}", idx)]
+    if head == "controller":
+        return [(lab, base, idx) for lab in controllers]
+    if not tail:  # a bare setting name: duration is simulation.duration
+        base = f"simulation.{base}"
+    return [(lab, base, idx) for lab in controllers]
+
+
+def _check_one_setter(spec: StudySpec) -> None:
+    """Refuse a value set by two inputs of the spec (a grid axis and a distribution, two draws, a draw and a
+    search space): the run would take one of them, and the row would record the other.
+
+    ``controller`` itself is chosen by ``study.controllers``: every sample runs each of them (paired), so
+    nothing else may choose it.
+    """
+    seen: dict = {}
+    for where, key in _setters(spec):
+        if _split(key)[0] == "controller":
+            raise ConfigError(
+                f"{where}: the controller is not drawn or swept; list the controllers in study.controllers "
+                "(every sample runs each of them, paired) and give variants their own labels in "
+                "[scenario.controllers.LABEL]"
+            )
+        for lab, base, idx in _targets(key, spec.controllers):
+            for (lab2, base2, idx2), where2 in seen.items():
+                if lab2 == lab and base2 == base and (idx is None or idx2 is None or idx == idx2) and where2 != where:
+                    what = base if idx is None and idx2 is None else f"{base}[{idx if idx is not None else idx2}]"
+                    of = f" of controller {lab}" if base.startswith("controller.") else ""
+                    raise ConfigError(
+                        f"{where2} and {where}: both set {what}{of}; a value is set by one input of the spec "
+                        "(one grid axis, one distribution or one search space): keep one of them"
+                    )
+            seen.setdefault((lab, base, idx), where)
 
 
 #: Grids of up to this many cells have every cell checked when the spec is read (about 70 us a cell and

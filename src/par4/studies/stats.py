@@ -32,6 +32,7 @@ import math
 from statistics import NormalDist
 
 import numpy as np
+
 from par4.errors import ConfigError
 
 __all__ = [

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.viz.render import Scene, label_image, robot_of
 from par4.errors import ConfigError
+from par4.viz.render import Scene, label_image, robot_of
 
 __all__ = ["write_video", "FORMATS"]
 
