@@ -115,3 +115,65 @@ def test_ctrl_c_of_a_single_run_leaves_no_directory(tmp_path):
     assert proc.returncode == 130 and stderr.strip() == "interrupted" and "Traceback" not in stderr
     assert not out.exists()
     assert [p.name for p in tmp_path.iterdir()] == []  # no temporary sibling, no lock left
+
+
+def _live_in_group(pgid):
+    """Processes of the group that still run (a zombie, dead and not yet reaped, does not count)."""
+    import psutil
+
+    out = []
+    for p in psutil.process_iter(["status"]):
+        try:
+            if os.getpgid(p.pid) == pgid and p.info["status"] != psutil.STATUS_ZOMBIE:
+                out.append(p.pid)
+        except (ProcessLookupError, psutil.Error, OSError):
+            pass
+    return out
+
+
+def _group_ends(pgid, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if not _live_in_group(pgid):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _start_batch(out, after_rows):
+    proc = subprocess.Popen(_par4(*BATCH, "--out", str(out)), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    rows = out / "rows.jsonl"
+    end = time.monotonic() + 60
+    while time.monotonic() < end and proc.poll() is None:
+        if rows.exists() and rows.read_text().count("\n") >= after_rows:
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "the batch ended before it could be stopped"
+    return proc
+
+
+def test_sigterm_is_handled_as_ctrl_c_exit_143(tmp_path, reference_table):
+    # `kill PID` (a scheduler's time limit): to the command alone, not its group
+    out = tmp_path / "b"
+    proc = _start_batch(out, after_rows=2)
+    os.kill(proc.pid, signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=15)
+    assert proc.returncode == 143, stderr
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("interrupted: ") and "Traceback" not in stderr + stdout, stderr
+    assert _group_ends(proc.pid, 5.0), "a worker outlived the terminated batch"
+    r = subprocess.run(_par4(*BATCH, "--out", str(out), "--resume"), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (out / "batch.csv").read_bytes() == reference_table[0]
+
+
+def test_a_killed_batch_takes_its_workers_with_it_and_resumes(tmp_path, reference_table):
+    out = tmp_path / "b"
+    proc = _start_batch(out, after_rows=2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.communicate(timeout=15)
+    assert _group_ends(proc.pid, 5.0), "a worker outlived the killed batch (and would hold its lock)"
+    r = subprocess.run(_par4(*BATCH, "--out", str(out), "--resume"), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr  # the lock went with the workers
+    assert (out / "batch.csv").read_bytes() == reference_table[0]

@@ -267,3 +267,163 @@ def test_every_stored_row_is_the_scenario_that_ran(tmp_path_factory, drawn, swep
         assert again["status"] == r["status"]
         for m in ("rmse", "peak_torque", "rmse_x"):
             assert again[m] == r[m] or (np.isnan(again[m]) and np.isnan(r[m])), (k, m)
+
+
+# ---- a study directory is checked before it is trusted ----------------------
+
+import shutil  # noqa: E402
+
+from par4.cli import main  # noqa: E402
+from par4.studies.storage import StudyStore  # noqa: E402
+
+
+def _chunks(out):
+    return sorted((out / "rows").glob("*.parquet"))
+
+
+def _copy_over(out, tmp_path):
+    a, b, _ = _chunks(out)
+    shutil.copyfile(a, b)  # b now holds a's rows: 2 samples twice, 2 missing
+    return b
+
+
+def _foreign(out, tmp_path):
+    other = _spec(samples=6)
+    other["study"]["seed"] = 99
+    o = run_study(other, tmp_path / "other", executor="inline")
+    victim = _chunks(out)[1]
+    shutil.copyfile(_chunks(o)[1], victim)
+    return victim
+
+
+def _truncated(out, tmp_path):
+    victim = _chunks(out)[2]
+    victim.write_bytes(victim.read_bytes()[:-40])
+    return victim
+
+
+def _bit_flipped(out, tmp_path):
+    import pyarrow.parquet as pq
+
+    victim = _chunks(out)[0]
+    meta = pq.ParquetFile(victim).metadata
+    col = next(
+        meta.row_group(0).column(i)
+        for i in range(meta.num_columns)
+        if meta.row_group(0).column(i).path_in_schema == "rmse"
+    )
+    data = bytearray(victim.read_bytes())
+    data[col.data_page_offset + col.total_compressed_size - 2] ^= 0x10  # in the rmse page's values
+    victim.write_bytes(bytes(data))
+    return victim
+
+
+def _repeated(out, tmp_path):
+    # a second writer with another chunk size (another --workers): the same runs under another key
+    store = StudyStore(out)
+    rows = load(out)
+    part = rows[rows.sample_id.isin([1, 2])].to_dict("records")
+    return store.write_chunk("ensemble", "00000-000000001", part)
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "words"),
+    [
+        (_copy_over, "holds the rows of chunk ensemble-00000-000000000 (a copy)"),
+        (_foreign, "belongs to another study"),
+        (_truncated, "cannot be read"),
+        (_bit_flipped, "cannot be read"),
+        (_repeated, "repeats 1 run that ensemble-00000-000000000.parquet holds"),
+    ],
+)
+def test_a_corrupted_study_is_refused_by_name_and_resume_repairs_it(tmp_path, capsys, corrupt, words):
+    spec = _spec(samples=6)
+    clean = load(run_study(spec, tmp_path / "clean", executor="inline"))
+    out = run_study(spec, tmp_path / "s", executor="inline")
+    victim = corrupt(out, tmp_path)
+    with pytest.raises(ConfigError) as info:
+        load(out)
+    msg = str(info.value)
+    assert victim.name in msg and words in msg and "--resume" in msg, msg
+    assert main(["study", "report", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and victim.name in err and "--resume" in err, err
+    with pytest.warns(UserWarning, match=r"set aside in .*rejected.*their samples run again"):
+        run_study(spec, out, executor="inline", resume=True)
+    assert load(out).equals(clean)  # bit for bit the uninterrupted study
+    assert main(["study", "report", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["complete"] is True
+    assert (out / "rejected").is_dir() and any((out / "rejected").iterdir())
+
+
+def test_a_missing_chunk_is_reported_incomplete_and_resume_runs_exactly_it(tmp_path, capsys):
+    spec = _spec(samples=6)
+    clean = load(run_study(spec, tmp_path / "clean", executor="inline"))
+    out = run_study(spec, tmp_path / "s", executor="inline")
+    _chunks(out)[1].unlink()
+    assert main(["study", "report", str(out), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["complete"] is False and data["stored_runs"] == 4
+    ran = []
+    run_study(spec, out, executor="inline", resume=True, on_chunk=lambda p, k, rows: ran.append(k))
+    assert ran == ["00000-000000002"] and load(out).equals(clean)
+
+
+def test_each_chunk_records_its_study_and_runs(tmp_path):
+    import pyarrow.parquet as pq
+
+    from par4.studies.storage import CHUNK_META
+
+    out = run_study(_spec(samples=4), tmp_path / "s", executor="inline")
+    stored = json.loads((out / "study.json").read_text())
+    for f in _chunks(out):
+        meta = json.loads(pq.read_schema(f).metadata[CHUNK_META])
+        assert meta["study"] == stored["growth_digest"] and meta["phase"] == "ensemble"
+        assert f.name == f"ensemble-{meta['key']}.parquet" and meta["runs"] == 2
+
+
+# ---- a worker killed by its runs ---------------------------------------------
+
+from par4.studies.runner import WorkerDied, make_executor  # noqa: E402
+
+
+class _DiesOnSecondTask:
+    """An executor whose worker dies on the second task, as one killed by a user's law would."""
+
+    name, workers = "test", 1
+
+    def map_unordered(self, fn, args_list):
+        for i, args in enumerate(args_list):
+            yield i, WorkerDied("KilledWorker: the law killed it") if i == 1 else fn(*args)
+
+    def cancel(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_runs_whose_worker_died_are_error_rows_with_their_inputs(tmp_path):
+    spec = _spec(samples=6)
+    clean = load(run_study(spec, tmp_path / "clean", executor="inline"))
+    rows = load(run_study(spec, tmp_path / "s", executor=_DiesOnSecondTask()))
+    died = rows[rows.status == "error"]
+    assert list(died.sample_id) == [2, 3]  # the second chunk's runs, every one kept as a row
+    assert died.message.str.contains("the worker process running it died .KilledWorker: the law killed it").all()
+    assert (died["simulation.start[0]"].to_numpy() == clean.loc[died.index, "simulation.start[0]"].to_numpy()).all()
+    ok = rows.status == "completed"
+    assert rows[ok].equals(clean[ok])
+
+
+def test_a_dask_task_that_kills_its_worker_is_reported_not_raised():
+    import os
+
+    import dask
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        ex = make_executor("dask", workers=1)
+        try:
+            out = dict(ex.map_unordered(os._exit, [(9,)]))
+        finally:
+            ex.close()
+    assert isinstance(out[0], WorkerDied) and "KilledWorker" in out[0]

@@ -45,6 +45,7 @@ __all__ = [
     "append_line",
     "interrupt_status",
     "sigterm_as_sigint",
+    "die_with_parent",
 ]
 
 
@@ -222,13 +223,14 @@ def sigterm_as_sigint() -> Iterator[None]:
     import signal
 
     term = getattr(signal, "SIGTERM", None)
+    ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # by whoever started us: SIGTERM still ends us
 
     def on_term(signum, frame):
         _interrupts.append(signum)
         handler = signal.getsignal(signal.SIGINT)
         if callable(handler):
             handler(signal.SIGINT, frame)
-        else:
+        elif handler is not signal.SIG_IGN or ignored:  # ignored for now (workers being stopped): so is this
             raise KeyboardInterrupt
 
     old = None
@@ -240,8 +242,36 @@ def sigterm_as_sigint() -> Iterator[None]:
     try:
         yield
     finally:
-        if old is not None:
+        if old is not None and term is not None:
             signal.signal(term, old)
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """Have the kernel kill this process (SIGKILL) when its parent dies, whatever killed the parent.
+
+    For a worker process (a pool's initializer, a local cluster's worker):
+    without it, a parent killed by SIGKILL leaves its workers running, holding
+    the output's lock, for as long as their task takes.  ``parent``: the pid
+    the parent had (a pool passes its own); where the parent has already gone,
+    this process ends now.  Linux only (``prctl(PR_SET_PDEATHSIG)``); elsewhere
+    it does nothing.
+    """
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    expected = os.getppid() if parent is None else parent
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:  # PR_SET_PDEATHSIG = 1
+            return
+    except (OSError, AttributeError):  # no libc to call
+        return
+    if os.getppid() != expected:  # the parent died before the request: nobody will send the signal
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 @contextlib.contextmanager

@@ -39,6 +39,7 @@ from par4.io import (
     append_line,
     atomic_directory,
     check_output_dir,
+    die_with_parent,
     dumps,
     install_directory,
     output_lock,
@@ -236,8 +237,9 @@ def _run_chunk(chunk):
     return _run_items(chunk)
 
 
-def _worker_init():
+def _worker_init(parent: int | None = None):
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
+    die_with_parent(parent)  # and a parent killed outright (SIGKILL) takes them with it
     _warm()
 
 
@@ -421,7 +423,7 @@ def _run_pool(todo, workers, size, on_done):
     _warm()  # compile or load once, before forking, so that workers inherit it
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # forked workers inherit "ignore"
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),))
     try:
         pending = {ex.submit(_run_chunk, c): c for c in _chunk(todo, size)}
     finally:

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError
-from par4.io import sigint_deferred
+from par4.io import die_with_parent, sigint_deferred
 from par4.studies.distributions import sample_rng
 from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
 from par4.studies.storage import StudyStore
@@ -256,6 +256,20 @@ def evaluate_units(spec_json: str, units_json: str) -> bytes:
     return pickle.dumps(rows, protocol=pickle.HIGHEST_PROTOCOL)
 
 
+class WorkerDied(str):
+    """What an executor gives for a task whose worker process died running it (the reason)."""
+
+
+def died_rows(spec: StudySpec, units: list, why: str) -> list[dict]:
+    """The rows of a task whose worker died: each unit's inputs, status ``error`` and the reason."""
+    rows = []
+    for u in units:
+        row, _ = unit_scenario(spec, tuple(u))
+        row.update(status="error", message=f"the worker process running it died ({why})", samples=0)
+        rows.append(_finish_row(row))
+    return rows
+
+
 def unpack_rows(payload: bytes) -> list[dict]:
     """The rows of a chunk from what :func:`evaluate_units` returned."""
     return pickle.loads(payload)
@@ -347,10 +361,12 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _ignore_sigint() -> None:
+def _ignore_sigint(parent: int | None = None) -> None:
+    """A pool worker's start: Ctrl-C is the parent's to handle, and the worker dies with its parent."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent)
 
 
 def _resource_tracker_running() -> None:
@@ -429,7 +445,9 @@ class _Pool:
         ctx = mp.get_context("fork") if _can_fork() else mp.get_context("spawn")
         if ctx.get_start_method() == "fork":
             _warm()
-        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+        self.ex = ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=_ignore_sigint, initargs=(os.getpid(),)
+        )
         try:  # start the workers now, while _can_fork's answer holds (forked: all of them; spawned: one)
             self.ex.submit(os.getpid).result()
         except BaseException:
@@ -538,10 +556,14 @@ class _Dask:
                 )
                 raise ConfigError(f"the local Dask cluster did not start ({type(exc).__name__}: {exc}){hint}") from None
             self.client = Client(self.cluster)
+            try:  # the local workers die with this process, whatever kills it (their nannies run in it)
+                self.client.run(die_with_parent)
+            except Exception:  # noqa: BLE001 - best effort: the cluster works without it
+                pass
         self.futures = []
 
     def map_unordered(self, fn, args_list):
-        from dask.distributed import as_completed
+        from dask.distributed import KilledWorker, as_completed
 
         if not args_list:
             return
@@ -550,7 +572,10 @@ class _Dask:
         index = {f.key: i for i, f in enumerate(futs)}
         self.futures = futs
         for f in as_completed(futs):
-            res = f.result()
+            try:
+                res = f.result()
+            except KilledWorker as exc:  # the task's runs killed each worker that took them (a user's law)
+                res = WorkerDied(f"{type(exc).__name__}: {' '.join(str(exc).split())}")
             yield index[f.key], res
             f.release()
 
@@ -744,8 +769,8 @@ def run_chunks(
     with _InterruptLatch() as latch:
         try:
             for i, payload in executor.map_unordered(evaluate_units, [(sj, json.dumps(u)) for _, u in todo]):
-                rows = unpack_rows(payload)
                 key = todo[i][0]
+                rows = died_rows(spec, todo[i][1], payload) if isinstance(payload, WorkerDied) else unpack_rows(payload)
                 store.write_chunk(phase, key, rows)
                 out[key] = rows
                 if progress is not None:

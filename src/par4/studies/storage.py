@@ -213,9 +213,11 @@ class StudyStore:
         path = self.chunk_path(phase, key)
         names = list(dict.fromkeys(k for r in rows for k in r))
         table = pa.table({k: _column([r.get(k) for r in rows]) for k in names})
+        meta = {**self.identity(), "phase": phase, "key": key, "runs": len(rows), "rows": _content_digest(table)}
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}), CHUNK_META: json.dumps(meta)})
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         try:
-            pq.write_table(table, tmp)
+            pq.write_table(table, tmp, write_page_checksum=True)  # a flipped bit is found when it is read
             os.replace(tmp, path)
         except OSError as exc:  # a full disk, a directory made read-only: the study stops, what is stored stays
             with contextlib.suppress(OSError):
@@ -228,6 +230,101 @@ class StudyStore:
             ) from None
         return path
 
+    def identity(self) -> dict:
+        """Which study and code this directory's chunks belong to (from ``study.json``; see :data:`CHUNK_META`)."""
+        if self._identity is None:
+            self._identity = _identity(self.read_spec())
+        return self._identity
+
+    _identity: dict | None = None
+
+    def scan(self, phase: str) -> tuple[list, list]:
+        """The chunks of a phase, checked: ``(good, bad)``, lists of ``(path, table)`` and ``(path, reason)``.
+
+        A chunk is bad if it cannot be read (truncated, a flipped bit: its pages carry checksums), if it
+        belongs to another study or was written by other code (its metadata, :data:`CHUNK_META`), if it
+        is not the chunk its name says (a copy of another chunk), if its rows are not the runs it was
+        written with, or if it repeats runs an earlier chunk (in name order) holds.
+        """
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        good: list = []
+        bad: list = []
+        mine = self.identity() if self.spec_path.exists() else None
+        seen: dict = {}
+        files = sorted(self.rows_dir.glob(f"{phase}-*.parquet")) if self.rows_dir.exists() else []
+        for f in files:
+            try:
+                table = pq.ParquetFile(f, page_checksum_verification=True).read()
+                table.validate(full=True)
+            except (OSError, pa.ArrowException) as exc:
+                why = " ".join(str(exc).split()) or type(exc).__name__
+                bad.append((f, f"cannot be read ({why})"))
+                continue
+            raw = (table.schema.metadata or {}).get(CHUNK_META)
+            if raw is not None:
+                try:
+                    meta = json.loads(raw)
+                except ValueError:
+                    meta = {}
+                if mine is not None and meta.get("study") != mine["study"]:
+                    bad.append(
+                        (
+                            f,
+                            f"belongs to another study (spec digest {str(meta.get('study'))[:12]}, "
+                            f"this study {mine['study'][:12]})",
+                        )
+                    )
+                    continue
+                if mine is not None and meta.get("code") != mine["code"]:
+                    bad.append((f, "was written by another par4 or another version of a user's controller"))
+                    continue
+                if (meta.get("phase"), meta.get("key")) != (phase, f.stem[len(phase) + 1 :]):
+                    bad.append((f, f"holds the rows of chunk {meta.get('phase')}-{meta.get('key')} (a copy)"))
+                    continue
+                if meta.get("runs") != table.num_rows or meta.get("rows") != _content_digest(table):
+                    bad.append((f, "does not hold the rows it was written with"))
+                    continue
+            ids = _run_ids(table)
+            if len(set(ids)) != len(ids):
+                bad.append((f, "holds a run twice"))
+                continue
+            again = [seen[i] for i in ids if i in seen]
+            if again:
+                runs = "1 run" if len(again) == 1 else f"{len(again)} runs"
+                where = again[0].name if len(set(again)) == 1 else f"other chunks hold ({_count_files(again)})"
+                bad.append((f, f"repeats {runs} that {where}" + (" holds" if len(set(again)) == 1 else "")))
+                continue
+            seen.update(dict.fromkeys(ids, f))
+            good.append((f, table))
+        return good, bad
+
+    def check(self, phases=None) -> None:
+        """Refuse a directory with a bad chunk (:meth:`scan`): a ConfigError naming it and the remedy."""
+        bad = [b for p in (phases or PHASES) for b in self.scan(p)[1]]
+        if bad:
+            raise ConfigError(self.bad_chunks_message(bad))
+
+    def bad_chunks_message(self, bad: list) -> str:
+        (f, why), more = bad[0], len(bad) - 1
+        others = f" (and {more} more bad chunk{'s' if more > 1 else ''})" if more else ""
+        return (
+            f"study directory {str(self.dir)!r}: chunk {str(f)!r} {why}{others}; its runs cannot be trusted: "
+            "run the study's command again with --resume, which sets bad chunks aside in "
+            f"{str(self.dir / REJECTED)!r} and runs their samples again"
+        )
+
+    def set_aside(self, phase: str) -> list:
+        """Move the bad chunks of a phase (:meth:`scan`) to ``DIR/rejected/``; returns ``(path, reason)`` of each."""
+        _, bad = self.scan(phase)
+        if bad:
+            where = self.dir / REJECTED
+            where.mkdir(exist_ok=True)
+            for f, _ in bad:
+                os.replace(f, _free_name(where / f.name))
+        return bad
+
     def status_counts(self, phase: str) -> Counter:
         """How many stored runs of a phase ended in each status (only the status column is read)."""
         import pyarrow.parquet as pq
@@ -239,15 +336,74 @@ class StudyStore:
         return counts
 
     def read_phase(self, phase: str):
-        """The rows of one phase as a DataFrame (empty if none)."""
+        """The rows of one phase as a DataFrame (empty if none); a bad chunk (:meth:`scan`) is a ConfigError."""
         import pandas as pd
 
-        files = sorted(self.rows_dir.glob(f"{phase}-*.parquet")) if self.rows_dir.exists() else []
-        frames = [pd.read_parquet(f) for f in files]
+        good, bad = self.scan(phase)
+        if bad:
+            raise ConfigError(self.bad_chunks_message(bad))
+        frames = [t.to_pandas() for _, t in good]
         frames = [f for f in frames if len(f)]
         if not frames:
             return pd.DataFrame()
         return pd.concat(frames, ignore_index=True)
+
+
+#: The key of a chunk's Parquet metadata: JSON of the study it belongs to (``study``: the spec's growth
+#: digest; ``code``: par4's version and the users' controllers' code), its ``phase`` and ``key``, and the
+#: rows it holds (``runs``, how many; ``rows``, a digest of their columns and values).
+CHUNK_META = b"par4.chunk"
+#: Where ``--resume`` moves the chunks it cannot trust (``DIR/rejected/``).
+REJECTED = "rejected"
+_ID_COLUMNS = ("phase", "trial", "cell", "sample_id", "controller")
+
+
+def _identity(stored: dict) -> dict:
+    import hashlib
+
+    code = {"par4": stored.get("par4_version"), "user_code": stored.get("user_code")}
+    return {
+        "study": stored.get("growth_digest") or stored.get("digest"),
+        "code": hashlib.sha256(json.dumps(code, sort_keys=True).encode()).hexdigest(),
+    }
+
+
+def _run_ids(table) -> list:
+    cols = [table.column(c).to_pylist() if c in table.column_names else [None] * table.num_rows for c in _ID_COLUMNS]
+    return list(zip(*cols))
+
+
+def _content_digest(table) -> str:
+    """SHA-256 of a table's column names, types and values (nulls included): what a chunk holds, whatever the
+    layout of its buffers."""
+    import hashlib
+
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    h = hashlib.sha256()
+    for name, col in zip(table.column_names, table.columns):
+        h.update(json.dumps([name, str(col.type)]).encode())
+        h.update(np.asarray(pc.is_null(col).to_numpy(zero_copy_only=False), dtype=bool).tobytes())
+        if pa.types.is_integer(col.type) or pa.types.is_floating(col.type) or pa.types.is_boolean(col.type):
+            filled = col.fill_null(False if pa.types.is_boolean(col.type) else 0)
+            h.update(np.ascontiguousarray(filled.to_numpy(zero_copy_only=False)).tobytes())
+        else:
+            h.update(json.dumps(col.to_pylist(), default=repr).encode())
+    return h.hexdigest()
+
+
+def _count_files(paths: list) -> str:
+    """How many of ``paths`` lie in each file: "1 in a.parquet, 2 in b.parquet"."""
+    return ", ".join(f"{n} in {f.name}" for f, n in Counter(paths).items())
+
+
+def _free_name(path: Path) -> Path:
+    n, p = 1, path
+    while p.exists():
+        p, n = path.with_name(f"{path.stem}.{n}{path.suffix}"), n + 1
+    return p
 
 
 def _library_versions(tune: bool) -> dict:

@@ -140,7 +140,24 @@ def _refuse_in_a_starting_worker() -> None:
         )
 
 
+def _set_aside_bad_chunks(spec, store) -> None:
+    """A resumed study runs again the samples of chunks it cannot trust, moved aside first (with a warning)."""
+    import warnings
+
+    phases = ("tune", "evaluate") if spec.kind == "tune" else ("grid",) if spec.kind == "grid" else ("ensemble",)
+    bad = [b for phase in phases for b in store.set_aside(phase)]
+    if bad:
+        (f, why), more = bad[0], len(bad) - 1
+        others = f" and {more} more" if more else ""
+        warnings.warn(
+            f"chunk {f.name} {why}{others}: set aside in {str(store.dir / 'rejected')!r}; their samples run again",
+            stacklevel=3,
+        )
+
+
 def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers) -> Path:
+    if not store.created:
+        _set_aside_bad_chunks(spec, store)
     if spec.kind == "tune":
         return run_tune(
             spec,
