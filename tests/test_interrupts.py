@@ -177,3 +177,62 @@ def test_a_killed_batch_takes_its_workers_with_it_and_resumes(tmp_path, referenc
     r = subprocess.run(_par4(*BATCH, "--out", str(out), "--resume"), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr  # the lock went with the workers
     assert (out / "batch.csv").read_bytes() == reference_table[0]
+
+
+STUDY = """
+[study]
+kind = "ensemble"
+name = "stopped"
+seed = 1
+samples = 60
+controllers = ["apd"]
+chunk_size = 2
+[scenario.simulation]
+duration = 0.02
+start = [-0.15, 0.0, -0.53]
+engine = "reference"
+[distributions."simulation.start[0]"]
+dist = "uniform"
+low = -1e-6
+high = 1e-6
+mode = "offset"
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL, signal.SIGINT])
+def test_a_stopped_study_leaves_no_process_and_resumes(tmp_path, sig):
+    import psutil
+
+    spec = tmp_path / "spec.toml"
+    spec.write_text(STUDY)
+    out = tmp_path / "s"
+    cmd = [sys.executable, "-m", "par4.cli", "study", "run", str(spec), "--out", str(out), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    end = time.monotonic() + 120
+    while time.monotonic() < end and proc.poll() is None:
+        if (out / "rows").is_dir() and len(list((out / "rows").glob("*.parquet"))) >= 1:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the study ended before it could be stopped"
+    kids = psutil.Process(proc.pid).children(recursive=True)
+    os.kill(proc.pid, sig)
+    _, stderr = proc.communicate(timeout=60)
+    if sig == signal.SIGKILL:
+        assert proc.returncode == -signal.SIGKILL
+    else:
+        assert proc.returncode == 128 + sig, stderr
+        lines = [ln for ln in stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and "--resume" in lines[0] and "Traceback" not in stderr, stderr
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        alive = [k for k in kids if k.is_running() and k.status() != psutil.STATUS_ZOMBIE]
+        if not alive:
+            break
+        time.sleep(0.05)
+    assert not alive, f"{len(alive)} of the study's processes outlived it"
+    r = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    from par4.studies import load
+
+    assert len(load(out)) == 60 and (load(out).status == "completed").all()
