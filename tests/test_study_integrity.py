@@ -427,3 +427,54 @@ def test_a_dask_task_that_kills_its_worker_is_reported_not_raised():
         finally:
             ex.close()
     assert isinstance(out[0], WorkerDied) and "KilledWorker" in out[0]
+
+
+# ---- sizes checked before planning -------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("change", "words"),
+    [
+        (lambda s: s["study"].update(samples=10**12), r"study\.samples = 1000000000000: 1e\+12 runs .* would take"),
+        (lambda s: s["study"].update(bootstrap=10**13), r"study\.bootstrap = 10000000000000: the report's resamples"),
+        (lambda s: s["scenario"]["simulation"].update(memory_budget=1e30), r"more than this machine's memory"),
+    ],
+)
+def test_a_study_too_large_for_memory_is_refused_before_anything_is_planned(tmp_path, change, words):
+    import time
+
+    spec = _spec()
+    change(spec)
+    t0 = time.monotonic()
+    with pytest.raises(ConfigError, match=words):
+        run_study(spec, tmp_path / "s", executor="inline")
+    assert time.monotonic() - t0 < 2.0 and not (tmp_path / "s").exists()
+
+
+def test_tuning_sizes_are_bounded_too(tmp_path):
+    spec = _spec(controllers=("apd",))
+    spec["study"]["kind"] = "tune"
+    spec["tune"] = {"trials": 10**6, "ensemble": 10**6, "space": {"apd": {"kp": {"low": 1e4, "high": 3e4}}}}
+    with pytest.raises(ConfigError, match=r"tune\.trials = 1000000, tune\.ensemble = 1000000.*would take"):
+        run_study(spec, tmp_path / "s", executor="inline")
+
+
+def test_the_report_refuses_a_bootstrap_beyond_memory(tmp_path, capsys):
+    out = run_study(_spec(samples=2), tmp_path / "s", executor="inline")
+    stored = json.loads((out / "study.json").read_text())
+    stored["spec"]["study"]["bootstrap"] = 10**13
+    (out / "study.json").write_text(json.dumps(stored))
+    assert main(["study", "report", str(out)]) == 2
+    assert "study.bootstrap = 10000000000000: the report's resamples would take" in capsys.readouterr().err
+
+
+def test_an_explicit_memory_budget_beyond_the_machine_is_refused(capsys):
+    assert main(["simulate", "--controller", "apd", "--duration", "0.01", "--memory-budget", "1e30"]) == 2
+    assert "more than this machine's memory" in capsys.readouterr().err
+
+
+def test_an_integer_bound_beyond_int64_is_refused_by_name():
+    spec = _spec()
+    spec["distributions"] = {"simulation.record_every": {"dist": "integers", "low": 1, "high": 1e30}}
+    with pytest.raises(ConfigError, match=r"distributions\.simulation\.record_every\.high = .*below 2\*\*63"):
+        parse_study(spec)

@@ -29,6 +29,9 @@ __all__ = [
     "available_memory",
     "default_budget",
     "check_budget",
+    "check_explicit_budget",
+    "format_bytes",
+    "total_memory",
     "keep_freed_memory",
     "DEFAULT_FRACTION",
     "SERIES_COLUMNS",
@@ -148,30 +151,50 @@ def estimate_bytes(settings, mujoco=None) -> dict[str, float]:
     return {"series": series, "reference": reference, "delay": delay, "total": series + reference + delay}
 
 
-def _fmt_bytes(b: float) -> str:
+def format_bytes(b: float) -> str:
     for unit, scale in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if b >= scale:
             return f"{b / scale:.3g} {unit}"
     return f"{b:.0f} B"
 
 
+def total_memory() -> int | None:
+    """Bytes of physical memory of this machine (``os.sysconf``), or None where it cannot say."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_explicit_budget(budget: float | None, where: str = "simulation.memory_budget") -> None:
+    """Refuse an explicit budget larger than the machine's memory: it would let a run grow past what there is."""
+    total = total_memory()
+    if budget is not None and total is not None and budget > total:
+        raise ConfigError(
+            f"{where} = {budget!r}: more than this machine's memory ({format_bytes(total)}); a budget bounds what a "
+            f"run may allocate: give at most {total:.4g} bytes, or leave it out (the default: {DEFAULT_FRACTION:g} "
+            "of the memory available)"
+        )
+
+
 def check_budget(settings, mujoco=None) -> None:
     """Refuse (ConfigError) a run whose estimate exceeds the budget, with the estimate and what to change."""
+    check_explicit_budget(settings.memory_budget)
     est = estimate_bytes(settings, mujoco)
     budget = settings.memory_budget if settings.memory_budget is not None else default_budget()
     if est["total"] <= budget:
         return
-    parts = ", ".join(f"{k} {_fmt_bytes(v)}" for k, v in est.items() if k != "total" and v > 0)
+    parts = ", ".join(f"{k} {format_bytes(v)}" for k, v in est.items() if k != "total" and v > 0)
     where = (
         ("simulation.memory_budget = " + repr(settings.memory_budget))
         if settings.memory_budget is not None
-        else f"the default budget, {DEFAULT_FRACTION:g} of the {_fmt_bytes(available_memory())} available"
+        else f"the default budget, {DEFAULT_FRACTION:g} of the {format_bytes(available_memory())} available"
     )
     steps = settings.duration / settings.dt
     raise ConfigError(
         f"simulation.duration = {settings.duration!r}, simulation.dt = {settings.dt!r}: the run would allocate "
-        f"about {_fmt_bytes(est['total'])} ({steps:.4g} steps; {parts}), more than {where} "
-        f"({_fmt_bytes(budget)}); shorten the duration, lengthen dt"
+        f"about {format_bytes(est['total'])} ({steps:.4g} steps; {parts}), more than {where} "
+        f"({format_bytes(budget)}); shorten the duration, lengthen dt"
         + (", reduce mujoco.delay" if est["delay"] > budget / 2 else "")
         + " or raise simulation.memory_budget [bytes]"
     )

@@ -162,6 +162,12 @@ def parse_distribution(key: str, table: Any) -> Distribution:
             raise ConfigError(f"{w}: low = {lo!r}, high = {hi!r}: expected integers")
         if dist == "integers":
             t["low"], t["high"] = int(lo), int(hi)
+            for k in ("low", "high"):
+                if not -(2**63) <= t[k] < 2**63 - 1:
+                    raise ConfigError(
+                        f"{w}.{k} = {t[k]!r}: expected an integer of magnitude below 2**63 (9.2e18), what the "
+                        "generator draws"
+                    )
     else:
         vals = t["values"]
         if not isinstance(vals, list) or not vals:

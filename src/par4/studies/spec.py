@@ -70,6 +70,8 @@ __all__ = [
     "int_setting",
     "num_setting",
     "space_key",
+    "planned_runs",
+    "check_size",
 ]
 
 #: Kinds of study.
@@ -584,6 +586,66 @@ def _read_base_file(path: Path) -> dict:
     except ConfigError as exc:
         raise ConfigError(f"scenario.file {str(path)!r}: {exc}") from None
     return raw
+
+
+#: Bytes the process that runs a study holds per planned run, at most: its unit in the plan, its row when the
+#: rows are read back (a resume, ``load``, the report), its key in the set of stored runs.
+BYTES_PER_RUN = 2048
+#: Bytes the report holds per bootstrap resample (one statistic of each, 8 bytes, kept to take the quantiles).
+BYTES_PER_RESAMPLE = 8
+
+
+def planned_runs(spec: StudySpec) -> int:
+    """Runs of a study: controllers x cells x samples; a tuning study's trials x ensemble + evaluation."""
+    n = len(spec.controllers)
+    if spec.kind == "tune":
+        t = spec.tune
+        return n * (int(t.get("trials", 40)) * int(t.get("ensemble", 4)) + int(t.get("evaluate", 0)))
+    cells = 1
+    for v in spec.grid.values():
+        cells *= len(v)
+    return n * cells * spec.samples
+
+
+def check_size(spec: StudySpec) -> None:
+    """Refuse a study too large to plan, store and report within the memory budget, with the estimate.
+
+    The budget is ``[scenario.simulation] memory_budget`` where given (at most the machine's memory), else
+    the default run budget (a fraction of the memory available).  Checked before anything is planned: a
+    study of 1e12 samples is refused in microseconds rather than growing a plan of 1e12 units.
+    """
+    from par4.simulation.budget import check_explicit_budget, default_budget, format_bytes
+
+    given = spec.scenario.get("simulation", {}).get("memory_budget")
+    if isinstance(given, (int, float)) and not isinstance(given, bool):
+        check_explicit_budget(float(given), "scenario.simulation.memory_budget")
+        budget, what = float(given), f"scenario.simulation.memory_budget = {given!r}"
+    else:
+        budget, what = float(default_budget()), "the default budget (half the memory available)"
+    runs = planned_runs(spec)
+    need = float(runs) * BYTES_PER_RUN
+    if need > budget:
+        if spec.kind == "tune":
+            t = spec.tune
+            size = (
+                f"tune.trials = {t.get('trials')}, tune.ensemble = {t.get('ensemble')}, "
+                f"tune.evaluate = {t.get('evaluate')}"
+            )
+        else:
+            size = f"study.samples = {spec.samples}" + (
+                f" x {runs // (spec.samples * len(spec.controllers))} cells" if spec.grid else ""
+            )
+        raise ConfigError(
+            f"{size}: {runs:.4g} runs of {len(spec.controllers)} controller(s); their plan and rows would take "
+            f"about {format_bytes(need)} ({BYTES_PER_RUN} bytes a run), more than {what} ({format_bytes(budget)}); "
+            "ask for fewer runs (a study grows later: --resume with more --samples)"
+        )
+    boot = float(spec.bootstrap) * BYTES_PER_RESAMPLE
+    if boot > budget:
+        raise ConfigError(
+            f"study.bootstrap = {spec.bootstrap}: the report's resamples would take about {format_bytes(boot)}, "
+            f"more than {what} ({format_bytes(budget)}); 2000 (the default) to 100000 resamples give stable intervals"
+        )
 
 
 def _check_samples(n) -> None:

@@ -293,6 +293,7 @@ def study_statistics(df, spec: dict, *, phase: str | None = None) -> dict:
     controllers = [c for c in st["controllers"]]
     metrics = list(st["metrics"])
     n_boot = int(st.get("bootstrap", 2000))
+    _check_resamples(n_boot)
     seed = int(st.get("seed", 0))
     out = {
         "name": st.get("name"),
@@ -383,3 +384,16 @@ def format_statistics(stats: dict) -> str:
                         f"median improvement {_g(r['median_improvement'])} {imp_ci}, {pct_text} -> {v}"
                     )
     return "\n".join(lines)
+
+
+def _check_resamples(n_boot: int) -> None:
+    """Refuse a number of bootstrap resamples whose statistics would not fit in the default memory budget."""
+    from par4.simulation.budget import default_budget, format_bytes
+
+    need, budget = 8.0 * n_boot, float(default_budget())
+    if need > budget:
+        raise ConfigError(
+            f"study.bootstrap = {n_boot}: the report's resamples would take about {format_bytes(need)}, more than "
+            f"the default budget ({format_bytes(budget)}, half the memory available); 2000 (the default) to "
+            "100000 resamples give stable intervals"
+        )

@@ -18,7 +18,7 @@ from par4.errors import ConfigError
 from par4.io import output_lock
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
-from par4.studies.spec import StudySpec, load_study, parse_study
+from par4.studies.spec import StudySpec, check_size, load_study, parse_study
 from par4.studies.storage import StudyStore
 from par4.studies.tune import run_tune
 
@@ -86,6 +86,7 @@ def run_study(
     elif isinstance(spec, dict):
         spec = parse_study(spec, samples=samples)
     spec = spec.with_samples(samples)
+    check_size(spec)  # before anything is planned or written
     _refuse_in_a_starting_worker()
     store = StudyStore(out)
     # one writer at a time: a second par4 on this --out is refused at once (the lock simulate and batch hold)
