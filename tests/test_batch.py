@@ -78,3 +78,46 @@ def test_par4_batch_cli(tmp_path, capsys):
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert len(rows) == 4 and all(r["status"] == "completed" for r in rows)
     assert (tmp_path / "batch.csv").exists()
+
+
+# ---- a full disk: no torn row --------------------------------------------------
+
+
+def test_a_line_cut_short_by_a_full_disk_is_undone_and_names_the_file(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    from par4 import io
+
+    path = tmp_path / "rows.jsonl"
+    io.append_line(path, '{"index": 0}')
+    real = os.write
+
+    def short_then_full(fd, data):
+        if len(data) > 4:
+            return real(fd, bytes(data[:4]))  # a part of the line, as a disk filling up writes it
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", short_then_full)
+    with pytest.raises(OSError) as info:
+        io.append_line(path, '{"index": 1}')
+    monkeypatch.setattr(os, "write", real)
+    assert info.value.filename == str(path) and info.value.errno == errno.ENOSPC
+    assert path.read_text() == '{"index": 0}\n'  # nothing of the second line
+
+
+def test_a_resumed_batch_drops_a_torn_last_row_and_runs_it_again(tmp_path):
+    from par4.studies.batch import _read_rows
+
+    items = grid(BASE.replace(duration=0.01), {"controller": ["apd", "anpd"], "controller.kp": [1e4, 2e4]})
+    whole = run_batch(items, workers=1, out=tmp_path / "whole")
+    out = tmp_path / "b"
+    run_batch(items, workers=1, out=out)
+    rows = out / "rows.jsonl"
+    lines = rows.read_text().splitlines(keepends=True)
+    rows.write_text("".join(lines[:2]) + lines[2][: len(lines[2]) // 2])  # the third row torn by a full disk
+    again = run_batch(items, workers=1, out=out, resume=True)
+    assert rows.read_text().endswith("\n") and len(_read_rows(rows)) == 4
+    assert all(json.loads(ln) for ln in rows.read_text().splitlines())  # every line a whole row
+    assert again.rows == whole.rows
+    assert (out / "batch.csv").read_bytes() == (tmp_path / "whole" / "batch.csv").read_bytes()

@@ -43,6 +43,7 @@ __all__ = [
     "dumps",
     "sanitize",
     "append_line",
+    "drop_torn_line",
     "interrupt_status",
     "sigterm_as_sigint",
     "die_with_parent",
@@ -120,14 +121,45 @@ def write_atomic(path: str | Path, text: str | bytes) -> Path:
 
 
 def append_line(path: str | Path, line: str) -> None:
-    """Append one line with a single ``write`` and ``fsync``: a reader keeps only lines that end in a newline."""
+    """Append one whole line and ``fsync`` it, or nothing: a write cut short (a full disk) is undone.
+
+    A reader keeps only lines that end in a newline; a file left with a part
+    of a line at its end (by an older writer, or a crash in the write) is
+    repaired by :func:`drop_torn_line` before anything is appended to it.  An
+    error is an OSError naming ``path``.
+    """
     data = (line.rstrip("\n") + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        os.write(fd, data)
-        os.fsync(fd)
+        before = os.fstat(fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, before)  # no part of the line stays
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     finally:
         os.close(fd)
+
+
+def drop_torn_line(path: str | Path) -> int:
+    """Cut a last line that does not end in a newline off ``path`` (what a write cut short left); bytes cut."""
+    path = Path(path)
+    try:
+        with open(path, "rb+") as fh:
+            data = fh.read()
+            if not data or data.endswith(b"\n"):
+                return 0
+            keep = data.rfind(b"\n") + 1
+            fh.truncate(keep)
+            fh.flush()
+            os.fsync(fh.fileno())
+            return len(data) - keep
+    except FileNotFoundError:
+        return 0
 
 
 def format_number(v, spec: str = ".4g", scale: float = 1.0) -> str:

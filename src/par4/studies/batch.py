@@ -40,6 +40,7 @@ from par4.io import (
     atomic_directory,
     check_output_dir,
     die_with_parent,
+    drop_torn_line,
     dumps,
     install_directory,
     output_lock,
@@ -384,6 +385,7 @@ class _BatchDir:
                 raise OutputError(
                     f"--out {str(out)!r}: the batch saved there has another base scenario or grid; {again}"
                 )
+            drop_torn_line(out / _ROWS)  # a row cut short (a full disk): its run runs again
             return _read_rows(out / _ROWS)
         check_output_dir(out, overwrite=self.overwrite)
         from par4.simulation.configfile import config_toml
@@ -404,11 +406,28 @@ class _BatchDir:
         return {}
 
     def append(self, row: dict) -> None:
-        append_line(self.out / _ROWS, dumps(row))
+        try:
+            append_line(self.out / _ROWS, dumps(row))
+        except OSError as exc:
+            raise OutputError(
+                f"--out {str(self.out)!r}: cannot save a row to {str(self.out / _ROWS)!r} "
+                f"({exc.strerror or exc}); the rows saved before it are kept: free the space or make it "
+                "writable and run the same command with --resume"
+            ) from None
 
     def finish(self, result: BatchResult, complete: bool) -> None:
-        write_atomic(self.out / "batch.csv", result.csv_text())
-        write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
+        for name, text in (
+            ("batch.csv", result.csv_text()),
+            ("batch.json", result.json_text(complete, len(self.items))),
+        ):
+            try:
+                write_atomic(self.out / name, text)
+            except OSError as exc:
+                raise OutputError(
+                    f"--out {str(self.out)!r}: cannot write {str(self.out / name)!r} ({exc.strerror or exc}); "
+                    f"the rows are kept in {_ROWS}: free the space or make it writable and run the same command "
+                    "with --resume"
+                ) from None
 
 
 def _run_pool(todo, workers, size, on_done):
