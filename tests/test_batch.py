@@ -121,3 +121,19 @@ def test_a_resumed_batch_drops_a_torn_last_row_and_runs_it_again(tmp_path):
     assert all(json.loads(ln) for ln in rows.read_text().splitlines())  # every line a whole row
     assert again.rows == whole.rows
     assert (out / "batch.csv").read_bytes() == (tmp_path / "whole" / "batch.csv").read_bytes()
+
+
+def test_an_out_that_is_a_link_to_a_directory_is_written_there_and_stays_a_link(tmp_path, capsys):
+    target = tmp_path / "real"
+    target.mkdir()
+    link = tmp_path / "link"
+    link.symlink_to(target)
+    items = grid(BASE.replace(duration=0.01), {"controller": ["apd", "anpd"]})
+    run_batch(items, workers=1, out=link)
+    assert link.is_symlink() and (target / "batch.csv").is_file()
+    assert main(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(tmp_path / "run")]) == 0
+    (tmp_path / "runlink").symlink_to(tmp_path / "runreal")  # dangling
+    assert main(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(tmp_path / "runlink")]) == 2
+    err = capsys.readouterr().err
+    assert "a symbolic link to" in err and "which does not exist" in err and ".tmp" not in err
+    assert (tmp_path / "runlink").is_symlink() and not (tmp_path / "runreal").exists()

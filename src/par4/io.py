@@ -39,6 +39,7 @@ __all__ = [
     "write_atomic",
     "temporary_sibling",
     "output_lock",
+    "output_target",
     "check_output_dir",
     "dumps",
     "sanitize",
@@ -306,6 +307,24 @@ def die_with_parent(parent: int | None = None) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
 
+def output_target(path: str | Path, what: str = "--out") -> Path:
+    """The directory an output path names: itself, or a symbolic link's target (written there; the link stays).
+
+    A link whose target does not exist is refused (an OutputError): writing
+    it would replace the link with a new directory.
+    """
+    p = Path(path)
+    if not p.is_symlink():
+        return p
+    target = Path(os.path.realpath(p))
+    if not target.exists():
+        raise OutputError(
+            f"{what} {str(p)!r}: a symbolic link to {str(target)!r}, which does not exist; create the directory "
+            "it points to, or choose another"
+        )
+    return target
+
+
 @contextlib.contextmanager
 def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it.
@@ -314,7 +333,7 @@ def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     ``--out`` before a long run (so that a second par4 is refused at once,
     not after the run) still saves through :func:`atomic_directory`.
     """
-    path = Path(path)
+    path = output_target(path, what)
     key = str(path.resolve())
     if key in _held_locks:
         _held_locks[key] += 1
@@ -425,7 +444,7 @@ def atomic_directory(
         error, Ctrl-C), the temporary directory is removed and ``path`` is
         left as it was.
     """
-    path = Path(path)
+    path = output_target(path, what)
     ctx = output_lock(path, what) if lock else contextlib.nullcontext()
     with ctx:
         check_output_dir(path, overwrite=overwrite, what=what)

@@ -44,6 +44,7 @@ from par4.io import (
     dumps,
     install_directory,
     output_lock,
+    output_target,
     sigint_deferred,
     temporary_sibling,
     write_atomic,
@@ -544,6 +545,8 @@ def run_batch(
     base_config = (base or Scenario()).to_dict()
     done: dict[int, dict] = {}
     kept: dict[int, Any] = {}
+    if out is not None:
+        out = output_target(out)  # a link to a directory: the batch is written there, the link kept
     ctx = output_lock(out) if out is not None else contextlib.nullcontext()
     with ctx:
         bdir = None

@@ -15,7 +15,7 @@ from typing import Any
 
 from par4.compiling import fewer_collections
 from par4.errors import ConfigError
-from par4.io import output_lock
+from par4.io import output_lock, output_target
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
 from par4.studies.spec import StudySpec, check_size, load_study, parse_study
@@ -106,7 +106,7 @@ def _lock_path(out: str | Path) -> Path:
     """The path whose writer's lock guards study directory ``out`` (``.`` is its absolute path: a name to lock)."""
     import os
 
-    p = Path(out)
+    p = output_target(out)  # a link: the lock beside its target, which another path to it finds too
     return p if p.name else Path(os.path.abspath(p))
 
 
