@@ -39,10 +39,15 @@ __all__ = [
     "write_atomic",
     "temporary_sibling",
     "output_lock",
+    "output_target",
     "check_output_dir",
     "dumps",
     "sanitize",
     "append_line",
+    "drop_torn_line",
+    "interrupt_status",
+    "sigterm_as_sigint",
+    "die_with_parent",
 ]
 
 
@@ -117,14 +122,45 @@ def write_atomic(path: str | Path, text: str | bytes) -> Path:
 
 
 def append_line(path: str | Path, line: str) -> None:
-    """Append one line with a single ``write`` and ``fsync``: a reader keeps only lines that end in a newline."""
+    """Append one whole line and ``fsync`` it, or nothing: a write cut short (a full disk) is undone.
+
+    A reader keeps only lines that end in a newline; a file left with a part
+    of a line at its end (by an older writer, or a crash in the write) is
+    repaired by :func:`drop_torn_line` before anything is appended to it.  An
+    error is an OSError naming ``path``.
+    """
     data = (line.rstrip("\n") + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        os.write(fd, data)
-        os.fsync(fd)
+        before = os.fstat(fd).st_size
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, before)  # no part of the line stays
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
     finally:
         os.close(fd)
+
+
+def drop_torn_line(path: str | Path) -> int:
+    """Cut a last line that does not end in a newline off ``path`` (what a write cut short left); bytes cut."""
+    path = Path(path)
+    try:
+        with open(path, "rb+") as fh:
+            data = fh.read()
+            if not data or data.endswith(b"\n"):
+                return 0
+            keep = data.rfind(b"\n") + 1
+            fh.truncate(keep)
+            fh.flush()
+            os.fsync(fh.fileno())
+            return len(data) - keep
+    except FileNotFoundError:
+        return 0
 
 
 def format_number(v, spec: str = ".4g", scale: float = 1.0) -> str:
@@ -195,6 +231,100 @@ class sigint_deferred:
         return False
 
 
+#: The signals that have interrupted this process's command, in order (see :func:`sigterm_as_sigint`).
+_interrupts: list[int] = []
+
+
+def interrupt_status() -> int:
+    """The exit status of an interrupted command: 143 if a SIGTERM interrupted it, else 130 (Ctrl-C)."""
+    import signal
+
+    term = getattr(signal, "SIGTERM", None)
+    return 128 + (term if term is not None and term in _interrupts else signal.SIGINT)
+
+
+@contextlib.contextmanager
+def sigterm_as_sigint() -> Iterator[None]:
+    """In this block a SIGTERM acts as a Ctrl-C: whatever handles SIGINT at that moment handles it.
+
+    So a command stopped by ``kill`` (a scheduler's time limit, a service
+    manager) ends as one stopped by Ctrl-C: what finished is kept, a study
+    or batch stops resumably, and :func:`interrupt_status` then gives 143.
+    Where SIGINT has no Python handler (ignored, by ``cmd &``), a SIGTERM
+    raises KeyboardInterrupt.  Outside the main thread the block does nothing.
+    """
+    import signal
+
+    term = getattr(signal, "SIGTERM", None)
+    ignored = signal.getsignal(signal.SIGINT) is signal.SIG_IGN  # by whoever started us: SIGTERM still ends us
+
+    def on_term(signum, frame):
+        _interrupts.append(signum)
+        handler = signal.getsignal(signal.SIGINT)
+        if callable(handler):
+            handler(signal.SIGINT, frame)
+        elif handler is not signal.SIG_IGN or ignored:  # ignored for now (workers being stopped): so is this
+            raise KeyboardInterrupt
+
+    old = None
+    try:
+        if term is not None and signal.getsignal(term) is not signal.SIG_IGN:  # ignored by our starter: kept so
+            old = signal.signal(term, on_term)
+    except ValueError:  # not the main thread
+        old = None
+    try:
+        yield
+    finally:
+        if old is not None and term is not None:
+            signal.signal(term, old)
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """Have the kernel kill this process (SIGKILL) when its parent dies, whatever killed the parent.
+
+    For a worker process (a pool's initializer, a local cluster's worker):
+    without it, a parent killed by SIGKILL leaves its workers running, holding
+    the output's lock, for as long as their task takes.  ``parent``: the pid
+    the parent had (a pool passes its own); where the parent has already gone,
+    this process ends now.  Linux only (``prctl(PR_SET_PDEATHSIG)``); elsewhere
+    it does nothing.
+    """
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    expected = os.getppid() if parent is None else parent
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:  # PR_SET_PDEATHSIG = 1
+            return
+    except (OSError, AttributeError):  # no libc to call
+        return
+    if os.getppid() != expected:  # the parent died before the request: nobody will send the signal
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def output_target(path: str | Path, what: str = "--out") -> Path:
+    """The directory an output path names: itself, or a symbolic link's target (written there; the link stays).
+
+    A link whose target does not exist is refused (an OutputError): writing
+    it would replace the link with a new directory.
+    """
+    p = Path(path)
+    if not p.is_symlink():
+        return p
+    target = Path(os.path.realpath(p))
+    if not target.exists():
+        raise OutputError(
+            f"{what} {str(p)!r}: a symbolic link to {str(target)!r}, which does not exist; create the directory "
+            "it points to, or choose another"
+        )
+    return target
+
+
 @contextlib.contextmanager
 def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     """Hold the writer's lock of output ``path`` (``.NAME.lock`` beside it); refuse if another process holds it.
@@ -203,7 +333,7 @@ def output_lock(path: str | Path, what: str = "--out") -> Iterator[None]:
     ``--out`` before a long run (so that a second par4 is refused at once,
     not after the run) still saves through :func:`atomic_directory`.
     """
-    path = Path(path)
+    path = output_target(path, what)
     key = str(path.resolve())
     if key in _held_locks:
         _held_locks[key] += 1
@@ -314,7 +444,7 @@ def atomic_directory(
         error, Ctrl-C), the temporary directory is removed and ``path`` is
         left as it was.
     """
-    path = Path(path)
+    path = output_target(path, what)
     ctx = output_lock(path, what) if lock else contextlib.nullcontext()
     with ctx:
         check_output_dir(path, overwrite=overwrite, what=what)

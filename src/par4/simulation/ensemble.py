@@ -37,6 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 
+from par4.errors import ConfigError
 from par4.simulation.engine import ReferenceCache, RunOutput, finish, prepare, run_arrays
 from par4.simulation.kernels import COMPILE_ERRORS, ensemble_for, lockstep_for, user_functions
 from par4.simulation.loop import N_METRICS
@@ -143,12 +144,12 @@ def run_group(
     X0 = _packed([p.X0 for p in prepared])
     V0 = _packed([p.V0 for p in prepared])
     if kernel not in KERNELS:
-        raise ValueError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
+        raise ConfigError(f"kernel {kernel!r}: unknown; choose one of {', '.join(KERNELS)}")
     if len({int(h) == 0 for h in hold}) > 1:  # ensemble_key groups by the hold
-        raise ValueError("samples of one group: continuous control (hold 0) and held commands do not mix")
+        raise ConfigError("samples of one group: continuous control (hold 0) and held commands do not mix")
     lockstep = lockstep_applies(prepared, keep_series)
     if kernel == "lockstep" and not lockstep:
-        raise ValueError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
+        raise ConfigError("kernel 'lockstep' runs metrics only (no keep_series), one hold and no delay")
     lockstep = lockstep and (kernel == "lockstep" or (kernel == "auto" and B >= LOCKSTEP_MIN))
     nt = threads or numba.get_num_threads()
     if lockstep:

@@ -39,9 +39,12 @@ from par4.io import (
     append_line,
     atomic_directory,
     check_output_dir,
+    die_with_parent,
+    drop_torn_line,
     dumps,
     install_directory,
     output_lock,
+    output_target,
     sigint_deferred,
     temporary_sibling,
     write_atomic,
@@ -236,8 +239,9 @@ def _run_chunk(chunk):
     return _run_items(chunk)
 
 
-def _worker_init():
+def _worker_init(parent: int | None = None):
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
+    die_with_parent(parent)  # and a parent killed outright (SIGKILL) takes them with it
     _warm()
 
 
@@ -382,6 +386,7 @@ class _BatchDir:
                 raise OutputError(
                     f"--out {str(out)!r}: the batch saved there has another base scenario or grid; {again}"
                 )
+            drop_torn_line(out / _ROWS)  # a row cut short (a full disk): its run runs again
             return _read_rows(out / _ROWS)
         check_output_dir(out, overwrite=self.overwrite)
         from par4.simulation.configfile import config_toml
@@ -402,11 +407,28 @@ class _BatchDir:
         return {}
 
     def append(self, row: dict) -> None:
-        append_line(self.out / _ROWS, dumps(row))
+        try:
+            append_line(self.out / _ROWS, dumps(row))
+        except OSError as exc:
+            raise OutputError(
+                f"--out {str(self.out)!r}: cannot save a row to {str(self.out / _ROWS)!r} "
+                f"({exc.strerror or exc}); the rows saved before it are kept: free the space or make it "
+                "writable and run the same command with --resume"
+            ) from None
 
     def finish(self, result: BatchResult, complete: bool) -> None:
-        write_atomic(self.out / "batch.csv", result.csv_text())
-        write_atomic(self.out / "batch.json", result.json_text(complete, len(self.items)))
+        for name, text in (
+            ("batch.csv", result.csv_text()),
+            ("batch.json", result.json_text(complete, len(self.items))),
+        ):
+            try:
+                write_atomic(self.out / name, text)
+            except OSError as exc:
+                raise OutputError(
+                    f"--out {str(self.out)!r}: cannot write {str(self.out / name)!r} ({exc.strerror or exc}); "
+                    f"the rows are kept in {_ROWS}: free the space or make it writable and run the same command "
+                    "with --resume"
+                ) from None
 
 
 def _run_pool(todo, workers, size, on_done):
@@ -421,7 +443,7 @@ def _run_pool(todo, workers, size, on_done):
     _warm()  # compile or load once, before forking, so that workers inherit it
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else None
     old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # forked workers inherit "ignore"
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(),))
     try:
         pending = {ex.submit(_run_chunk, c): c for c in _chunk(todo, size)}
     finally:
@@ -523,6 +545,8 @@ def run_batch(
     base_config = (base or Scenario()).to_dict()
     done: dict[int, dict] = {}
     kept: dict[int, Any] = {}
+    if out is not None:
+        out = output_target(out)  # a link to a directory: the batch is written there, the link kept
     ctx = output_lock(out) if out is not None else contextlib.nullcontext()
     with ctx:
         bdir = None

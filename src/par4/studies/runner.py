@@ -29,8 +29,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from par4.errors import ConfigError
-from par4.io import sigint_deferred
+from par4.io import die_with_parent, sigint_deferred
 from par4.studies.distributions import sample_rng
 from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
 from par4.studies.storage import StudyStore
@@ -149,9 +151,37 @@ def unit_scenario(spec: StudySpec, unit: tuple, shared: dict | None = None) -> t
                 row[d.key] = _cell(value)
                 if applies:
                     sc = set_value(sc, d.key, value, label)
+        _read_back(row, sc, label, [*cell, *(gains or {}), *(d.key for d in spec.distributions)])
     except Exception as exc:  # noqa: BLE001 - refused below, with its words
         return row, exc
     return row, sc
+
+
+def _read_back(row: dict, sc, label: str, keys) -> None:
+    """Each input of the row as the scenario that runs holds it (not as it was asked for).
+
+    A value that reads back equal keeps the cell it was asked as (an integer gain stays an integer, a
+    scalar gain stays a scalar where its axes are equal); one that differs is replaced by what runs.
+    """
+    for k in keys:
+        if row.get(k) is None and k.startswith("controllers.") and k.split(".")[1] != label:
+            continue  # another controller's gain: not this run's input
+        got = get_value(sc, k, label)
+        if got is not None and np.ndim(got) > 0 and not isinstance(row.get(k), str):
+            flat = np.ravel(np.asarray(got, dtype=float))
+            if flat.size and np.all(flat == flat[0]):  # a per-axis gain given as one number
+                got = float(flat[0])
+        asked = row.get(k)
+        asked_v = json.loads(asked) if isinstance(asked, str) and asked.startswith("[") else asked
+        if not _same(asked_v, got):
+            row[k] = _cell(got)
+
+
+def _same(a, b) -> bool:
+    try:
+        return bool(np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float)))
+    except (TypeError, ValueError):
+        return a == b
 
 
 def _failed(row: dict, exc: BaseException) -> dict:
@@ -224,6 +254,20 @@ def evaluate_units(spec_json: str, units_json: str) -> bytes:
     spec = _spec_from_json(spec_json)
     rows = run_units(spec, [tuple(u) for u in json.loads(units_json)])
     return pickle.dumps(rows, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+class WorkerDied(str):
+    """What an executor gives for a task whose worker process died running it (the reason)."""
+
+
+def died_rows(spec: StudySpec, units: list, why: str) -> list[dict]:
+    """The rows of a task whose worker died: each unit's inputs, status ``error`` and the reason."""
+    rows = []
+    for u in units:
+        row, _ = unit_scenario(spec, tuple(u))
+        row.update(status="error", message=f"the worker process running it died ({why})", samples=0)
+        rows.append(_finish_row(row))
+    return rows
 
 
 def unpack_rows(payload: bytes) -> list[dict]:
@@ -317,10 +361,12 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _ignore_sigint() -> None:
+def _ignore_sigint(parent: int | None = None) -> None:
+    """A pool worker's start: Ctrl-C is the parent's to handle, and the worker dies with its parent."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent(parent)
 
 
 def _resource_tracker_running() -> None:
@@ -399,7 +445,9 @@ class _Pool:
         ctx = mp.get_context("fork") if _can_fork() else mp.get_context("spawn")
         if ctx.get_start_method() == "fork":
             _warm()
-        self.ex = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_ignore_sigint)
+        self.ex = ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=_ignore_sigint, initargs=(os.getpid(),)
+        )
         try:  # start the workers now, while _can_fork's answer holds (forked: all of them; spawned: one)
             self.ex.submit(os.getpid).result()
         except BaseException:
@@ -507,10 +555,14 @@ class _Dask:
                 )
                 raise ConfigError(f"the local Dask cluster did not start ({type(exc).__name__}: {exc}){hint}") from None
             self.client = Client(self.cluster)
+            try:  # the local workers die with this process, whatever kills it (their nannies run in it)
+                self.client.run(die_with_parent)
+            except Exception:  # noqa: BLE001 - best effort: the cluster works without it
+                pass
         self.futures = []
 
     def map_unordered(self, fn, args_list):
-        from dask.distributed import as_completed
+        from dask.distributed import KilledWorker, as_completed
 
         if not args_list:
             return
@@ -519,7 +571,10 @@ class _Dask:
         index = {f.key: i for i, f in enumerate(futs)}
         self.futures = futs
         for f in as_completed(futs):
-            res = f.result()
+            try:
+                res = f.result()
+            except KilledWorker as exc:  # the task's runs killed each worker that took them (a user's law)
+                res = WorkerDied(f"{type(exc).__name__}: {' '.join(str(exc).split())}")
             yield index[f.key], res
             f.release()
 
@@ -713,8 +768,8 @@ def run_chunks(
     with _InterruptLatch() as latch:
         try:
             for i, payload in executor.map_unordered(evaluate_units, [(sj, json.dumps(u)) for _, u in todo]):
-                rows = unpack_rows(payload)
                 key = todo[i][0]
+                rows = died_rows(spec, todo[i][1], payload) if isinstance(payload, WorkerDied) else unpack_rows(payload)
                 store.write_chunk(phase, key, rows)
                 out[key] = rows
                 if progress is not None:

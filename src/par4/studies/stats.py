@@ -33,6 +33,8 @@ from statistics import NormalDist
 
 import numpy as np
 
+from par4.errors import ConfigError
+
 __all__ = [
     "bootstrap_ci",
     "summarize",
@@ -84,7 +86,7 @@ def bootstrap_ci(
     if stat == "median":
         return _median_interval(np.sort(x), confidence)
     if stat != "mean":
-        raise ValueError(f"stat = {stat!r}: choose mean or median")
+        raise ConfigError(f"stat = {stat!r}: choose mean or median")
     fn = np.mean
     rng = np.random.default_rng(seed)
     per = max(1, _BLOCK // n)
@@ -291,6 +293,7 @@ def study_statistics(df, spec: dict, *, phase: str | None = None) -> dict:
     controllers = [c for c in st["controllers"]]
     metrics = list(st["metrics"])
     n_boot = int(st.get("bootstrap", 2000))
+    _check_resamples(n_boot)
     seed = int(st.get("seed", 0))
     out = {
         "name": st.get("name"),
@@ -381,3 +384,16 @@ def format_statistics(stats: dict) -> str:
                         f"median improvement {_g(r['median_improvement'])} {imp_ci}, {pct_text} -> {v}"
                     )
     return "\n".join(lines)
+
+
+def _check_resamples(n_boot: int) -> None:
+    """Refuse a number of bootstrap resamples whose statistics would not fit in the default memory budget."""
+    from par4.simulation.budget import default_budget, format_bytes
+
+    need, budget = 8.0 * n_boot, float(default_budget())
+    if need > budget:
+        raise ConfigError(
+            f"study.bootstrap = {n_boot}: the report's resamples would take about {format_bytes(need)}, more than "
+            f"the default budget ({format_bytes(budget)}, half the memory available); 2000 (the default) to "
+            "100000 resamples give stable intervals"
+        )

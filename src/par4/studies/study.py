@@ -15,9 +15,10 @@ from typing import Any
 
 from par4.compiling import fewer_collections
 from par4.errors import ConfigError
+from par4.io import output_lock, output_target
 from par4.studies.progress import Progress
 from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
-from par4.studies.spec import StudySpec, load_study, parse_study
+from par4.studies.spec import StudySpec, check_size, load_study, parse_study
 from par4.studies.storage import StudyStore
 from par4.studies.tune import run_tune
 
@@ -85,17 +86,28 @@ def run_study(
     elif isinstance(spec, dict):
         spec = parse_study(spec, samples=samples)
     spec = spec.with_samples(samples)
+    check_size(spec)  # before anything is planned or written
     _refuse_in_a_starting_worker()
     store = StudyStore(out)
-    store.open(spec, resume=resume)
-    try:
-        with fewer_collections():  # the scheduling's short-lived objects (par4.compiling.fewer_collections)
-            opts = (workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
-            return _run_opened(spec, store, *opts)
-    except Exception:
-        with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
-            store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
-        raise
+    # one writer at a time: a second par4 on this --out is refused at once (the lock simulate and batch hold)
+    with output_lock(_lock_path(out)):
+        store.open(spec, resume=resume)
+        try:
+            with fewer_collections():  # the scheduling's short-lived objects (par4.compiling.fewer_collections)
+                opts = (workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers)
+                return _run_opened(spec, store, *opts)
+        except Exception:
+            with contextlib.suppress(OSError):  # the refusal is the error to report, not a failed clean-up
+                store.discard()  # stopped before any run (a bad --workers, no cluster): no study left, a retry starts
+            raise
+
+
+def _lock_path(out: str | Path) -> Path:
+    """The path whose writer's lock guards study directory ``out`` (``.`` is its absolute path: a name to lock)."""
+    import os
+
+    p = output_target(out)  # a link: the lock beside its target, which another path to it finds too
+    return p if p.name else Path(os.path.abspath(p))
 
 
 def stored_statuses(out: str | Path):
@@ -129,7 +141,24 @@ def _refuse_in_a_starting_worker() -> None:
         )
 
 
+def _set_aside_bad_chunks(spec, store) -> None:
+    """A resumed study runs again the samples of chunks it cannot trust, moved aside first (with a warning)."""
+    import warnings
+
+    phases = ("tune", "evaluate") if spec.kind == "tune" else ("grid",) if spec.kind == "grid" else ("ensemble",)
+    bad = [b for phase in phases for b in store.set_aside(phase)]
+    if bad:
+        (f, why), more = bad[0], len(bad) - 1
+        others = f" and {more} more" if more else ""
+        warnings.warn(
+            f"chunk {f.name} {why}{others}: set aside in {str(store.dir / 'rejected')!r}; their samples run again",
+            stacklevel=3,
+        )
+
+
 def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, progress_stream, fork_workers) -> Path:
+    if not store.created:
+        _set_aside_bad_chunks(spec, store)
     if spec.kind == "tune":
         return run_tune(
             spec,
