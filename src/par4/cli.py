@@ -428,6 +428,10 @@ def _reproduce(args) -> int:
 
     if args.samples < 0:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
+    if args.study and args.samples > 0:  # the ensembles run on Dask: say so now, not after the single runs
+        from par4.studies.extras import require
+
+        require("par4 reproduce --study (its ensembles; --samples 0 runs without them)")
     _check_report(args)
     from par4.studies.cli import entry_process
 

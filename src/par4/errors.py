@@ -8,6 +8,7 @@ __all__ = [
     "ForwardKinematicsError",
     "SimulationError",
     "LawError",
+    "MissingDependencyError",
 ]
 
 
@@ -72,6 +73,10 @@ class ForwardKinematicsError(ValueError):
 
 class SimulationError(RuntimeError):
     """A simulation could not be set up or run."""
+
+
+class MissingDependencyError(RuntimeError):
+    """An optional dependency a command needs is not installed; the message names the extra to install."""
 
 
 def read_toml(path, what: str) -> dict:

@@ -22,6 +22,9 @@ def study_run(args) -> int:
     """``par4 study run``: 0 when every run completed, 1 when some stopped (diverged, singular, left the
     workspace), 2 when some were refused (as ``par4 batch``; a tuning study: 0), 130 when interrupted
     (every finished chunk kept)."""
+    from par4.studies.extras import require
+
+    require("par4 study run")  # before the imports below, which need it
     from par4.studies.runner import StudyInterrupted
     from par4.studies.storage import StudyStore
     from par4.studies.study import run_study, stored_statuses
@@ -68,6 +71,9 @@ def entry_process() -> bool:
 
 def study_report(args) -> int:
     """``par4 study report``: the statistics of a study's rows, as text or JSON."""
+    from par4.studies.extras import READ_MODULES, require
+
+    require("par4 study report", READ_MODULES)
     from par4.studies.report import report
 
     data, text = report(args.dir)
@@ -107,6 +113,9 @@ def study_reproduce(args) -> int:
     Its options are checked before anything runs or is written, as ``par4 study run``'s: a refused
     command prints one error line and leaves no directory behind."""
     from par4.errors import ConfigError
+    from par4.studies.extras import require
+
+    require("par4 study reproduce")
     from par4.studies.reproduce import ensemble_study
 
     if args.samples < 1:

@@ -1,0 +1,57 @@
+"""What a user new to par4 trips on: missing extras, files that say what they hold, units, figures."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from par4.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / "src"
+
+
+def _run_hidden(hidden, argv, cwd):
+    """``par4 ARGV`` in a subprocess where the modules ``hidden`` cannot be imported."""
+    code = (
+        "import sys\n"
+        f"for m in {list(hidden)!r}: sys.modules[m] = None\n"
+        "from par4.cli import main\n"
+        f"sys.exit(main({list(argv)!r}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "hidden, argv",
+    [
+        (["dask"], ["study", "run", str(ROOT / "examples/studies/ensemble.toml"), "--out", "e"]),
+        (["optuna"], ["study", "run", str(ROOT / "examples/studies/tune.toml"), "--out", "e"]),
+        (["pandas"], ["study", "report", "e"]),
+        (["dask"], ["study", "reproduce", "--out", "e", "--samples", "2"]),
+        (["dask", "distributed"], ["reproduce", "--study", "--samples", "5", "--out", "e"]),
+    ],
+)
+def test_a_missing_extra_is_one_line_naming_it_before_any_work(tmp_path, hidden, argv):
+    p = _run_hidden(hidden, argv, tmp_path)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr  # no traceback
+    assert "pip install 'par4[studies]'" in lines[0] and hidden[0] in lines[0]
+    assert not (tmp_path / "e").exists()  # nothing started, nothing written
+
+
+def test_the_library_names_the_extra_too(tmp_path):
+    code = (
+        "import sys\nsys.modules['pyarrow'] = None\nimport par4.studies\n"
+        "try:\n    par4.studies.load('x')\nexcept RuntimeError as e:\n    print(e)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert "pip install 'par4[studies]'" in p.stdout and "pyarrow" in p.stdout
