@@ -55,3 +55,46 @@ def test_the_library_names_the_extra_too(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(SRC)}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
     assert "pip install 'par4[studies]'" in p.stdout and "pyarrow" in p.stdout
+
+
+# ---- --gains PRESET: compare and batch apply it to the controllers asked for -------------------
+
+
+def test_compare_applies_a_preset_to_the_controllers_named(tmp_path, capsys):
+    from dataclasses import asdict
+
+    from par4.control.controllers import NonlinearGains
+
+    assert (
+        main(
+            [
+                "compare",
+                "--gains",
+                "paper-literal",
+                "--controllers",
+                "anpd",
+                "--duration",
+                "0.02",
+                "--out",
+                str(tmp_path / "c"),
+            ]
+        )
+        == 0
+    )
+    ctrl = json.loads((tmp_path / "c/anpd/config.json").read_text())["controller"]
+    lit = asdict(NonlinearGains.paper_literal())
+    assert ctrl["delta1"] == list(lit["delta1"]) and ctrl["delta2"] == list(lit["delta2"])
+    capsys.readouterr()
+    assert main(["compare", "--gains", "paper-literal", "--controllers", "anpd,apd", "--duration", "0.02"]) == 2
+    err = capsys.readouterr().err
+    assert "--gains 'paper-literal'" in err and "apd" in err
+
+
+def test_batch_applies_a_preset_to_its_controller_axis(capsys):
+    assert (
+        main(["batch", "--gains", "paper-literal", "--grid", "controller=apd,anpd", "--duration", "0.02", "--json"])
+        == 2
+    )
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["status"] for r in rows] == ["refused", "completed"]
+    assert "preset" in rows[0]["message"]

@@ -130,6 +130,7 @@ def _scenario(args, controller_name=None):
     gains = (cfg["gains"] if cfg else {}).get(controller_name, {})
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
+        _check_preset(args.gains, controller_name)
     ctrl = make_controller(controller_name, gains)
     from par4.plants.mujoco import MujocoOptions, options_from_pairs
 
@@ -140,6 +141,22 @@ def _scenario(args, controller_name=None):
         named = {p.partition("=")[0].strip() for p in args.mujoco}
         mj = replace(mj, **{k: v for k, v in given.items() if k in named})
     return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings, mujoco=mj), cfg
+
+
+def _check_preset(preset: str, controller_name) -> None:
+    """Refuse ``--gains PRESET`` for a controller it does not apply to, naming the option and the controller."""
+    from par4.control import make_controller
+    from par4.errors import ConfigError
+
+    try:
+        make_controller(controller_name, {"preset": preset})
+    except ConfigError as exc:
+        if ".preset" not in str(exc):
+            raise
+        raise CLIError(
+            f"--gains {preset!r}: not a preset of {controller_name}; the only preset is 'paper-literal', "
+            "for the nonlinear controllers (anpd, nanpd)"
+        ) from None
 
 
 def _refuse_no_ops(args, sim, cfg):
@@ -221,8 +238,9 @@ def _simulate(args) -> int:
 def _compare(args) -> int:
     from par4.control import CONTROLLERS, resolve_controller
     from par4.simulation import simulate
+    from par4.simulation.scenario import load_scenario_file
 
-    _, cfg = _scenario(args, "apd")
+    cfg = load_scenario_file(args.config) if args.config else None  # each controller's scenario is built below
     where = "--controllers"
     if args.controllers is not None:
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]
@@ -243,10 +261,11 @@ def _compare(args) -> int:
 
     from par4.io import atomic_directory, dumps
 
+    scenarios = {name: _scenario(args, name)[0] for name in names}  # every one refused or accepted before any run
     out, runs, short = {}, {}, {}
     with atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext() as tmp:
         for name in names:
-            sc, _ = _scenario(args, name)
+            sc = scenarios[name]
             short[name] = sc.controller.name or name
             res = runs[name] = simulate(sc)
             out[name] = res.summary()
@@ -302,8 +321,14 @@ def _batch(args) -> int:
         raise CLIError("par4 batch needs at least one --grid KEY=V1,V2,... (or a [grid] table in --config)")
     if "controller" not in axes and args.controller_name:
         base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
-    # a controller axis builds each controller with the file's [controllers.NAME] gains, as a single run would
-    items = grid(base, axes, gains=cfg["gains"] if cfg else None)
+    # a controller axis builds each controller with the file's [controllers.NAME] gains, as a single run would,
+    # and with --gains PRESET (a controller it does not apply to is a refused row, as any invalid combination)
+    gains = dict(cfg["gains"]) if cfg else {}
+    if args.gains:
+        for v in axes.get("controller", []):
+            if isinstance(v, str):
+                gains[v] = {**gains.get(v, {}), "preset": args.gains}
+    items = grid(base, axes, gains=gains or None)
     _check_report(args)
     if args.resume and not args.out:
         raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
