@@ -98,3 +98,58 @@ def test_batch_applies_a_preset_to_its_controller_axis(capsys):
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["status"] for r in rows] == ["refused", "completed"]
     assert "preset" in rows[0]["message"]
+
+
+# ---- a tuning study's files say what they hold -----------------------------------------------
+
+TINY_TUNE = """
+[study]
+kind = "tune"
+seed = 1
+controllers = ["apd"]
+
+[scenario.simulation]
+duration = 0.01
+start = [-0.15, 0.0, -0.53]
+
+[distributions."simulation.start[0]"]
+dist = "uniform"
+low = -0.001
+high = 0.001
+mode = "offset"
+
+[tune]
+sampler = "random"
+trials = 2
+batch = 2
+ensemble = 1
+evaluate = 50
+
+[tune.constraints]
+max_peak_torque = 1.0
+
+[tune.space.apd]
+kp = { low = 1e5, high = 1e6, log = true }
+"""
+
+
+@pytest.mark.slow
+def test_a_tuned_gains_file_runs_its_controller_and_says_it_is_infeasible(tmp_path, capsys, monkeypatch):
+    import par4.studies
+
+    monkeypatch.chdir(tmp_path)
+    Path("tiny.toml").write_text(TINY_TUNE)
+    assert main(["study", "run", "tiny.toml", "--out", "o", "--evaluate", "1", "--workers", "1", "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: apd: no trial met the constraints" in err  # said even with --quiet
+    best = Path("o/best/apd.toml").read_text()
+    assert "INFEASIBLE" in best
+    kp = json.loads(Path("o/best/best.json").read_text())["apd"]["params"]["kp"]
+    # the file alone runs the tuned controller (it used to run ANPD with its default gains)
+    assert main(["simulate", "--config", "o/best/apd.toml", "--json"]) == 0
+    cfg = json.loads(capsys.readouterr().out)["config"]["controller"]
+    assert cfg["name"] == "apd" and cfg["kp"] == [kp] * 3
+    rows = par4.studies.load("o")
+    assert (rows["phase"] == "evaluate").sum() == 1  # --evaluate 1 replaced the spec's 50 samples
+    assert main(["study", "run", str(ROOT / "examples/studies/ensemble.toml"), "--out", "e", "--evaluate", "1"]) == 2
+    assert "only a tuning study" in capsys.readouterr().err and not Path("e").exists()

@@ -35,9 +35,12 @@ def study_run(args) -> int:
         raise ValueError(f"--workers {args.workers}: expected an integer >= 1")
     if args.workers is not None and args.scheduler:
         raise ValueError("--workers and --scheduler: choose one (the scheduler's cluster has its own workers)")
+    spec = args.spec
+    if getattr(args, "evaluate", None) is not None:
+        spec = _with_evaluate(args.spec, args.samples, args.evaluate)
     try:
         out = run_study(
-            args.spec,
+            spec,
             args.out,
             samples=args.samples,
             workers=args.workers,
@@ -54,11 +57,49 @@ def study_run(args) -> int:
         if counts:
             print("runs: " + ", ".join(f"{n} {st}" for st, n in counts.most_common()), file=sys.stderr)
         print(f"wrote {out}/ (study.json, rows/*.parquet); par4 study report {out}", file=sys.stderr)
-    if not counts or StudyStore(out).read_spec()["spec"]["study"]["kind"] == "tune":
+    tune = bool(counts) and StudyStore(out).read_spec()["spec"]["study"]["kind"] == "tune"
+    if tune:
+        _print_best(out, quiet=args.quiet)
+    if not counts or tune:
         return 0  # a tuning study's stopped or refused trials are scored, not failures of the study
     if counts.get("refused") or counts.get("error"):
         return 2
     return 0 if set(counts) <= {"completed"} else 1
+
+
+def _with_evaluate(path, samples, evaluate):
+    """The spec of ``path`` with ``tune.evaluate = evaluate`` (``--evaluate``), refused for a study that does not tune."""
+    from dataclasses import replace
+
+    from par4.errors import ConfigError
+    from par4.studies.spec import load_study
+
+    spec = load_study(path, samples=samples)
+    if spec.kind != "tune":
+        raise ConfigError(f'--evaluate {evaluate}: only a tuning study (kind = "tune") has an evaluation phase')
+    if isinstance(evaluate, bool) or evaluate < 0:
+        raise ConfigError(f"--evaluate {evaluate}: expected an integer >= 0 (0: no final comparison)")
+    return replace(spec, tune={**spec.tune, "evaluate": int(evaluate)})
+
+
+def _print_best(out, quiet: bool = False) -> None:
+    """Each tuned controller's best trial; a best trial that met no constraint is a warning, even with --quiet."""
+    import json
+    from pathlib import Path
+
+    path = Path(out) / "best" / "best.json"
+    if not path.is_file():
+        return
+    for label, b in json.loads(path.read_text()).items():
+        line = f"best {label}: trial {b['trial']}, objective {b['objective']:.6g} -> {out}/best/{label}.toml"
+        if not b["feasible"]:
+            print(
+                f"par4 study run: warning: {label}: no trial met the constraints ([tune.constraints]); "
+                f"best/{label}.toml holds the lowest objective's gains, which break them ({line})",
+                file=sys.stderr,
+            )
+        elif not quiet:
+            print(line, file=sys.stderr)
 
 
 def entry_process() -> bool:
@@ -89,6 +130,12 @@ def add_commands(subparsers) -> None:
     r.add_argument("spec", help="study spec TOML file (see par4.studies.spec)")
     r.add_argument("--out", required=True, help="output directory")
     r.add_argument("--samples", type=int, default=None, help="ensemble size (tune: trials per controller)")
+    r.add_argument(
+        "--evaluate",
+        type=int,
+        default=None,
+        help="tune: samples of the final comparison of the tuned controllers (tune.evaluate; 0: none)",
+    )
     r.add_argument("--workers", type=int, default=None, help="processes of the local Dask cluster (all cores)")
     r.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler, tcp://HOST:PORT")
     r.add_argument("--resume", action="store_true", help="continue the study in --out, keeping finished runs")

@@ -34,8 +34,8 @@ campaign is deterministic whatever the cluster, and an interrupted campaign
 resumed from ``optuna.journal`` ends where an uninterrupted one does.
 
 The best gains of each controller are written to ``best/<label>.toml``, a
-scenario file that ``par4 simulate --config best/<label>.toml --controller
-NAME`` runs; with ``evaluate`` > 0 the tuned controllers are then compared
+scenario file that ``par4 simulate --config best/<label>.toml`` runs (it names
+its controller); with ``evaluate`` > 0 the tuned controllers are then compared
 as an ensemble (rows of phase ``evaluate``, which ``par4 study report`` shows).
 """
 
@@ -144,7 +144,12 @@ def _write_best(spec, store, label, trial, params, value, feasible) -> Path:
     ctrl = sc.controller.to_dict()
     name = ctrl.pop("name")
     tables = {k: v for k, v in spec.scenario.items() if k in ("robot", "trajectory", "simulation", "mujoco")}
-    data = {**json.loads(json.dumps(tables)), "controllers": {name: ctrl}, "compare": {"controllers": [name]}}
+    data = {
+        **json.loads(json.dumps(tables)),
+        "controller": {"name": name},  # par4 simulate --config FILE runs the tuned controller, not the default one
+        "controllers": {name: ctrl},
+        "compare": {"controllers": [name]},
+    }
     path = store.dir / "best" / f"{label}.toml"
     path.parent.mkdir(exist_ok=True)
     head = (
@@ -152,7 +157,12 @@ def _write_best(spec, store, label, trial, params, value, feasible) -> Path:
         f"{spec.tune['trials']} trials on {spec.tune['ensemble']} samples;\n"
         f"# best trial {trial}: objective {value:.6g} ({'feasible' if feasible else 'INFEASIBLE'}); "
         f"tuned {', '.join(f'{k} = {v:.6g}' for k, v in params.items())}\n"
-        f"# run it: par4 simulate --config {path.name} --controller {name}\n"
+        + (
+            ""
+            if feasible
+            else "# INFEASIBLE: no trial met the constraints; these are the gains of the lowest objective\n"
+        )
+        + f"# run it: par4 simulate --config {path.name}\n"
     )
     tmp = path.with_suffix(".tmp")
     tmp.write_text(head + tomli_w.dumps(data))
