@@ -35,6 +35,7 @@ def test_a_batch_over_controllers_builds_each_with_the_files_gains(tmp_path):
     main(["batch", "--config", str(tmp_path / "d.toml"), "--grid", "controller=anpd,apd", "--out", str(tmp_path / "d")])
     main(["simulate", "--config", str(tmp_path / "g.toml"), "--out", str(tmp_path / "one")])
     g, d = (pd.read_csv(tmp_path / n / "batch.csv").set_index("controller") for n in ("g", "d"))
+    g, d = (t.rename(columns={"rmse [m]": "rmse"}) for t in (g, d))  # the header carries the unit
     one = json.loads((tmp_path / "one" / "metrics.json").read_text())["metrics"]
     assert g.loc["anpd", "rmse"] == pytest.approx(one["rmse"], rel=1e-12) and g.loc["anpd", "rmse"] != d.loc["anpd", "rmse"]
     assert g.loc["apd", "rmse"] == d.loc["apd", "rmse"]  # no [controllers.apd]: APD's own gains

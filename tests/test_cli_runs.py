@@ -43,7 +43,7 @@ def test_simulate_out_saves_everything(tmp_path, capsys):
     assert res.config["simulation"]["start"] == [-0.149, 0.0, -0.53]
     assert res.config["par4_version"]
     header = (d / "timeseries.csv").read_text().splitlines()[0].split(",")
-    assert header[:4] == ["t", "X_x", "X_y", "X_z"] and "tau_4" in header
+    assert header[:4] == ["t [s]", "X_x [m]", "X_y [m]", "X_z [m]"] and "tau_4 [N m]" in header
     rows = np.loadtxt(d / "timeseries.csv", delimiter=",", skiprows=1)
     np.testing.assert_array_equal(rows[:, 1:4], res.X)
     m = json.loads((d / "metrics.json").read_text())

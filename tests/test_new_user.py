@@ -151,5 +151,79 @@ def test_a_tuned_gains_file_runs_its_controller_and_says_it_is_infeasible(tmp_pa
     assert cfg["name"] == "apd" and cfg["kp"] == [kp] * 3
     rows = par4.studies.load("o")
     assert (rows["phase"] == "evaluate").sum() == 1  # --evaluate 1 replaced the spec's 50 samples
+    assert main(["study", "report", "o", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["units"]["rmse"] == "m"
+    assert main(["study", "report", "o"]) == 0
+    assert "rmse [m] (completed runs)" in capsys.readouterr().out
     assert main(["study", "run", str(ROOT / "examples/studies/ensemble.toml"), "--out", "e", "--evaluate", "1"]) == 2
     assert "only a tuning study" in capsys.readouterr().err and not Path("e").exists()
+
+
+# ---- units: one table, in every file, JSON output and table ----------------------------------
+
+
+def test_every_series_and_metric_has_a_unit():
+    from dataclasses import fields
+
+    from par4.simulation.results import Metrics, SimulationResult
+    from par4.studies.batch import METRIC_COLUMNS
+    from par4.units import label, strip_unit, unit
+
+    for name in [*SimulationResult.SERIES, "constraint_violation", *(f.name for f in fields(Metrics)), *METRIC_COLUMNS]:
+        assert unit(name) is not None, name
+    assert unit("X_ref_z") == "m" and unit("tau_cmd_4") == "N m" and unit("rms_torque_3") == "N m"
+    assert unit("controller") is None and label("controller") == "controller"
+    for name in ("X_x", "tau_12", "iae_y", "saturated_fraction"):
+        assert strip_unit(label(name)) == (name, unit(name))
+
+
+def test_a_saved_run_says_the_unit_of_each_column_and_metric(tmp_path, capsys):
+    import numpy as np
+
+    from par4.simulation.results import SimulationResult
+    from par4.units import UNITS, strip_unit
+
+    d = tmp_path / "run"
+    assert main(["simulate", "--controller", "apd", "--duration", "0.01", "--out", str(d), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    header = (d / "timeseries.csv").read_text().splitlines()[0].split(",")
+    names = [strip_unit(h) for h in header]
+    assert all(u is not None for _, u in names), header
+    assert dict(names)["t"] == "s" and dict(names)["qd_2"] == "rad/s" and dict(names)["lyapunov"] == "J"
+    res = SimulationResult.load(d)  # the npz reads back as before
+    rows = np.loadtxt(d / "timeseries.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(rows[:, [n for n, _ in names].index("tau_3")], res.tau[:, 2])
+    m = json.loads((d / "metrics.json").read_text())
+    assert set(m["metrics"]) <= set(m["units"]) and m["units"]["rmse"] == "m" and m["units"]["iae"] == "m s"
+    assert m["units"]["final_time"] == "s" and printed["units"] == m["units"]
+    assert all(UNITS[k] == v for k, v in m["units"].items())
+
+
+def test_compare_batch_and_capability_json_carry_units(tmp_path, capsys):
+    assert main(["compare", "--controllers", "apd,anpd", "--duration", "0.01", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["apd", "anpd"] and out["anpd"]["units"]["peak_torque"] == "N m"
+    assert (
+        main(["batch", "--grid", "controller=apd,anpd", "--duration", "0.01", "--json", "--out", str(tmp_path / "b")])
+        == 0
+    )
+    units = json.loads(capsys.readouterr().out)["units"]
+    assert units["rmse_x"] == "m" and units["rms_torque_4"] == "N m" and "controller" not in units
+    head = (tmp_path / "b/batch.csv").read_text().splitlines()[0].split(",")
+    assert "rmse [m]" in head and "controller" in head and "ise_z [m^2 s]" in head
+    assert json.loads((tmp_path / "b/batch.json").read_text())["units"] == units
+    assert main(["batch", "--grid", "controller=apd,anpd", "--duration", "0.01"]) == 0
+    assert "RMSE [m]" in capsys.readouterr().out
+    assert main(["capability", "--json"]) == 0
+    units = json.loads(capsys.readouterr().out)["units"]
+    assert units["isotropic_force"] == "N" and units["tau_max"] == "N m"
+
+
+def test_docs_units_lists_the_table_of_the_code():
+    import re
+
+    from par4.units import UNITS
+
+    text = (ROOT / "docs/units.md").read_text()
+    rows = dict(re.findall(r"^\| `([^`]+)` \| ([^|]+?) \|$", text, flags=re.M))
+    assert rows == UNITS

@@ -199,10 +199,13 @@ def test_cli_simulate_report_plot_and_batch(tmp_path, capsys):
 
 def test_to_pandas_matches_the_csv(runs, tmp_path):
     pd = pytest.importorskip("pandas")
+    from par4.units import strip_unit
+
     r = runs["anpd"]
     r.save(tmp_path)
     df = r.to_pandas()
-    csv = pd.read_csv(tmp_path / "timeseries.csv", index_col="t")
+    csv = pd.read_csv(tmp_path / "timeseries.csv", index_col="t [s]")
+    csv.columns = [strip_unit(c)[0] for c in csv.columns]  # "X_x [m]": the names of to_pandas, with their units
     assert list(csv.columns) == [c for c in df.columns if not c.startswith("error_")]
     np.testing.assert_array_equal(df[csv.columns].to_numpy(), csv.to_numpy())
     np.testing.assert_array_equal(df.index.to_numpy(), r.t)

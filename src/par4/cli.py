@@ -191,14 +191,14 @@ def _summary_line(name, summ, width=7):
     m, e = summ["metrics"], summ["metrics"]["max_abs_error"]
     return (
         f"{name:<{width}} {summ['status']:<15} {num(m['rmse'], '.4e'):>11} {num(m['rmse_xz'], '.4e'):>11} "
-        f"{num(e[0], '.3e'):>10} {num(e[2], '.3e'):>10} "
-        f"{num(m['peak_torque'], '.2f'):>9} {num(m['saturated_fraction'], '.1f', 100):>7}"
+        f"{num(e[0], '.3e'):>12} {num(e[2], '.3e'):>12} "
+        f"{num(m['peak_torque'], '.2f'):>14} {num(m['saturated_fraction'], '.1f', 100):>7}"
     )
 
 
 _HEADER = (
-    f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e_x|':>10} "
-    f"{'max|e_z|':>10} {'peak tau':>9} {'sat %':>7}"
+    f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz [m]':>11} {'max|e_x| [m]':>12} "
+    f"{'max|e_z| [m]':>12} {'peak tau [N m]':>14} {'sat [%]':>7}"
 )
 
 
@@ -348,18 +348,25 @@ def _batch(args) -> int:
     summary = "runs: " + ", ".join(f"{n} {st}" for st, n in sorted(counts.items(), key=lambda kv: -kv[1]))
     if args.json:
         from par4.io import dumps
+        from par4.units import units_of
 
-        print(dumps({"rows": res.rows, "statuses": counts}))
+        print(dumps({"rows": res.rows, "statuses": counts, "units": units_of(res.columns)}))
     else:
+        from par4.units import label
+
         keys = list(axes)
-        widths = {k: max([16, len(k)] + [len(str(r.get(k))) for r in res.rows]) for k in keys}  # whole values
-        print(" ".join(f"{k:>{widths[k]}}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
+        heads = {k: label(k) for k in keys}  # an axis with a unit: "simulation.duration" has none, "rmse" [m]
+        widths = {k: max([16, len(heads[k])] + [len(str(r.get(k))) for r in res.rows]) for k in keys}  # whole values
+        print(
+            " ".join(f"{heads[k]:>{widths[k]}}" for k in keys)
+            + f" {'status':>15} {'RMSE [m]':>11} {'peak tau [N m]':>14}"
+        )
         why: dict = {}
         for i, r in enumerate(res.rows):
             cells = " ".join(f"{str(r.get(k)):>{widths[k]}}" for k in keys)
             rmse = r.get("rmse") if r.get("rmse") is not None else float("nan")
             peak = r.get("peak_torque") if r.get("peak_torque") is not None else float("nan")
-            print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>9.2f}")
+            print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>14.2f}")
             if r["status"] in ("refused", "error"):
                 why.setdefault((r["status"], str(r.get("message", ""))), []).append(i + 1)
         for (status, message), rows in why.items():  # each reason once, with the rows it stopped

@@ -13,6 +13,7 @@ import numpy as np
 
 from par4.errors import ConfigError
 from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
+from par4.units import label, units_of
 
 __all__ = ["add_commands"]
 
@@ -53,10 +54,10 @@ def _workspace(args) -> int:
         summ = save_workspace(maps, tmp, title=title, record=record)
     summ.update(robot=arms.name, n_motors=arms.n_motors, out=str(args.out))
     if args.json:
-        print(dumps(summ))
+        print(dumps({**summ, "units": units_of(summ)}))
         return 0
     print(f"{arms.name}: {arms.n_motors} motors, plane z = {args.z:g} m, statistics within r <= 0.3 m")
-    print(f"{'quantity':<24} {'min':>10} {'mean':>10} {'max':>10}")
+    print(f"{'quantity':<28} {'min':>10} {'mean':>10} {'max':>10}")
     for k in (
         "isotropic_force",
         "isotropic_force_pinv",
@@ -68,7 +69,7 @@ def _workspace(args) -> int:
     ):
         s = summ.get(k)
         if s:
-            print(f"{k:<24} {s['min']:>10.4g} {s['mean']:>10.4g} {s['max']:>10.4g}")
+            print(f"{label(k):<28} {s['min']:>10.4g} {s['mean']:>10.4g} {s['max']:>10.4g}")
     print(f"wrote {args.out}/workspace.png, workspace.npz, workspace.json")
     return 0
 
@@ -84,7 +85,7 @@ def _capability(args) -> int:
     out["direction_gain"] = direction_gain(arms.motor_jacobian(X), arms.tau_max, args.directions)
     out["robot"] = arms.name
     if args.json:
-        print(dumps(out))
+        print(dumps({**out, "units": units_of(out)}))
         return 0
     print(f"{arms.name} at X = {X.tolist()} m ({out['n_motors']} motors, tau_max {out['tau_max']:g} N m)")
     print(f"isotropic force          {out['isotropic_force']:10.4g} N  (pinv only {out['isotropic_force_pinv']:.4g} N)")
@@ -145,7 +146,8 @@ def _cycle(args) -> int:
         sc = scenario_at_period(arms, traj, res[names[0]])
         write_atomic(args.write_scenario, tomli_w.dumps(sc))
     if args.json:
-        print(dumps(res[names[0]] if len(names) == 1 else {"results": res}))
+        one = res[names[0]] if len(names) == 1 else {"results": res}
+        print(dumps({**one, "units": units_of(k for r in res.values() for k in r)}))
         return 0
     print(
         f"{arms.name} ({arms.n_motors} motors), {traj.name}, payload {args.payload:g} kg, "

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
+from par4.units import label as unit_label
 
 __all__ = ["build_report", "write_report", "check_report_path", "load_source"]
 
@@ -193,7 +194,8 @@ def _study_table(rows: list[dict], limit: int = 300) -> str:
 
     body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
     more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""
-    return "<table><tr>" + "".join(f"<th>{_esc(c)}</th>" for c in cols) + "</tr>" + body + "</table>" + more
+    head = "".join(f"<th>{_esc(unit_label(c))}</th>" for c in cols)  # "rmse [m]" (par4.units)
+    return "<table><tr>" + head + "</tr>" + body + "</table>" + more
 
 
 def _page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:

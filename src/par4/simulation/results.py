@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from par4.io import atomic_directory, dumps
+from par4.units import label, units_of
 
 __all__ = ["STATUSES", "SimulationResult", "Metrics", "compute_metrics", "improvement"]
 
@@ -137,15 +138,17 @@ class SimulationResult:
         return out
 
     def summary(self) -> dict:
-        """JSON-ready: controller, status, message and metrics."""
+        """JSON-ready: controller, status, message, metrics and their ``units`` (:mod:`par4.units`)."""
         ctrl = self.config.get("controller", {}).get("name")
+        metrics = self.metrics().to_dict()
         return {
             "controller": ctrl,
             "status": self.status,
             "message": self.message,
-            "metrics": self.metrics().to_dict(),
+            "metrics": metrics,
             "samples": int(self.run_samples),  # type: ignore[arg-type]  # set in __post_init__
             "final_time": float(self.run_final_time),  # type: ignore[arg-type]
+            "units": units_of([*metrics, "final_time"]),  # par4.units: each metric's unit
         }
 
     def plot(self, kind: str = "overview", ax=None):
@@ -196,7 +199,7 @@ class SimulationResult:
             data.append(a2)
         table = np.hstack(data) if data else np.empty((0, 0))
         with open(d / "timeseries.csv", "w", newline="") as fh:
-            csv.writer(fh).writerow(cols)
+            csv.writer(fh).writerow([label(c) for c in cols])  # "X_x [m]": par4.units.strip_unit reads it
             write_csv_rows(fh, table)
         (d / "metrics.json").write_text(dumps(self.summary(), indent=2))
         (d / "config.json").write_text(dumps(self.config, indent=2))

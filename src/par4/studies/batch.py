@@ -48,6 +48,7 @@ from par4.io import (
 )
 from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario, Settings
+from par4.units import label, units_of
 
 __all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS"]
 
@@ -274,10 +275,11 @@ class BatchResult:
         )
 
     def csv_text(self) -> str:
-        """The table as CSV text (floats with ``repr``: they read back exactly; None is empty)."""
+        """The table as CSV text (floats with ``repr``: they read back exactly; None is empty); a header
+        ``name [unit]`` where the column has a unit (:mod:`par4.units`)."""
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=self.columns, lineterminator="\n")
-        w.writeheader()
+        w.writerow({c: label(c) for c in self.columns})  # "rmse [m]" (par4.units; strip_unit reads it back)
         for r in self.rows:
             w.writerow({k: (repr(v) if isinstance(v, float) else v) for k, v in r.items()})
         return buf.getvalue()
@@ -295,6 +297,7 @@ class BatchResult:
                 "runs": len(self.rows) if total is None else total,
                 "base": self.base_config,
                 "rows": self.rows,
+                "units": units_of(self.columns),
             },
             indent=1,
         )

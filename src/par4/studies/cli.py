@@ -68,7 +68,7 @@ def study_run(args) -> int:
 
 
 def _with_evaluate(path, samples, evaluate):
-    """The spec of ``path`` with ``tune.evaluate = evaluate`` (``--evaluate``), refused for a study that does not tune."""
+    """The spec of ``path`` with ``tune.evaluate = evaluate`` (``--evaluate``); refused for a study not tuning."""
     from dataclasses import replace
 
     from par4.errors import ConfigError

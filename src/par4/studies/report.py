@@ -12,6 +12,7 @@ def report(directory: str | Path) -> tuple[dict, str]:
     """(JSON-ready statistics, text) of the study stored in ``directory``."""
     from par4.studies.stats import format_statistics, study_statistics
     from par4.studies.storage import StudyStore, load
+    from par4.units import units_of
 
     store = StudyStore(directory)
     df = load(directory)
@@ -22,6 +23,7 @@ def report(directory: str | Path) -> tuple[dict, str]:
     stats["complete"] = bool(total is None or len(df) >= total)
     stats["stored_runs"] = int(len(df))
     stats["planned_runs"] = total
+    stats["units"] = units_of(stats["metrics"])  # par4.units: each metric's unit
     text = format_statistics(stats)
     if not stats["complete"]:
         text = f"INCOMPLETE: {len(df)} of {total} runs stored (par4 study run ... --resume continues)\n\n" + text

@@ -33,6 +33,8 @@ from statistics import NormalDist
 
 import numpy as np
 
+from par4.units import label as unit_label
+
 __all__ = [
     "bootstrap_ci",
     "summarize",
@@ -352,7 +354,7 @@ def format_statistics(stats: dict) -> str:
         w = max([14, *map(len, grp["controllers"])])  # the column fits the longest label (mod:Class)
         for m in stats["metrics"]:
             lines.append("")
-            lines.append(f"{m} (completed runs)")
+            lines.append(f"{unit_label(m)} (completed runs)")
             lines.append(
                 f"  {'controller':<{w}} {'n':>5} {'mean':>11} {'median':>11} {'std':>11} "
                 f"{'95% CI of mean':>25} {'95% CI of median':>25}"
