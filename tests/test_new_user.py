@@ -227,3 +227,24 @@ def test_docs_units_lists_the_table_of_the_code():
     text = (ROOT / "docs/units.md").read_text()
     rows = dict(re.findall(r"^\| `([^`]+)` \| ([^|]+?) \|$", text, flags=re.M))
     assert rows == UNITS
+
+
+# ---- the HTML report's torque panel on a saturated run ---------------------------------------
+
+
+def test_the_torque_panel_shows_the_applied_torque_of_a_saturated_run():
+    import numpy as np
+
+    from par4.control import make_controller
+    from par4.report.figures import fig_torques
+    from par4.simulation import Scenario, simulate
+
+    r = simulate(Scenario(controller=make_controller("anpd")), duration=0.02, start=(-0.145, 0, -0.53))
+    assert np.max(np.abs(r.tau_cmd)) > 10 * 90  # commanded far beyond the 90 N m limit
+    fig = fig_torques({"anpd": r})
+    lo, hi = fig.layout.yaxis.range
+    assert hi == pytest.approx(1.1 * max(90.0, np.max(np.abs(r.tau)))) and lo == -hi
+    assert all(fig.layout[f"yaxis{k}"].range[1] == hi for k in ("", "2", "3", "4"))
+    assert "clipped" in fig.layout.title.text and f"{np.max(np.abs(r.tau_cmd)):.4g}" in fig.layout.title.text
+    calm = simulate(Scenario(controller=make_controller("apd")), duration=0.02)  # on the reference: no saturation
+    assert "clipped" not in fig_torques({"apd": calm}).layout.title.text

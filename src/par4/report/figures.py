@@ -203,8 +203,27 @@ def fig_torques(runs: dict):
     for m in range(n):
         for s in (1, -1):
             fig.add_hline(y=s * tmax, line=dict(color="#b22222", width=1, dash="longdash"), row=m + 1, col=1)
-    fig.update_layout(title=f"Motor torques: applied, and commanded (dotted) where it differs; limits +-{tmax:g} N m")
+    title = f"Motor torques: applied, and commanded (dotted) where it differs; limits +-{tmax:g} N m"
+    # the axes show what the motors did: the applied torque and its limit.  A saturated run's commanded
+    # torque (1e4 N m against 90) would set the scale and flatten the applied one onto zero: it is clipped
+    # at the axis, its peak said in the title (the Saturation panel plots its ratio to the limit)
+    lim = _torque_axis_limit(runs, tmax)
+    peak_cmd = max((float(np.max(np.abs(r.tau_cmd))) for r in runs.values() if r.tau_cmd.size), default=0.0)
+    if np.isfinite(lim) and lim > 0:
+        for m in range(n):
+            fig.update_yaxes(range=[-lim, lim], row=m + 1, col=1)
+        if not peak_cmd <= lim:
+            title += (
+                f"<br>commanded torque clipped at the axis: its peak |tau_cmd| is {peak_cmd:.4g} N m (see Saturation)"
+            )
+    fig.update_layout(title=title)
     return fig
+
+
+def _torque_axis_limit(runs: dict, tmax: float) -> float:
+    """Half the height of a torque axis: the applied torques and the limits, 10 % beyond the larger."""
+    applied = [float(np.max(np.abs(r.tau))) for r in runs.values() if r.tau.size and np.isfinite(r.tau).all()]
+    return 1.1 * max([tmax, *applied])
 
 
 def fig_saturation(runs: dict):
