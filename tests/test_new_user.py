@@ -155,6 +155,14 @@ def test_a_tuned_gains_file_runs_its_controller_and_says_it_is_infeasible(tmp_pa
     assert json.loads(capsys.readouterr().out)["units"]["rmse"] == "m"
     assert main(["study", "report", "o"]) == 0
     assert "rmse [m] (completed runs)" in capsys.readouterr().out
+    # par4 report and par4 plot of a study directory
+    assert main(["report", "o", "-o", "o.html"]) == 0
+    page = Path("o.html").read_text()
+    assert "<title>par4 study: &#x27;study&#x27;, 1 run</title>" in page and 'id="convergence"' in page
+    assert main(["plot", "o", "--format", "svg"]) == 0
+    assert sorted(p.name for p in Path("o/plots").iterdir()) == ["convergence.svg", "distributions.svg"]
+    assert Path("o/plots/convergence.svg").read_text().lstrip().startswith("<?xml")
+    capsys.readouterr()
     assert main(["study", "run", str(ROOT / "examples/studies/ensemble.toml"), "--out", "e", "--evaluate", "1"]) == 2
     assert "only a tuning study" in capsys.readouterr().err and not Path("e").exists()
 
@@ -248,3 +256,64 @@ def test_the_torque_panel_shows_the_applied_torque_of_a_saturated_run():
     assert "clipped" in fig.layout.title.text and f"{np.max(np.abs(r.tau_cmd)):.4g}" in fig.layout.title.text
     calm = simulate(Scenario(controller=make_controller("apd")), duration=0.02)  # on the reference: no saturation
     assert "clipped" not in fig_torques({"apd": calm}).layout.title.text
+
+
+# ---- reports and figures of comparisons, batches and studies ----------------------------------
+
+
+def test_a_batch_report_is_titled_a_batch_and_an_interrupted_one_says_so(tmp_path, capsys):
+    b = tmp_path / "b"
+    assert main(["batch", "--grid", "controller=apd,anpd", "--duration", "0.01", "--out", str(b)]) == 0
+    assert main(["report", str(b), "-o", str(tmp_path / "b.html")]) == 0
+    page = (tmp_path / "b.html").read_text()
+    assert "<title>par4 batch: 2 runs</title>" in page and "INCOMPLETE: this batch" not in page
+    assert '<div class="scroll"><table>' in page and "td{white-space:nowrap}" in page  # wide tables scroll
+    assert "<th>rmse [m]</th>" in page
+    # what an interrupted batch leaves: batch.json with complete = false and the planned number of runs
+    data = json.loads((b / "batch.json").read_text())
+    data.update(complete=False, runs=6)
+    (b / "batch.json").write_text(json.dumps(data))
+    assert main(["report", str(b), "-o", str(tmp_path / "i.html")]) == 0
+    page = (tmp_path / "i.html").read_text()
+    assert "(incomplete)</title>" in page and "INCOMPLETE: this batch was interrupted; 2 of 6 runs" in page
+    assert "--resume" in page
+
+
+def test_plot_overlays_a_comparison_and_draws_a_batch(tmp_path, capsys):
+    import matplotlib.image as mpimg
+
+    c = tmp_path / "c"
+    assert main(["compare", "--controllers", "apd,anpd", "--duration", "0.02", "--out", str(c)]) == 0
+    assert main(["plot", str(c)]) == 0
+    names = sorted(p.name for p in (c / "plots").iterdir())
+    assert names == sorted(f"comparison_{k}.png" for k in ("path", "errors_log", "torques", "lyapunov"))
+    img = mpimg.imread(c / "plots/comparison_path.png")
+    assert img.shape[0] > 300 and img[..., :3].std() > 0.05  # a drawn figure, not a blank page
+    assert main(["plot", str(c), "--format", "pdf", "--out", str(tmp_path / "pdf")]) == 0
+    assert (tmp_path / "pdf/comparison_torques.pdf").read_bytes().startswith(b"%PDF")
+    b = tmp_path / "b"
+    grid = ["--grid", "controller=apd,anpd", "--grid", "simulation.start=-0.15,0,-0.53;-0.148,0,-0.53"]
+    assert main(["batch", *grid, "--duration", "0.02", "--out", str(b)]) == 0
+    assert main(["plot", str(b)]) == 0
+    assert sorted(p.name for p in (b / "plots").iterdir()) == ["distributions.png", "paired.png"]
+    with pytest.raises(SystemExit):  # argparse names the formats it accepts
+        main(["plot", str(b), "--format", "eps"])
+    assert "invalid choice: 'eps'" in capsys.readouterr().err
+
+
+def test_the_overlay_draws_every_run_and_the_reference():
+    import numpy as np
+
+    from par4.control import make_controller
+    from par4.simulation import Scenario, simulate
+    from par4.simulation.plots import plot_overlay
+
+    runs = {c: simulate(Scenario(controller=make_controller(c)), duration=0.01) for c in ("apd", "ctc")}
+    fig = plot_overlay(runs, "path")
+    ax = fig.axes[0]
+    labels = [ln.get_label() for ln in ax.lines]
+    assert labels == ["apd", "ctc", "reference"]
+    np.testing.assert_array_equal(ax.lines[1].get_ydata(), runs["ctc"].X[:, 0])
+    np.testing.assert_array_equal(ax.lines[2].get_ydata(), runs["apd"].X_ref[:, 0])
+    with pytest.raises(ValueError, match="expected one of path"):
+        plot_overlay(runs, "pie")

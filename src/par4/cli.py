@@ -736,14 +736,28 @@ def _report(args) -> int:
 
     src = Path(args.path)
     out = args.output or (src / "report.html" if src.is_dir() else src.with_suffix(".html"))
-    print(f"wrote {write_report(src, out, title=args.title)}")
+    print(f"wrote {write_report(_plot_source(src, 'par4 report'), out, title=args.title)}")
     return 0
 
 
-def _plot(args) -> int:
-    from par4.report.quick import plot_run_dir
+def _plot_source(src: Path, what: str):
+    """What ``par4 report`` or ``par4 plot`` shows of ``src``: a study directory's rows, else the path."""
+    if src.is_dir() and (src / "study.json").is_file():
+        from par4.studies.extras import READ_MODULES, require
 
-    paths = plot_run_dir(args.run_dir, args.out)
+        require(f"{what} of a study directory", READ_MODULES)
+        from par4.studies.report import study_source
+
+        return study_source(src)
+    return src
+
+
+def _plot(args) -> int:
+    from par4.report.quick import plot_source
+
+    src = Path(args.run_dir)
+    given = _plot_source(src, "par4 plot")
+    paths = plot_source(src, args.out, fmt=args.format, source=None if given is src else given)
     print(f"wrote {len(paths)} plots to {paths[0].parent}/ ({', '.join(p.name for p in paths)})")
     return 0
 
@@ -804,14 +818,20 @@ def _add_video_options(sp) -> None:
 
 
 def _add_report_commands(sub) -> None:
-    sp = sub.add_parser("report", help="a self-contained HTML report of saved runs or a batch")
-    sp.add_argument("path", help="a run directory, a directory of runs (compare --out) or a batch directory")
+    sp = sub.add_parser("report", help="a self-contained HTML report of saved runs, a batch or a study")
+    sp.add_argument("path", help="a run directory, a directory of runs (compare --out), a batch or a study directory")
     sp.add_argument("-o", "--output", default=None, help="HTML file (default: PATH/report.html)")
     sp.add_argument("--title", default=None, help="page title")
     sp.set_defaults(func=_report)
-    sp = sub.add_parser("plot", help="PNG plots of a saved run")
-    sp.add_argument("run_dir", help="a directory written by par4 simulate --out")
-    sp.add_argument("--out", default=None, help="output directory (RUN_DIR/plots)")
+    sp = sub.add_parser("plot", help="figures (PNG, SVG, PDF) of a saved run, a comparison, a batch or a study")
+    sp.add_argument(
+        "run_dir",
+        metavar="PATH",
+        help="a run (simulate --out): its plots; a comparison (compare --out): the runs overlaid; "
+        "a batch or a study directory: distributions with intervals, paired differences, tuning convergence",
+    )
+    sp.add_argument("--out", default=None, help="output directory (PATH/plots)")
+    sp.add_argument("--format", default="png", choices=("png", "svg", "pdf"), help="figure format (png)")
     sp.set_defaults(func=_plot)
 
 

@@ -460,6 +460,40 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     return out
 
 
+def convergence_series(trials) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(trial numbers, objectives, best so far) of a tuning campaign's ``[(trial, objective), ...]``."""
+    pts = sorted((int(t), float(v)) for t, v in trials)
+    n = np.array([p[0] for p in pts], dtype=int)
+    v = np.array([p[1] for p in pts], dtype=float)
+    best = np.fmin.accumulate(v) if len(v) else v
+    return n, v, best
+
+
+def fig_convergence(convergence: dict):
+    """A tuning campaign: each trial's objective (points) and the best so far (a step line), per controller."""
+    go, fig = _stack(1, ["objective"], height_per=360)
+    for j, (label, trials) in enumerate(convergence.items()):
+        n, v, best = convergence_series(trials)
+        c = COLORS[j % len(COLORS)]
+        fig.add_trace(go.Scatter(x=n, y=v, mode="markers", name=f"{label} trials", legendgroup=label, marker_color=c))
+        fig.add_trace(
+            go.Scatter(
+                x=n,
+                y=best,
+                mode="lines",
+                line_shape="hv",
+                name=f"{label} best so far",
+                legendgroup=label,
+                line=_style(j),
+            )
+        )
+    fig.update_xaxes(title_text="trial")
+    if all(np.all(convergence_series(t)[1] > 0) for t in convergence.values()):
+        fig.update_yaxes(type="log", exponentformat="power")
+    fig.update_layout(title="Tuning convergence: each trial's objective and the best so far")
+    return fig
+
+
 def _is_num(v) -> bool:
     try:
         return np.isfinite(float(v))

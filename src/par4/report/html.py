@@ -13,13 +13,50 @@ import html
 import json
 import re
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
 from par4.units import label as unit_label
 
-__all__ = ["build_report", "write_report", "check_report_path", "load_source"]
+__all__ = ["build_report", "write_report", "check_report_path", "load_source", "RowsSource"]
+
+
+@dataclass
+class RowsSource:
+    """The rows of a batch or a study, for a report or a plot (one row a run; see :func:`build_report`).
+
+    Parameters
+    ----------
+    rows : list of dict
+        One per run: the columns that pair runs across controllers (a batch's grid axes, a
+        study's ``cell`` and ``sample_id``) before ``status``, then the status and the metrics.
+    base_config : dict
+        The base configuration (a batch's) or the spec (a study's), shown as it is.
+    what : str
+        ``batch`` or ``study``: the page's title says which.
+    name : str, optional
+        The study's name.
+    complete : bool
+        False for an interrupted batch or study: the page says how many runs of ``planned`` it has.
+    planned : int, optional
+        The runs the batch or study was to have.
+    convergence : dict, optional
+        A tuning study's trials: label -> list of (trial number, objective), in trial order.
+    resume : str, optional
+        The command that finishes an incomplete one, for the page.
+    """
+
+    rows: list
+    base_config: dict = field(default_factory=dict)
+    what: str = "batch"
+    name: str | None = None
+    complete: bool = True
+    planned: int | None = None
+    convergence: dict | None = None
+    resume: str | None = None
+
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa}
@@ -30,6 +67,8 @@ main{padding:8px 24px;max-width:1200px}
 section{background:#fff;border:1px solid #ddd;border-radius:6px;margin:14px 0;padding:10px 16px}
 h2{font-size:1.15em;margin:6px 0 10px}
 table{border-collapse:collapse;font-size:.85em} td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}
+td{white-space:nowrap} .scroll{overflow-x:auto;max-width:100%;max-height:640px;overflow-y:auto}
+.warn{background:#fff4e5;border-left:4px solid #b25e00;padding:6px 10px;font-weight:bold}
 th{background:#f0f0f0} td.l,th.l{text-align:left}
 pre{background:#f6f6f6;padding:8px;overflow:auto;max-height:420px;font-size:.8em}
 .controls{display:flex;gap:14px;align-items:center;flex-wrap:wrap;margin:6px 0}
@@ -73,7 +112,19 @@ def load_source(path: str | Path):
         return "runs", {_name(res, p.name): res}
     if p.is_dir() and (p / "batch.json").exists():
         data = json.loads((p / "batch.json").read_text())
-        return "study", data.get("rows", []), data.get("base", {})
+        rows = data.get("rows", [])
+        return "rows", RowsSource(
+            rows,
+            data.get("base", {}),
+            "batch",
+            complete=bool(data.get("complete", True)),
+            planned=data.get("runs", len(rows)),
+            resume=f"par4 batch ... --out {p} --resume",
+        )
+    if p.is_dir() and (p / "study.json").exists():
+        raise ValueError(
+            f"report source {str(p)!r}: a study directory; par4 report reads it (par4.studies.report.study_source)"
+        )
     if p.is_dir():
         subs = sorted(d for d in p.iterdir() if (d / "timeseries.npz").exists())
         if subs:
@@ -193,9 +244,12 @@ def _study_table(rows: list[dict], limit: int = 300) -> str:
         return format_number(v, ".4e") if v is None or isinstance(v, float) else _esc(v)
 
     body = "".join("<tr>" + "".join(f"<td>{cell(r.get(c, ''))}</td>" for c in cols) + "</tr>" for r in rows[:limit])
-    more = f"<p>{len(rows) - limit} more rows in batch.csv.</p>" if len(rows) > limit else ""
+    more = (
+        f"<p>{len(rows) - limit} more rows not shown (batch.csv, par4.studies.load).</p>" if len(rows) > limit else ""
+    )
     head = "".join(f"<th>{_esc(unit_label(c))}</th>" for c in cols)  # "rmse [m]" (par4.units)
-    return "<table><tr>" + head + "</tr>" + body + "</table>" + more
+    # wide tables scroll in their box (a cell never wraps a number); the message of a run is in batch.json
+    return '<div class="scroll"><table><tr>' + head + "</tr>" + body + "</table></div>" + more
 
 
 def _page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:
@@ -226,11 +280,13 @@ def _as_source(source):
                 f"{'it is empty' if not source else f'{bad[0]!r} is not one'}"
             )
         return "runs", dict(source)
+    if isinstance(source, RowsSource):
+        return "rows", source
     if hasattr(source, "rows") and hasattr(source, "base_config"):  # BatchResult
-        return "study", list(source.rows), dict(source.base_config)
+        return "rows", RowsSource(list(source.rows), dict(source.base_config), "batch")
     raise TypeError(
         f"report source {type(source).__name__}: expected a SimulationResult, a mapping of them, "
-        "a BatchResult or a saved path"
+        "a BatchResult, a RowsSource or a saved path"
     )
 
 
@@ -239,8 +295,9 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
 
     Parameters
     ----------
-    source : SimulationResult, mapping of name -> SimulationResult, BatchResult, or path
-        A path is read with :func:`load_source`.
+    source : SimulationResult, mapping of name -> SimulationResult, BatchResult, RowsSource, or path
+        A path is read with :func:`load_source`; a study directory's rows come from
+        :func:`par4.studies.report.study_source`.
     title : str, optional
     notes : list of (heading, text), optional
         Extra sections shown as preformatted text (e.g. a reproduction's report.md).
@@ -262,12 +319,35 @@ def build_report(source, *, title: str | None = None, notes: list[tuple[str, str
             sections.append((anchor, heading, _figure_div(anchor, fig)))
         sections.append(("config", "Configuration and metrics", _metrics_details(runs)))
     else:
-        rows, base = payload
-        title = title or f"par4 study: {len(rows)} runs"
+        (src,) = payload
+        rows = src.rows
+        named = f"{src.name!r}, " if src.name else ""
+        runs_n = f"{len(rows)} run{'' if len(rows) == 1 else 's'}"
+        title = title or f"par4 {src.what}: {named}{runs_n}" + ("" if src.complete else " (incomplete)")
+        if not src.complete:
+            more = f"; {_esc(src.resume)} finishes it" if src.resume else ""
+            planned = f" of {src.planned}" if src.planned is not None else ""
+            sections.append(
+                (
+                    "incomplete",
+                    "Incomplete",
+                    f'<p class="warn">INCOMPLETE: this {src.what} was interrupted; {len(rows)}{planned} runs '
+                    f"are stored{more}.  The figures and the table show the stored runs only.</p>",
+                )
+            )
         for anchor, heading, fig in figures.study_figures(rows):
             sections.append((anchor, heading, _figure_div(anchor, fig)))
+        if src.convergence:
+            sections.append(
+                (
+                    "convergence",
+                    "Tuning convergence",
+                    _figure_div("convergence", figures.fig_convergence(src.convergence)),
+                )
+            )
         sections.append(("rows", "Runs", _study_table(rows)))
-        sections.append(("config", "Base configuration", f"<pre>{_esc(dumps(base, indent=2))}</pre>"))
+        what = "Base configuration" if src.what == "batch" else "Study spec"
+        sections.append(("config", what, f"<pre>{_esc(dumps(src.base_config, indent=2))}</pre>"))
     for i, (heading, text) in enumerate(notes or []):
         sections.append((f"note{i}", heading, f"<pre>{_esc(text)}</pre>"))
     return _page(title, f"written by par4 {__version__} on {stamp}; self-contained, works offline", sections)

@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["columns", "to_pandas", "plot_result", "KINDS"]
+__all__ = ["columns", "to_pandas", "plot_result", "plot_overlay", "KINDS", "OVERLAY_KINDS"]
 
 #: What :func:`plot_result` can draw.
 KINDS = ("overview", "path", "errors", "errors_log", "torques", "lyapunov")
 DASHES = ("-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1)), (0, (8, 2)))
 MARKERS = ("o", "s", "^", "v", "D", "x", "+", "*")
+#: What :func:`plot_overlay` can draw: several runs on shared axes.
+OVERLAY_KINDS = ("path", "errors_log", "torques", "lyapunov")
 
 
 def columns(result) -> dict[str, np.ndarray]:
@@ -179,5 +181,79 @@ def plot_result(result, kind: str = "overview", ax=None):
     _draw(ax, kind, result)
     ax.set_xlabel("t [s]")
     ax.set_title(f"{name}: {_TITLES[kind]}")
+    fig.tight_layout()
+    return fig
+
+
+def plot_overlay(runs: dict, kind: str = "path"):
+    """A matplotlib figure of several runs on shared axes (a comparison), one style per run.
+
+    Parameters
+    ----------
+    runs : dict
+        name -> SimulationResult (``par4 compare --out DIR``'s runs).
+    kind : str
+        ``path`` (x, y, z against the reference, dotted), ``errors_log`` (|e| per axis, log),
+        ``torques`` (the applied torque per motor, the limits dashed; a commanded torque beyond them
+        is not drawn: the applied one is what the motors did) or ``lyapunov`` (V(t), log).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    if kind not in OVERLAY_KINDS:
+        raise ValueError(f"kind = {kind!r}: expected one of {', '.join(OVERLAY_KINDS)}")
+    if not runs:
+        raise ValueError("runs: expected at least one run to plot")
+    plt = _plt()
+    n = max(r.tau.shape[1] for r in runs.values()) if kind == "torques" else 3 if kind != "lyapunov" else 1
+    fig, axs = plt.subplots(n, 1, figsize=(8, 1.9 * n + 1.2), sharex=True, squeeze=False)
+    axs = axs[:, 0]
+    ref = max(runs.values(), key=lambda r: len(r.t))
+    for j, (name, r) in enumerate(runs.items()):
+        style = dict(color=f"C{j % 10}", ls=DASHES[j % len(DASHES)], lw=1.2, label=name)
+        if kind == "path":
+            for a in range(3):
+                axs[a].plot(r.t, r.X[:, a], **style)
+        elif kind == "errors_log":
+            for a in range(3):
+                e = np.abs(r.error[:, a]).astype(float)
+                e[~(e > 0)] = np.nan
+                if np.any(np.isfinite(e)):
+                    axs[a].semilogy(r.t, e, **style)
+        elif kind == "torques":
+            for m in range(r.tau.shape[1]):
+                axs[m].plot(r.t, r.tau[:, m], **style)
+        else:
+            V = np.asarray(r.lyapunov, dtype=float).copy()
+            V[~(V > 0)] = np.nan
+            if np.any(np.isfinite(V)):
+                axs[0].semilogy(r.t, V, **style)
+    if kind == "path":
+        for a, s in enumerate("xyz"):
+            axs[a].plot(ref.t, ref.X_ref[:, a], color="k", ls=":", lw=1, label="reference")
+            axs[a].set_ylabel(f"X_{s} [m]")
+    elif kind == "errors_log":
+        for a, s in enumerate("xyz"):
+            axs[a].set_ylabel(f"|e_{s}| [m]")
+    elif kind == "torques":
+        tmax = float(ref.config.get("robot", {}).get("tau_max", 90.0)) if ref.config else 90.0
+        for m in range(n):
+            for sign in (1, -1):
+                axs[m].axhline(sign * tmax, color="firebrick", ls="--", lw=0.8)
+            axs[m].set_ylabel(f"tau_{m + 1} [N m]")
+    else:
+        axs[0].set_ylabel("V(t) [J]")
+    for a in axs:
+        a.grid(alpha=0.3, which="both")
+    axs[0].legend(fontsize=7, loc="best")
+    axs[-1].set_xlabel("t [s]")
+    titles = {
+        "path": "plate position",
+        "errors_log": "tracking error magnitude",
+        "torques": "applied torques",
+        "lyapunov": "V(t), eq (39)",
+    }
+    fig.suptitle(f"{', '.join(runs)}: {titles[kind]}")
     fig.tight_layout()
     return fig

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["report"]
+__all__ = ["report", "study_source"]
 
 
 def report(directory: str | Path) -> tuple[dict, str]:
@@ -45,6 +45,71 @@ def report(directory: str | Path) -> tuple[dict, str]:
             )
         text = text + "\n" + "\n".join(lines)
     return stats, text
+
+
+def study_source(directory: str | Path):
+    """The runs of the study in ``directory`` for ``par4 report`` and ``par4 plot``: a
+    :class:`par4.report.html.RowsSource` (the compared rows, a tuning study's convergence).
+
+    The rows are those ``par4 study report`` compares (a tuning study's: its evaluation of the tuned
+    controllers, or its trials where it has none), each with the columns that pair runs (``cell``,
+    ``sample_id`` and the grid's axes) before ``status``.
+    """
+    from par4.report.html import RowsSource
+    from par4.studies.batch import METRIC_COLUMNS
+    from par4.studies.storage import StudyStore, load
+
+    store = StudyStore(directory)
+    stored = store.read_spec()
+    spec = stored["spec"]
+    df = load(directory)
+    kind = spec["study"]["kind"]
+    phase = {"grid": "grid", "ensemble": "ensemble"}.get(kind, "evaluate")
+    if kind == "tune" and not (df["phase"] == "evaluate").any():
+        phase = "tune"
+    part = df[df["phase"] == phase] if "phase" in df else df
+    keys = ["cell", "sample_id", *(k for k in spec.get("grid", {}) if k in df)]
+    if phase == "tune":
+        keys.append("trial")
+    metrics = [m for m in METRIC_COLUMNS if m in df]
+    rows = [
+        {
+            **{k: _plain(r[k]) for k in keys},
+            "controller": r["controller"],
+            "status": r["status"],
+            **{m: _plain(r[m]) for m in metrics},
+        }
+        for r in part.to_dict("records")
+    ]
+    convergence = None
+    if kind == "tune":
+        from par4.studies.tune import trial_score
+
+        tune_rows = df[df["phase"] == "tune"]
+        convergence = {}
+        for (label, trial), g in tune_rows.groupby(["controller", "trial"], sort=True):
+            value, _ = trial_score(g.sort_values("sample_id").to_dict("records"), spec["tune"])
+            convergence.setdefault(str(label), []).append((int(trial), float(value)))
+    total = _planned_runs(spec)
+    return RowsSource(
+        rows,
+        spec,
+        "study",
+        name=spec["study"].get("name"),
+        complete=bool(total is None or len(df) >= total),
+        planned=total,
+        convergence=convergence,
+        resume=f"par4 study run SPEC --out {directory} --resume",
+    )
+
+
+def _plain(v):
+    """A NumPy scalar as a Python number (JSON and the page's table); NaN as None."""
+    import math
+
+    if hasattr(v, "item"):
+        v = v.item()
+    return None if isinstance(v, float) and math.isnan(v) else v
 
 
 def _planned_runs(spec: dict):
