@@ -317,3 +317,114 @@ def test_the_overlay_draws_every_run_and_the_reference():
     np.testing.assert_array_equal(ax.lines[2].get_ydata(), runs["apd"].X_ref[:, 0])
     with pytest.raises(ValueError, match="expected one of path"):
         plot_overlay(runs, "pie")
+
+
+# ---- the smaller inconsistencies -----------------------------------------------------------
+
+
+def test_direction_takes_a_negative_vector_as_start_does(capsys):
+    assert main(["capability", "--direction", "-1,0,0", "--json"]) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert main(["capability", "--direction=-1,0,0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["max_force"] == a["max_force"]
+
+
+@pytest.mark.parametrize("dist", ["minmax", "saturation_aware", "preload"])
+def test_a_distribution_on_a_three_arm_robot_is_refused(dist, capsys):
+    assert main(["simulate", "--robot", "delta3", "--distribution", dist, "--duration", "0.01"]) == 2
+    err = capsys.readouterr().err
+    assert f"--distribution {dist!r}: has no effect on a 3-motor robot" in err
+    assert main(["simulate", "--robot", "delta3", "--distribution", "pinv", "--duration", "0.01"]) == 0
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["simulate", "--out", ""], ["compare", "--out", " "], ["workspace", "--out", ""], ["plot", ".", "--out", ""]],
+)
+def test_an_empty_out_is_refused(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and "argument --out" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("cmd, subs", [("config", "show"), ("study", "run | report | reproduce")])
+def test_a_command_without_its_sub_command_names_them(cmd, subs, capsys):
+    assert main([cmd]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"par4 {cmd}: error: choose a command: {subs} (par4 {cmd} COMMAND --help says more)"
+
+
+def test_every_option_has_help_text():
+    import argparse
+
+    from par4.cli import build_parser
+
+    def walk(p, words=()):
+        for a in p._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for name, sub in a.choices.items():
+                    yield from walk(sub, (*words, name))
+            elif a.option_strings and a.dest != "help":
+                yield " ".join(words), a
+
+    missing = [f"par4 {w} {a.option_strings[0]}" for w, a in walk(build_parser()) if not a.help]
+    assert missing == []
+
+
+def test_the_cli_reference_keeps_the_batch_epilog_as_written():
+    text = (ROOT / "docs/cli.md").read_text()
+    assert "\n  --grid controller=apd,anpd                 scalars: comma-separated\n" in text
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "tools/cli_reference.py"), "--check"], env=env, capture_output=True, text=True
+    )
+    assert p.returncode == 0, p.stderr
+
+
+def test_compare_names_a_users_controller_as_json_does_and_says_what_it_saved(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)  # examples.custom_controller imports from the repository root
+    monkeypatch.syspath_prepend(str(ROOT))
+    ctrl = "examples.custom_controller:SlidingPD"
+    out = tmp_path / "c"
+    assert main(["compare", "--controllers", f"apd,{ctrl}", "--duration", "0.01", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[2].split()[0] == ctrl
+    assert lines[-1] == f"saved to {out}/: one run directory per controller (apd/, sliding_pd/); par4 report {out}"
+    assert sorted(p.name for p in out.iterdir()) == ["apd", "sliding_pd"]
+
+
+def test_run_metrics_reads_the_motor_count_from_the_run():
+    import numpy as np
+
+    from par4.simulation import Scenario
+    from par4.simulation.engine import RunOutput, run_metrics
+    from par4.simulation.ensemble import run_ensemble
+    from par4.simulation.loop import N_METRICS
+
+    runs = run_ensemble([Scenario().replace(start=(-0.15 + 1e-9 * i, 0, -0.53)) for i in range(2)])
+    assert run_metrics(runs[0]) == run_metrics(runs[0], 4)
+    for n in (3, 4, 6):  # a run of fewer than two samples: the empty metrics have one entry per motor
+        r = RunOutput(None, 1, "diverged", "", np.zeros(N_METRICS + 2 * n), {})
+        assert len(run_metrics(r).peak_torque_motor) == n
+
+
+def test_the_readme_library_snippet_runs_twice(tmp_path, monkeypatch, capsys):
+    import re
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    (block,) = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    monkeypatch.chdir(tmp_path)
+    for _ in range(2):
+        exec(compile(block, "README.md", "exec"), {})  # noqa: S102 - the README's own example
+    assert (tmp_path / "run" / "scenario.toml").exists()
+
+
+def test_the_readme_lists_every_doc():
+    text = (ROOT / "README.md").read_text()
+    for doc in sorted((ROOT / "docs").glob("*.md")):
+        assert f"`docs/{doc.name}`" in text, doc.name
+    assert "par4 study reproduce" in text and "pip install '.[studies]'" in text and "Python 3.11" in text

@@ -39,7 +39,10 @@ def reference() -> str:
 
     parts = [HEAD]
     for words, p in _commands(build_parser()):
-        p.formatter_class = functools.partial(argparse.HelpFormatter, width=80)  # the same text on any terminal
+        # the same text on any terminal (80 columns), in the parser's own format: a RawDescriptionHelpFormatter
+        # keeps its epilog's lines (batch's grid values) as written
+        own = p.formatter_class if isinstance(p.formatter_class, type) else argparse.HelpFormatter
+        p.formatter_class = functools.partial(own, width=80)
         title = "par4" + "".join(f" {w}" for w in words)
         parts.append(f"\n## `{title}`\n\n```text\n{p.format_help().rstrip()}\n```\n")
     return "".join(parts)

@@ -11,6 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from par4.io import needs_command, out_dir
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -123,7 +125,7 @@ def _scenario(args, controller_name=None):
             sim[key] = getattr(args, key)
     if args.start:
         sim["start"] = tuple(parse_vector(args.start, "--start"))
-    _refuse_no_ops(args, sim, cfg)
+    _refuse_no_ops(args, sim, cfg, robot)
     settings = Settings(**sim)
     controller_name = controller_name or (cfg and cfg.get("controller")) or "anpd"
     # the file's [controllers.NAME] gains apply whenever NAME runs, the default controller included
@@ -159,8 +161,15 @@ def _check_preset(preset: str, controller_name) -> None:
         ) from None
 
 
-def _refuse_no_ops(args, sim, cfg):
+def _refuse_no_ops(args, sim, cfg, robot=None):
     """Options that would have no effect in this configuration are refused, with the reason."""
+    dist = str(sim.get("distribution", "pinv")).lower().replace("-", "_")
+    if robot is not None and getattr(robot, "n", 4) == 3 and dist != "pinv":
+        given = "--distribution" if getattr(args, "distribution", None) is not None else "simulation.distribution"
+        raise CLIError(
+            f"{given} {sim['distribution']!r}: has no effect on a 3-motor robot (no null space: the torques "
+            "that give the plate force are unique); leave it out or use pinv"
+        )
     method = sim.get("method", "rk4")
     if method != "rk4":
         for opt, key in (("--control-dt", "control_dt"), ("--engine", "engine")):
@@ -274,12 +283,14 @@ def _compare(args) -> int:
     if args.json:
         print(dumps(out))
     else:
-        # the table names a controller as simulate does (its short name) where no two share one
-        labels = short if len(set(short.values())) == len(short) else {n: n for n in out}
-        width = max([7, *map(len, labels.values())])
+        # the table names each controller as --json and batch do: as it was asked for (mylaws:SMC, apd)
+        width = max([7, *map(len, out)])
         print(_HEADER.replace(f"{'ctrl':<7}", f"{'ctrl':<{width}}", 1))
         for name, summ in out.items():
-            print(_summary_line(labels[name], summ, width))
+            print(_summary_line(name, summ, width))
+        if args.out:
+            subs = ", ".join(f"{short[n]}/" for n in names)
+            print(f"saved to {args.out}/: one run directory per controller ({subs}); par4 report {args.out}")
     _write_report(args, runs, quiet=args.json)
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
 
@@ -557,6 +568,7 @@ def _add_run_options(sp, *, many=False):
     )
     sp.add_argument(
         "--out",
+        type=out_dir,
         default=None,
         help="directory to save the time series, metrics and config "
         "(written whole or not at all; refused if not empty)",
@@ -621,7 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_batch)
 
     sp = sub.add_parser("config", help="print the effective scenario, every default filled in (TOML)")
-    csub = sp.add_subparsers(dest="config_command", required=True)
+    csub = sp.add_subparsers(dest="config_command", metavar="COMMAND")
+    sp.set_defaults(func=needs_command(sp, ("show",)))
     cp = csub.add_parser("show", help="print the scenario --config and the options describe")
     cp.add_argument("--config", default=None, help="scenario TOML file")
     cp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
@@ -631,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.set_defaults(func=_config_show, command="config show")
 
     sp = sub.add_parser("validate", help="check the simplified model against the MuJoCo plant")
-    sp.add_argument("--out", default="validation", help="output directory (validation/)")
+    sp.add_argument("--out", type=out_dir, default="validation", help="output directory (validation/)")
     sp.add_argument("--states", type=int, default=200, help="random states for the acceleration check")
     sp.add_argument("--realism", action="store_true", help="also run the realism study (about a minute)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
@@ -639,7 +652,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
     sp.add_argument(
-        "--out", default=None, help="directory of the still and frames (render/; with --video only: none written)"
+        "--out",
+        type=out_dir,
+        default=None,
+        help="directory of the still and frames (render/; with --video only: none written)",
     )
     sp.add_argument("--pose", default=None, help="plate position of the still X,Y,Z [m] (-0.15,0,-0.53)")
     sp.add_argument("--robot", default=None, help="robot TOML file or name: par4, delta3")
@@ -651,7 +667,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_render)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
-    sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
+    sp.add_argument("--out", type=out_dir, default="reproduction", help="output directory (reproduction/)")
     sp.add_argument("--engine", default="compiled", help="compiled | reference")
     sp.add_argument(
         "--study",
@@ -662,7 +678,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--samples", type=int, default=100, help="nudged starts per variant with --study (100; 0: no ensembles)"
     )
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--quiet", action="store_true", help="no progress output")
     sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_reproduce)
@@ -830,12 +846,12 @@ def _add_report_commands(sub) -> None:
         help="a run (simulate --out): its plots; a comparison (compare --out): the runs overlaid; "
         "a batch or a study directory: distributions with intervals, paired differences, tuning convergence",
     )
-    sp.add_argument("--out", default=None, help="output directory (PATH/plots)")
+    sp.add_argument("--out", type=out_dir, default=None, help="output directory (PATH/plots)")
     sp.add_argument("--format", default="png", choices=("png", "svg", "pdf"), help="figure format (png)")
     sp.set_defaults(func=_plot)
 
 
-_VECTOR_OPTIONS = ("--pose", "--velocity", "--start")
+_VECTOR_OPTIONS = ("--pose", "--velocity", "--start", "--direction")
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:

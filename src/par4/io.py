@@ -35,6 +35,8 @@ from par4.errors import ConfigError
 
 __all__ = [
     "OutputError",
+    "out_dir",
+    "needs_command",
     "atomic_directory",
     "write_atomic",
     "temporary_sibling",
@@ -325,3 +327,22 @@ def atomic_directory(
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+
+
+def out_dir(text: str) -> str:
+    """The argparse type of every ``--out DIR``: a non-empty name (``--out ''`` would write nothing, silently)."""
+    import argparse
+
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a directory name")
+    return text
+
+
+def needs_command(parser, commands):
+    """The handler of a command given without its sub-command (``par4 config``): it refuses in one line,
+    naming the sub-commands (a ValueError, which the command line prints as its error)."""
+
+    def handler(args) -> int:
+        raise ValueError(f"choose a command: {' | '.join(commands)} ({parser.prog} COMMAND --help says more)")
+
+    return handler

@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from par4.errors import ConfigError
-from par4.io import atomic_directory, check_output_dir, dumps, write_atomic
+from par4.io import atomic_directory, check_output_dir, dumps, out_dir, write_atomic
 from par4.units import label, units_of
 
 __all__ = ["add_commands"]
@@ -226,7 +226,7 @@ def add_commands(sub) -> None:
         help="also the null-space gain along N random directions at each point (0: off)",
     )
     sp.add_argument("--robot", default=None, help=_ROBOT_HELP)
-    sp.add_argument("--out", default="workspace", help="output directory (workspace/)")
+    sp.add_argument("--out", type=out_dir, default="workspace", help="output directory (workspace/)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--json", action="store_true", help="print one JSON object")
     sp.set_defaults(func=_workspace)
@@ -265,9 +265,9 @@ def add_commands(sub) -> None:
     sp.set_defaults(func=_cycle)
 
     sp = sub.add_parser("redundancy", help="the design study of docs/redundancy.md (30 s to a minute)")
-    sp.add_argument("--out", default="redundancy", help="output directory (redundancy/)")
+    sp.add_argument("--out", type=out_dir, default="redundancy", help="output directory (redundancy/)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.add_argument("--directions", type=_count(1, 100_000), default=200, help="random directions per pose (200)")
     sp.add_argument("--samples", type=_count(10, 1_000_000), default=2000, help="samples per cycle (2000)")
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--quiet", action="store_true", help="no progress output")
     sp.set_defaults(func=_redundancy)

@@ -394,15 +394,19 @@ def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:
     )
 
 
-def run_metrics(r: RunOutput, n_motors: int) -> Metrics:
+def run_metrics(r: RunOutput, n_motors: int | None = None) -> Metrics:
     """The metrics of a run, as its loop accumulated them step by step: the one computation of par4's metrics.
 
     ``simulate``, ``compare``, ``batch``, the ensembles and the studies all
     report these, so one scenario gives bit-identical figures whichever way it
     runs (the lockstep ensemble's arithmetic is the single run's).  Fewer than
-    two samples give :meth:`~par4.simulation.results.Metrics.empty`.
+    two samples give :meth:`~par4.simulation.results.Metrics.empty`, with
+    ``n_motors`` entries per motor (default: the run's motor count, which its
+    metrics vector holds).
     """
     if r.samples < 2:
+        if n_motors is None:
+            n_motors = (np.asarray(r.metrics).size - N_METRICS) // 2
         return Metrics.empty(n_motors)
     return kernel_metrics(r.metrics, r.samples)
 

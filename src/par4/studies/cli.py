@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import sys
 
-from par4.io import dumps
+from par4.io import dumps, needs_command, out_dir
 
 __all__ = ["add_commands", "study_run", "study_report", "study_reproduce"]
 
@@ -125,10 +125,11 @@ def study_report(args) -> int:
 def add_commands(subparsers) -> None:
     """Add ``study run`` and ``study report`` to the ``par4`` sub-command parsers."""
     sp = subparsers.add_parser("study", help="grids, ensembles and tuning campaigns on Dask, with statistics")
-    sub = sp.add_subparsers(dest="study_command", required=True)
+    sub = sp.add_subparsers(dest="study_command", metavar="COMMAND")
+    sp.set_defaults(func=needs_command(sp, ("run", "report", "reproduce")))
     r = sub.add_parser("run", help="run a study spec (TOML); rows stream to DIR/rows/*.parquet")
     r.add_argument("spec", help="study spec TOML file (see par4.studies.spec)")
-    r.add_argument("--out", required=True, help="output directory")
+    r.add_argument("--out", type=out_dir, required=True, help="output directory")
     r.add_argument("--samples", type=int, default=None, help="ensemble size (tune: trials per controller)")
     r.add_argument(
         "--evaluate",
@@ -146,7 +147,9 @@ def add_commands(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=study_report)
     e = sub.add_parser("reproduce", help="the reproduction's assumption study as ensembles of nudged starts")
-    e.add_argument("--out", default="reproduction/ensembles", help="output directory (reproduction/ensembles/)")
+    e.add_argument(
+        "--out", type=out_dir, default="reproduction/ensembles", help="output directory (reproduction/ensembles/)"
+    )
     e.add_argument("--samples", type=int, default=100, help="nudged starts per variant (100)")
     e.add_argument("--workers", type=int, default=None, help="processes of the local Dask cluster (all cores)")
     e.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
