@@ -428,3 +428,35 @@ def test_the_readme_lists_every_doc():
     for doc in sorted((ROOT / "docs").glob("*.md")):
         assert f"`docs/{doc.name}`" in text, doc.name
     assert "par4 study reproduce" in text and "pip install '.[studies]'" in text and "Python 3.11" in text
+
+
+# ---- the tutorial runs as written ------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_the_tutorial_runs_and_its_page_is_the_script(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(SRC), "PAR4_TUTORIAL_OUT": str(tmp_path / "out"), "MPLBACKEND": "Agg"}
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "tools/tutorial_md.py"), "--check"], env=env, capture_output=True, text=True
+    )
+    assert p.returncode == 0, p.stderr  # docs/tutorial.md is the script's text
+    p = subprocess.run(
+        [sys.executable, str(ROOT / "examples/tutorial/tutorial.py")],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    out = tmp_path / "out"
+    for f in (
+        "apd/timeseries.csv",
+        "path.png",
+        "tune/best/apd.toml",
+        "comparison.html",
+        "study.html",
+        "tune/plots/convergence.svg",
+    ):
+        assert (out / f).is_file(), f
+    assert "tuned APD, RMSE on the model" in p.stdout and "(completed)" in p.stdout
