@@ -356,7 +356,8 @@ def run_figures(runs: dict) -> list[tuple[str, str, object]]:
 METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
 
-def _bootstrap_ci(d: np.ndarray, level: float = 0.95, n: int = 2000, seed: int = 0):
+def bootstrap_mean_ci(d: np.ndarray, level: float = 0.95, n: int = 2000, seed: int = 0):
+    """(mean, low, high): the mean of ``d`` and its ``level`` percentile-bootstrap interval (NaN for < 2 values)."""
     rng = np.random.default_rng(seed)
     if len(d) < 2:
         return float(np.mean(d)), float("nan"), float("nan")
@@ -390,7 +391,7 @@ def paired_differences(rows: list[dict], metric: str = "rmse", group: str = "con
         d = np.array([table[g][c] - table[base][c] for c in common])
         d = d[np.isfinite(d)]
         if len(d):
-            mean, lo, hi = _bootstrap_ci(d)
+            mean, lo, hi = bootstrap_mean_ci(d)
             out.append({"a": base, "b": g, "pairs": int(len(d)), "mean": mean, "lo": lo, "hi": hi})
     return out
 
@@ -399,11 +400,11 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     """Distributions of the metrics per group, and paired differences with intervals."""
     go, make_subplots = _go()
     groups = list(dict.fromkeys(str(r.get(group, "all")) for r in rows))
-    metrics = [m for m in METRICS if any(_is_num(r.get(m)) for r in rows)]
+    metrics = [m for m in METRICS if any(is_number(r.get(m)) for r in rows)]
     fig = make_subplots(rows=1, cols=len(metrics) or 1, subplot_titles=metrics)
     for c, m in enumerate(metrics):
         for j, g in enumerate(groups):
-            vals = [float(r[m]) for r in rows if str(r.get(group, "all")) == g and _is_num(r.get(m))]
+            vals = [float(r[m]) for r in rows if str(r.get(group, "all")) == g and is_number(r.get(m))]
             fig.add_trace(
                 go.Box(
                     y=vals,
@@ -494,7 +495,8 @@ def fig_convergence(convergence: dict):
     return fig
 
 
-def _is_num(v) -> bool:
+def is_number(v) -> bool:
+    """Whether ``v`` reads as a finite number (a row's metric; None, text and NaN do not)."""
     try:
         return np.isfinite(float(v))
     except (TypeError, ValueError):

@@ -81,7 +81,7 @@ def plot_rows(source, out: str | Path, dpi: int = 120, fmt: str = "png", group: 
     b - a) with its 95 % bootstrap interval; ``convergence``: a tuning campaign's trials and the best
     so far per controller.
     """
-    from par4.report.figures import METRICS, _bootstrap_ci, _is_num, convergence_series, paired_differences
+    from par4.report.figures import METRICS, bootstrap_mean_ci, convergence_series, is_number, paired_differences
     from par4.units import label
 
     o = Path(out)
@@ -91,12 +91,13 @@ def plot_rows(source, out: str | Path, dpi: int = 120, fmt: str = "png", group: 
         raise ValueError(f"{source.what}: no rows to plot")
     plt = _plt()
     groups = list(dict.fromkeys(str(r.get(group, "all")) for r in rows))
-    metrics = [m for m in METRICS if any(_is_num(r.get(m)) for r in rows)]
+    metrics = [m for m in METRICS if any(is_number(r.get(m)) for r in rows)]
     paths = []
     fig, axs = plt.subplots(1, max(1, len(metrics)), figsize=(3.2 * max(1, len(metrics)) + 1, 4), squeeze=False)
     for ax, m in zip(axs[0], metrics):
         vals = [
-            np.array([float(r[m]) for r in rows if str(r.get(group, "all")) == g and _is_num(r.get(m))]) for g in groups
+            np.array([float(r[m]) for r in rows if str(r.get(group, "all")) == g and is_number(r.get(m))])
+            for g in groups
         ]
         pos = np.arange(1, len(groups) + 1)
         ax.boxplot([v if len(v) else [np.nan] for v in vals], positions=pos, widths=0.5, showfliers=False)
@@ -105,7 +106,7 @@ def plot_rows(source, out: str | Path, dpi: int = 120, fmt: str = "png", group: 
                 continue
             jitter = np.random.default_rng(j).uniform(-0.12, 0.12, len(v))  # fixed: the figure is reproducible
             ax.plot(pos[j] + jitter, v, ".", color=f"C{j % 10}", alpha=0.5, ms=4)
-            mean, lo, hi = _bootstrap_ci(v)
+            mean, lo, hi = bootstrap_mean_ci(v)
             err = [[mean - lo], [hi - mean]] if np.isfinite(lo) else None
             ax.errorbar(pos[j] + 0.3, mean, yerr=err, fmt="D", color="k", ms=4, capsize=3)
         ax.set_xticks(pos, groups, rotation=30 if len(groups) > 3 else 0)
