@@ -11,6 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from par4.io import needs_command, out_dir
+
 if TYPE_CHECKING:
     import numpy as np
 
@@ -123,13 +125,14 @@ def _scenario(args, controller_name=None):
             sim[key] = getattr(args, key)
     if args.start:
         sim["start"] = tuple(parse_vector(args.start, "--start"))
-    _refuse_no_ops(args, sim, cfg)
+    _refuse_no_ops(args, sim, cfg, robot)
     settings = Settings(**sim)
     controller_name = controller_name or (cfg and cfg.get("controller")) or "anpd"
     # the file's [controllers.NAME] gains apply whenever NAME runs, the default controller included
     gains = (cfg["gains"] if cfg else {}).get(controller_name, {})
     if getattr(args, "gains", None):
         gains = {**gains, "preset": args.gains}
+        _check_preset(args.gains, controller_name)
     ctrl = make_controller(controller_name, gains)
     from par4.plants.mujoco import MujocoOptions, options_from_pairs
 
@@ -142,8 +145,31 @@ def _scenario(args, controller_name=None):
     return Scenario(robot=robot, trajectory=traj, controller=ctrl, settings=settings, mujoco=mj), cfg
 
 
-def _refuse_no_ops(args, sim, cfg):
+def _check_preset(preset: str, controller_name) -> None:
+    """Refuse ``--gains PRESET`` for a controller it does not apply to, naming the option and the controller."""
+    from par4.control import make_controller
+    from par4.errors import ConfigError
+
+    try:
+        make_controller(controller_name, {"preset": preset})
+    except ConfigError as exc:
+        if ".preset" not in str(exc):
+            raise
+        raise CLIError(
+            f"--gains {preset!r}: not a preset of {controller_name}; the only preset is 'paper-literal', "
+            "for the nonlinear controllers (anpd, nanpd)"
+        ) from None
+
+
+def _refuse_no_ops(args, sim, cfg, robot=None):
     """Options that would have no effect in this configuration are refused, with the reason."""
+    dist = str(sim.get("distribution", "pinv")).lower().replace("-", "_")
+    if robot is not None and getattr(robot, "n", 4) == 3 and dist != "pinv":
+        given = "--distribution" if getattr(args, "distribution", None) is not None else "simulation.distribution"
+        raise CLIError(
+            f"{given} {sim['distribution']!r}: has no effect on a 3-motor robot (no null space: the torques "
+            "that give the plate force are unique); leave it out or use pinv"
+        )
     method = sim.get("method", "rk4")
     if method != "rk4":
         for opt, key in (("--control-dt", "control_dt"), ("--engine", "engine")):
@@ -174,14 +200,14 @@ def _summary_line(name, summ, width=7):
     m, e = summ["metrics"], summ["metrics"]["max_abs_error"]
     return (
         f"{name:<{width}} {summ['status']:<15} {num(m['rmse'], '.4e'):>11} {num(m['rmse_xz'], '.4e'):>11} "
-        f"{num(e[0], '.3e'):>10} {num(e[2], '.3e'):>10} "
-        f"{num(m['peak_torque'], '.2f'):>9} {num(m['saturated_fraction'], '.1f', 100):>7}"
+        f"{num(e[0], '.3e'):>12} {num(e[2], '.3e'):>12} "
+        f"{num(m['peak_torque'], '.2f'):>14} {num(m['saturated_fraction'], '.1f', 100):>7}"
     )
 
 
 _HEADER = (
-    f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz':>11} {'max|e_x|':>10} "
-    f"{'max|e_z|':>10} {'peak tau':>9} {'sat %':>7}"
+    f"{'ctrl':<7} {'status':<15} {'RMSE [m]':>11} {'RMSE_xz [m]':>11} {'max|e_x| [m]':>12} "
+    f"{'max|e_z| [m]':>12} {'peak tau [N m]':>14} {'sat [%]':>7}"
 )
 
 
@@ -221,8 +247,9 @@ def _simulate(args) -> int:
 def _compare(args) -> int:
     from par4.control import CONTROLLERS, resolve_controller
     from par4.simulation import simulate
+    from par4.simulation.scenario import load_scenario_file
 
-    _, cfg = _scenario(args, "apd")
+    cfg = load_scenario_file(args.config) if args.config else None  # each controller's scenario is built below
     where = "--controllers"
     if args.controllers is not None:
         names = [n.strip() for n in args.controllers.split(",") if n.strip()]
@@ -243,10 +270,11 @@ def _compare(args) -> int:
 
     from par4.io import atomic_directory, dumps
 
+    scenarios = {name: _scenario(args, name)[0] for name in names}  # every one refused or accepted before any run
     out, runs, short = {}, {}, {}
     with atomic_directory(args.out, overwrite=args.overwrite) if args.out else contextlib.nullcontext() as tmp:
         for name in names:
-            sc, _ = _scenario(args, name)
+            sc = scenarios[name]
             short[name] = sc.controller.name or name
             res = runs[name] = simulate(sc)
             out[name] = res.summary()
@@ -255,12 +283,14 @@ def _compare(args) -> int:
     if args.json:
         print(dumps(out))
     else:
-        # the table names a controller as simulate does (its short name) where no two share one
-        labels = short if len(set(short.values())) == len(short) else {n: n for n in out}
-        width = max([7, *map(len, labels.values())])
+        # the table names each controller as --json and batch do: as it was asked for (mylaws:SMC, apd)
+        width = max([7, *map(len, out)])
         print(_HEADER.replace(f"{'ctrl':<7}", f"{'ctrl':<{width}}", 1))
         for name, summ in out.items():
-            print(_summary_line(labels[name], summ, width))
+            print(_summary_line(name, summ, width))
+        if args.out:
+            subs = ", ".join(f"{short[n]}/" for n in names)
+            print(f"saved to {args.out}/: one run directory per controller ({subs}); par4 report {args.out}")
     _write_report(args, runs, quiet=args.json)
     return 0 if all(s["status"] == "completed" for s in out.values()) else 1
 
@@ -302,8 +332,14 @@ def _batch(args) -> int:
         raise CLIError("par4 batch needs at least one --grid KEY=V1,V2,... (or a [grid] table in --config)")
     if "controller" not in axes and args.controller_name:
         base = base.replace(controller=_scenario(args, args.controller_name)[0].controller)
-    # a controller axis builds each controller with the file's [controllers.NAME] gains, as a single run would
-    items = grid(base, axes, gains=cfg["gains"] if cfg else None)
+    # a controller axis builds each controller with the file's [controllers.NAME] gains, as a single run would,
+    # and with --gains PRESET (a controller it does not apply to is a refused row, as any invalid combination)
+    gains = dict(cfg["gains"]) if cfg else {}
+    if args.gains:
+        for v in axes.get("controller", []):
+            if isinstance(v, str):
+                gains[v] = {**gains.get(v, {}), "preset": args.gains}
+    items = grid(base, axes, gains=gains or None)
     _check_report(args)
     if args.resume and not args.out:
         raise CLIError("--resume: needs --out DIR, the directory of the interrupted batch")
@@ -323,18 +359,25 @@ def _batch(args) -> int:
     summary = "runs: " + ", ".join(f"{n} {st}" for st, n in sorted(counts.items(), key=lambda kv: -kv[1]))
     if args.json:
         from par4.io import dumps
+        from par4.units import units_of
 
-        print(dumps({"rows": res.rows, "statuses": counts}))
+        print(dumps({"rows": res.rows, "statuses": counts, "units": units_of(res.columns)}))
     else:
+        from par4.units import label
+
         keys = list(axes)
-        widths = {k: max([16, len(k)] + [len(str(r.get(k))) for r in res.rows]) for k in keys}  # whole values
-        print(" ".join(f"{k:>{widths[k]}}" for k in keys) + f" {'status':>15} {'RMSE [m]':>11} {'peak tau':>9}")
+        heads = {k: label(k) for k in keys}  # an axis with a unit: "simulation.duration" has none, "rmse" [m]
+        widths = {k: max([16, len(heads[k])] + [len(str(r.get(k))) for r in res.rows]) for k in keys}  # whole values
+        print(
+            " ".join(f"{heads[k]:>{widths[k]}}" for k in keys)
+            + f" {'status':>15} {'RMSE [m]':>11} {'peak tau [N m]':>14}"
+        )
         why: dict = {}
         for i, r in enumerate(res.rows):
             cells = " ".join(f"{str(r.get(k)):>{widths[k]}}" for k in keys)
             rmse = r.get("rmse") if r.get("rmse") is not None else float("nan")
             peak = r.get("peak_torque") if r.get("peak_torque") is not None else float("nan")
-            print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>9.2f}")
+            print(f"{cells} {r['status']:>15} {rmse:>11.4e} {peak:>14.2f}")
             if r["status"] in ("refused", "error"):
                 why.setdefault((r["status"], str(r.get("message", ""))), []).append(i + 1)
         for (status, message), rows in why.items():  # each reason once, with the rows it stopped
@@ -444,6 +487,10 @@ def _reproduce(args) -> int:
 
     if args.samples < 0:
         raise ConfigError(f"--samples = {args.samples}: expected an integer >= 0 (0: no ensembles)")
+    if args.study and args.samples > 0:  # the ensembles run on Dask: say so now, not after the single runs
+        from par4.studies.extras import require
+
+        require("par4 reproduce --study (its ensembles; --samples 0 runs without them)")
     _check_report(args)
     from par4.studies.cli import entry_process
 
@@ -537,6 +584,7 @@ def _add_run_options(sp, *, many=False):
     )
     sp.add_argument(
         "--out",
+        type=out_dir,
         default=None,
         help="directory to save the time series, metrics and config "
         "(written whole or not at all; refused if not empty)",
@@ -615,7 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_warmup)
 
     sp = sub.add_parser("config", help="print the effective scenario, every default filled in (TOML)")
-    csub = sp.add_subparsers(dest="config_command", required=True)
+    csub = sp.add_subparsers(dest="config_command", metavar="COMMAND")
+    sp.set_defaults(func=needs_command(sp, ("show",)))
     cp = csub.add_parser("show", help="print the scenario --config and the options describe")
     cp.add_argument("--config", default=None, help="scenario TOML file")
     cp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
@@ -625,7 +674,7 @@ def build_parser() -> argparse.ArgumentParser:
     cp.set_defaults(func=_config_show, command="config show")
 
     sp = sub.add_parser("validate", help="check the simplified model against the MuJoCo plant")
-    sp.add_argument("--out", default="validation", help="output directory (validation/)")
+    sp.add_argument("--out", type=out_dir, default="validation", help="output directory (validation/)")
     sp.add_argument("--states", type=int, default=200, help="random states for the acceleration check")
     sp.add_argument("--realism", action="store_true", help="also run the realism study (about a minute)")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
@@ -633,7 +682,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("render", help="offscreen pictures of the robot (MuJoCo)")
     sp.add_argument(
-        "--out", default=None, help="directory of the still and frames (render/; with --video only: none written)"
+        "--out",
+        type=out_dir,
+        default=None,
+        help="directory of the still and frames (render/; with --video only: none written)",
     )
     sp.add_argument("--pose", default=None, help="plate position of the still X,Y,Z [m] (-0.15,0,-0.53)")
     sp.add_argument("--robot", default=None, help="robot TOML file or name: par4, delta3")
@@ -645,7 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=_render)
 
     sp = sub.add_parser("reproduce", help="reproduce the paper's tables and figures")
-    sp.add_argument("--out", default="reproduction", help="output directory (reproduction/)")
+    sp.add_argument("--out", type=out_dir, default="reproduction", help="output directory (reproduction/)")
     sp.add_argument("--engine", default="compiled", help="compiled | reference")
     sp.add_argument(
         "--study",
@@ -656,7 +708,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument(
         "--samples", type=int, default=100, help="nudged starts per variant with --study (100; 0: no ensembles)"
     )
-    sp.add_argument("--quiet", action="store_true")
+    sp.add_argument("--quiet", action="store_true", help="no progress output")
     sp.add_argument("--report", default=None, metavar="FILE.html", help="also write a self-contained HTML report")
     sp.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
     sp.set_defaults(func=_reproduce)
@@ -731,14 +783,28 @@ def _report(args) -> int:
 
     src = Path(args.path)
     out = args.output or (src / "report.html" if src.is_dir() else src.with_suffix(".html"))
-    print(f"wrote {write_report(src, out, title=args.title)}")
+    print(f"wrote {write_report(_plot_source(src, 'par4 report'), out, title=args.title)}")
     return 0
 
 
-def _plot(args) -> int:
-    from par4.report.quick import plot_run_dir
+def _plot_source(src: Path, what: str):
+    """What ``par4 report`` or ``par4 plot`` shows of ``src``: a study directory's rows, else the path."""
+    if src.is_dir() and (src / "study.json").is_file():
+        from par4.studies.extras import READ_MODULES, require
 
-    paths = plot_run_dir(args.run_dir, args.out)
+        require(f"{what} of a study directory", READ_MODULES)
+        from par4.studies.report import study_source
+
+        return study_source(src)
+    return src
+
+
+def _plot(args) -> int:
+    from par4.report.quick import plot_source
+
+    src = Path(args.run_dir)
+    given = _plot_source(src, "par4 plot")
+    paths = plot_source(src, args.out, fmt=args.format, source=None if given is src else given)
     print(f"wrote {len(paths)} plots to {paths[0].parent}/ ({', '.join(p.name for p in paths)})")
     return 0
 
@@ -799,18 +865,24 @@ def _add_video_options(sp) -> None:
 
 
 def _add_report_commands(sub) -> None:
-    sp = sub.add_parser("report", help="a self-contained HTML report of saved runs or a batch")
-    sp.add_argument("path", help="a run directory, a directory of runs (compare --out) or a batch directory")
+    sp = sub.add_parser("report", help="a self-contained HTML report of saved runs, a batch or a study")
+    sp.add_argument("path", help="a run directory, a directory of runs (compare --out), a batch or a study directory")
     sp.add_argument("-o", "--output", default=None, help="HTML file (default: PATH/report.html)")
     sp.add_argument("--title", default=None, help="page title")
     sp.set_defaults(func=_report)
-    sp = sub.add_parser("plot", help="PNG plots of a saved run")
-    sp.add_argument("run_dir", help="a directory written by par4 simulate --out")
-    sp.add_argument("--out", default=None, help="output directory (RUN_DIR/plots)")
+    sp = sub.add_parser("plot", help="figures (PNG, SVG, PDF) of a saved run, a comparison, a batch or a study")
+    sp.add_argument(
+        "run_dir",
+        metavar="PATH",
+        help="a run (simulate --out): its plots; a comparison (compare --out): the runs overlaid; "
+        "a batch or a study directory: distributions with intervals, paired differences, tuning convergence",
+    )
+    sp.add_argument("--out", type=out_dir, default=None, help="output directory (PATH/plots)")
+    sp.add_argument("--format", default="png", choices=("png", "svg", "pdf"), help="figure format (png)")
     sp.set_defaults(func=_plot)
 
 
-_VECTOR_OPTIONS = ("--pose", "--velocity", "--start")
+_VECTOR_OPTIONS = ("--pose", "--velocity", "--start", "--direction")
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:

@@ -10,6 +10,7 @@ __all__ = [
     "SimulationError",
     "LawError",
     "InputFileError",
+    "MissingDependencyError",
 ]
 
 
@@ -88,6 +89,10 @@ class ForwardKinematicsError(Par4Error, ValueError):
 
 class SimulationError(Par4Error, RuntimeError):
     """A simulation could not be set up or run."""
+
+
+class MissingDependencyError(RuntimeError):
+    """An optional dependency a command needs is not installed; the message names the extra to install."""
 
 
 def read_toml(path, what: str) -> dict:

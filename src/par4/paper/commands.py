@@ -13,6 +13,9 @@ def study_reproduce(args) -> int:
     Its options are checked before anything runs or is written, as ``par4 study run``'s: a refused
     command prints one error line and leaves no directory behind."""
     from par4.errors import ConfigError
+    from par4.studies.extras import require
+
+    require("par4 study reproduce")
     from par4.paper.reproduce import ensemble_study
     from par4.studies.cli import entry_process
 

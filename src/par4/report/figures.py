@@ -203,8 +203,27 @@ def fig_torques(runs: dict):
     for m in range(n):
         for s in (1, -1):
             fig.add_hline(y=s * tmax, line=dict(color="#b22222", width=1, dash="longdash"), row=m + 1, col=1)
-    fig.update_layout(title=f"Motor torques: applied, and commanded (dotted) where it differs; limits +-{tmax:g} N m")
+    title = f"Motor torques: applied, and commanded (dotted) where it differs; limits +-{tmax:g} N m"
+    # the axes show what the motors did: the applied torque and its limit.  A saturated run's commanded
+    # torque (1e4 N m against 90) would set the scale and flatten the applied one onto zero: it is clipped
+    # at the axis, its peak said in the title (the Saturation panel plots its ratio to the limit)
+    lim = _torque_axis_limit(runs, tmax)
+    peak_cmd = max((float(np.max(np.abs(r.tau_cmd))) for r in runs.values() if r.tau_cmd.size), default=0.0)
+    if np.isfinite(lim) and lim > 0:
+        for m in range(n):
+            fig.update_yaxes(range=[-lim, lim], row=m + 1, col=1)
+        if not peak_cmd <= lim:
+            title += (
+                f"<br>commanded torque clipped at the axis: its peak |tau_cmd| is {peak_cmd:.4g} N m (see Saturation)"
+            )
+    fig.update_layout(title=title)
     return fig
+
+
+def _torque_axis_limit(runs: dict, tmax: float) -> float:
+    """Half the height of a torque axis: the applied torques and the limits, 10 % beyond the larger."""
+    applied = [float(np.max(np.abs(r.tau))) for r in runs.values() if r.tau.size and np.isfinite(r.tau).all()]
+    return 1.1 * max([tmax, *applied])
 
 
 def fig_saturation(runs: dict):
@@ -337,7 +356,8 @@ def run_figures(runs: dict) -> list[tuple[str, str, object]]:
 METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
 
-def _bootstrap_ci(d: np.ndarray, level: float = 0.95, n: int = 2000, seed: int = 0):
+def bootstrap_mean_ci(d: np.ndarray, level: float = 0.95, n: int = 2000, seed: int = 0):
+    """(mean, low, high): the mean of ``d`` and its ``level`` percentile-bootstrap interval (NaN for < 2 values)."""
     rng = np.random.default_rng(seed)
     if len(d) < 2:
         return float(np.mean(d)), float("nan"), float("nan")
@@ -371,7 +391,7 @@ def paired_differences(rows: list[dict], metric: str = "rmse", group: str = "con
         d = np.array([table[g][c] - table[base][c] for c in common])
         d = d[np.isfinite(d)]
         if len(d):
-            mean, lo, hi = _bootstrap_ci(d)
+            mean, lo, hi = bootstrap_mean_ci(d)
             out.append({"a": base, "b": g, "pairs": int(len(d)), "mean": mean, "lo": lo, "hi": hi})
     return out
 
@@ -380,11 +400,11 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     """Distributions of the metrics per group, and paired differences with intervals."""
     go, make_subplots = _go()
     groups = list(dict.fromkeys(str(r.get(group, "all")) for r in rows))
-    metrics = [m for m in METRICS if any(_is_num(r.get(m)) for r in rows)]
+    metrics = [m for m in METRICS if any(is_number(r.get(m)) for r in rows)]
     fig = make_subplots(rows=1, cols=len(metrics) or 1, subplot_titles=metrics)
     for c, m in enumerate(metrics):
         for j, g in enumerate(groups):
-            vals = [float(r[m]) for r in rows if str(r.get(group, "all")) == g and _is_num(r.get(m))]
+            vals = [float(r[m]) for r in rows if str(r.get(group, "all")) == g and is_number(r.get(m))]
             fig.add_trace(
                 go.Box(
                     y=vals,
@@ -441,7 +461,42 @@ def study_figures(rows: list[dict], group: str = "controller") -> list[tuple[str
     return out
 
 
-def _is_num(v) -> bool:
+def convergence_series(trials) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(trial numbers, objectives, best so far) of a tuning campaign's ``[(trial, objective), ...]``."""
+    pts = sorted((int(t), float(v)) for t, v in trials)
+    n = np.array([p[0] for p in pts], dtype=int)
+    v = np.array([p[1] for p in pts], dtype=float)
+    best = np.fmin.accumulate(v) if len(v) else v
+    return n, v, best
+
+
+def fig_convergence(convergence: dict):
+    """A tuning campaign: each trial's objective (points) and the best so far (a step line), per controller."""
+    go, fig = _stack(1, ["objective"], height_per=360)
+    for j, (label, trials) in enumerate(convergence.items()):
+        n, v, best = convergence_series(trials)
+        c = COLORS[j % len(COLORS)]
+        fig.add_trace(go.Scatter(x=n, y=v, mode="markers", name=f"{label} trials", legendgroup=label, marker_color=c))
+        fig.add_trace(
+            go.Scatter(
+                x=n,
+                y=best,
+                mode="lines",
+                line_shape="hv",
+                name=f"{label} best so far",
+                legendgroup=label,
+                line=_style(j),
+            )
+        )
+    fig.update_xaxes(title_text="trial")
+    if all(np.all(convergence_series(t)[1] > 0) for t in convergence.values()):
+        fig.update_yaxes(type="log", exponentformat="power")
+    fig.update_layout(title="Tuning convergence: each trial's objective and the best so far")
+    return fig
+
+
+def is_number(v) -> bool:
+    """Whether ``v`` reads as a finite number (a row's metric; None, text and NaN do not)."""
     try:
         return np.isfinite(float(v))
     except (TypeError, ValueError):
