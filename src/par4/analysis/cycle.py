@@ -214,6 +214,7 @@ def cycle_loads(arms, trajectory, gravity: float = 0.0, n_samples: int = 2000) -
         jacobian,
         jacobian_dot,
     )
+    from par4.model.terms import joint_load
 
     if isinstance(gravity, bool) or not isinstance(gravity, (int, float)) or not math.isfinite(gravity):
         raise ConfigError(f"gravity = {gravity!r}: expected a finite number [m/s^2]")
@@ -228,14 +229,15 @@ def cycle_loads(arms, trajectory, gravity: float = 0.0, n_samples: int = 2000) -
     F_dyn = np.empty((n_samples, 3))
     F_grav = np.zeros((n_samples, 3))
     ez = np.array([0.0, 0.0, 1.0])
+    w_e = arms.m_f / 2 * gravity * arms.l_A
     for k in range(n_samples):
         q = inverse_kinematics(arms, X[k])
         J = jacobian(arms, X[k], q)
         Jd = jacobian_dot(arms, X[k], V[k], q)
         # eq (15): M X'' + C X' = M_tot X'' + I_tot J^T (J X'' + J' X')
         F_dyn[k] = arms.M_tot * A[k] + arms.I_tot * (J.T @ (J @ A[k] + Jd @ V[k]))
-        if gravity:
-            g_q = 0.5 * arms.m_f * gravity * arms.l_A * np.cos(q)
+        if gravity:  # the model's gravity (par4.model.terms.joint_load): w_e = g m_e l_A, m_e = m_f / 2
+            g_q = np.array([joint_load(w_e, c, 0.0, 0.0, 0.0) for c in np.cos(q)])
             F_grav[k] = arms.M_tot * gravity * ez + J.T @ g_q
         J_all[k] = J[act]
     return CycleLoads(t, X, A, J_all, F_dyn, F_grav, T0)

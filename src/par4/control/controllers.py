@@ -306,6 +306,9 @@ class Controller:
     name: ClassVar[str] = ""
     law: ClassVar[Any] = None
     potential: ClassVar[Any] = None
+    #: Whether the loop adds the robot's gravity and friction to the law's force, G(X) + J_m^T tau_f
+    #: (par4.model.terms.add_load_force): True for the model-based laws, which feed the model forward.
+    compensates: ClassVar[bool] = False
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -428,6 +431,7 @@ class APD(Controller):
 
     gains: LinearGains = field(default_factory=LinearGains)
     name: ClassVar[str] = "apd"
+    compensates: ClassVar[bool] = True
     law: ClassVar = laws.apd_law
     potential: ClassVar = laws.linear_potential
 
@@ -439,6 +443,7 @@ class ANPD(Controller):
 
     gains: NonlinearGains = field(default_factory=NonlinearGains)
     name: ClassVar[str] = "anpd"
+    compensates: ClassVar[bool] = True
     law: ClassVar = laws.anpd_law
     potential: ClassVar = laws.fal_potential
 
@@ -477,6 +482,7 @@ class CTC(Controller):
 
     gains: LinearGains = field(default_factory=lambda: LinearGains(kp=1e4, kd=200.0))
     name: ClassVar[str] = "ctc"
+    compensates: ClassVar[bool] = True
     law: ClassVar = laws.ctc_law
     potential: ClassVar = laws.linear_potential
 

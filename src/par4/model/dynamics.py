@@ -10,6 +10,16 @@ energy is then T = 1/2 M_tot |X'|^2 + 1/2 I_tot |q'|^2 with q' = J_m X', so
 
 C is the Lagrangian Coriolis matrix of T, so T is conserved when tau = 0 and
 M' - 2C is skew-symmetric (the property used in eq 46).
+
+Beyond the paper, a robot may have gravity and motor friction
+(:class:`par4.model.robot.Robot` ``gravity``, ``viscous``, ``coulomb``; all 0
+by default).  Then, with U = g (m_g z + m_e l_A sum_i sin q_i) the potential
+energy of the lumped masses and tau_f = b q' + c sign(q') per motor,
+
+    M X'' + C X' + G(X) + J_m^T tau_f = J_m^T tau,    G = dU/dX = g m_g e_z + J_m^T (g m_e l_A cos q)
+
+(:func:`gravity_force`, :func:`friction_torques`, :func:`potential_energy`;
+the laws are :mod:`par4.model.terms`' ``joint_load`` and ``load_torques``).
 """
 
 from __future__ import annotations
@@ -33,6 +43,10 @@ __all__ = [
     "distribute",
     "null_space",
     "kinetic_energy",
+    "potential_energy",
+    "gravity_force",
+    "friction_torques",
+    "load_force",
     "ModelState",
     "model_state",
 ]
@@ -98,21 +112,77 @@ def kinetic_energy(robot: Robot, X, Xd, q=None) -> float:
     return 0.5 * float(Xd @ mass_matrix(robot, X, q) @ Xd)
 
 
+def _load_consts(robot: Robot) -> np.ndarray:
+    """``consts`` with the robot's load entries (terms.load_constants), as the loop packs them."""
+    return np.concatenate([terms.constants(robot), [0.0, 0.0], terms.load_constants(robot)])
+
+
+def load_force(robot: Robot, X, Xd, q=None) -> np.ndarray:
+    """G(X) + J_m^T tau_f(q'): the plate force that holds gravity and friction at (X, X'), shape (3,) [N].
+
+    Zero for a robot without gravity and friction.
+    """
+    out = np.zeros(3)
+    if not robot.has_loads:
+        return out
+    ms = model_state(robot, X, Xd, q)
+    X = np.ascontiguousarray(X, dtype=float)
+    Xd = np.zeros(3) if Xd is None else np.ascontiguousarray(Xd, dtype=float)
+    load = np.empty(robot.n)
+    W = terms.load_torques_at(_load_consts(robot), X, Xd, ms.J, load)
+    terms.add_load_force(ms.J, load, W, out)
+    return out
+
+
+def gravity_force(robot: Robot, X, q=None) -> np.ndarray:
+    """G(X) = dU/dX = g m_g e_z + J_m^T (g m_e l_A cos q), shape (3,) [N] (:func:`potential_energy`)."""
+    return load_force(robot, X, np.zeros(3), q)
+
+
+def potential_energy(robot: Robot, X, q=None) -> float:
+    """U = g (m_g z + m_e l_A sum_i sin q_i) [J]: the plate's and the elbows' weights (zero height at the base)."""
+    X = check_vector3(X, "X", "m")
+    q = np.asarray(joint_angles_at(robot, np.ascontiguousarray(X, dtype=float), q))
+    m_g, m_e = robot.gravity_masses
+    return float(robot.gravity * (m_g * X[2] + m_e * robot.l_A * np.sin(q).sum()))
+
+
+def friction_torques(robot: Robot, qd) -> np.ndarray:
+    """tau_f = b q' + c sign(q') per motor, shape (n,) [N m] (terms.friction_torque)."""
+    qd = np.asarray(qd, dtype=float)
+    if qd.shape != (robot.n,):
+        raise ValueError(f"qd has shape {qd.shape}: expected ({robot.n},), one rate per motor [rad/s]")
+    b, c = robot.per_motor("viscous"), robot.per_motor("coulomb")
+    return np.array([terms.friction_torque(qd[i], b[i], c[i]) for i in range(robot.n)])
+
+
 def forward_dynamics(robot: Robot, X, Xd, tau, q=None) -> np.ndarray:
-    """Plate acceleration X'' = M^-1 (J_m^T tau - C X'), eq (14), shape (3,) [m/s^2]."""
+    """Plate acceleration X'' = M^-1 (J_m^T tau - C X'), eq (14), shape (3,) [m/s^2].
+
+    With the robot's gravity and friction: M^-1 (J_m^T (tau - tau_L) - C X' - g m_g e_z).
+    """
     ms = model_state(robot, X, Xd, q)
     tau = np.ascontiguousarray(tau, dtype=float)
     if tau.shape != (robot.n,):
         raise ValueError(f"tau has shape {tau.shape}: expected ({robot.n},), one torque per motor [N m]")
     out = np.empty(3)
-    terms.plate_acceleration(ms.J, ms.M, ms.C, np.ascontiguousarray(Xd, dtype=float), tau, np.empty(3), out)
+    Xd = np.ascontiguousarray(Xd, dtype=float)
+    if robot.has_loads:
+        load = np.empty(robot.n)
+        W = terms.load_torques_at(_load_consts(robot), np.ascontiguousarray(X, dtype=float), Xd, ms.J, load)
+        terms.loaded_plate_acceleration(ms.J, ms.M, ms.C, Xd, tau, load, W, np.empty(3), out)
+        return out
+    terms.plate_acceleration(ms.J, ms.M, ms.C, Xd, tau, np.empty(3), out)
     return out
 
 
 def inverse_dynamics(robot: Robot, X, Xd, Xdd, q=None) -> np.ndarray:
-    """Plate force F = M X'' + C X', eq (15), shape (3,) [N]."""
+    """Plate force F = M X'' + C X', eq (15), shape (3,) [N]; plus :func:`load_force` with gravity or friction."""
     ms = model_state(robot, X, Xd, q)
-    return ms.M @ check_vector3(Xdd, "Xdd", "m/s^2") + ms.C @ check_vector3(Xd, "Xd", "m/s")
+    F = ms.M @ check_vector3(Xdd, "Xdd", "m/s^2") + ms.C @ check_vector3(Xd, "Xd", "m/s")
+    if robot.has_loads:
+        F = F + load_force(robot, X, Xd, q)
+    return F
 
 
 @njit(cache=True, error_model="numpy")

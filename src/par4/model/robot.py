@@ -69,6 +69,22 @@ class Robot:
         (the four-arm Par4).  Three angles 2 pi / 3 apart give the classic
         Delta (:data:`ROBOTS` ``"delta3"``).  Two arms closer than 1 degree
         are refused (they would share a motor axis).
+    gravity : float
+        Gravitational acceleration g along -z [m/s^2] (0: the paper's model,
+        which has none; 9.80665 for a robot on Earth).
+    viscous : float or tuple of n floats
+        Viscous friction of each motor, tau_f = b q' [N m s/rad] (0); one
+        number is every motor's.
+    coulomb : float or tuple of n floats
+        Coulomb friction of each motor, tau_f = c sign(q') [N m] (0).
+    m_g : float or None
+        The mass gravity pulls on at the plate [kg]; None is M_tot (eq 10),
+        the simplified model's lumping: plate, payload and half of each
+        forearm move with the plate.
+    m_e : float or None
+        The mass gravity pulls on at each elbow [kg]; None is m_f / 2, the
+        other half of each forearm (assumption 3).  The arms' own weight is
+        left out: Table 1 gives their inertia, not their mass.
     """
 
     R_b: float = 0.35
@@ -81,6 +97,11 @@ class Robot:
     m_f: float = 0.3
     tau_max: float = 90.0
     alpha: tuple[float, ...] = field(default=(0.0, math.pi / 2, math.pi, 3 * math.pi / 2))
+    gravity: float = 0.0
+    viscous: float | tuple[float, ...] = 0.0
+    coulomb: float | tuple[float, ...] = 0.0
+    m_g: float | None = None
+    m_e: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("R_b", "R_tp", "l_A", "l_B", "m_tp", "I_act", "I_arm", "m_f", "tau_max"):
@@ -115,6 +136,7 @@ class Robot:
                         "degrees apart; expected distinct motor axes at least 1 degree apart"
                     )
         object.__setattr__(self, "alpha", tuple(float(a) for a in alpha))
+        self._check_loads()
         if self.R_tp >= self.R_b:
             raise ConfigError(
                 f"robot.R_tp = {self.R_tp!r}: expected a value < R_b = {self.R_b!r} "
@@ -145,7 +167,48 @@ class Robot:
                 f"from any arm angle; expected l_B > R_b - R_tp - l_A = {r - self.l_A:.6g} m"
             )
 
+    def _check_loads(self) -> None:
+        """Validate gravity, friction and the gravity masses (numbers, finite, >= 0 where physical)."""
+
+        def number(name, value, nonneg=True):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"robot.{name} = {value!r}: expected a finite number")
+            if nonneg and value < 0:
+                raise ConfigError(f"robot.{name} = {value!r}: expected a value >= 0")
+            return float(value)
+
+        object.__setattr__(self, "gravity", number("gravity", self.gravity, nonneg=False))
+        for name in ("m_g", "m_e"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, number(name, value))
+        for name in ("viscous", "coulomb"):
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple, np.ndarray)):
+                if len(value) != self.n:
+                    raise ConfigError(
+                        f"robot.{name} = {list(value)!r}: expected one number or {self.n} (one per motor)"
+                    )
+                object.__setattr__(self, name, tuple(number(name, v) for v in value))
+            else:
+                object.__setattr__(self, name, number(name, value))
+
     # ---- derived quantities -------------------------------------------------
+
+    def per_motor(self, name: str) -> np.ndarray:
+        """``viscous`` or ``coulomb`` as one value per motor, shape (n,)."""
+        value = getattr(self, name)
+        return np.array(value, dtype=float) if isinstance(value, tuple) else np.full(self.n, float(value))
+
+    @property
+    def gravity_masses(self) -> tuple[float, float]:
+        """(plate, each elbow) masses gravity pulls on [kg]: m_g and m_e, by default M_tot and m_f / 2."""
+        return (self.M_tot if self.m_g is None else self.m_g, self.m_f / 2 if self.m_e is None else self.m_e)
+
+    @property
+    def has_loads(self) -> bool:
+        """Whether gravity or friction enter the model (all zero by default: the paper's model)."""
+        return self.gravity != 0.0 or bool(np.any(self.per_motor("viscous"))) or bool(np.any(self.per_motor("coulomb")))
 
     @property
     def n(self) -> int:
@@ -183,6 +246,12 @@ class Robot:
         """Plain dict of the parameters (TOML/JSON-ready)."""
         d = {f.name: getattr(self, f.name) for f in fields(self)}
         d["alpha"] = list(self.alpha)
+        for name in ("viscous", "coulomb"):
+            if isinstance(d[name], tuple):
+                d[name] = list(d[name])
+        for name in ("m_g", "m_e"):  # None (the lumping) is the key left out
+            if d[name] is None:
+                del d[name]
         return d
 
     @classmethod
@@ -195,9 +264,10 @@ class Robot:
             if key not in known:
                 raise ConfigError(f"{where}.{key}: unknown key; accepted keys are {', '.join(sorted(known))}")
         kwargs = dict(data)
-        if "alpha" in kwargs:
-            a = kwargs["alpha"]
-            kwargs["alpha"] = tuple(a) if isinstance(a, (list, tuple)) else a
+        for key in ("alpha", "viscous", "coulomb"):
+            if key in kwargs:
+                a = kwargs[key]
+                kwargs[key] = tuple(a) if isinstance(a, (list, tuple)) else a
         try:
             return cls(**kwargs)
         except ConfigError as exc:

@@ -60,6 +60,15 @@ __all__ = [
     "gram_solve",
     "GRAM_ZERO",
     "first_unreachable",
+    "LOADS_AT",
+    "load_constants",
+    "friction_torque",
+    "joint_load",
+    "load_torques",
+    "load_torques_at",
+    "loaded_plate_acceleration",
+    "loaded_held_acceleration",
+    "add_load_force",
 ]
 
 #: Smallest accepted |J_q,ii| / (l_A l_B): the cosine of the angle between the
@@ -564,3 +573,111 @@ def first_unreachable(geo, consts, ref, n):
         if not (det > 1e-12 * tr * tr * tr):
             return k
     return -1
+
+
+# ---- gravity and friction ---------------------------------------------------
+#
+# With gravity g along -z and motor friction the plate's equation (eq 14) becomes
+#
+#     M X'' + C X' + W e_z = J_m^T (tau - tau_L),   tau_L,i = w_e cos q_i + b_i q_i' + c_i sign(q_i'),
+#
+# W = g m_g the weight on the plate (m_g = M_tot by default, the lumping of eq 10) and w_e = g m_e l_A
+# the moment of the weight m_e (m_f / 2 by default) at each elbow, whose height is l_A sin q_i (eq 1).
+# G(X) = W e_z + J_m^T (w_e cos q) is the plate force of gravity.  The loads sit in ``consts`` after
+# the loop's ten entries, only for a robot that has them (:func:`load_constants`): a robot without
+# gravity and friction runs exactly the arithmetic it ran before they existed.
+
+#: Index in ``consts`` of the first load entry: 1 (loads on), W, w_e, 1 if the law compensates them
+#: (0 otherwise), then per arm i at LOADS_AT + 4 + 4 i: u_x, u_y, viscous b_i, Coulomb c_i.
+LOADS_AT = 10
+
+
+def load_constants(robot, compensate: bool = False) -> np.ndarray:
+    """The load entries of ``consts`` (4 + 4 n; none for a robot without gravity and friction)."""
+    if not robot.has_loads:
+        return np.zeros(0)
+    m_g, m_e = robot.gravity_masses
+    b, c = robot.per_motor("viscous"), robot.per_motor("coulomb")
+    arms = np.column_stack([robot.u[:, 0], robot.u[:, 1], b, c]).ravel()
+    head = [1.0, robot.gravity * m_g, robot.gravity * m_e * robot.l_A, 1.0 if compensate else 0.0]
+    return np.concatenate([head, arms])
+
+
+@scalar_law
+def friction_torque(qd, viscous, coulomb):
+    """Motor friction b q' + c sign(q') [N m], sign(0) = 0."""
+    return viscous * qd + (coulomb if qd > 0.0 else (-coulomb if qd < 0.0 else 0.0))
+
+
+@scalar_law
+def joint_load(w_e, cq, qd, viscous, coulomb):
+    """One motor's load tau_L = w_e cos q + b q' + c sign(q'): the elbow's weight moment and friction."""
+    return w_e * cq + friction_torque(qd, viscous, coulomb)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def load_torques(consts, q, qd, out):
+    """tau_L (n) into ``out`` from cos q (row 0 of ``q``, :func:`model_terms`) and q'; returns W."""
+    L = LOADS_AT
+    for i in range(qd.shape[0]):
+        j = L + 4 + 4 * i
+        out[i] = joint_load(consts[L + 2], q[0, i], qd[i], consts[j + 2], consts[j + 3])
+    return consts[L + 1]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def load_torques_at(consts, X, V, J, out):
+    """tau_L (n) into ``out`` at the plate state (X, X'): cos q by the closure (eqs 1-3), q' = J_m X' (eq 5).
+
+    Returns W.  For callers that hold J_m at X but not the joint angles (the
+    laws' feed-forward, the plant's acceleration at a sample).
+    """
+    L = LOADS_AT
+    R_tp, R_b, l_A, l_B = consts[0], consts[1], consts[2], consts[3]
+    inv_2lA = 0.5 / l_A
+    for i in range(J.shape[0]):
+        j = L + 4 + 4 * i
+        dx, dy, a, K, rho2 = closure(consts[j], consts[j + 1], R_tp, R_b, l_A, l_B, inv_2lA, X[0], X[1], X[2])
+        inv_rho2 = 1.0 / rho2
+        cq, sq, w = elbows_out_cs(a, X[2], K, inv_rho2, max(rho2 - K * K, 0.0))
+        qdi = J[i, 0] * V[0] + J[i, 1] * V[1] + J[i, 2] * V[2]
+        out[i] = joint_load(consts[L + 2], cq, qdi, consts[j + 2], consts[j + 3])
+    return consts[L + 1]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def loaded_plate_acceleration(J, M, C, V, tau, load, W, rhs, out):
+    """X'' = M^-1 (J_m^T (tau - tau_L) - C X' - W e_z): eq (14) with gravity and friction."""
+    n = J.shape[0]
+    for r in range(3):
+        f = 0.0
+        for i in range(n):
+            f += J[i, r] * (tau[i] - load[i])
+        rhs[r] = f - (C[r, 0] * V[0] + C[r, 1] * V[1] + C[r, 2] * V[2])
+    rhs[2] -= W
+    solve3(M, rhs, out)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def loaded_held_acceleration(J, M, jdv, I_tot, tau, load, W, rhs, out):
+    """:func:`held_acceleration` with gravity and friction: M^-1 (J_m^T (tau - tau_L - I_tot J_m' X') - W e_z)."""
+    n = J.shape[0]
+    for r in range(3):
+        f = 0.0
+        for i in range(n):
+            f += J[i, r] * (tau[i] - load[i] - I_tot * jdv[i])
+        rhs[r] = f
+    rhs[2] -= W
+    solve3(M, rhs, out)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def add_load_force(J, load, W, F):
+    """F += G(X) + J_m^T tau_f = J_m^T tau_L + W e_z: the feed-forward of the loads (a model-based law's)."""
+    n = J.shape[0]
+    for r in range(3):
+        f = 0.0
+        for i in range(n):
+            f += J[i, r] * load[i]
+        F[r] += f
+    F[2] += W

@@ -18,7 +18,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from par4.model.terms import checked_model_terms, held_acceleration, held_checked_terms, joint_angle, plate_acceleration
+from par4.model.terms import (
+    LOADS_AT,
+    checked_model_terms,
+    constants,
+    held_acceleration,
+    held_checked_terms,
+    joint_angle,
+    load_constants,
+    load_torques,
+    load_torques_at,
+    loaded_held_acceleration,
+    loaded_plate_acceleration,
+    plate_acceleration,
+)
 from par4.plants.base import PlantType
 
 __all__ = ["MODEL", "ADAPTIVE", "build_model_plant", "AdaptiveModel"]
@@ -29,9 +42,23 @@ COMMAND = None  # bound to the loop's command function by par4.simulation.kernel
 def build_model_plant(scenario, X0, V0):
     """(P, work buffers) at (X0, V0), allocated by NumPy (the same code the ensemble kernel compiles)."""
     # new_model_state's Python source: a single run then compiles no constructor (0.3-0.5 s of a cold run)
-    return new_model_state.py_func(
+    state = new_model_state.py_func(
         np.ascontiguousarray(X0, dtype=float), np.ascontiguousarray(V0, dtype=float), scenario.robot.n
     )
+    return state[:18] + (model_loads(scenario.robot),)
+
+
+def model_loads(robot) -> np.ndarray:
+    """The plant's gravity and friction: ``consts`` with the load entries (terms.LOADS_AT), or [0.] without."""
+    if not robot.has_loads:
+        return np.zeros(1)
+    return np.concatenate([constants(robot), [0.0, 0.0], load_constants(robot)])
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def loaded(L):
+    """Whether the plant's load array (the state's last entry, :func:`model_loads`) has gravity or friction."""
+    return L.shape[0] > LOADS_AT and L[LOADS_AT] != 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -60,6 +87,7 @@ def new_model_state(X0, V0, n):
         np.empty(3),
         np.zeros(2),
         np.empty(n),
+        np.zeros(1),  # the loads (model_loads): none; build_model_plant puts a robot's there
     )
 
 
@@ -84,8 +112,13 @@ def model_measure(plant, k, t, X, V, Xm, Vm):
 
 
 def model_accel(plant, J, M, C, V, tau, rhs, acc):
-    """X'' = M^-1 (J_m^T tau - C X'), eq (14)."""
-    plate_acceleration(J, M, C, V, tau, rhs, acc)
+    """X'' = M^-1 (J_m^T tau - C X'), eq (14); with the robot's gravity and friction, their terms too."""
+    L = plant[18]
+    if loaded(L):  # plant[11] (|J_q| per arm) is free between steps: the loads' buffer
+        W = load_torques_at(L, plant[0][0], V, J, plant[11])
+        loaded_plate_acceleration(J, M, C, V, tau, plant[11], W, rhs, acc)
+    else:
+        plate_acceleration(J, M, C, V, tau, rhs, acc)
 
 
 def model_check(plant, k, t):
@@ -106,7 +139,7 @@ CONTINUOUS = False
 
 def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
     """One classical RK4 step from (X, V); stage s at t + c_s dt reads reference row 2k + {1, 1, 2}."""
-    P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo, jdv = (
+    P, Xs, Vs, kx, kv, q, qd, J, Jd, M, C, jqn, G, y, F, rhs, sinfo, jdv, L = (
         plant[0],
         plant[1],
         plant[2],
@@ -125,7 +158,9 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         plant[15],
         plant[16],
         plant[17],
+        plant[18],
     )
+    with_loads = loaded(L)
     row = 2 * k
     for i in range(3):
         kx[0, i] = V[i]
@@ -144,7 +179,14 @@ def model_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_c
         if CONTINUOUS:  # hold == 0 (kernels.loop_for binds it)
             srow = row + (1 if s < 3 else 2)
             COMMAND(consts, g, sat, t + h, Xs, Vs, ref, srow, J, M, C, G, y, F, tau_cmd, tau)
-            plate_acceleration(J, M, C, Vs, tau, rhs, acc)
+            if with_loads:  # jqn is free after the stage's check: the loads' buffer
+                W = load_torques(L, q, qd, jqn)
+                loaded_plate_acceleration(J, M, C, Vs, tau, jqn, W, rhs, acc)
+            else:
+                plate_acceleration(J, M, C, Vs, tau, rhs, acc)
+        elif with_loads:
+            W = load_torques(L, q, qd, jqn)
+            loaded_held_acceleration(J, M, jdv, consts[4], tau, jqn, W, rhs, acc)
         else:  # the command held: eq (14) without C (the lockstep kernel's held stage)
             held_acceleration(J, M, jdv, consts[4], tau, rhs, acc)
         for i in range(3):
@@ -207,6 +249,7 @@ class AdaptiveModel:
         self.states: np.ndarray | None = None
         self.start = 0
         self.message = ""
+        self.loads = model_loads(scenario.robot)
         n = scenario.robot.n
         self.buf = (
             np.empty((2, n)),
@@ -234,7 +277,11 @@ class AdaptiveModel:
         if code != 0:
             raise _Stop(code, t, X, sinfo)
         command(consts, g, sat, t, X, V, ref_fn(t), 0, J, M, C, G, y, F, tau_cmd, tau)
-        plate_acceleration(J, M, C, V, tau, rhs, acc)
+        if self.loads.shape[0] > LOADS_AT:
+            W = load_torques(self.loads, q, qd, jqn)
+            loaded_plate_acceleration(J, M, C, V, tau, jqn, W, rhs, acc)
+        else:
+            plate_acceleration(J, M, C, V, tau, rhs, acc)
         return np.concatenate([V, acc])
 
 
@@ -251,6 +298,16 @@ def adaptive_observe(plant, X, V):
     y = plant.y if plant.states is None else plant.states[:, plant.index]
     X[:] = y[:3]
     V[:] = y[3:]
+
+
+def adaptive_accel(plant, J, M, C, V, tau, rhs, acc):
+    """X'' at a grid sample: eq (14), with the robot's gravity and friction where it has them."""
+    if plant.loads.shape[0] > LOADS_AT:
+        X = plant.y if plant.states is None else plant.states[:3, plant.index]
+        W = load_torques_at(plant.loads, X, V, J, plant.buf[6])
+        loaded_plate_acceleration(J, M, C, V, tau, plant.buf[6], W, rhs, acc)
+    else:
+        plate_acceleration(J, M, C, V, tau, rhs, acc)
 
 
 def adaptive_step(plant, k, t, dt, hold, geo, consts, g, sat, ref, X, V, acc, tau_cmd, tau, info):
@@ -306,7 +363,7 @@ ADAPTIVE = PlantType(
         "observe": adaptive_observe,
         "joints": model_joints,
         "measure": model_measure,
-        "accel": model_accel,
+        "accel": adaptive_accel,
         "check": model_check,
         "step": adaptive_step,
     },

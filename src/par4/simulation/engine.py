@@ -24,7 +24,7 @@ from par4.control.saturation import saturation_code
 from par4.errors import ConfigError, UnreachablePoseError
 from par4.errors import fmt_vector as _fmt
 from par4.model.kinematics import check_trajectory
-from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
+from par4.model.terms import NONFINITE, constants, first_unreachable, geometry, load_constants
 from par4.plants import plant_for
 from par4.simulation.budget import keep_freed_memory
 from par4.simulation.kernels import check_law, interpreted, loop_for
@@ -254,6 +254,8 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
     geo = geometry(robot)
     check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
     consts = np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload])
+    if robot.has_loads:  # gravity and friction: their entries after the ten (none otherwise: the same arrays)
+        consts = np.append(consts, load_constants(robot, getattr(scenario.controller, "compensates", False)))
     memo = REFERENCE_CACHE if tables is None else tables
     key = memo.key(scenario, memo.any_trajectory)
     ref = None if key is None else memo.get(key)

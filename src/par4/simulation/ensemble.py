@@ -66,6 +66,8 @@ def ensemble_key(scenario: Scenario):
     s = scenario.settings
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
         return None
+    if scenario.robot.has_loads:  # gravity or friction: the single-run kernel has them, the lockstep one not
+        return None
     law, potential = type(scenario.controller).laws()
     return (
         id(law),

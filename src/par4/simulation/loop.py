@@ -27,7 +27,7 @@ from numba import prange
 
 from par4.compiling import scalar_law
 from par4.control.saturation import saturate_torques
-from par4.model.terms import checked_model_terms
+from par4.model.terms import LOADS_AT, add_load_force, checked_model_terms, load_torques_at
 
 __all__ = [
     "command",
@@ -83,6 +83,11 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     F[1] = 0.0
     F[2] = 0.0
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
+    # gravity and friction feed-forward of a model-based law (consts holds loads only for a robot with them,
+    # terms.load_constants; entry LOADS_AT + 3 says the law compensates); tau_cmd is scratch until DISTRIBUTE
+    if consts.shape[0] > LOADS_AT and consts[LOADS_AT + 3] != 0.0:
+        W = load_torques_at(consts, X, V, J, tau_cmd)
+        add_load_force(J, tau_cmd, W, F)
     DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
 
