@@ -23,6 +23,8 @@ __all__ = [
     "PointToPoint",
     "PickAndPlace",
     "Custom",
+    "FileTrajectory",
+    "read_columns",
     "TRAJECTORIES",
     "make_trajectory",
     "quintic",
@@ -239,12 +241,160 @@ class Custom(_Trajectory):
         return {"name": self.name, "position": repr(self.position)}
 
 
+def _column_name(header: str) -> str:
+    """A column's name without its unit: ``X_x [m]`` -> ``X_x``."""
+    h = header.strip()
+    if h.endswith("]") and "[" in h:
+        h = h[: h.rindex("[")].strip()
+    return h
+
+
+def read_columns(path, what: str = "file") -> dict[str, np.ndarray]:
+    """The numeric columns of a CSV (header row, comma-separated) or Parquet file, by name (units dropped).
+
+    Headers ``name`` and ``name [unit]`` both give ``name``.  A ConfigError
+    names the file when it is missing, unreadable or has a non-numeric cell.
+    """
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} {str(p)!r}: no such file")
+    if p.suffix.lower() in (".parquet", ".pq"):
+        try:
+            import pyarrow.parquet as pq
+
+            table = pq.read_table(p)
+        except ImportError as exc:
+            raise ConfigError(f"{what} {str(p)!r}: reading Parquet needs pyarrow (pip install pyarrow)") from exc
+        except Exception as exc:
+            raise ConfigError(f"{what} {str(p)!r}: not a readable Parquet file ({exc})") from None
+        out = {}
+        for name in table.column_names:
+            try:
+                out[_column_name(name)] = np.asarray(table.column(name).to_numpy(), dtype=float)
+            except (TypeError, ValueError):
+                raise ConfigError(f"{what} {str(p)!r}: column {name!r} is not numeric") from None
+        return out
+    try:
+        with open(p, encoding="utf-8") as fh:
+            header = fh.readline()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} {str(p)!r}: not a readable CSV file ({exc})") from None
+    names = [_column_name(h) for h in header.strip().split(",")]
+    if not header.strip() or len(set(names)) != len(names):
+        raise ConfigError(f"{what} {str(p)!r}: expected a header row of distinct column names, got {header.strip()!r}")
+    try:
+        data = np.loadtxt(p, delimiter=",", skiprows=1, ndmin=2)
+    except ValueError as exc:
+        raise ConfigError(f"{what} {str(p)!r}: a row is not {len(names)} numbers ({exc})") from None
+    if data.size == 0:
+        data = np.zeros((0, len(names)))
+    if data.shape[1] != len(names):
+        raise ConfigError(f"{what} {str(p)!r}: {data.shape[1]} columns of data for {len(names)} names in the header")
+    return {n: data[:, i].copy() for i, n in enumerate(names)}
+
+
+@dataclass(frozen=True, eq=False)
+class FileTrajectory(_Trajectory):
+    """A trajectory read from a file: samples or waypoints ``t, x, y, z`` [s, m], a quintic spline through them.
+
+    ``path`` is a CSV (header row ``t,x,y,z``; ``X_x``, ``X_y``, ``X_z`` and
+    headers with units, ``x [m]``, are accepted too) or a Parquet file.  The
+    interpolant is scipy's interpolating B-spline of degree 5 (3 for 4 or 5
+    points), so velocity and acceleration are continuous.  Before the first
+    time the plate holds the first point, after the last it holds the last
+    one (velocity and acceleration 0 there).  Times must increase strictly;
+    the largest gap between two points may not exceed ``max_step`` [s] (0.1:
+    a coarser file is refused, since the spline between far-apart points is
+    the interpolant's guess, not the user's path; waypoint files set it).
+    Poses outside the workspace are refused when the run tabulates the
+    reference, at the first such time.
+    """
+
+    path: str = ""
+    max_step: float = 0.1
+    name: ClassVar[str] = "file"
+
+    def __post_init__(self):
+        from scipy.interpolate import make_interp_spline
+
+        object.__setattr__(self, "path", str(self.path))
+        object.__setattr__(self, "max_step", _positive("max_step", self.max_step))
+        cols = read_columns(self.path, "trajectory file")
+        keys = [("t", "x", "y", "z"), ("t", "X_x", "X_y", "X_z")]
+        for k in keys:
+            if all(c in cols for c in k):
+                break
+        else:
+            raise ConfigError(
+                f"trajectory file {self.path!r}: columns {', '.join(cols) or 'none'}; expected t, x, y, z "
+                "(or t, X_x, X_y, X_z)"
+            )
+        t = cols[k[0]]
+        X = np.column_stack([cols[c] for c in k[1:]])
+        if t.size < 4:
+            raise ConfigError(f"trajectory file {self.path!r}: {t.size} points; expected at least 4")
+        if not (np.all(np.isfinite(t)) and np.all(np.isfinite(X))):
+            row = int(np.flatnonzero(~(np.isfinite(t) & np.all(np.isfinite(X), axis=1)))[0])
+            raise ConfigError(f"trajectory file {self.path!r}: row {row + 1} is not finite")
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            row = int(np.flatnonzero(dt <= 0)[0])
+            raise ConfigError(
+                f"trajectory file {self.path!r}: time t = {t[row + 1]:g} s at row {row + 2} does not increase "
+                f"(previous {t[row]:g} s); expected strictly increasing times"
+            )
+        if dt.max() > self.max_step:
+            row = int(np.argmax(dt))
+            raise ConfigError(
+                f"trajectory file {self.path!r}: a gap of {dt.max():g} s after t = {t[row]:g} s is coarser than "
+                f"max_step = {self.max_step:g} s; sample the path more finely or raise trajectory.max_step"
+            )
+        spline = make_interp_spline(t, X, k=5 if t.size >= 6 else 3)
+        object.__setattr__(self, "_spline", (spline, spline.derivative(1), spline.derivative(2), t[0], t[-1]))
+        import hashlib
+
+        object.__setattr__(self, "_digest", hashlib.sha256(np.ascontiguousarray(np.c_[t, X]).tobytes()).hexdigest())
+
+    def __eq__(self, other):
+        return isinstance(other, FileTrajectory) and (self.path, self.max_step, self._digest) == (  # type: ignore[attr-defined]
+            other.path,
+            other.max_step,
+            other._digest,  # type: ignore[attr-defined]
+        )
+
+    def __hash__(self):
+        return hash((self.path, self.max_step, self._digest))  # type: ignore[attr-defined]
+
+    @property
+    def span(self) -> tuple[float, float]:
+        """The first and last times of the file [s]."""
+        s = self._spline  # type: ignore[attr-defined]
+        return float(s[3]), float(s[4])
+
+    def evaluate(self, t):
+        t = np.asarray(t, dtype=float)
+        sp, d1, d2, t0, t1 = self._spline  # type: ignore[attr-defined]
+        tc = np.clip(t, t0, t1)
+        inside = ((t >= t0) & (t <= t1))[..., None]
+        return sp(tc), np.where(inside, d1(tc), 0.0), np.where(inside, d2(tc), 0.0)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "path": self.path, "max_step": self.max_step}
+
+
 #: The registry of built-in trajectories, by name.
-TRAJECTORIES: dict[str, type] = {c.name: c for c in (Sinusoid, Circle, PointToPoint, PickAndPlace)}
+TRAJECTORIES: dict[str, type] = {c.name: c for c in (Sinusoid, Circle, PointToPoint, PickAndPlace, FileTrajectory)}
 
 
 def make_trajectory(name: str, params: dict | None = None):
-    """Build a registered trajectory from its name and parameters (unknown keys refused)."""
+    """Build a registered trajectory from its name and parameters (unknown keys refused).
+
+    ``file:PATH`` is :class:`FileTrajectory` of that path (the CLI's ``--trajectory file:PATH``).
+    """
+    if str(name).startswith("file:"):
+        return FileTrajectory(path=str(name)[5:], **dict(params or {}))
     key = str(name).lower().replace("-", "_")
     if key not in TRAJECTORIES:
         raise ConfigError(f"trajectory {name!r}: unknown; choose one of {', '.join(TRAJECTORIES)}")
