@@ -478,7 +478,11 @@ def _add_run_options(sp, *, many=False):
         )
     sp.add_argument("--config", default=None, help="scenario TOML file")
     sp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
-    sp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place | file:PATH (CSV or Parquet: t,x,y,z)")
+    sp.add_argument(
+        "--trajectory",
+        default=None,
+        help="sinusoid | circle | p2p | pick_and_place | file:PATH (CSV or Parquet of t,x,y,z)",
+    )
     sp.add_argument("--duration", type=float, default=None, help="horizon [s] (1)")
     sp.add_argument("--dt", type=float, default=None, help="RK4 step [s] (1e-4)")
     sp.add_argument(
@@ -590,7 +594,11 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--config", default=None, help="scenario TOML file")
     cp.add_argument("--robot", default=None, help="robot TOML file or name: par4 (default), delta3")
     cp.add_argument("--controller", default=None, help="the controller (default: the file's, else anpd)")
-    cp.add_argument("--trajectory", default=None, help="sinusoid | circle | p2p | pick_and_place | file:PATH (CSV or Parquet: t,x,y,z)")
+    cp.add_argument(
+        "--trajectory",
+        default=None,
+        help="sinusoid | circle | p2p | pick_and_place | file:PATH (CSV or Parquet of t,x,y,z)",
+    )
     cp.add_argument("--start", default=None, help="start at rest at X,Y,Z [m]")
     cp.set_defaults(func=_config_show, command="config show")
 
