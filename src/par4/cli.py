@@ -642,6 +642,9 @@ def build_parser() -> argparse.ArgumentParser:
     from par4.analysis.cli import add_commands  # workspace, capability, cycle
 
     add_commands(sub)
+    from par4.identification.cli import add_commands as _add_identification_commands
+
+    _add_identification_commands(sub)  # par4 excite | identify
     _add_report_commands(sub)
     from par4.studies.cli import add_commands as _add_study_commands
 

@@ -18,7 +18,7 @@ from pathlib import Path
 from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
 
-__all__ = ["build_report", "write_report", "check_report_path", "load_source"]
+__all__ = ["build_report", "write_report", "check_report_path", "load_source", "page", "figure_html", "escape"]
 
 _CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0;color:#222;background:#fafafa}
@@ -290,3 +290,18 @@ def check_report_path(path: str | Path) -> Path:
     if p.is_dir():
         raise ValueError(f"report file {str(p)!r}: is a directory; expected a file name ending in .html")
     return p
+
+
+def page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:
+    """A self-contained HTML page in the report's style: (anchor, heading, HTML) sections, plotly inlined."""
+    return _page(title, subtitle, sections)
+
+
+def figure_html(anchor: str, fig) -> str:
+    """A plotly figure as a ``<div>`` and its script, for :func:`page`."""
+    return _figure_div(anchor, fig)
+
+
+def escape(x) -> str:
+    """HTML-escaped text."""
+    return _esc(x)
