@@ -23,7 +23,8 @@ plate pose by forward kinematics of the filtered angles; X'', q', q'' by
 central differences of the filtered signals; J_m at each sample.  Both sides
 of the equation, J_m^T tau and the regressor's columns, then pass through the
 same filter (it is linear, so the equation holds filtered; the torques'
-Coulomb steps and sign(q') are smoothed alike); the ends (2 / cutoff s each)
+Coulomb steps and sign(q') are smoothed alike; sign(q') is q' / 1e-3 below
+1e-3 rad/s, where a differentiated encoder's rate carries no sign); the ends (2 / cutoff s each)
 are dropped and the samples decimated to about 10 cutoff Hz.  A log sampled
 faster than 100 cutoff Hz is first low-passed at 5 cutoff (zero phase) and
 thinned to about 50 cutoff Hz, which changes the fit by far less than its
@@ -73,6 +74,13 @@ STANDARD_GRAVITY = 9.80665
 #: not identifiable from the data (its column is, to that precision, a combination of the others).
 RANK_TOLERANCE = 1e-4
 
+#: Joint rate [rad/s] below which the Coulomb column's sign(q') is linear, q' / SIGN_BAND: a rate at the
+#: level of the differentiated encoders' noise carries no sign.
+SIGN_BAND = 1e-3
+#: The RMS a column of the regressor must reach to count as excited, by parameter kind (in the column's
+#: units: m/s^2 for M_tot, rad/(m s^2) for I_tot, rad/(m s) for viscous, 1/m for Coulomb).
+EXCITED = {"M_tot": 1e-3, "I_tot": 1e-3, "viscous": 1e-4, "coulomb": 1e-3, "gravity": 0.0, "gravity_elbow": 0.0}
+
 _UNITS = {"M_tot": "kg", "I_tot": "kg m^2", "gravity": "N", "gravity_elbow": "N m", "payload": "kg"}
 
 
@@ -83,6 +91,12 @@ def parameter_names(n: int) -> list[str]:
         + [f"viscous_{i + 1}" for i in range(n)]
         + [f"coulomb_{i + 1}" for i in range(n)]
     )
+
+
+def _kind(name: str) -> str:
+    """viscous_2 -> viscous; other names are their own kind."""
+    head, _, tail = name.rpartition("_")
+    return head if tail.isdigit() else name
 
 
 def unit(name: str) -> str:
@@ -184,7 +198,7 @@ def regressor(robot: Robot, X, Xdd, q, qd, qdd, J) -> np.ndarray:
     for j, col in enumerate(cols):
         Y[:, :, j] = col
     Y[:, :, 4 : 4 + n] = Jt * qd[:, None, :]
-    Y[:, :, 4 + n :] = Jt * np.sign(qd)[:, None, :]
+    Y[:, :, 4 + n :] = Jt * np.clip(qd / SIGN_BAND, -1.0, 1.0)[:, None, :]
     return Y
 
 
@@ -409,7 +423,8 @@ def identify(
     A = Yf.reshape(-1, Yf.shape[2])
     bvec = yf.reshape(-1)
     norms = np.linalg.norm(A, axis=0)
-    dead = [fnames[j] for j in range(len(fnames)) if not norms[j] > 1e-12 * max(norms.max(), 1e-300)]
+    rms = norms / math.sqrt(A.shape[0] / 3)
+    dead = [nm for nm, v in zip(fnames, rms) if not v > max(EXCITED[_kind(nm)], 1e-300)]
     if dead:
         raise LogError(_unexcited(dead, data))
     # first pass: ordinary least squares, to weigh the axes by their residuals

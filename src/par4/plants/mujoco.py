@@ -35,7 +35,7 @@ import numpy as np
 
 from par4.errors import ConfigError, ForwardKinematicsError
 from par4.model import kinematics
-from par4.model.robot import Robot
+from par4.model.robot import Robot, load_robot
 from par4.plants.base import PlantType
 
 __all__ = ["MujocoOptions", "build_mjcf", "MujocoPlant", "MujocoRun", "MUJOCO", "MAX_VIOLATION", "options_from_pairs"]
@@ -79,6 +79,12 @@ class MujocoOptions:
         least 2 dt for MuJoCo's stability, which par4 does not enforce).
     max_violation : float
         Loop-closure error [m] that stops a run (1e-6).
+    robot : str
+        A robot file or name the plant is built from (its masses and
+        inertias; the geometry must be the scenario robot's); empty: the
+        scenario's robot.  The controller's model is always the scenario's
+        robot, so a controller with an identified robot file
+        (``--robot ID/robot.toml``) runs on the plant of ``robot=par4``.
     """
 
     gravity: float = 0.0
@@ -92,9 +98,12 @@ class MujocoOptions:
     delay: int = 0
     timeconst: float = 2e-4
     max_violation: float = MAX_VIOLATION
+    robot: str = ""
 
     def __post_init__(self):
         w = "mujoco"
+        if not isinstance(self.robot, str):
+            raise ConfigError(f"{w}.robot = {self.robot!r}: expected a robot file or name (text)")
         for name in ("gravity", "payload", "viscous", "coulomb", "noise_std"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -123,7 +132,23 @@ class MujocoOptions:
         return self.encoder_counts > 0 or self.noise_std > 0
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        d = {f.name: getattr(self, f.name) for f in fields(self)}
+        if not d["robot"]:  # the scenario's robot: the key left out
+            del d["robot"]
+        return d
+
+    def plant_robot(self, robot: Robot) -> Robot:
+        """The robot the plant is built from: ``robot`` (the option) or the scenario's; the geometry must match."""
+        if not self.robot:
+            return robot
+        r = load_robot(self.robot)
+        for name in ("R_b", "R_tp", "l_A", "l_B", "alpha"):
+            if getattr(r, name) != getattr(robot, name):
+                raise ConfigError(
+                    f"mujoco.robot = {self.robot!r}: its {name} = {getattr(r, name)!r} is not the scenario robot's "
+                    f"{getattr(robot, name)!r}; the plant and the controller's model must share the geometry"
+                )
+        return r
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "mujoco") -> MujocoOptions:
@@ -341,7 +366,7 @@ class MujocoRun:
     def __init__(self, scenario, X0, V0):
         s = scenario.settings
         self.options = scenario.mujoco
-        self.plant = MujocoPlant(scenario.robot, self.options, s.dt)
+        self.plant = MujocoPlant(self.options.plant_robot(scenario.robot), self.options, s.dt)
         self.plant.reset(X0, V0)
         self.rng = np.random.default_rng(self.options.seed)
         self.prev = None
@@ -417,6 +442,7 @@ def _check_mujoco(scenario) -> None:
         raise ConfigError("simulation.control_dt = 0: the MuJoCo plant needs sampled control (control_dt >= dt)")
     if s.method != "rk4":
         raise ConfigError(f"simulation.method = {s.method!r}: the MuJoCo plant steps with its own RK4; use rk4")
+    scenario.mujoco.plant_robot(scenario.robot)  # a mujoco.robot that does not load or match: refused before the run
 
 
 MUJOCO = PlantType(
@@ -456,7 +482,9 @@ def options_from_pairs(pairs: list[str]) -> MujocoOptions:
         if not sep or key not in known:
             raise ConfigError(f"--mujoco {p!r}: expected KEY=VALUE with KEY one of {', '.join(known)}")
         v = val.strip().lower()
-        if key == "forearm_inertia":
+        if key == "robot":
+            kw[key] = val.strip()
+        elif key == "forearm_inertia":
             if v not in ("true", "false", "1", "0"):
                 raise ConfigError(f"--mujoco {p!r}: expected forearm_inertia=true or false")
             kw[key] = v in ("true", "1")
