@@ -76,6 +76,11 @@ def run_config(name: str, out: Path, starts: int, duration: float, figures: bool
     d.mkdir(parents=True, exist_ok=True)
     logs = []
     for seed in (0, 1):
+        cached = d / f"log{seed}.npz"
+        if cached.exists():  # the plant's logs are the slow part: kept, so the fit can be rerun on them
+            z = np.load(cached)
+            logs.append(Log(z["t"], z["q"], z["tau"], f"{name}-log{seed}"))
+            continue
         e = excite(DEFAULT_ROBOT, duration=duration, seed=seed, evaluations=800)
         path = d / f"excite{seed}.csv"
         e.save(path)
@@ -87,7 +92,9 @@ def run_config(name: str, out: Path, starts: int, duration: float, figures: bool
         ).replace(duration=duration, plant="mujoco")
         run = simulate(sc)
         assert run.status == "completed", run.message
-        logs.append(encoder_log(run, opts, seed + 10, f"{name}-log{seed}"))
+        lg = encoder_log(run, opts, seed + 10, f"{name}-log{seed}")
+        np.savez(cached, t=lg.t, q=lg.q, tau=lg.tau)
+        logs.append(lg)
         print(f"[{name}] log {seed}: {time.time() - t0:.0f} s, excitation cond {e.condition_number:.3g}", flush=True)
     tic = time.perf_counter()
     ident = identify(logs[0], DEFAULT_ROBOT, gravity=opts.gravity, validate=logs[1])

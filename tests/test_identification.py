@@ -154,3 +154,24 @@ def test_excite_stays_within_limits_and_runs(tmp_path):
     np.testing.assert_allclose(V, 0.0, atol=1e-9)
     run = simulate(Scenario(trajectory=tr, controller=make_controller("apd")), duration=0.5)
     assert run.status == "completed"
+
+
+@pytest.mark.slow
+def test_mujoco_plant_payload_and_friction_recovered():
+    """The MuJoCo plant with drawn payload and friction, its encoders quantised and noisy: the fit recovers them."""
+    from par4.plants.mujoco import MujocoOptions
+
+    rng = np.random.default_rng()
+    payload, viscous = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.02, 0.06))
+    opts = MujocoOptions(gravity=9.81, payload=payload, viscous=viscous, encoder_counts=2**16, noise_std=1e-5)
+    sc = Scenario(trajectory=_motion(2.5), controller=make_controller("apd"), mujoco=opts)
+    r = simulate(sc, duration=2.5, plant="mujoco")
+    assert r.status == "completed"
+    res = 2 * np.pi / opts.encoder_counts
+    q = np.round((r.q + rng.normal(scale=opts.noise_std, size=r.q.shape)) / res) * res
+    ident = identify(Log(r.t, q, r.tau, "mujoco"), DEFAULT_ROBOT, gravity=9.81)
+    p = ident.parameters()
+    assert p["payload"]["value"] == pytest.approx(payload, rel=0.05)
+    for i in range(4):
+        assert p[f"viscous_{i + 1}"]["value"] == pytest.approx(viscous, rel=0.15)
+    assert p["gravity"]["value"] == pytest.approx(9.81 * (DEFAULT_ROBOT.M_tot + payload), rel=0.02)
