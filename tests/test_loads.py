@@ -112,3 +112,25 @@ def test_model_based_laws_hold_a_point_against_gravity(name):
     # a law that does not feed the model forward sags under the same gravity
     sag = simulate(Scenario(robot=robot, trajectory=traj, controller=make_controller("napd")), duration=0.1)
     assert np.abs(sag.X[-1] - point).max() > 1e-4
+
+
+def test_cycle_gravity_is_the_models(tmp_path, capsys):
+    """cycle's plate force of gravity is the model's G(X); --write-scenario with --gravity gives the robot gravity."""
+    import json
+
+    from par4.analysis.arms import resolve_robot
+    from par4.analysis.cycle import cycle_loads
+    from par4.cli import main
+    from par4.simulation.scenario import load_scenario_file
+    from par4.trajectories import make_trajectory
+
+    g = float(np.random.default_rng().uniform(5, 12))
+    arms = resolve_robot("par4", payload=0.3)
+    loads = cycle_loads(arms, make_trajectory("pick_and_place"), g, n_samples=20)
+    robot = Robot(m_tp=0.9, gravity=g)
+    for k in (0, 7, 13):
+        np.testing.assert_allclose(loads.F_grav[k], dynamics.gravity_force(robot, loads.X[k]), rtol=1e-12)
+    path = tmp_path / "sc.toml"
+    assert main(["cycle", "--gravity", str(g), "--samples", "200", "--write-scenario", str(path), "--json"]) == 0
+    json.loads(capsys.readouterr().out)
+    assert load_scenario_file(path)["robot"].gravity == g

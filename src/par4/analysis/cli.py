@@ -116,11 +116,6 @@ def _cycle(args) -> int:
             raise ConfigError(
                 f"--write-scenario {args.write_scenario!r}: is a directory; expected a file name (scenario.toml)"
             )
-        if args.gravity:
-            raise ConfigError(
-                f"--gravity {args.gravity:g} with --write-scenario: the simplified model the scenario runs has no "
-                "gravity, so it would not run what the period is computed for; write the scenario without --gravity"
-            )
     arms = resolve_robot(args.robot, payload=args.payload)
     traj = make_trajectory(args.trajectory)
     names = list(DISTRIBUTIONS) if args.distribution == "all" else [args.distribution]

@@ -138,8 +138,9 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
     Raises
     ------
     ConfigError
-        For an arm set with passive arms, an infeasible result, or a result
-        with gravity (the simplified model has none).
+        For an arm set with passive arms or an infeasible result.  A result
+        with gravity gives the robot that gravity (m_g = M_tot, m_e = m_f / 2:
+        the masses the period was computed with).
     """
     if arms.passive:
         removed = ", ".join(str(i + 1) for i in arms.passive)
@@ -149,13 +150,11 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
         )
     if not result.get("feasible", False):
         raise ConfigError("no feasible period to write a scenario for")
-    if result.get("gravity", 0.0):
-        raise ConfigError(
-            f"--gravity {result['gravity']:g}: the simplified model the scenario runs has no gravity, so it would "
-            "not run what this period was computed for; write the scenario without --gravity"
-        )
     traj = rescaled(trajectory, result["time_scale"])
-    robot = arms.arms.replace(m_tp=arms.arms.m_tp + arms.payload).to_dict()
+    changes = {"m_tp": arms.arms.m_tp + arms.payload}
+    if result.get("gravity", 0.0):  # the model's gravity, on the masses the period was computed with
+        changes["gravity"] = float(result["gravity"])
+    robot = arms.arms.replace(**changes).to_dict()
     sim = {"duration": float(cycles * result["period"]), "saturation": "clip"}
     dist = result.get("distribution", "pinv")
     if dist != "pinv":  # the period holds for the distribution it was computed with
