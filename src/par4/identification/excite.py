@@ -10,9 +10,10 @@ at the end) so that the motion starts and ends at rest at the centre c.  The
 coefficients minimise the condition number of the stacked, column-scaled
 regressor of :mod:`par4.identification.core` along the motion (the nominal
 robot's model, with gravity of standard g if the robot has none, so the
-gravity columns are those of the robot in the lab), subject to: every pose
-reachable with |J_q,ii| / (l_A l_B) >= 0.2 on every arm (well inside the
-nominal workspace), the speed below ``max_speed`` and the minimum-norm motor
+gravity columns are those of the robot in the lab), subject to: every pose in the
+nominal workspace (:class:`par4.model.kinematics.NominalWorkspace`, the
+cylinder of 0.3 m radius, z in [-0.63, -0.53] m) with
+|J_q,ii| / (l_A l_B) >= 0.2 on every arm, the speed below ``max_speed`` and the minimum-norm motor
 torques of the model below (1 - margin) tau_max.  Constraint violations are a
 penalty; the optimiser is CMA-ES (the ``cmaes`` package, which optuna's
 CmaEsSampler uses) or, without it, scipy's Powell.
@@ -28,6 +29,7 @@ import numpy as np
 
 from par4.errors import ConfigError
 from par4.identification.core import STANDARD_GRAVITY, nominal_parameters, regressor
+from par4.model.kinematics import NominalWorkspace
 from par4.model.robot import Robot, load_robot
 
 __all__ = ["Excitation", "excite", "fourier_path", "batch_inverse_kinematics"]
@@ -147,6 +149,11 @@ def _evaluate(robot, coef, centre, period, duration, fade, t, max_speed, tau_lim
     pen += max(0.0, peak / tau_lim - 1.0) * 1e4
     pen += max(0.0, speed / max_speed - 1.0) * 1e4
     pen += max(0.0, MIN_JQ / max(mjq, 1e-9) - 1.0) * 1e4
+    ws = NominalWorkspace()
+    rr = np.hypot(X[:, 0], X[:, 1])
+    zb = ws.z_top - ws.height
+    out = np.maximum.reduce([rr - ws.radius, X[:, 2] - ws.z_top, zb - X[:, 2], np.zeros(len(X))])
+    pen += float(out.max()) / 0.001 * 1e2  # 100 per mm outside the nominal workspace
     M = Y.reshape(-1, Y.shape[2])[:, fixed_cols]
     nrm = np.linalg.norm(M, axis=0)
     if not np.all(nrm > 0):
@@ -204,8 +211,11 @@ def excite(
         raise ConfigError(f"period = {period!r}: expected a positive number of seconds")
     centre = tuple(float(c) for c in centre)
     q0, jq0 = batch_inverse_kinematics(rob, np.array([centre]))
-    if not np.all(np.isfinite(q0)) or jq0.min() < MIN_JQ:
-        raise ConfigError(f"centre = {centre!r}: not well inside the workspace of the robot")
+    if not np.all(np.isfinite(q0)) or jq0.min() < MIN_JQ or not NominalWorkspace().contains(np.array(centre)):
+        raise ConfigError(
+            f"centre = {centre!r}: not inside the nominal workspace (radius 0.3 m about the base axis, "
+            "z in [-0.63, -0.53] m) with every arm away from its singularity"
+        )
     lab = rob if rob.gravity else rob.replace(gravity=STANDARD_GRAVITY)
     theta = nominal_parameters(lab)
     theta[4:] = np.maximum(theta[4:], 0.0)
