@@ -138,8 +138,9 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
     Raises
     ------
     ConfigError
-        For an arm set with passive arms, an infeasible result, or a result
-        with gravity (the simplified model has none).
+        For an arm set with passive arms or an infeasible result.  A result
+        with gravity gives the robot that gravity (m_g = M_tot, m_e = m_f / 2:
+        the masses the period was computed with).
     """
     if arms.passive:
         removed = ", ".join(str(i + 1) for i in arms.passive)
@@ -149,13 +150,11 @@ def scenario_at_period(arms, trajectory, result: dict, cycles: float = 2.0) -> d
         )
     if not result.get("feasible", False):
         raise ConfigError("no feasible period to write a scenario for")
-    if result.get("gravity", 0.0):
-        raise ConfigError(
-            f"--gravity {result['gravity']:g}: the simplified model the scenario runs has no gravity, so it would "
-            "not run what this period was computed for; write the scenario without --gravity"
-        )
     traj = rescaled(trajectory, result["time_scale"])
-    robot = arms.arms.replace(m_tp=arms.arms.m_tp + arms.payload).to_dict()
+    changes = {"m_tp": arms.arms.m_tp + arms.payload}
+    if result.get("gravity", 0.0):  # the model's gravity, on the masses the period was computed with
+        changes["gravity"] = float(result["gravity"])
+    robot = arms.arms.replace(**changes).to_dict()
     sim = {"duration": float(cycles * result["period"]), "saturation": "clip"}
     dist = result.get("distribution", "pinv")
     if dist != "pinv":  # the period holds for the distribution it was computed with
@@ -214,6 +213,7 @@ def cycle_loads(arms, trajectory, gravity: float = 0.0, n_samples: int = 2000) -
         jacobian,
         jacobian_dot,
     )
+    from par4.model.terms import joint_load
 
     if isinstance(gravity, bool) or not isinstance(gravity, (int, float)) or not math.isfinite(gravity):
         raise ConfigError(f"gravity = {gravity!r}: expected a finite number [m/s^2]")
@@ -228,14 +228,15 @@ def cycle_loads(arms, trajectory, gravity: float = 0.0, n_samples: int = 2000) -
     F_dyn = np.empty((n_samples, 3))
     F_grav = np.zeros((n_samples, 3))
     ez = np.array([0.0, 0.0, 1.0])
+    w_e = arms.m_f / 2 * gravity * arms.l_A
     for k in range(n_samples):
         q = inverse_kinematics(arms, X[k])
         J = jacobian(arms, X[k], q)
         Jd = jacobian_dot(arms, X[k], V[k], q)
         # eq (15): M X'' + C X' = M_tot X'' + I_tot J^T (J X'' + J' X')
         F_dyn[k] = arms.M_tot * A[k] + arms.I_tot * (J.T @ (J @ A[k] + Jd @ V[k]))
-        if gravity:
-            g_q = 0.5 * arms.m_f * gravity * arms.l_A * np.cos(q)
+        if gravity:  # the model's gravity (par4.model.terms.joint_load): w_e = g m_e l_A, m_e = m_f / 2
+            g_q = np.array([joint_load(w_e, c, 0.0, 0.0, 0.0) for c in np.cos(q)])
             F_grav[k] = arms.M_tot * gravity * ez + J.T @ g_q
         J_all[k] = J[act]
     return CycleLoads(t, X, A, J_all, F_dyn, F_grav, T0)

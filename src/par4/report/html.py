@@ -21,7 +21,7 @@ from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
 from par4.units import label as unit_label
 
-__all__ = ["build_report", "write_report", "check_report_path", "load_source", "RowsSource"]
+__all__ = ["build_report", "write_report", "check_report_path", "load_source", "RowsSource", "page", "figure_html", "escape"]
 
 
 @dataclass
@@ -373,3 +373,18 @@ def check_report_path(path: str | Path) -> Path:
     if p.is_dir():
         raise ConfigError(f"report file {str(p)!r}: is a directory; expected a file name ending in .html")
     return p
+
+
+def page(title: str, subtitle: str, sections: list[tuple[str, str, str]]) -> str:
+    """A self-contained HTML page in the report's style: (anchor, heading, HTML) sections, plotly inlined."""
+    return _page(title, subtitle, sections)
+
+
+def figure_html(anchor: str, fig) -> str:
+    """A plotly figure as a ``<div>`` and its script, for :func:`page`."""
+    return _figure_div(anchor, fig)
+
+
+def escape(x) -> str:
+    """HTML-escaped text."""
+    return _esc(x)
