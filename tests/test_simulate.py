@@ -280,17 +280,20 @@ def test_series_csv_rows_are_the_text_csv_writer_writes(values, width, integers)
         assert got.getvalue() == expect.getvalue()
 
 
-def test_the_reference_table_is_each_trajectorys_evaluate_bit_for_bit():
+def test_the_reference_table_is_each_trajectorys_evaluate_bit_for_bit(tmp_path):
     """The kernel's table (written by evaluate_into) holds what evaluate returns at its times, for every trajectory."""
     from par4.simulation.engine import reference_table
-    from par4.trajectories import TRAJECTORIES
+    from par4.trajectories import TRAJECTORIES, FileTrajectory
 
     dt, n = 1e-3, 700
     t = np.empty(2 * n + 3)
     t[0::2] = np.arange(n + 2) * dt
     t[1::2] = np.arange(n + 1) * dt + dt / 2
+    ts = np.linspace(0.0, 0.5, 51)  # a file that ends before the table does: the hold after its last point too
+    rows = np.c_[ts, 0.05 * np.cos(4 * ts), 0.05 * np.sin(4 * ts), -0.58 + 0.01 * ts]
+    np.savetxt(tmp_path / "p.csv", rows, delimiter=",", header="t,x,y,z", comments="")
     for cls in TRAJECTORIES.values():
-        tr = cls()
+        tr = FileTrajectory(path=str(tmp_path / "p.csv")) if cls is FileTrajectory else cls()
         table = reference_table(tr, dt, n)
         assert table.flags.c_contiguous and table.shape == (2 * n + 3, 9)
         X, V, A = tr.evaluate(t)

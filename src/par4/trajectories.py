@@ -393,12 +393,14 @@ class FileTrajectory(_Trajectory):
         s = self._spline  # type: ignore[attr-defined]
         return float(s[3]), float(s[4])
 
-    def evaluate(self, t):
+    def evaluate_into(self, t, X, V, A) -> None:
         t = np.asarray(t, dtype=float)
         sp, d1, d2, t0, t1 = self._spline  # type: ignore[attr-defined]
         tc = np.clip(t, t0, t1)
         inside = ((t >= t0) & (t <= t1))[..., None]
-        return sp(tc), np.where(inside, d1(tc), 0.0), np.where(inside, d2(tc), 0.0)
+        X[...] = sp(tc)
+        V[...] = np.where(inside, d1(tc), 0.0)
+        A[...] = np.where(inside, d2(tc), 0.0)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "path": self.path, "max_step": self.max_step}
