@@ -17,6 +17,25 @@ defines their own (``examples/custom_controller.py``)::
 
 The shared torque distribution (eq 18) and saturation turn the plate force
 into motor torques; a controller knows nothing of the motors.
+
+A controller with memory (an integral, an observer) also declares a state,
+a plain float64 vector whose layout it documents, and an update run once
+per control sample (``examples/custom_stateful.py``)::
+
+    @register
+    @dataclass(frozen=True)
+    class MyPID(Controller):
+        gains: MyPIDGains = field(default_factory=MyPIDGains)
+        name: ClassVar[str] = "my_pid"
+        law: ClassVar = my_pid_law          # law(t, X, V, Xr, Vr, Ar, M, C, g, F, s): reads s
+        update: ClassVar = my_pid_update    # update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
+        update_order: ClassVar[str] = "after"   # or "before" the command
+
+        def state_size(self, robot) -> int:
+            return 3
+
+The loop owns the state, one per run (one per sample of an ensemble),
+starting from :meth:`Controller.initial_state`.
 """
 
 from __future__ import annotations
@@ -48,6 +67,10 @@ __all__ = [
     "NANPD",
     "NAPD",
     "CTC",
+    "PIDGains",
+    "PID",
+    "ADRCGains",
+    "ADRC",
     "CONTROLLERS",
     "register",
     "resolve_controller",
@@ -254,6 +277,8 @@ def _static(cls, name):
 #: How par4 calls a controller's functions: (name, number of positional arguments, the call).
 _CALLS = {
     "law": (10, "law(t, X, V, Xr, Vr, Ar, M, C, g, F)"),
+    "state_law": (11, "law(t, X, V, Xr, Vr, Ar, M, C, g, F, s) (a law with a state)"),
+    "update": (15, "update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)"),
     "potential": (3, "potential(e, ed, g) -> (P, dP/dt)"),
 }
 
@@ -300,21 +325,77 @@ class Controller:
     Lyapunov function V = 1/2 e'^T M e' + P(e) of eq (39).  Without a
     potential the recorded V(t) and V'(t) are NaN.  A plain Python law is
     compiled with numba when the class is defined.
+
+    A controller with a state sets ``update``; its law then takes the state
+    as an 11th argument, ``law(t, X, V, Xr, Vr, Ar, M, C, g, F, s)``, and
+    reads it; ``update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)``
+    writes it, once per control sample of period h [s], ``update_order``
+    ``"after"`` the command (it sees this sample's force F, the distributed
+    torques tau_cmd and the saturated ones tau, before any delay) or
+    ``"before"`` it (it sees the previous sample's; zeros at the first).
+    J is J_m (m, 3) at the controller's state.  ``s`` is a float64 vector of
+    :meth:`state_size` entries, from :meth:`initial_state`; a law with a
+    state runs sampled control only (``control_dt > 0``).
     """
 
     gains: Gains = field(default_factory=Gains)
     name: ClassVar[str] = ""
     law: ClassVar[Any] = None
     potential: ClassVar[Any] = None
+    update: ClassVar[Any] = None
+    update_order: ClassVar[str] = "after"
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
         law = _static(cls, "law")
         if law is None:
             return
-        cls.law = staticmethod(_compiled(law, f"{cls.__qualname__}.law"))  # type: ignore[assignment]
+        upd = _static(cls, "update")
+        if upd is not None and cls.update_order not in ("before", "after"):
+            raise ConfigError(
+                f"{cls.__qualname__}.update_order = {cls.update_order!r}: expected 'before' or 'after' (the command)"
+            )
+        role = "law" if upd is None else "state_law"
+        cls.law = staticmethod(_compiled(law, f"{cls.__qualname__}.law", role))  # type: ignore[assignment]
         pot = _static(cls, "potential")
         cls.potential = staticmethod(_compiled(pot, f"{cls.__qualname__}.potential", "potential"))  # type: ignore[assignment]
+        cls.update = staticmethod(_compiled(upd, f"{cls.__qualname__}.update", "update"))  # type: ignore[assignment]
+
+    @classmethod
+    def state_update(cls) -> Any:
+        """The update of a controller with a state (a numba dispatcher), or None."""
+        return _static(cls, "update")
+
+    @property
+    def stateful(self) -> bool:
+        """Whether the controller has a state (an ``update``)."""
+        return self.state_update() is not None
+
+    def state_size(self, robot) -> int:
+        """Entries of the state vector for ``robot`` (0: no state); a controller with a state overrides it."""
+        return 0
+
+    def initial_state(self, robot, X0, V0) -> np.ndarray:
+        """The state at the run's start (plate at X0 with rate V0): zeros unless a controller says otherwise."""
+        return np.zeros(self.state_size(robot))
+
+    def state_labels(self, robot) -> list[str]:
+        """A name for each entry of the state (its documented layout): ``s0``, ``s1``, ... unless overridden."""
+        return [f"s{i}" for i in range(self.state_size(robot))]
+
+    def checked_state(self, robot, X0, V0) -> np.ndarray:
+        """:meth:`initial_state` checked: a finite float64 vector of :meth:`state_size` entries (a fresh copy)."""
+        n = self.state_size(robot)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ConfigError(f"controller {self.key()}: state_size = {n!r}; expected an integer >= 0")
+        if not self.stateful and n:
+            raise ConfigError(f"controller {self.key()}: state_size = {n} but no update; a state needs an update")
+        s0 = np.array(self.initial_state(robot, np.asarray(X0, dtype=float), np.asarray(V0, dtype=float)), dtype=float)
+        if s0.shape != (n,) or not np.all(np.isfinite(s0)):
+            raise ConfigError(
+                f"controller {self.key()}: initial_state gave {s0.tolist()!r}; expected {n} finite numbers (state_size)"
+            )
+        return np.ascontiguousarray(s0)
 
     @classmethod
     def laws(cls) -> tuple[Any, Any]:
@@ -332,7 +413,7 @@ class Controller:
     def law_fingerprint(cls) -> str:
         """A hash of the source files of the law and the potential (names a compiled kernel in the cache)."""
         h = hashlib.sha1()
-        for f in cls.laws():
+        for f in (*cls.laws(), *((cls.state_update(),) if cls.state_update() is not None else ())):
             if f is None:
                 h.update(b"none")
                 continue
@@ -353,12 +434,15 @@ class Controller:
         """The gains as the law sees them, (k, 3)."""
         return self.gains.packed()
 
-    def force(self, t, X, V, ref, terms) -> np.ndarray:
-        """The plate force [N] of the law at (t, X, V), reference (X_d, X_d', X_d''), model terms (.M, .C)."""
+    def force(self, t, X, V, ref, terms, state=None) -> np.ndarray:
+        """The plate force [N] of the law at (t, X, V), reference (X_d, X_d', X_d''), model terms (.M, .C).
+
+        A controller with a state reads ``state`` (its vector; required then, not written).
+        """
         F = np.zeros(3)  # as the loop: a component the law leaves unwritten is 0
         law, _ = self.laws()
         f64 = lambda a: np.ascontiguousarray(a, dtype=float)  # noqa: E731
-        law(
+        args = [
             float(t),
             f64(X),
             f64(V),
@@ -369,7 +453,12 @@ class Controller:
             f64(terms.C),
             self.packed_gains(),
             F,
-        )
+        ]
+        if self.stateful:
+            if state is None:
+                raise ConfigError(f"controller {self.key()}: force() of a law with a state needs state=")
+            args.append(np.array(state, dtype=float))
+        law(*args)
         return F
 
     def potential_terms(self, e, ed) -> tuple[float, float]:
@@ -479,6 +568,182 @@ class CTC(Controller):
     name: ClassVar[str] = "ctc"
     law: ClassVar = laws.ctc_law
     potential: ClassVar = laws.linear_potential
+
+
+@dataclass(frozen=True)
+class PIDGains(Gains):
+    """Gains of the task-space PID: APD's K_p and K_d, an integral gain and the anti-windup's time constant.
+
+    Parameters
+    ----------
+    kp, kd : float or 3 floats
+        As :class:`LinearGains` [N/m], [N s/m]; > 0.  Defaults: APD's.
+    ki : float or 3 floats
+        Integral gain [N/(m s)], >= 0 (0: APD).  Default 2e5: the integral's
+        zero at ki / kp = 10 rad/s, a decade below the PD's corner.
+    tt : float or 3 floats
+        Anti-windup [s]: > 0 back-calculation with this tracking time
+        constant (the force the saturation removed, divided by ki tt, bleeds
+        the integral); 0 (default) conditional integration (the integral
+        holds on a saturated sample unless the step unwinds it).
+    """
+
+    kp: Any = 2e4
+    kd: Any = 150.0
+    ki: Any = 2e5
+    tt: Any = 0.0
+    limits: ClassVar = {
+        "kp": {"positive": True},
+        "kd": {"positive": True},
+        "ki": {"nonneg": True},
+        "tt": {"nonneg": True},
+    }
+
+    def derived(self) -> list[tuple[float, float, float]]:
+        """1 / (ki tt), the back-calculation's gain (0 where tt or ki is 0)."""
+        return [tuple(1.0 / (k * t) if k > 0 and t > 0 else 0.0 for k, t in zip(self.ki, self.tt))]
+
+
+@register
+@dataclass(frozen=True)
+class PID(Controller):
+    """Task-space PID with APD's feed-forward: F = M X_d'' + C X_d' + K_p e + K_d e' + K_i integral(e).
+
+    State (3 entries): the integral of e per axis [m s], ``z_x, z_y, z_z``,
+    from 0, advanced after each command by forward Euler, z += h e, with
+    anti-windup (:class:`PIDGains`).
+    """
+
+    gains: PIDGains = field(default_factory=PIDGains)
+    name: ClassVar[str] = "pid"
+    law: ClassVar = laws.pid_law
+    potential: ClassVar = laws.linear_potential
+    update: ClassVar = laws.pid_update
+    update_order: ClassVar[str] = "after"
+
+    def state_size(self, robot) -> int:
+        """3: the integral of each axis's error."""
+        return 3
+
+    def state_labels(self, robot) -> list[str]:
+        """``z_x``, ``z_y``, ``z_z``."""
+        return ["z_x", "z_y", "z_z"]
+
+
+def _flag(name: str, value: tuple) -> tuple:
+    if not all(v in (0.0, 1.0) for v in value):
+        raise ConfigError(f"gains.{name} = {list(value)!r}: expected 0 or 1")
+    return value
+
+
+@dataclass(frozen=True)
+class ADRCGains(Gains):
+    """Gains of Han's ADRC per plate axis: eq (20)'s fal error feedback, the ESO's bandwidth, the input gain.
+
+    Parameters
+    ----------
+    kp, kd : float or 3 floats
+        Error feedback on the observer's estimates, a = X_d'' + kp fal(X_d - z1, alpha1, delta1)
+        + kd fal(X_d' - z2, alpha2, delta2) - z3 (accelerations: with alpha = 1, kp = wc^2
+        [1/s^2] and kd = 2 wc [1/s] place both poles at -wc).  Defaults: wc = 100 rad/s.
+    alpha1, alpha2, delta1, delta2 : float or 3 floats
+        fal's exponents (0, 2] and linear regions [m], [m/s] (eq 20).  Defaults: alpha = 1,
+        the linear feedback (delta then does not matter); the paper's nonlinear values are
+        a tuning option.
+    wo : float or 3 floats
+        Observer bandwidth [rad/s], > 0: beta = (3 wo, 3 wo^2, wo^3), the ESO's poles all
+        at -wo (Gao 2003).  Default 600 (6 wc).
+    b0 : float or 3 floats
+        Nominal inverse mass [1/kg] of the model-free ADRC (model = 0), > 0.  Default 0.25.
+    model : 0 or 1
+        1 (default): the model as the nominal input gain, F = M a + C X' and the ESO's input
+        M^-1 (F - C X'); 0: the classic model-free ADRC, F = a / b0, input b0 F.  One value
+        for the three axes.
+    eso : 0 or 1 per axis
+        0 (default): the linear ESO; 1: Han's nonlinear ESO, fal(e, 0.5, delta0) and
+        fal(e, 0.25, delta0) in its second and third rows (scaled to be the linear one inside
+        |e| <= delta0).
+    delta0 : float or 3 floats
+        The nonlinear ESO's linear region [m], > 0.  Default 1e-3.
+    """
+
+    kp: Any = 1e4
+    kd: Any = 200.0
+    alpha1: Any = 1.0
+    alpha2: Any = 1.0
+    delta1: Any = 1e-3
+    delta2: Any = 1e-2
+    wo: Any = 600.0
+    b0: Any = 0.25
+    model: Any = 1.0
+    eso: Any = 0.0
+    delta0: Any = 1e-3
+    limits: ClassVar = {
+        "kp": {"positive": True},
+        "kd": {"positive": True},
+        "alpha1": {"positive": True, "upper": 2.0},
+        "alpha2": {"positive": True, "upper": 2.0},
+        "delta1": {"nonneg": True},
+        "delta2": {"nonneg": True},
+        "wo": {"positive": True},
+        "b0": {"positive": True},
+        "delta0": {"positive": True},
+    }
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _flag("model", self.model)
+        _flag("eso", self.eso)
+        if len(set(self.model)) != 1:
+            raise ConfigError(f"gains.model = {list(self.model)!r}: expected one value (0 or 1) for the three axes")
+
+    def derived(self) -> list[tuple[float, float, float]]:
+        """fal's slopes (feedback, nonlinear ESO), the ESO's beta1..3 and the nonlinear ESO's scales."""
+        slope = _as_compiled(laws.fal_slope)
+        return [
+            tuple(slope(a, d) for a, d in zip(self.alpha1, self.delta1)),
+            tuple(slope(a, d) for a, d in zip(self.alpha2, self.delta2)),
+            tuple(3.0 * w for w in self.wo),
+            tuple(3.0 * w * w for w in self.wo),
+            tuple(w * w * w for w in self.wo),
+            tuple(slope(0.5, d) for d in self.delta0),
+            tuple(slope(0.25, d) for d in self.delta0),
+            tuple(d**0.5 for d in self.delta0),
+            tuple(d**0.75 for d in self.delta0),
+        ]
+
+
+@register
+@dataclass(frozen=True)
+class ADRC(Controller):
+    """Han's active disturbance rejection control per plate axis, with an extended state observer (ESO).
+
+    Each axis is X_i'' = z3_i + u_i: u the input's acceleration (through the model, or b0 F), z3 the
+    total disturbance (model error, gravity, payload, friction) the ESO estimates and the law cancels;
+    eq (20)'s fal feedback acts on the estimates (:class:`ADRCGains`).
+
+    State (9 entries, the ESO's estimates): ``z1_x, z1_y, z1_z`` (position [m]), ``z2_x, z2_y, z2_z``
+    (velocity [m/s]), ``z3_x, z3_y, z3_z`` (disturbance [m/s^2]); from (X0, X0', 0), advanced after each
+    command by forward Euler.
+    """
+
+    gains: ADRCGains = field(default_factory=ADRCGains)
+    name: ClassVar[str] = "adrc"
+    law: ClassVar = laws.adrc_law
+    update: ClassVar = laws.adrc_update
+    update_order: ClassVar[str] = "after"
+
+    def state_size(self, robot) -> int:
+        """9: z1, z2, z3 per axis."""
+        return 9
+
+    def initial_state(self, robot, X0, V0) -> np.ndarray:
+        """z1 = X0, z2 = X0', z3 = 0."""
+        return np.concatenate([X0, V0, np.zeros(3)]).astype(float)
+
+    def state_labels(self, robot) -> list[str]:
+        """``z1_x`` ... ``z3_z``."""
+        return [f"z{j}_{a}" for j in (1, 2, 3) for a in "xyz"]
 
 
 def resolve_controller(spec, where: str | None = None) -> type[Controller]:

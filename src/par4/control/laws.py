@@ -29,6 +29,7 @@ import math
 from numba import njit, vectorize
 
 from par4.compiling import scalar_law
+from par4.model.terms import cofactor_solve
 
 __all__ = [
     "fal",
@@ -47,6 +48,10 @@ __all__ = [
     "anpd_law",
     "nanpd_law",
     "ctc_law",
+    "pid_law",
+    "pid_update",
+    "adrc_law",
+    "adrc_update",
     "linear_potential",
     "fal_potential",
 ]
@@ -267,3 +272,138 @@ def fal_potential(e, ed, g):
         P += g[0, r] * fal_integral_sloped(e[r], g[2, r], g[4, r], g[6, r], g[8, r])
         Pd += g[0, r] * fal_sloped(e[r], g[2, r], g[4, r], g[6, r]) * ed[r]
     return P, Pd
+
+
+# ---- laws with a state (par4.control.Controller.update) ---------------------------------------------
+# A stateful law reads its state s (a float64 vector) and an update writes it once per control sample:
+#   law(t, X, V, Xr, Vr, Ar, M, C, g, F, s)   update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
+# h is the control period [s]; F, tau_cmd and tau the sample's force, distributed and saturated torques.
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _saturation_loss(J, tau_cmd, tau, r):
+    # component r of J_m^T (tau - tau_cmd): the plate force the saturation took away (0 when nothing saturated;
+    # the distributions give J_m^T tau_cmd = F, so J_m^T tau = F + this)
+    f = 0.0
+    for i in range(J.shape[0]):
+        f += J[i, r] * (tau[i] - tau_cmd[i])
+    return f
+
+
+# PIDGains: kp, kd, ki, tt, then the derived row 1 / (ki tt) (0 where tt = 0 or ki = 0).
+# State (3): the integral of e = X_d - X per axis [m s], s[0:3] = (x, y, z).
+
+
+@njit(cache=True, error_model="numpy")
+def pid_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
+    """Task-space PID with APD's feed-forward: F = M X_d'' + C X_d' + K_p e + K_d e' + K_i z, z = integral of e."""
+    for i in range(3):
+        F[i] = g[0, i] * (Xr[i] - X[i]) + g[1, i] * (Vr[i] - V[i]) + g[2, i] * s[i]
+    _feedforward(Vr, Ar, M, C, F)
+
+
+@njit(cache=True, error_model="numpy")
+def pid_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
+    """The integral z of e by forward Euler over the sample, z += h e, with anti-windup under saturation.
+
+    tt > 0 (row 3): back-calculation, z' = e + (J_m^T (tau - tau_cmd)) / (k_i tt), the saturation's lost force
+    bleeding the integral with time constant tt.  tt = 0: conditional integration, z frozen on a sample whose
+    torques saturated unless the step reduces |z|.
+    """
+    sat = False
+    for i in range(tau.shape[0]):
+        if tau[i] != tau_cmd[i]:
+            sat = True
+    for r in range(3):
+        e = Xr[r] - X[r]
+        if g[3, r] > 0.0:
+            s[r] = s[r] + h * (e + _saturation_loss(J, tau_cmd, tau, r) * g[4, r])
+        elif not sat or e * s[r] < 0.0:
+            s[r] = s[r] + h * e
+
+
+# ADRCGains: kp, kd, alpha1, alpha2, delta1, delta2, wo, b0, model, eso, delta0, then derived rows
+# 11 fal_slope(alpha1, delta1), 12 fal_slope(alpha2, delta2), 13-15 beta1..3 = 3 wo, 3 wo^2, wo^3,
+# 16-17 fal_slope(0.5, delta0), fal_slope(0.25, delta0), 18-19 delta0^0.5, delta0^0.75.
+# State (9): the extended state observer's estimates per axis: s[0:3] z1 ~ X, s[3:6] z2 ~ X', s[6:9] z3 ~ the
+# total disturbance as a plate acceleration [m/s^2].
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _adrc_acceleration(Xr, Vr, Ar, g, s, i):
+    # eq (20)'s fal error feedback on the observer's estimates, the reference's acceleration fed forward and the
+    # estimated disturbance z3 cancelled: a = X_d'' + k_p fal(X_d - z1) + k_d fal(X_d' - z2) - z3
+    u0 = g[0, i] * fal_sloped(Xr[i] - s[i], g[2, i], g[4, i], g[11, i]) + g[1, i] * fal_sloped(
+        Vr[i] - s[3 + i], g[3, i], g[5, i], g[12, i]
+    )
+    return Ar[i] + u0 - s[6 + i]
+
+
+@njit(cache=True, error_model="numpy")
+def adrc_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
+    """Han's ADRC per plate axis: the acceleration of :func:`_adrc_acceleration` through the nominal input gain.
+
+    model = 1 (row 8): F = M a + C X' (the model as the nominal input gain); model = 0: F = a / b0 per axis
+    (the classic model-free ADRC, b0 [1/kg] the nominal inverse mass).
+    """
+    a0 = _adrc_acceleration(Xr, Vr, Ar, g, s, 0)
+    a1 = _adrc_acceleration(Xr, Vr, Ar, g, s, 1)
+    a2 = _adrc_acceleration(Xr, Vr, Ar, g, s, 2)
+    if g[8, 0] != 0.0:
+        for r in range(3):
+            F[r] = (M[r, 0] * a0 + C[r, 0] * V[0]) + (M[r, 1] * a1 + C[r, 1] * V[1]) + (M[r, 2] * a2 + C[r, 2] * V[2])
+    else:
+        F[0] = a0 / g[7, 0]
+        F[1] = a1 / g[7, 1]
+        F[2] = a2 / g[7, 2]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _eso_step(h, y, u, g, s, i):
+    # one forward-Euler step of axis i's third-order ESO, y'' = z3 + u:
+    #   e = z1 - y;  z1 += h (z2 - beta1 e);  z2 += h (z3 - beta2 f2(e) + u);  z3 += -h beta3 f3(e)
+    # linear (eso = 0): f2 = f3 = e, poles at -wo (Gao 2003); nonlinear (eso = 1, Han): f2 = delta0^0.5 fal(e,
+    # 0.5, delta0), f3 = delta0^0.75 fal(e, 0.25, delta0): the linear ESO inside |e| <= delta0
+    e = s[i] - y
+    if g[9, i] != 0.0:
+        f2 = g[18, i] * fal_sloped(e, 0.5, g[10, i], g[16, i])
+        f3 = g[19, i] * fal_sloped(e, 0.25, g[10, i], g[17, i])
+    else:
+        f2 = e
+        f3 = e
+    z1, z2, z3 = s[i], s[3 + i], s[6 + i]
+    s[i] = z1 + h * (z2 - g[13, i] * e)
+    s[3 + i] = z2 + h * (z3 - g[14, i] * f2 + u)
+    s[6 + i] = z3 - h * g[15, i] * f3
+
+
+@njit(cache=True, error_model="numpy")
+def adrc_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
+    """The ESO after the command: each axis's estimates advanced by the measured X and the applied input.
+
+    The input is the plate acceleration the applied force Fa = F + J_m^T (tau - tau_cmd) gives: M^-1 (Fa - C X')
+    with the model (model = 1), b0 Fa without it.
+    """
+    f0 = F[0] + _saturation_loss(J, tau_cmd, tau, 0)
+    f1 = F[1] + _saturation_loss(J, tau_cmd, tau, 1)
+    f2 = F[2] + _saturation_loss(J, tau_cmd, tau, 2)
+    if g[8, 0] != 0.0:
+        u0, u1, u2 = cofactor_solve(
+            M[0, 0],
+            M[0, 1],
+            M[0, 2],
+            M[1, 0],
+            M[1, 1],
+            M[1, 2],
+            M[2, 0],
+            M[2, 1],
+            M[2, 2],
+            f0 - (C[0, 0] * V[0] + C[0, 1] * V[1] + C[0, 2] * V[2]),
+            f1 - (C[1, 0] * V[0] + C[1, 1] * V[1] + C[1, 2] * V[2]),
+            f2 - (C[2, 0] * V[0] + C[2, 1] * V[1] + C[2, 2] * V[2]),
+        )
+    else:
+        u0, u1, u2 = g[7, 0] * f0, g[7, 1] * f1, g[7, 2] * f2
+    _eso_step(h, X[0], u0, g, s, 0)
+    _eso_step(h, X[1], u1, g, s, 1)
+    _eso_step(h, X[2], u2, g, s, 2)

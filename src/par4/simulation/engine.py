@@ -28,7 +28,7 @@ from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
 from par4.simulation.budget import keep_freed_memory
 from par4.simulation.kernels import check_law, interpreted, loop_for
-from par4.simulation.loop import N_METRICS, STOP_CODES
+from par4.simulation.loop import N_METRICS, STATE_NONFINITE, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
 
@@ -236,6 +236,11 @@ class Prepared:
         self.X0, self.V0, self.law, self.potential, self.gains = X0, V0, law, potential, gains
         self.sat, self.hold, self.delay = sat, hold, delay
         self.distribution = distribution if distribution is not None else DISTRIBUTIONS["pinv"]
+        # a law with a state (par4.control.Controller.update): its update, when it runs, its initial state
+        ctrl = scenario.controller
+        self.update = ctrl.state_update()
+        self.update_after = ctrl.update_order == "after"
+        self.state0 = ctrl.checked_state(scenario.robot, X0, V0) if self.update is not None else np.zeros(0)
 
 
 def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepared:
@@ -265,7 +270,13 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
-    check_law(ctrl, X0, V0, ref[0])  # a user's law: an index past its gains is refused here, not read compiled
+    if ctrl.stateful and s.hold_steps == 0:
+        raise ConfigError(
+            f"simulation.control_dt = 0: controller {ctrl.key()} has a state, updated once per control sample; "
+            "continuous control (control_dt = 0, or method DOP853/Radau) has no samples: give control_dt > 0 "
+            "(a whole multiple of dt) and method = rk4"
+        )
+    check_law(ctrl, X0, V0, ref[0], robot)  # a user's law: an index past its gains is refused here, not read compiled
     law, potential = type(ctrl).laws()
     return Prepared(
         scenario,
@@ -320,7 +331,17 @@ def finish(
     if code == 0:
         status, message = "completed", (kind.completed(scenario) if completed is None else completed)
     else:
-        if code >= 4:
+        if code == STATE_NONFINITE:  # the loop's own stop for a law with a state (before the plants' codes)
+            ctrl = scenario.controller
+            i = int(info[4])
+            labels = ctrl.state_labels(scenario.robot)
+            label = f" ({labels[i]})" if 0 <= i < len(labels) else ""
+            status = "diverged"
+            message = (
+                f"controller {ctrl.key()}: its state became non-finite at t = {info[0]:.6g} s "
+                f"(entry {i}{label} = {info[5]!r}), pose {_fmt(info[1:4])} m"
+            )
+        elif code >= 4:
             status, message = kind.status(plant, code), kind.stop_message(plant, code)
         else:
             status = STATUS_CODES[code]
@@ -341,11 +362,13 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     s, kind = scenario.settings, p.kind
     N = s.n_steps + 1
     m = scenario.robot.n
-    run = loop_for(p.law, p.potential, kind, _mode(scenario, kind), p.distribution, p.hold == 0)
+    mode = _mode(scenario, kind)
+    run = loop_for(p.law, p.potential, kind, mode, p.distribution, p.hold == 0, p.update, p.update_after)
     plant = kind.build(scenario, p.X0, p.V0)
     out = new_outputs(N, m)
     metrics = np.zeros(N_METRICS + 2 * m)
     info = np.zeros(6)
+    stateful = () if p.update is None else (p.state0.copy(), _state_series(scenario, N, p.state0.size))
     samples, code = run(
         plant,
         p.geo,
@@ -369,8 +392,18 @@ def run_arrays(scenario: Scenario) -> RunOutput:
         out["lyapunov_rate"],
         metrics,
         info,
+        *stateful,
     )
-    return finish(p, plant, out, samples, code, metrics, info)
+    r = finish(p, plant, out, samples, code, metrics, info)
+    if stateful and scenario.settings.record_state:
+        r.extras["state"] = stateful[1][: r.samples].copy()
+        r.extras["state_labels"] = tuple(scenario.controller.state_labels(scenario.robot))
+    return r
+
+
+def _state_series(scenario: Scenario, N: int, size: int) -> np.ndarray:
+    """The buffer of a stateful law's recorded state, (N, size) with ``record_state``, else (0, size)."""
+    return np.zeros((N if scenario.settings.record_state else 0, size))
 
 
 def kernel_metrics(metrics: np.ndarray, samples: int) -> Metrics:
@@ -478,8 +511,10 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
         scenario = scenario.replace(**changes)
     _warn_if_ill_conditioned(scenario)  # before the run: under -W error nothing computed is lost
     r = run_arrays(scenario)
+    state = {k: r.extras.pop(k) for k in ("state", "state_labels") if k in r.extras}  # thinned with the series
     res = SimulationResult(
         **r.arrays,
+        **state,
         status=r.status,
         message=r.message,
         config=scenario.to_dict(),

@@ -67,7 +67,7 @@ def ensemble_key(scenario: Scenario):
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
         return None
     law, potential = type(scenario.controller).laws()
-    return (
+    key = (
         id(law),
         id(potential),
         s.distribution,
@@ -77,6 +77,10 @@ def ensemble_key(scenario: Scenario):
         scenario.controller.packed_gains().shape,
         int(s.hold_steps),
     )
+    ctrl = scenario.controller
+    if ctrl.stateful:  # a law with a state: its update, when it runs and its state's size too
+        key += (id(ctrl.state_update()), ctrl.update_order, int(ctrl.state_size(scenario.robot)))
+    return key
 
 
 def lockstep_applies(prepared: list, keep_series: bool = False) -> bool:
@@ -160,6 +164,8 @@ def run_group(
     nt = max(1, min(nt, -(-B // chunk)))  # no more threads than chunks: idle ones would only wait
     if lockstep:
         return _run_lockstep(prepared, geo, consts, g, sat, int(hold[0]), refs, ref_index, X0, V0, nt, chunk)
+    if p0.update is not None:  # the per-sample kernel runs stateless laws: a law with a state runs sample by sample
+        return [_single(p.scenario, keep_series) for p in prepared]
     rows = B if keep_series else 0
     ser = {
         k: (
@@ -236,10 +242,13 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
     info = np.zeros((B, 6))
     samples = np.zeros(B, dtype=np.int64)
     codes = np.zeros(B, dtype=np.int64)
-    kernel = lockstep_for(p0.law, p0.distribution)
+    kernel = lockstep_for(p0.law, p0.distribution, p0.update, p0.update_after)
     table = np.ascontiguousarray(np.stack(refs))
     args = (geo, consts, g, sat, s0.dt, s0.n_steps, hold, table, ref_index, X0, V0)
     arms = (0,) * m  # its length specialises the compiled kernel (lockstep.lane_terms)
+    if p0.update is not None:  # a law with a state: the samples' initial states, one row each
+        states = _packed([p.state0 for p in prepared])
+        kernel = _with_states(kernel, states)
     bounds = [(lo, min(B, lo + chunk)) for lo in range(0, B, chunk)]
     kernel(*args, 0, 0, metrics, info, samples, codes, arms)  # no sample: compiles or loads it once, before the threads
     if nt == 1 or len(bounds) == 1:
@@ -263,6 +272,15 @@ def _run_lockstep(prepared, geo, consts, g, sat, hold, refs, ref_index, X0, V0, 
         finish(p, None, None, ns, code, rows[b], info[b], done)
         for b, (p, ns, code) in enumerate(zip(prepared, samples.tolist(), codes.tolist()))
     ]
+
+
+def _with_states(kernel, states):
+    """The lockstep kernel of a law with a state, given the samples' initial states (``state0``)."""
+
+    def run(*args):
+        return kernel(*args, states)
+
+    return run
 
 
 def run_ensemble(

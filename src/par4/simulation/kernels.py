@@ -301,6 +301,12 @@ def _nan_potential():
 
 
 @cache
+def _no_state(f):
+    # the stateless kernel's STATE_LAW and UPDATE (never called: numba drops loop.STATEFUL's branch)
+    return njit(cache=True, error_model="numpy", inline="always")(f)
+
+
+@cache
 def _unmeasured():
     return njit(cache=True, error_model="numpy", inline="always")(_loop_module.unmeasured_terms)
 
@@ -308,7 +314,16 @@ def _unmeasured():
 _globals: dict[tuple, dict] = {}
 
 
-def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, continuous: bool = False):
+def loop_for(
+    law,
+    potential,
+    plant,
+    mode: str = "compiled",
+    distribution=None,
+    continuous: bool = False,
+    update=None,
+    update_after: bool = True,
+):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
     Parameters
@@ -320,6 +335,10 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
         The distribution strategy (eq 18's ``pinv`` by default).
     mode : str
         One of :data:`MODES`.
+    update : numba function, optional
+        The update of a law with a state (:class:`par4.control.Controller`),
+        run ``update_after`` the command or before it; the law then takes the
+        state.  A stateful kernel runs sampled control only.
 
     Returns
     -------
@@ -331,11 +350,18 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
     continuous = bool(continuous)
+    if update is not None and continuous:
+        raise ValueError("a law with a state runs sampled control only (hold >= 1), not continuous control")
     key = (id(law), id(potential), id(distribution), plant.name, mode, continuous)
+    if update is not None:  # a stateless law's key is unchanged
+        key += (id(update), bool(update_after))
     if key in _loops:
         return _loops[key]
     hooks = plant.hooks
-    tag = _fingerprint(law, potential, distribution, *hooks.values()) + ("c" if continuous else "")
+    stateful = () if update is None else (update,)
+    tag = _fingerprint(law, potential, distribution, *stateful, *hooks.values()) + ("c" if continuous else "")
+    if update is not None:
+        tag += "sa" if update_after else "sb"
     jit_all = mode == "compiled"
     jit_helpers = mode in ("compiled", "hybrid")
     if jit_all and not plant.compiled:
@@ -352,7 +378,15 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
         g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
         if jit_all:  # one kernel: the scalar laws compiled once each and called (LLVM inlines them)
             g = {k: _called(v) for k, v in g.items()}
-        g["LAW"] = _inlined(law, tag + suffix, called=True) if jit_all else prepare(law)
+        if update is None:
+            g["LAW"] = _inlined(law, tag + suffix, called=True) if jit_all else prepare(law)
+        else:  # a law with a state: loop.stateful_command calls STATE_LAW and UPDATE (loop.STATEFUL)
+            g["STATEFUL"], g["UPDATE_AFTER"] = True, bool(update_after)
+            for name, f in (("STATE_LAW", law), ("UPDATE", update)):
+                g[name] = _inlined(f, tag + suffix, called=True) if jit_all else prepare(f)
+        if not g.get("STATEFUL"):
+            for name, f in (("STATE_LAW", _loop_module.no_state_law), ("UPDATE", _loop_module.no_state_update)):
+                g[name] = _no_state(f) if mode != "interpreted" else f
         g["POTENTIAL"] = _inlined(potential, tag + suffix, called=True) if jit_all else prepare(potential)
         g["DISTRIBUTE"] = _inlined(distribution, tag + suffix, called=True) if jit_all else prepare(distribution)
         g["PLANT_MEASURES"] = bool(plant.measures)
@@ -405,7 +439,7 @@ def loop_for(law, potential, plant, mode: str = "compiled", distribution=None, c
     if jit_all:
         run = _WithFallback(run, lambda: make(True, "_nrt")[0])
     run = _HoldChecked(run, continuous)
-    users = user_functions(law, potential)
+    users = user_functions(law, potential, *stateful)
     if users:  # numba's refusal of a user's law, or its error as plain Python, in one line (par4's own: as raised)
         run = _NamedCompileErrors(run, users)
     _loops[key] = run
@@ -448,7 +482,7 @@ _checked_laws: set = set()
 _par4_laws: set = set()  # controller classes whose law and potential are par4's
 
 
-def check_law(ctrl, X0, V0, ref_row) -> None:
+def check_law(ctrl, X0, V0, ref_row, robot=None) -> None:
     """A user's law (and potential) called once in plain Python at the run's first sample, before it runs compiled.
 
     Compiled code does not check indices: a law that reads a gain row its
@@ -479,12 +513,14 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
     if cls in _par4_laws:  # par4's own (the common case, once per run of a study's samples): nothing to call
         return
     law, pot = cls.laws()
-    fns = user_functions(law, pot)
+    upd = cls.state_update()
+    fns = user_functions(law, pot, *(() if upd is None else (upd,)))
     if not fns:
         _par4_laws.add(cls)
         return
     g = ctrl.packed_gains()
-    key = (cls, g.shape)
+    state_size = int(ctrl.state_size(robot)) if upd is not None else 0
+    key = (cls, g.shape, state_size)
     if key in _checked_laws:
         return
     X, V = np.array(X0, dtype=float), np.array(V0, dtype=float)
@@ -506,7 +542,16 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
                 run = interpreted(f)
                 if f is getattr(law, "py_func", law):
                     # its inputs read-only: a law that writes X (say) would corrupt the compiled run's state
-                    run(0.0, *inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)), g), np.zeros(3))
+                    ins = inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)), g)
+                    if upd is None:
+                        run(0.0, *ins, np.zeros(3))
+                    else:  # a law reads its state; only the update writes it
+                        run(0.0, *ins, np.zeros(3), *inputs(np.zeros(state_size)))
+                elif upd is not None and f is getattr(upd, "py_func", upd):
+                    m = robot.n if robot is not None else 4
+                    ins = inputs(X, V, r[0:3], r[3:6], r[6:9], np.eye(3), np.zeros((3, 3)))
+                    J = inputs(np.zeros((m, 3)))[0]
+                    run(0.0, 1e-4, *ins, J, *inputs(g, np.zeros(3), np.zeros(m), np.zeros(m)), np.zeros(state_size))
                 else:
                     run(r[0:3] - X, r[3:6] - V, g.copy())  # a potential may use e and ed as scratch
             except IndexError as exc:
@@ -521,8 +566,9 @@ def check_law(ctrl, X0, V0, ref_row) -> None:
                 if "read-only" not in str(exc):
                     continue  # only what compiled code would hide is refused here
                 raise ConfigError(
-                    f"{where}: {name} writes into one of its inputs (X, V, the reference, M, C or g), which are the "
-                    "run's own state and terms; a law writes only F, the force, in place"
+                    f"{where}: {name} writes into one of its inputs (X, V, the reference, M, C or g, or a law its "
+                    "state), which are the run's own state and terms; a law writes only F, the force, in place "
+                    "(and an update only the state s)"
                 ) from None
             except Exception:  # noqa: BLE001 - only what compiled code would hide is refused here
                 continue
@@ -607,6 +653,9 @@ class _HoldChecked(_Delegating):
 class _Entry(_Delegating):
     """:func:`~par4.simulation.loop.closed_loop` of a single run: its work buffers allocated by NumPy.
 
+    A law with a state passes its state vector and its series buffer
+    (N or 0, size) after ``info``; they become the last work buffers.
+
     ``loop_body`` is then the whole kernel of a run; ``closed_loop``, which
     allocates the same buffers (:func:`~par4.simulation.loop.work_buffers`)
     inside numba, is compiled only where the per-sample ensemble kernel
@@ -621,6 +670,9 @@ class _Entry(_Delegating):
 
     def __call__(self, plant, geo, consts, g, sat, dt, n, hold, delay, ref, *rest):
         work = _loop_module.work_buffers(geo.shape[0], delay)
+        if len(rest) == 14:  # a law with a state: its vector (written) and its recorded series, after info
+            work = work[:-2] + tuple(rest[12:])
+            rest = rest[:12]
         return self.body(plant, work, geo, consts, g, sat, dt, n, hold, delay, ref, *rest)
 
 
@@ -690,7 +742,7 @@ def ensemble_for(law, potential, plant, distribution=None, continuous: bool = Fa
 _locksteps: dict[tuple, object] = {}
 
 
-def lockstep_for(law, distribution=None):
+def lockstep_for(law, distribution=None, update=None, update_after: bool = True):
     """The lockstep ensemble kernel (:func:`par4.simulation.lockstep.lockstep_chunk`) for a law.
 
     The law-dependent lockstep functions are copied with ``LAW`` and
@@ -699,16 +751,27 @@ def lockstep_for(law, distribution=None):
     threads) and compiled under :func:`par4.compiling.unrolling`
     (:class:`_Unrolled`); ``lockstep_chunk``, which packs a chunk into the
     lanes' layout, runs as NumPy.  The model's and the metrics' lane
-    functions are shared by every law.
+    functions are shared by every law.  ``update``: the update of a law with
+    a state, as :func:`loop_for`'s.
     """
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
     key = (id(law), id(distribution))
+    stateful = () if update is None else (update,)
+    if update is not None:  # a stateless law's key is unchanged
+        key += (id(update), bool(update_after))
     if key in _locksteps:
         return _locksteps[key]
-    tag = _fingerprint(law, distribution, _lockstep_module.lockstep_chunk)
+    tag = _fingerprint(law, distribution, *stateful, _lockstep_module.lockstep_chunk)
+    if update is not None:
+        tag += "sa" if update_after else "sb"
     g = dict(vars(_lockstep_module))
-    g["LAW"] = _inlined(law, tag + "_ls")
+    if update is None:
+        g["LAW"] = _inlined(law, tag + "_ls")
+        g["STATE_LAW"], g["UPDATE"] = _no_state(_loop_module.no_state_law), _no_state(_loop_module.no_state_update)
+    else:
+        g["STATEFUL"], g["UPDATE_AFTER"] = True, bool(update_after)
+        g["STATE_LAW"], g["UPDATE"] = _inlined(law, tag + "_ls"), _inlined(update, tag + "_ls")
     g["DISTRIBUTE"] = _inlined(distribution, tag + "_ls")
     g["PINV"] = distribution is DISTRIBUTIONS["pinv"]  # eq (18) runs over the samples (lockstep.lane_pinv)
     lanes = _lockstep_module.LANE_OPTIONS

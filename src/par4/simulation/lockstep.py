@@ -76,6 +76,7 @@ __all__ = [
     "lane_stage",
     "lane_accel",
     "lane_command",
+    "lane_stateful_command",
     "lane_reference",
     "lane_pinv",
     "lane_saturate",
@@ -92,6 +93,11 @@ __all__ = [
 ]
 
 LAW = DISTRIBUTE = None  # bound per controller by par4.simulation.kernels
+# a law with a state (par4.simulation.loop.stateful_command): bound per controller; STATEFUL is a constant, so the
+# stateless kernels drop its branch before typing it
+STATEFUL = False
+STATE_LAW = UPDATE = None
+UPDATE_AFTER = True
 PINV = False  # whether DISTRIBUTE is eq (18), par4.control.distribution.pinv (bound with it)
 
 
@@ -469,6 +475,59 @@ def lane_command(cs, g, sat, t, X, V, R, J, M, C, F, tau_cmd, tau, peak, arms, L
     lane_saturate(sat, cs, tau_cmd, tau, peak, L)
 
 
+def lane_stateful_command(cs, g, sat, t, h, X, V, R, J, M, C, F, tau_cmd, tau, peak, S, code, arm, val, arms, L):
+    """:func:`lane_command` for a law with a state: each sample's update, law and state check, as the single run.
+
+    ``S`` (L, state size) holds the samples' states (row b is sample b's
+    vector, C-contiguous as a single run's); the update of sample b runs
+    before its law or after its saturation (``UPDATE_AFTER``) on its own
+    columns, the operations of :func:`par4.simulation.loop.stateful_command`
+    in their order.  A sample whose state is not finite gets code 7 (the
+    single run's ``STATE_NONFINITE``), the entry as ``arm`` and its value.
+    """
+    x, v, xr, vr, ar, f = (
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+        local_vector(3),
+    )
+    m, c = local_matrix(3, 3), local_matrix(3, 3)
+    for b in range(L):
+        for r in range(3):
+            x[r], v[r] = X[r, b], V[r, b]
+            xr[r], vr[r], ar[r] = R[r, b], R[3 + r, b], R[6 + r, b]
+            f[r] = F[r, b]  # the previous sample's force, for an update before the command
+            for j in range(3):
+                m[r, j], c[r, j] = M[r, j, b], C[r, j, b]
+        if not UPDATE_AFTER:
+            UPDATE(t, h, x, v, xr, vr, ar, m, c, J[:, :, b], g[:, :, b], f, tau_cmd[:, b], tau[:, b], S[b])
+        for r in range(3):
+            f[r] = 0.0
+        STATE_LAW(t, x, v, xr, vr, ar, m, c, g[:, :, b], f, S[b])
+        F[0, b], F[1, b], F[2, b] = f[0], f[1], f[2]
+        if not PINV:
+            DISTRIBUTE(J[:, :, b], F[:, b], cs[6, b], cs[9, b], tau_cmd[:, b])
+    if PINV:
+        lane_pinv(J, F, tau_cmd, arms, L)
+    lane_saturate(sat, cs, tau_cmd, tau, peak, L)
+    for b in range(L):
+        if UPDATE_AFTER:
+            for r in range(3):
+                x[r], v[r] = X[r, b], V[r, b]
+                xr[r], vr[r], ar[r] = R[r, b], R[3 + r, b], R[6 + r, b]
+                f[r] = F[r, b]
+                for j in range(3):
+                    m[r, j], c[r, j] = M[r, j, b], C[r, j, b]
+            UPDATE(t, h, x, v, xr, vr, ar, m, c, J[:, :, b], g[:, :, b], f, tau_cmd[:, b], tau[:, b], S[b])
+        s = S[b]
+        for i in range(s.shape[0]):
+            if not math.isfinite(s[i]):
+                code[b], arm[b], val[b] = 7, i + 0.0, s[i]
+                break
+
+
 def lockstep_body(
     work, geo, cs, g, sat, dt, n, hold, refs, ri, X, V, live, metrics, prev, info, samples, codes, arms, L
 ):
@@ -478,7 +537,7 @@ def lockstep_body(
     samples[b], codes[b] and info[:, b] (t, X (3), arm, value) as the single
     run does.  ``metrics`` (N_METRICS + 2m, L) and ``prev`` (6, L) accumulate.
     """
-    Xs, Vs, J, M, C, code, arm, val, satd, peak, F, tau_cmd, tau, rhs, acc, kx, kv, R = work
+    Xs, Vs, J, M, C, code, arm, val, satd, peak, F, tau_cmd, tau, rhs, acc, kx, kv, R, S = work  # S: the states
     k = n * 0
     while k <= n:
         t = k * dt
@@ -490,7 +549,14 @@ def lockstep_body(
             return k
         lane_reference(refs, ri, row, R, L)
         if hold == 0 or k % hold == 0:
-            lane_command(cs, g, sat, t, X, V, R, J, M, C, F, tau_cmd, tau, peak, arms, L)
+            if STATEFUL:  # a law with a state (a constant per kernel): its stop after the sample's update
+                lane_stateful_command(
+                    cs, g, sat, t, hold * dt, X, V, R, J, M, C, F, tau_cmd, tau, peak, S, code, arm, val, arms, L
+                )
+                if stop_lanes(live, code, arm, val, k, t, X, samples, codes, info, L) == 0:
+                    return k
+            else:
+                lane_command(cs, g, sat, t, X, V, R, J, M, C, F, tau_cmd, tau, peak, arms, L)
         lane_accel(J, M, C, V, tau, rhs, acc, L)
         lane_metrics(k, dt, cs, X, tau_cmd, tau, R, live, metrics, prev, satd, L)
         if k == n:
@@ -534,14 +600,17 @@ def lockstep_body(
     return k
 
 
-def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, metrics, info, samples, codes, arms):
+def lockstep_chunk(
+    geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, metrics, info, samples, codes, arms, state0=None
+):
     """Samples lo..hi - 1 in lockstep; sample-major inputs and outputs (rows lo..hi - 1 written).
 
     geo (B, m, 6), consts (B, 10), g (B, k, 3), sat (B,), refs (R, rows, 9)
     and ri (B,) the sample's table; X0, V0 (B, 3).  metrics (B, N_METRICS + 2m),
     info (B, 6), samples and codes (B,) receive each sample's figures and stop.
     ``arms`` is a tuple of one entry per arm (its length specialises the
-    compiled kernel: :func:`lane_terms`).
+    compiled kernel: :func:`lane_terms`).  ``state0`` (B, state size): the
+    samples' initial states, for a law with a state (read, not written).
 
     NumPy packs the chunk into the lanes' layout (samples innermost) and
     unpacks the figures; :func:`lockstep_body`, compiled without the GIL, runs
@@ -574,7 +643,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         np.empty(L),
         np.empty(L),
         np.empty(L),
-        np.empty((3, L)),
+        np.zeros((3, L)),  # F: zeros, what an update before the first command sees
         np.zeros((m, L)),
         np.zeros((m, L)),
         np.empty((3, L)),
@@ -582,6 +651,7 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
         np.empty((4, 3, L)),
         np.empty((4, 3, L)),
         np.empty((9, L)),
+        np.zeros((L, 0)) if state0 is None else np.array(state0[lo:hi], dtype=float),
     )
     live = np.ones(L, dtype=np.int64)
     met = np.zeros((nm, L))
@@ -618,4 +688,4 @@ def lockstep_chunk(geo, consts, g, sat, dt, n, hold, refs, ri, X0, V0, lo, hi, m
 
 
 #: The functions specialised together per controller (:func:`par4.simulation.kernels.lockstep_for`).
-LOCKSTEP_FUNCTIONS = (lane_command, lockstep_body, lockstep_chunk)
+LOCKSTEP_FUNCTIONS = (lane_command, lane_stateful_command, lockstep_body, lockstep_chunk)

@@ -31,6 +31,11 @@ from par4.model.terms import checked_model_terms
 
 __all__ = [
     "command",
+    "stateful_command",
+    "first_nonfinite",
+    "no_state_law",
+    "no_state_update",
+    "STATE_NONFINITE",
     "lyapunov",
     "record",
     "accumulate_metrics",
@@ -60,7 +65,10 @@ STOP_CODES = {
     4: "constraint_violated",
     5: "plant_error",
     6: "left_workspace",
+    7: "diverged",
 }
+#: The stop code of a law whose state became non-finite (info: t, X (3), the entry, its value).
+STATE_NONFINITE = 7
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
 LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = (
@@ -69,6 +77,11 @@ LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PL
 PLANT_NEW = None
 PLANT_MEASURES = True  # PlantType.measures, bound per plant
 MEASURED_TERMS = None  # the model terms at a measured state: terms.checked_model_terms, or unmeasured_terms
+# A law with a state (par4.control.Controller.update), bound per controller like LAW: STATEFUL is a constant,
+# so numba drops the stateful branch of a stateless law's kernel before typing it (its code is unchanged).
+STATEFUL = False
+STATE_LAW = UPDATE = None  # law(..., F, s) and update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
+UPDATE_AFTER = True  # the update runs after the command (True) or before it (False)
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -85,6 +98,45 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F)
     DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
+
+
+def stateful_command(consts, g, sat, t, h, X, V, ref, row, J, M, C, F, tau_cmd, tau, s):
+    """:func:`command` for a law with a state ``s``: its update once per control sample, before or after.
+
+    ``h`` is the control period [s].  An update before the command sees the
+    previous sample's F, tau_cmd and tau (zeros at the first sample), one
+    after it this sample's.  Returns the first entry of ``s`` that is not
+    finite after the sample, or -1.
+    """
+    if not UPDATE_AFTER:
+        UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
+    F[0] = 0.0
+    F[1] = 0.0
+    F[2] = 0.0
+    STATE_LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F, s)
+    DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
+    saturate_torques(sat, consts[6], tau_cmd, tau)
+    if UPDATE_AFTER:
+        UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
+    return first_nonfinite(s)
+
+
+def first_nonfinite(s):
+    """The index of the first entry of ``s`` that is not finite, or -1."""
+    for i in range(s.shape[0]):
+        if not math.isfinite(s[i]):
+            return i
+    return -1
+
+
+def no_state_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
+    """``STATE_LAW`` of a stateless law's kernel (in the branch numba drops): nothing."""
+    return None
+
+
+def no_state_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
+    """``UPDATE`` of a stateless law's kernel (in the branch numba drops): nothing."""
+    return None
 
 
 def lyapunov(I_tot, g, X, V, acc, ref, row, M, J, Jd, e, ed):
@@ -223,7 +275,7 @@ def work_buffers(m, delay):
         np.empty((3, 3)),
         np.empty((3, 3)),
         np.empty(3),
-        np.empty(3),
+        np.zeros(3),  # F: zeros, what an update before the first command sees
         np.empty(3),
         np.empty(3),
         np.empty(3),
@@ -246,6 +298,8 @@ def work_buffers(m, delay):
         np.zeros((delay + 1, m)),
         np.zeros(2),
         np.empty(m),
+        np.zeros(0),
+        np.zeros((0, 0)),
     )
 
 
@@ -274,6 +328,9 @@ def closed_loop(
     info,
 ):
     """Run the loop for n steps of dt.  Returns (samples recorded, status code).
+
+    Runs stateless laws only (the per-sample ensemble): a single run of a law
+    with a state passes its state in the work buffers (:class:`par4.simulation.kernels`).
 
     consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, squared speed limit, distribution code,
     distribution setting); ``g``
@@ -377,7 +434,10 @@ def loop_body(
         queue,
         sinfo,
         jdv,
+        state,
+        o_state,
     ) = work  # q, qm: cos q, sin q (terms.model_terms); jdv: J_m' X' (unused: X'' at a sample is eq 14 with C)
+    # state: a stateful law's state (its length 0 otherwise); o_state (N or 0, len(state)): its recorded series
     m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
@@ -407,7 +467,17 @@ def loop_body(
                     return k, code
                 Xc, Vc, Jc, Mc, Cc = Xm, Vm, Jm, Mm, Cm
             # one call site: each inlined copy of the law is compiled again (cold compilation time)
-            command(consts, g, sat, t, Xc, Vc, ref, row, Jc, Mc, Cc, G, y, F, tau_cmd, tau_new)
+            if STATEFUL:  # a law with a state (a constant per kernel: numba drops this branch for the others)
+                bad = stateful_command(
+                    consts, g, sat, t, hold * dt, Xc, Vc, ref, row, Jc, Mc, Cc, F, tau_cmd, tau_new, state
+                )
+                if bad >= 0:
+                    info[0] = t
+                    info[1], info[2], info[3] = Xc[0], Xc[1], Xc[2]
+                    info[4], info[5] = bad, state[bad]
+                    return k, STATE_NONFINITE
+            else:
+                command(consts, g, sat, t, Xc, Vc, ref, row, Jc, Mc, Cc, G, y, F, tau_cmd, tau_new)
             # delay line: the torque applied now is the one computed `delay` samples ago
             w = samples % (delay + 1)
             for i in range(m):
@@ -443,6 +513,10 @@ def loop_body(
             metrics,
             prev,
         )
+        if STATEFUL:
+            if o_state.shape[0] > 0:  # --record-state: the state after sample k's update
+                for i in range(state.shape[0]):
+                    o_state[k, i] = state[i]
         PLANT_JOINTS(plant, k, q, qd, o_q, o_qd)
         code = PLANT_CHECK(plant, k, t)
         if code != 0:
@@ -578,4 +652,14 @@ def nan_potential(e, ed, g):
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, accumulate_metrics, record, work_buffers, loop_body, closed_loop)
+LOOP_FUNCTIONS = (
+    command,
+    stateful_command,
+    first_nonfinite,
+    lyapunov,
+    accumulate_metrics,
+    record,
+    work_buffers,
+    loop_body,
+    closed_loop,
+)

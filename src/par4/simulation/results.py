@@ -89,6 +89,10 @@ class SimulationResult:
     #: samples the run recorded and its last time, before any thinning
     run_samples: int | None = None
     run_final_time: float | None = None
+    #: a stateful controller's state after each sample's update (N, size), with ``simulation.record_state``
+    state: np.ndarray | None = None
+    #: the names of the state's entries (its layout, ``Controller.state_labels``)
+    state_labels: tuple = ()
 
     SERIES = ("t", "X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
 
@@ -109,6 +113,8 @@ class SimulationResult:
                 setattr(self, name, getattr(self, name)[idx])
             if self.constraint_violation is not None:
                 self.constraint_violation = self.constraint_violation[idx]
+            if self.state is not None:
+                self.state = self.state[idx]
 
     @property
     def error(self) -> np.ndarray:
@@ -134,6 +140,8 @@ class SimulationResult:
         out = {k: getattr(self, k) for k in self.SERIES}
         if self.constraint_violation is not None:
             out["constraint_violation"] = self.constraint_violation
+        if self.state is not None:
+            out["state"] = self.state
         return out
 
     def summary(self) -> dict:

@@ -51,6 +51,8 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from par4.control import ANPD, SATURATION_MODES, Controller, make_controller, resolve_controller
 from par4.errors import ConfigError, read_toml
 from par4.errors import check_number as _num
@@ -110,6 +112,9 @@ class Settings:
     record_every : int
         Keep every k-th recorded sample (and the last); 0 keeps no series, only
         the metrics.  The metrics are computed on every step either way.
+    record_state : bool
+        Keep the series of a stateful controller's state (``result.state``,
+        one row per sample, columns named by ``result.state_labels``).
     """
 
     duration: float = 1.0
@@ -127,6 +132,7 @@ class Settings:
     preload: float = 0.0
     memory_budget: float | None = None
     record_every: int = 1
+    record_state: bool = False
 
     def __post_init__(self):
         w = "simulation"
@@ -200,6 +206,9 @@ class Settings:
                 "(1 keeps every sample, k every k-th, 0 only the metrics)"
             )
         object.__setattr__(self, "record_every", r)
+        if not isinstance(self.record_state, (bool, np.bool_)):
+            raise ConfigError(f"{w}.record_state = {self.record_state!r}: expected true or false")
+        object.__setattr__(self, "record_state", bool(self.record_state))
 
     @property
     def n_steps(self) -> int:
@@ -217,6 +226,8 @@ class Settings:
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in fields(self)}
+        if not self.record_state:  # written only where asked: the files of every other run are as they were
+            del d["record_state"]
         d["start"] = list(self.start) if self.start is not None else None
         d["control_dt"] = self.dt if self.control_dt is None else self.control_dt
         if self.method != "rk4":  # what is in effect: continuous control on the NumPy engine
