@@ -772,6 +772,7 @@ def lockstep_for(law, distribution=None, update=None, update_after: bool = True)
     else:
         g["STATEFUL"], g["UPDATE_AFTER"] = True, bool(update_after)
         g["STATE_LAW"], g["UPDATE"] = _inlined(law, tag + "_ls"), _inlined(update, tag + "_ls")
+        g["LAW"] = _no_state(_loop_module.stateless_placeholder)  # the stages of hold 0, refused for a state
     g["DISTRIBUTE"] = _inlined(distribution, tag + "_ls")
     g["PINV"] = distribution is DISTRIBUTIONS["pinv"]  # eq (18) runs over the samples (lockstep.lane_pinv)
     lanes = _lockstep_module.LANE_OPTIONS

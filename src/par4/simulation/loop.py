@@ -35,6 +35,7 @@ __all__ = [
     "first_nonfinite",
     "no_state_law",
     "no_state_update",
+    "stateless_placeholder",
     "STATE_NONFINITE",
     "lyapunov",
     "record",
@@ -131,6 +132,11 @@ def first_nonfinite(s):
 
 def no_state_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
     """``STATE_LAW`` of a stateless law's kernel (in the branch numba drops): nothing."""
+    return None
+
+
+def stateless_placeholder(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    """``LAW`` of a stateful law's lockstep kernel, at the continuous-control stages it never runs: nothing."""
     return None
 
 
