@@ -10,8 +10,7 @@ import pytest
 from numba import njit
 from scipy.linalg import expm
 
-from par4.control import ADRC, APD, PID, ADRCGains, Controller, LinearGains, PIDGains, make_controller
-from par4.control import laws
+from par4.control import ADRC, APD, PID, ADRCGains, Controller, LinearGains, PIDGains, laws, make_controller
 from par4.errors import ConfigError
 from par4.model.dynamics import mass_matrix
 from par4.model.robot import Robot

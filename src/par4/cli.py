@@ -118,6 +118,7 @@ def _scenario(args, controller_name=None):
         "preload",
         "record_every",
         "memory_budget",
+        "record_state",
     ):
         if getattr(args, key, None) is not None:
             sim[key] = getattr(args, key)
@@ -504,6 +505,14 @@ def _add_run_options(sp, *, many=False):
         help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
         "which are computed on every step either way (the run holds the full series while it runs: "
         "--memory-budget counts it)",
+    )
+    sp.add_argument(
+        "--record-state",
+        dest="record_state",
+        action="store_true",
+        default=None,
+        help="keep the series of a controller's state (pid, adrc or your own law with a state): "
+        "the state columns of timeseries.csv/.npz",
     )
     sp.add_argument(
         "--memory-budget",

@@ -186,6 +186,7 @@ class SimulationResult:
         """Write the files of :meth:`save` into an existing directory ``d`` (not atomically)."""
         arrays = self.arrays()
         extra = {
+            **({"state_labels": np.array(self.state_labels, dtype=str)} if self.state is not None else {}),
             "status": self.status,
             "message": self.message,
             "config": dumps(self.config),
@@ -199,6 +200,9 @@ class SimulationResult:
                 cols.append(k)
             elif k in ("tau_cmd", "tau", "q", "qd"):  # one column per motor
                 cols.extend(f"{k}_{i + 1}" for i in range(a2.shape[1]))
+            elif k == "state":  # a controller's state: one column per entry, by its label
+                labels = list(self.state_labels) or [str(i) for i in range(a2.shape[1])]
+                cols.extend(f"state_{lab}" for lab in labels)
             else:
                 cols.extend(f"{k}_{s}" for s in "xyz"[: a2.shape[1]])
             data.append(a2)
@@ -234,11 +238,14 @@ class SimulationResult:
         with np.load(p, allow_pickle=False) as z:
             kw = {k: z[k] for k in cls.SERIES}
             cv = z["constraint_violation"] if "constraint_violation" in z.files else None
-            extra = {}
+            extra: dict = {}
+            if "state" in z.files:
+                extra["state"] = z["state"]
+                extra["state_labels"] = tuple(str(v) for v in z["state_labels"]) if "state_labels" in z.files else ()
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
                 m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
-                extra = dict(
+                extra.update(
                     full_metrics=Metrics(**m),  # type: ignore[arg-type]
                     run_samples=summ["samples"],
                     run_final_time=summ["final_time"],
