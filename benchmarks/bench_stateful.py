@@ -40,11 +40,11 @@ def main() -> None:
     for name in names:
         sc = Scenario(controller=make_controller(name)).replace(duration=a.duration, start=(-0.145, 0.0, -0.53))
         run_arrays(sc)
-        single[name] = _best(lambda: run_arrays(sc), a.repeat) / sc.settings.n_steps
+        single[name] = _best(lambda sc=sc: run_arrays(sc), a.repeat) / sc.settings.n_steps
         scs = [sc.replace(start=(-0.145, 0.0, -0.53 + 1e-4 * i), duration=a.duration / 4) for i in range(a.samples)]
         run_ensemble(scs[:4], kernel="lockstep", threads=1)
         n = scs[0].settings.n_steps * len(scs)
-        lock[name] = _best(lambda: run_ensemble(scs, kernel="lockstep", threads=1), a.repeat) / n
+        lock[name] = _best(lambda scs=scs: run_ensemble(scs, kernel="lockstep", threads=1), a.repeat) / n
     print(f"{'law':<6} {'single run [ns/step]':>21} {'x APD':>6} {'lockstep [ns/sample-step]':>26} {'x APD':>6}")
     for name in names:
         print(

@@ -37,7 +37,10 @@ def main() -> None:
         e = np.linalg.norm(r.error, axis=1)
         tail = e[r.t >= r.t[-1] - 0.2]
         above = np.nonzero(e >= 1e-5)[0]
-        settled = "n/a" if len(above) and above[-1] == len(e) - 1 else f"{r.t[above[-1] + 1] if len(above) else 0.0:.3f}"
+        if len(above) and above[-1] == len(e) - 1:
+            settled = "n/a"
+        else:
+            settled = f"{r.t[above[-1] + 1] if len(above) else 0.0:.3f}"
         print(f"{name:<10} {e[-1]:>14.3e} {tail.max():>19.3e} {settled:>24}  ({r.status})", flush=True)
 
 
