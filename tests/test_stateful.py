@@ -10,9 +10,22 @@ import pytest
 from numba import njit
 from scipy.linalg import expm
 
-from par4.control import ADRC, APD, PID, ADRCGains, Controller, LinearGains, PIDGains, laws, make_controller
+from par4.control import (
+    ADRC,
+    APD,
+    PID,
+    ADRCGains,
+    Controller,
+    JointPD,
+    JointPID,
+    LinearGains,
+    PIDGains,
+    laws,
+    make_controller,
+)
 from par4.errors import ConfigError
 from par4.model.dynamics import mass_matrix
+from par4.model.kinematics import inverse_kinematics, jacobian
 from par4.model.robot import Robot
 from par4.simulation import Scenario, simulate
 from par4.simulation.ensemble import run_ensemble
@@ -241,3 +254,61 @@ def test_stateless_laws_have_no_state_and_record_none():
     r = simulate(Scenario(controller=APD()), duration=0.01, record_state=True)
     assert r.state is None and not APD().stateful
     assert "record_state" not in Scenario().to_dict()["simulation"]
+
+
+# ---- the joint laws: motor torques from the motor angles, no distribution -----------------------------------
+
+DTAU = (1.0, -0.5, 0.8, 0.3)  # a constant torque on each motor [N m] the joint laws are not told of
+
+
+@njit(cache=True)
+def biased_joint_pd_law(t, q, qd, qr, qdr, g, tau, s):
+    laws.joint_pd_law(t, q, qd, qr, qdr, g, tau, s)
+    for i in range(4):
+        tau[i] += DTAU[i]
+
+
+@njit(cache=True)
+def biased_joint_pid_law(t, q, qd, qr, qdr, g, tau, s):
+    laws.joint_pid_law(t, q, qd, qr, qdr, g, tau, s)
+    for i in range(4):
+        tau[i] += DTAU[i]
+
+
+@dataclass(frozen=True)
+class BiasedJointPD(JointPD):
+    name: ClassVar[str] = "biased_joint_pd"
+    law: ClassVar = biased_joint_pd_law
+
+
+@dataclass(frozen=True)
+class BiasedJointPID(JointPID):
+    name: ClassVar[str] = "biased_joint_pid"
+    law: ClassVar = biased_joint_pid_law
+
+
+def test_joint_pd_offset_is_the_closed_form_and_joint_pid_removes_it():
+    pd = _hold(BiasedJointPD(), 0.6)
+    assert "no force distribution" in pd.message
+    # at rest J_m^T (k_p (q_d - q) + d) = 0 with q - q_d = J_m (X - X_d): X - X_d = (J^T J)^-1 J^T d / k_p
+    J = jacobian(Robot(), np.array(HOLD))
+    off = np.linalg.solve(J.T @ J, J.T @ np.array(DTAU)) / 800.0
+    np.testing.assert_allclose(pd.X[-1] - np.array(HOLD), off, rtol=2e-3)
+    pid = _hold(BiasedJointPID(), 1.5)
+    assert np.abs(pid.error[-1]).max() < 1e-3 * np.abs(off).max()
+
+
+def test_joint_laws_on_the_reference_angles_agree_between_engines():
+    for c in (JointPD(), JointPID()):
+        sc = Scenario(controller=c).replace(duration=0.02, start=(-0.145, 0.0, -0.53))
+        a, b = simulate(sc, record_state=True), simulate(sc, record_state=True, engine="reference")
+        np.testing.assert_array_equal(a.tau, b.tau)
+        np.testing.assert_array_equal(a.state, b.state)
+        # the torques are the law's, not eq (18)'s: tau_cmd_i = k_p (q_d,i - q_i) + k_d (q_d,i' - q_i')
+        qr = inverse_kinematics(Robot(), a.X_ref[5])
+        expect = 800.0 * (qr - a.q[5]) + 6.0 * (jacobian(Robot(), a.X_ref[5]) @ a.V_ref[5] - a.qd[5])
+        if isinstance(c, JointPID):
+            expect += 8000.0 * a.state[4]
+        np.testing.assert_allclose(a.tau_cmd[5], expect, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ConfigError, match="writes the motor torques"):
+        simulate(Scenario(controller=JointPD()), duration=0.01, distribution="minmax")

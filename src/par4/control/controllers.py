@@ -71,6 +71,9 @@ __all__ = [
     "PID",
     "ADRCGains",
     "ADRC",
+    "JointGains",
+    "JointPD",
+    "JointPID",
     "CONTROLLERS",
     "register",
     "resolve_controller",
@@ -279,6 +282,8 @@ _CALLS = {
     "law": (10, "law(t, X, V, Xr, Vr, Ar, M, C, g, F)"),
     "state_law": (11, "law(t, X, V, Xr, Vr, Ar, M, C, g, F, s) (a law with a state)"),
     "update": (15, "update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)"),
+    "torque_law": (8, "law(t, q, qd, qr, qdr, g, tau, s) (a law on the motor angles, output = 'torque')"),
+    "torque_update": (10, "update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s) (output = 'torque')"),
     "potential": (3, "potential(e, ed, g) -> (P, dP/dt)"),
 }
 
@@ -344,6 +349,7 @@ class Controller:
     potential: ClassVar[Any] = None
     update: ClassVar[Any] = None
     update_order: ClassVar[str] = "after"
+    output: ClassVar[str] = "force"
 
     def __init_subclass__(cls, **kw):
         super().__init_subclass__(**kw)
@@ -355,11 +361,23 @@ class Controller:
             raise ConfigError(
                 f"{cls.__qualname__}.update_order = {cls.update_order!r}: expected 'before' or 'after' (the command)"
             )
-        role = "law" if upd is None else "state_law"
+        if cls.output not in ("force", "torque"):
+            raise ConfigError(
+                f"{cls.__qualname__}.output = {cls.output!r}: expected 'force' (the plate force F, distributed by "
+                "eq 18) or 'torque' (the motor torques, from the motor angles)"
+            )
+        if cls.output == "torque" and upd is None:
+            raise ConfigError(
+                f"{cls.__qualname__}: a law with output = 'torque' needs an update (loop.no_joint_update when it "
+                "has no state)"
+            )
+        torque = cls.output == "torque"
+        role = "law" if upd is None else ("torque_law" if torque else "state_law")
         cls.law = staticmethod(_compiled(law, f"{cls.__qualname__}.law", role))  # type: ignore[assignment]
         pot = _static(cls, "potential")
         cls.potential = staticmethod(_compiled(pot, f"{cls.__qualname__}.potential", "potential"))  # type: ignore[assignment]
-        cls.update = staticmethod(_compiled(upd, f"{cls.__qualname__}.update", "update"))  # type: ignore[assignment]
+        urole = "torque_update" if torque else "update"
+        cls.update = staticmethod(_compiled(upd, f"{cls.__qualname__}.update", urole))  # type: ignore[assignment]
 
     @classmethod
     def state_update(cls) -> Any:
@@ -744,6 +762,82 @@ class ADRC(Controller):
     def state_labels(self, robot) -> list[str]:
         """``z1_x`` ... ``z3_z``."""
         return [f"z{j}_{a}" for j in (1, 2, 3) for a in "xyz"]
+
+
+@dataclass(frozen=True)
+class JointGains(Gains):
+    """Gains of the decentralised joint laws: one value for every motor.
+
+    Parameters
+    ----------
+    kp : float
+        Angle stiffness [N m/rad], > 0.  Default 800: about APD's 2e4 N/m at
+        the plate through J_m^T J_m (its eigenvalues 18-38 (rad/m)^2 at the
+        paper's start).
+    kd : float
+        Damping [N m s/rad], > 0.  Default 6.
+    ki : float
+        Integral gain [N m/(rad s)], >= 0 (joint_pid only).  Default 8000
+        (ki / kp = 10 rad/s).
+    """
+
+    kp: Any = 800.0
+    kd: Any = 6.0
+    ki: Any = 8000.0
+    limits: ClassVar = {"kp": {"positive": True}, "kd": {"positive": True}, "ki": {"nonneg": True}}
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if len(set(v)) != 1:
+                raise ConfigError(
+                    f"gains.{f.name} = {list(v)!r}: expected one value, the same for every motor (a joint law's "
+                    "gains are per motor, not per plate axis)"
+                )
+
+
+@register
+@dataclass(frozen=True)
+class JointPD(Controller):
+    """Decentralised joint PD on the motor angles: tau_i = k_p (q_d,i - q_i) + k_d (q_d,i' - q_i').
+
+    The reference angles and rates come from the inverse kinematics of the
+    reference (eq 5); the law writes the motor torques, so the distribution
+    (eq 18) is skipped (the run's message says so).  No gravity
+    feed-forward: the robot description has no gravity.
+    """
+
+    gains: JointGains = field(default_factory=JointGains)
+    name: ClassVar[str] = "joint_pd"
+    law: ClassVar = laws.joint_pd_law
+    update: ClassVar = laws.no_joint_update
+    output: ClassVar[str] = "torque"
+
+
+@register
+@dataclass(frozen=True)
+class JointPID(Controller):
+    """Decentralised joint PID: :class:`JointPD` plus k_i times the integral of each motor's angle error.
+
+    State (robot.n entries): the integral of q_d,i - q_i per motor [rad s],
+    ``z_1 .. z_n``, from 0, advanced after each command, held while the
+    motor saturates unless the step unwinds it.
+    """
+
+    gains: JointGains = field(default_factory=JointGains)
+    name: ClassVar[str] = "joint_pid"
+    law: ClassVar = laws.joint_pid_law
+    update: ClassVar = laws.joint_pid_update
+    output: ClassVar[str] = "torque"
+
+    def state_size(self, robot) -> int:
+        """robot.n: one integral per motor."""
+        return int(robot.n)
+
+    def state_labels(self, robot) -> list[str]:
+        """``z_1`` .. ``z_n``."""
+        return [f"z_{i + 1}" for i in range(robot.n)]
 
 
 def resolve_controller(spec, where: str | None = None) -> type[Controller]:

@@ -52,6 +52,10 @@ __all__ = [
     "pid_update",
     "adrc_law",
     "adrc_update",
+    "joint_pd_law",
+    "joint_pid_law",
+    "joint_pid_update",
+    "no_joint_update",
     "linear_potential",
     "fal_potential",
 ]
@@ -407,3 +411,39 @@ def adrc_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
     _eso_step(h, X[0], u0, g, s, 0)
     _eso_step(h, X[1], u1, g, s, 1)
     _eso_step(h, X[2], u2, g, s, 2)
+
+
+# ---- laws on the motor angles (Controller.output = "torque"): the distribution skipped -------------------------
+#   law(t, q, qd, qr, qdr, g, tau, s)   update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s)
+# q, qd the motor angles [rad] and rates [rad/s] at the controller's state, qr, qdr the reference's (inverse
+# kinematics, eq 5), (m,); tau (m,) receives the motor torques [N m].  JointGains: kp, kd, ki (one value for
+# every motor: column 0).  State of joint_pid (m): the integral of each motor's angle error [rad s].
+
+
+@njit(cache=True, error_model="numpy")
+def no_joint_update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s):
+    """The update of a law on the motor angles that has no state (joint_pd): nothing."""
+    return None
+
+
+@njit(cache=True, error_model="numpy")
+def joint_pd_law(t, q, qd, qr, qdr, g, tau, s):
+    """Decentralised joint PD: tau_i = k_p (q_d,i - q_i) + k_d (q_d,i' - q_i'), motor by motor."""
+    for i in range(q.shape[0]):
+        tau[i] = g[0, 0] * (qr[i] - q[i]) + g[1, 0] * (qdr[i] - qd[i])
+
+
+@njit(cache=True, error_model="numpy")
+def joint_pid_law(t, q, qd, qr, qdr, g, tau, s):
+    """Decentralised joint PID: tau_i = k_p (q_d,i - q_i) + k_d (q_d,i' - q_i') + k_i z_i, z_i the integral."""
+    for i in range(q.shape[0]):
+        tau[i] = g[0, 0] * (qr[i] - q[i]) + g[1, 0] * (qdr[i] - qd[i]) + g[2, 0] * s[i]
+
+
+@njit(cache=True, error_model="numpy")
+def joint_pid_update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s):
+    """z_i += h (q_d,i - q_i), held while motor i saturates unless the step unwinds it (conditional integration)."""
+    for i in range(q.shape[0]):
+        e = qr[i] - q[i]
+        if tau[i] == tau_cmd[i] or e * s[i] < 0.0:
+            s[i] = s[i] + h * e

@@ -27,7 +27,7 @@ from par4.model.kinematics import check_trajectory
 from par4.model.terms import NONFINITE, constants, first_unreachable, geometry
 from par4.plants import plant_for
 from par4.simulation.budget import keep_freed_memory
-from par4.simulation.kernels import check_law, interpreted, loop_for
+from par4.simulation.kernels import check_law, interpreted, joint_reference_table, loop_for
 from par4.simulation.loop import N_METRICS, STATE_NONFINITE, STOP_CODES
 from par4.simulation.results import Metrics, SimulationResult
 from par4.simulation.scenario import Scenario
@@ -240,6 +240,7 @@ class Prepared:
         ctrl = scenario.controller
         self.update = ctrl.state_update()
         self.update_after = ctrl.update_order == "after"
+        self.torque = ctrl.output == "torque"  # a law on the motor angles: it writes the torques
         self.state0 = ctrl.checked_state(scenario.robot, X0, V0) if self.update is not None else np.zeros(0)
 
 
@@ -277,6 +278,13 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
             "(a whole multiple of dt) and method = rk4"
         )
     check_law(ctrl, X0, V0, ref[0], robot)  # a user's law: an index past its gains is refused here, not read compiled
+    if ctrl.output == "torque":  # a law on the motor angles: the reference's angles and rates too, no distribution
+        if s.distribution != "pinv":
+            raise ConfigError(
+                f"simulation.distribution = {s.distribution!r}: controller {ctrl.key()} writes the motor torques "
+                "itself (a law on the motor angles), so no distribution runs; leave distribution at 'pinv'"
+            )
+        ref = joint_reference_table(geo, consts, ref)
     law, potential = type(ctrl).laws()
     return Prepared(
         scenario,
@@ -330,6 +338,8 @@ def finish(
         out["A_ref"] = ref[0 : 2 * samples : 2, 6:9].copy()
     if code == 0:
         status, message = "completed", (kind.completed(scenario) if completed is None else completed)
+        if p.torque:
+            message += "; the controller wrote the motor torques (a law on the motor angles: no force distribution)"
     else:
         if code == STATE_NONFINITE:  # the loop's own stop for a law with a state (before the plants' codes)
             ctrl = scenario.controller
@@ -363,7 +373,7 @@ def run_arrays(scenario: Scenario) -> RunOutput:
     N = s.n_steps + 1
     m = scenario.robot.n
     mode = _mode(scenario, kind)
-    run = loop_for(p.law, p.potential, kind, mode, p.distribution, p.hold == 0, p.update, p.update_after)
+    run = loop_for(p.law, p.potential, kind, mode, p.distribution, p.hold == 0, p.update, p.update_after, p.torque)
     plant = kind.build(scenario, p.X0, p.V0)
     out = new_outputs(N, m)
     metrics = np.zeros(N_METRICS + 2 * m)

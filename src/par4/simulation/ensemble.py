@@ -66,6 +66,8 @@ def ensemble_key(scenario: Scenario):
     s = scenario.settings
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
         return None
+    if scenario.controller.output == "torque":  # a law on the motor angles runs alone (single-run loop)
+        return None
     law, potential = type(scenario.controller).laws()
     key = (
         id(law),

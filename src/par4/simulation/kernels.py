@@ -49,6 +49,7 @@ __all__ = [
     "check_law",
     "user_functions",
     "MODES",
+    "joint_reference_table",
 ]
 
 #: How the loop can run.
@@ -301,6 +302,19 @@ def _nan_potential():
 
 
 @cache
+def _joint_reference():
+    return njit(cache=True, error_model="numpy")(_loop_module.joint_reference)
+
+
+def joint_reference_table(geo, consts, ref) -> np.ndarray:
+    """The reference table with the motor angles and rates of every row appended (columns 9 .. 9 + 2m)."""
+    m = geo.shape[0]
+    out = np.empty((ref.shape[0], 2 * m))
+    _joint_reference()(geo, consts, ref, out)
+    return np.ascontiguousarray(np.hstack([ref, out]))
+
+
+@cache
 def _no_state(f):
     # the stateless kernel's STATE_LAW and UPDATE (never called: numba drops loop.STATEFUL's branch)
     return njit(cache=True, error_model="numpy", inline="always")(f)
@@ -323,6 +337,7 @@ def loop_for(
     continuous: bool = False,
     update=None,
     update_after: bool = True,
+    torque: bool = False,
 ):
     """The closed-loop function specialised for a law, a potential and a plant type.
 
@@ -339,6 +354,9 @@ def loop_for(
         The update of a law with a state (:class:`par4.control.Controller`),
         run ``update_after`` the command or before it; the law then takes the
         state.  A stateful kernel runs sampled control only.
+    torque : bool
+        The law is on the motor angles and writes the torques
+        (``Controller.output = "torque"``; it has an ``update``).
 
     Returns
     -------
@@ -354,14 +372,14 @@ def loop_for(
         raise ValueError("a law with a state runs sampled control only (hold >= 1), not continuous control")
     key = (id(law), id(potential), id(distribution), plant.name, mode, continuous)
     if update is not None:  # a stateless law's key is unchanged
-        key += (id(update), bool(update_after))
+        key += (id(update), bool(update_after), bool(torque))
     if key in _loops:
         return _loops[key]
     hooks = plant.hooks
     stateful = () if update is None else (update,)
     tag = _fingerprint(law, potential, distribution, *stateful, *hooks.values()) + ("c" if continuous else "")
     if update is not None:
-        tag += "sa" if update_after else "sb"
+        tag += ("sa" if update_after else "sb") + ("q" if torque else "")
     jit_all = mode == "compiled"
     jit_helpers = mode in ("compiled", "hybrid")
     if jit_all and not plant.compiled:
@@ -381,7 +399,7 @@ def loop_for(
         if update is None:
             g["LAW"] = _inlined(law, tag + suffix, called=True) if jit_all else prepare(law)
         else:  # a law with a state: loop.stateful_command calls STATE_LAW and UPDATE (loop.STATEFUL)
-            g["STATEFUL"], g["UPDATE_AFTER"] = True, bool(update_after)
+            g["STATEFUL"], g["UPDATE_AFTER"], g["TORQUE_LAW"] = True, bool(update_after), bool(torque)
             for name, f in (("STATE_LAW", law), ("UPDATE", update)):
                 g[name] = _inlined(f, tag + suffix, called=True) if jit_all else prepare(f)
         if not g.get("STATEFUL"):

@@ -27,7 +27,7 @@ from numba import prange
 
 from par4.compiling import scalar_law
 from par4.control.saturation import saturate_torques
-from par4.model.terms import checked_model_terms
+from par4.model.terms import checked_model_terms, joint_angle
 
 __all__ = [
     "command",
@@ -35,6 +35,8 @@ __all__ = [
     "first_nonfinite",
     "no_state_law",
     "no_state_update",
+    "no_joint_update",
+    "joint_reference",
     "stateless_placeholder",
     "STATE_NONFINITE",
     "lyapunov",
@@ -83,6 +85,10 @@ MEASURED_TERMS = None  # the model terms at a measured state: terms.checked_mode
 STATEFUL = False
 STATE_LAW = UPDATE = None  # law(..., F, s) and update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
 UPDATE_AFTER = True  # the update runs after the command (True) or before it (False)
+# A law on the motor angles (Controller.output = "torque"): law(t, q, q', q_d, q_d', g, tau, s) writes the motor
+# torques, the distribution skipped; update(t, h, q, q', q_d, q_d', g, tau_cmd, tau, s).  The reference angles
+# and rates are columns 9.. of the reference table (loop.joint_reference).
+TORQUE_LAW = False
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -101,14 +107,32 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
     saturate_torques(sat, consts[6], tau_cmd, tau)
 
 
-def stateful_command(consts, g, sat, t, h, X, V, ref, row, J, M, C, F, tau_cmd, tau, s):
+def stateful_command(consts, g, sat, t, h, X, V, ref, row, J, M, C, qc, qdc, qa, F, tau_cmd, tau, s):
     """:func:`command` for a law with a state ``s``: its update once per control sample, before or after.
 
     ``h`` is the control period [s].  An update before the command sees the
     previous sample's F, tau_cmd and tau (zeros at the first sample), one
     after it this sample's.  Returns the first entry of ``s`` that is not
-    finite after the sample, or -1.
+    finite after the sample, or -1.  A law on the motor angles
+    (``TORQUE_LAW``) sees the angles ``qa`` (from qc's cos q, sin q) and rates
+    ``qdc`` at the controller's state, the reference's angles and rates
+    (columns 9.. of ``ref``), and writes the torques: no distribution.
     """
+    if TORQUE_LAW:
+        m = tau.shape[0]
+        for i in range(m):
+            qa[i] = joint_angle(qc[0, i], qc[1, i])
+        qr = ref[row, 9 : 9 + m]
+        qdr = ref[row, 9 + m : 9 + 2 * m]
+        if not UPDATE_AFTER:
+            UPDATE(t, h, qa, qdc, qr, qdr, g, tau_cmd, tau, s)
+        for i in range(m):
+            tau_cmd[i] = 0.0
+        STATE_LAW(t, qa, qdc, qr, qdr, g, tau_cmd, s)
+        saturate_torques(sat, consts[6], tau_cmd, tau)
+        if UPDATE_AFTER:
+            UPDATE(t, h, qa, qdc, qr, qdr, g, tau_cmd, tau, s)
+        return first_nonfinite(s)
     if not UPDATE_AFTER:
         UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
     F[0] = 0.0
@@ -120,6 +144,26 @@ def stateful_command(consts, g, sat, t, h, X, V, ref, row, J, M, C, F, tau_cmd, 
     if UPDATE_AFTER:
         UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
     return first_nonfinite(s)
+
+
+def joint_reference(geo, consts, ref, out):
+    """The reference's motor angles and rates at every row of a reference table: out[r] = (q (m), q' (m)).
+
+    The model's inverse kinematics (:func:`par4.model.terms.checked_model_terms`, the elbows-outward
+    branch) at the row's X_d, X_d'; q' = J_m X_d' (eq 5).
+    """
+    m = geo.shape[0]
+    q, qd, jdv, jqn = np.empty((2, m)), np.empty(m), np.empty(m), np.empty(m)
+    J, Jd, M, C = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
+    X, V, info = np.empty(3), np.empty(3), np.zeros(2)
+    for r in range(ref.shape[0]):
+        for i in range(3):
+            X[i] = ref[r, i]
+            V[i] = ref[r, 3 + i]
+        checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info)
+        for i in range(m):
+            out[r, i] = joint_angle(q[0, i], q[1, i])
+            out[r, m + i] = qd[i]
 
 
 def first_nonfinite(s):
@@ -137,6 +181,11 @@ def no_state_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
 
 def stateless_placeholder(t, X, V, Xr, Vr, Ar, M, C, g, F):
     """``LAW`` of a stateful law's lockstep kernel, at the continuous-control stages it never runs: nothing."""
+    return None
+
+
+def no_joint_update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s):
+    """The update of a law on the motor angles without a state: nothing."""
     return None
 
 
@@ -304,6 +353,7 @@ def work_buffers(m, delay):
         np.zeros((delay + 1, m)),
         np.zeros(2),
         np.empty(m),
+        np.empty(m),
         np.zeros(0),
         np.zeros((0, 0)),
     )
@@ -440,6 +490,7 @@ def loop_body(
         queue,
         sinfo,
         jdv,
+        qa,
         state,
         o_state,
     ) = work  # q, qm: cos q, sin q (terms.model_terms); jdv: J_m' X' (unused: X'' at a sample is eq 14 with C)
@@ -464,6 +515,7 @@ def loop_body(
                 return k, code
             # the controller sees the true state (code < 0: its terms are reused) or a measured one
             Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
+            Qc, QDc = q, qd  # the joint angles (cos q, sin q) and rates there, for a law on the motor angles
             if PLANT_MEASURES and code == 0:  # a constant per plant: numba drops the branch for the model
                 code = MEASURED_TERMS(geo, consts, Xm, Vm, qm, qdm, jdv, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
@@ -472,10 +524,11 @@ def loop_body(
                     info[4], info[5] = sinfo[0], sinfo[1]
                     return k, code
                 Xc, Vc, Jc, Mc, Cc = Xm, Vm, Jm, Mm, Cm
+                Qc, QDc = qm, qdm
             # one call site: each inlined copy of the law is compiled again (cold compilation time)
             if STATEFUL:  # a law with a state (a constant per kernel: numba drops this branch for the others)
                 bad = stateful_command(
-                    consts, g, sat, t, hold * dt, Xc, Vc, ref, row, Jc, Mc, Cc, F, tau_cmd, tau_new, state
+                    consts, g, sat, t, hold * dt, Xc, Vc, ref, row, Jc, Mc, Cc, Qc, QDc, qa, F, tau_cmd, tau_new, state
                 )
                 if bad >= 0:
                     info[0] = t
