@@ -147,7 +147,7 @@ def test_nonlinear_gains_pack_their_slopes_after_the_fields(a, d):
 def test_registry_and_defaults():
     # the built-ins, and whatever other tests registered (the example's controller) from outside par4
     builtin = {n for n, c in CONTROLLERS.items() if c.__module__.startswith("par4.")}
-    assert builtin == {"apd", "anpd", "nanpd", "napd", "ctc"}
+    assert builtin == {"apd", "anpd", "nanpd", "napd", "ctc", "pid", "adrc", "joint_pd", "joint_pid"}
     assert make_controller("APD") == APD()
     assert APD().gains.kp == (2e4,) * 3 and APD().gains.kd == (150.0,) * 3
     g = ANPD().gains

@@ -220,7 +220,7 @@ def _simulate(args) -> int:
 
 
 def _compare(args) -> int:
-    from par4.control import CONTROLLERS, resolve_controller
+    from par4.control import DEFAULT_CONTROLLERS, resolve_controller
     from par4.simulation import simulate
 
     _, cfg = _scenario(args, "apd")
@@ -232,7 +232,7 @@ def _compare(args) -> int:
     elif cfg and cfg["controllers"] is not None:
         names, where = cfg["controllers"], "compare.controllers"
     else:
-        names = list(CONTROLLERS)
+        names = list(DEFAULT_CONTROLLERS)
     _check_report(args)
     keys = [resolve_controller(n, where=where).key() for n in names]
     twice = sorted({n for n, k in zip(names, keys) if keys.count(k) > 1})
@@ -468,13 +468,16 @@ def _add_run_options(sp, *, many=False):
         sp.add_argument("--controller", dest="controller_name", default=None, help="base controller (anpd)")
     elif many:
         sp.add_argument(
-            "--controllers", default=None, help="comma-separated names or MODULE:CLASS (default: the built-ins)"
+            "--controllers",
+            default=None,
+            help="comma-separated names or MODULE:CLASS (default: apd, anpd, nanpd, napd, ctc)",
         )
     else:
         sp.add_argument(
             "--controller",
             default=None,
-            help="apd | anpd | nanpd | napd | ctc, or MODULE:CLASS of your own (docs/architecture.md); "
+            help="apd | anpd | nanpd | napd | ctc | pid | adrc | joint_pd | joint_pid, or MODULE:CLASS of your own "
+            "(docs/architecture.md); "
             "default: [controller] name of --config, else anpd",
         )
     sp.add_argument("--config", default=None, help="scenario TOML file")

@@ -75,6 +75,7 @@ __all__ = [
     "JointPD",
     "JointPID",
     "CONTROLLERS",
+    "DEFAULT_CONTROLLERS",
     "register",
     "resolve_controller",
     "make_controller",
@@ -502,6 +503,9 @@ class Controller:
 
 #: The registry of controllers, by name.
 CONTROLLERS: dict[str, type[Controller]] = {}
+#: The controllers ``par4 compare`` and ``par4 validate`` run when none are named: the paper's and its baselines
+#: (the laws with memory, pid, adrc, joint_pd and joint_pid, are named to be run).
+DEFAULT_CONTROLLERS = ("apd", "anpd", "nanpd", "napd", "ctc")
 
 
 def register(cls: type[Controller]) -> type[Controller]:
@@ -619,7 +623,8 @@ class PIDGains(Gains):
 
     def derived(self) -> list[tuple[float, float, float]]:
         """1 / (ki tt), the back-calculation's gain (0 where tt or ki is 0)."""
-        return [tuple(1.0 / (k * t) if k > 0 and t > 0 else 0.0 for k, t in zip(self.ki, self.tt))]
+        inv = [1.0 / (k * t) if k > 0 and t > 0 else 0.0 for k, t in zip(self.ki, self.tt)]
+        return [(inv[0], inv[1], inv[2])]
 
 
 @register

@@ -69,7 +69,7 @@ def ensemble_key(scenario: Scenario):
     if scenario.controller.output == "torque":  # a law on the motor angles runs alone (single-run loop)
         return None
     law, potential = type(scenario.controller).laws()
-    key = (
+    key: tuple = (
         id(law),
         id(potential),
         s.distribution,

@@ -370,7 +370,7 @@ def loop_for(
     continuous = bool(continuous)
     if update is not None and continuous:
         raise ValueError("a law with a state runs sampled control only (hold >= 1), not continuous control")
-    key = (id(law), id(potential), id(distribution), plant.name, mode, continuous)
+    key: tuple = (id(law), id(potential), id(distribution), plant.name, mode, continuous)
     if update is not None:  # a stateless law's key is unchanged
         key += (id(update), bool(update_after), bool(torque))
     if key in _loops:
@@ -774,7 +774,7 @@ def lockstep_for(law, distribution=None, update=None, update_after: bool = True)
     """
     if distribution is None:
         distribution = DISTRIBUTIONS["pinv"]
-    key = (id(law), id(distribution))
+    key: tuple = (id(law), id(distribution))
     stateful = () if update is None else (update,)
     if update is not None:  # a stateless law's key is unchanged
         key += (id(update), bool(update_after))

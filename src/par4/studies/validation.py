@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from par4.control import CONTROLLERS, make_controller
+from par4.control import DEFAULT_CONTROLLERS, make_controller
 from par4.io import dumps
 from par4.model import dynamics, kinematics
 from par4.model.robot import Robot
@@ -101,7 +101,7 @@ def open_loop_agreement(duration: float = 0.2, dt: float = 1e-4, robot: Robot | 
     }
 
 
-def closed_loop_agreement(controllers=tuple(CONTROLLERS), duration: float = 1.0) -> dict:
+def closed_loop_agreement(controllers=DEFAULT_CONTROLLERS, duration: float = 1.0) -> dict:
     """RMSE of each controller on the paper's scenario on both plants."""
     out = {}
     for name in controllers:
