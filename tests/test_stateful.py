@@ -312,3 +312,45 @@ def test_joint_laws_on_the_reference_angles_agree_between_engines():
         np.testing.assert_allclose(a.tau_cmd[5], expect, rtol=1e-9, atol=1e-9)
     with pytest.raises(ConfigError, match="writes the motor torques"):
         simulate(Scenario(controller=JointPD()), duration=0.01, distribution="minmax")
+
+
+@dataclass(frozen=True)
+class PIDBefore(PID):
+    """PID whose integral is advanced before the command (the law then reads the integral up to t_k inclusive)."""
+
+    name: ClassVar[str] = "pid_before"
+    update_order: ClassVar[str] = "before"
+
+
+def test_an_update_before_the_command_runs_alike_on_every_engine_and_in_lockstep():
+    sc = Scenario(controller=PIDBefore()).replace(duration=0.02, start=(-0.145, 0.0, -0.53), record_state=True)
+    a, b, after = simulate(sc), simulate(sc, engine="reference"), simulate(sc, controller=PID())
+    np.testing.assert_array_equal(a.state, b.state)
+    np.testing.assert_array_equal(a.X, b.X)
+    # the integral after sample k is sum_{j <= k} h e_j either way; before the command, the law at t_k reads it
+    # with e_k in (after: without), so the commands differ from the first sample on
+    assert a.tau_cmd[0, 0] != after.tau_cmd[0, 0]
+    np.testing.assert_allclose(a.state[:, 0], np.cumsum(1e-4 * a.error[:, 0]), rtol=1e-9, atol=1e-15)
+    with pytest.raises(ConfigError, match="method = 'DOP853'.*has a state"):
+        simulate(Scenario(controller=PID()), duration=0.01, method="DOP853")
+    _lockstep_agrees([PIDBefore(), make_controller(PIDBefore, {"ki": 1e6}), PIDBefore(), PIDBefore()])
+
+
+def test_on_the_mujoco_plant_a_state_sees_delay_and_hold_as_any_law_does():
+    pytest.importorskip("mujoco")
+    from par4.plants.mujoco import MujocoOptions
+
+    sc = Scenario(controller=PID(), trajectory=POINT, mujoco=MujocoOptions(gravity=9.81, delay=2)).replace(
+        duration=0.03, control_dt=3e-4, start=HOLD, plant="mujoco", record_state=True
+    )
+    r = simulate(sc)
+    assert r.success and r.state.shape == (len(r.t), 3)
+    held = np.arange(len(r.t)) // 3  # the command of sample k applies from sample k + 2 on, held 3 steps
+    first = np.nonzero(held >= 2)[0][0]
+    for k in range(first, len(r.t)):
+        np.testing.assert_array_equal(r.tau[k], r.tau_cmd[3 * (held[k] - 2)])
+    # the integral advances once per control sample (h = 3e-4 s) and holds between samples
+    assert np.all(r.state[1::3] == r.state[0::3][: len(r.state[1::3])])
+    z = np.cumsum(3e-4 * r.error[0::3], axis=0)  # the controller sees the plate's state (no noise, no encoder)
+    np.testing.assert_allclose(r.state[0::3], z, rtol=1e-9, atol=1e-16)
+    np.testing.assert_array_equal(r.state, simulate(sc, engine="reference").state)

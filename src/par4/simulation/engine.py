@@ -271,9 +271,10 @@ def prepare(scenario: Scenario, tables: ReferenceCache | None = None) -> Prepare
     check_start(scenario)
     X0, V0 = initial_state(scenario)
     ctrl = scenario.controller
-    if ctrl.stateful and s.hold_steps == 0:
+    if ctrl.stateful and (s.hold_steps == 0 or s.method != "rk4"):
+        what = "simulation.control_dt = 0" if s.method == "rk4" else f"simulation.method = {s.method!r}"
         raise ConfigError(
-            f"simulation.control_dt = 0: controller {ctrl.key()} has a state, updated once per control sample; "
+            f"{what}: controller {ctrl.key()} has a state, updated once per control sample; "
             "continuous control (control_dt = 0, or method DOP853/Radau) has no samples: give control_dt > 0 "
             "(a whole multiple of dt) and method = rk4"
         )
