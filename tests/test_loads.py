@@ -97,11 +97,13 @@ def test_energy_balance_with_gravity_and_viscous_friction():
     assert np.abs(dE - work).max() > 5 * np.abs(dE - (work - dissipated)).max()
 
 
-@pytest.mark.parametrize("name", ["apd", "ctc"])
+@pytest.mark.parametrize("name", ["apd", "ctc", "pid", "joint_pd", "joint_pid"])
 def test_model_based_laws_hold_a_point_against_gravity(name):
     point = (0.05, -0.03, -0.56)
     traj = PointToPoint(start=point, end=point, move_time=1.0)
-    robot = Robot(gravity=9.81, viscous=0.05, coulomb=0.1)
+    # no Coulomb friction here: at rest its sign(q') switches on rounding-level rates between a held command's
+    # samples, a real stick-slip chatter of the model (0.1 N m against a 0 feed-forward), not a feed-forward error
+    robot = Robot(gravity=9.81, viscous=0.05)
     run = simulate(Scenario(robot=robot, trajectory=traj, controller=make_controller(name)), duration=0.1)
     assert run.status == "completed"
     assert np.abs(run.X - point).max() < 1e-9
@@ -112,6 +114,10 @@ def test_model_based_laws_hold_a_point_against_gravity(name):
     # a law that does not feed the model forward sags under the same gravity
     sag = simulate(Scenario(robot=robot, trajectory=traj, controller=make_controller("napd")), duration=0.1)
     assert np.abs(sag.X[-1] - point).max() > 1e-4
+    if name in ("pid", "joint_pd", "joint_pid"):  # the feed-forward of a law with a state, on both engines
+        sc = Scenario(robot=robot, trajectory=PointToPoint(start=point, move_time=0.05), controller=make_controller(name))
+        a, b = simulate(sc, duration=0.02), simulate(sc, duration=0.02, engine="reference")
+        np.testing.assert_allclose(a.tau, b.tau, rtol=1e-10, atol=1e-10)
 
 
 def test_cycle_gravity_is_the_models(tmp_path, capsys):

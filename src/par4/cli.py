@@ -120,6 +120,7 @@ def _scenario(args, controller_name=None):
         "preload",
         "record_every",
         "memory_budget",
+        "record_state",
     ):
         if getattr(args, key, None) is not None:
             sim[key] = getattr(args, key)
@@ -245,7 +246,7 @@ def _simulate(args) -> int:
 
 
 def _compare(args) -> int:
-    from par4.control import CONTROLLERS, resolve_controller
+    from par4.control import DEFAULT_CONTROLLERS, resolve_controller
     from par4.simulation import simulate
     from par4.simulation.scenario import load_scenario_file
 
@@ -258,7 +259,7 @@ def _compare(args) -> int:
     elif cfg and cfg["controllers"] is not None:
         names, where = cfg["controllers"], "compare.controllers"
     else:
-        names = list(CONTROLLERS)
+        names = list(DEFAULT_CONTROLLERS)
     _check_report(args)
     keys = [resolve_controller(n, where=where).key() for n in names]
     twice = sorted({n for n, k in zip(names, keys) if keys.count(k) > 1})
@@ -530,13 +531,16 @@ def _add_run_options(sp, *, many=False):
         sp.add_argument("--controller", dest="controller_name", default=None, help="base controller (anpd)")
     elif many:
         sp.add_argument(
-            "--controllers", default=None, help="comma-separated names or MODULE:CLASS (default: the built-ins)"
+            "--controllers",
+            default=None,
+            help="comma-separated names or MODULE:CLASS (default: apd, anpd, nanpd, napd, ctc)",
         )
     else:
         sp.add_argument(
             "--controller",
             default=None,
-            help="apd | anpd | nanpd | napd | ctc, or MODULE:CLASS of your own (docs/architecture.md); "
+            help="apd | anpd | nanpd | napd | ctc | pid | adrc | joint_pd | joint_pid, or MODULE:CLASS of your own "
+            "(docs/architecture.md); "
             "default: [controller] name of --config, else anpd",
         )
     sp.add_argument("--config", default=None, help="scenario TOML file")
@@ -571,6 +575,14 @@ def _add_run_options(sp, *, many=False):
         help="keep every k-th sample of the series (1); 0 keeps only the metrics, "
         "which are computed on every step either way (the run holds the full series while it runs: "
         "--memory-budget counts it)",
+    )
+    sp.add_argument(
+        "--record-state",
+        dest="record_state",
+        action="store_true",
+        default=None,
+        help="keep the series of a controller's state (pid, adrc or your own law with a state): "
+        "the state columns of timeseries.csv/.npz",
     )
     sp.add_argument(
         "--memory-budget",

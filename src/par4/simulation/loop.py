@@ -27,10 +27,18 @@ from numba import prange
 
 from par4.compiling import scalar_law
 from par4.control.saturation import saturate_torques
-from par4.model.terms import LOADS_AT, add_load_force, checked_model_terms, load_torques_at
+from par4.model.terms import LOADS_AT, add_load_force, checked_model_terms, joint_angle, load_torques_at
 
 __all__ = [
     "command",
+    "stateful_command",
+    "first_nonfinite",
+    "no_state_law",
+    "no_state_update",
+    "no_joint_update",
+    "joint_reference",
+    "stateless_placeholder",
+    "STATE_NONFINITE",
     "lyapunov",
     "record",
     "accumulate_metrics",
@@ -60,7 +68,10 @@ STOP_CODES = {
     4: "constraint_violated",
     5: "plant_error",
     6: "left_workspace",
+    7: "diverged",
 }
+#: The stop code of a law whose state became non-finite (info: t, X (3), the entry, its value).
+STATE_NONFINITE = 7
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
 LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = (
@@ -69,6 +80,15 @@ LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PL
 PLANT_NEW = None
 PLANT_MEASURES = True  # PlantType.measures, bound per plant
 MEASURED_TERMS = None  # the model terms at a measured state: terms.checked_model_terms, or unmeasured_terms
+# A law with a state (par4.control.Controller.update), bound per controller like LAW: STATEFUL is a constant,
+# so numba drops the stateful branch of a stateless law's kernel before typing it (its code is unchanged).
+STATEFUL = False
+STATE_LAW = UPDATE = None  # law(..., F, s) and update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
+UPDATE_AFTER = True  # the update runs after the command (True) or before it (False)
+# A law on the motor angles (Controller.output = "torque"): law(t, q, q', q_d, q_d', g, tau, s) writes the motor
+# torques, the distribution skipped; update(t, h, q, q', q_d, q_d', g, tau_cmd, tau, s).  The reference angles
+# and rates are columns 9.. of the reference table (loop.joint_reference).
+TORQUE_LAW = False
 
 
 def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
@@ -90,6 +110,108 @@ def command(consts, g, sat, t, X, V, ref, row, J, M, C, G, y, F, tau_cmd, tau):
         add_load_force(J, tau_cmd, W, F)
     DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
     saturate_torques(sat, consts[6], tau_cmd, tau)
+
+
+def stateful_command(consts, g, sat, t, h, X, V, ref, row, J, M, C, qc, qdc, qa, F, tau_cmd, tau, s):
+    """:func:`command` for a law with a state ``s``: its update once per control sample, before or after.
+
+    ``h`` is the control period [s].  An update before the command sees the
+    previous sample's F, tau_cmd and tau (zeros at the first sample), one
+    after it this sample's.  Returns the first entry of ``s`` that is not
+    finite after the sample, or -1.  A law on the motor angles
+    (``TORQUE_LAW``) sees the angles ``qa`` (from qc's cos q, sin q) and rates
+    ``qdc`` at the controller's state, the reference's angles and rates
+    (columns 9.. of ``ref``), and writes the torques: no distribution.
+    """
+    if TORQUE_LAW:
+        m = tau.shape[0]
+        for i in range(m):
+            qa[i] = joint_angle(qc[0, i], qc[1, i])
+        qr = ref[row, 9 : 9 + m]
+        qdr = ref[row, 9 + m : 9 + 2 * m]
+        if not UPDATE_AFTER:
+            UPDATE(t, h, qa, qdc, qr, qdr, g, tau_cmd, tau, s)
+        for i in range(m):
+            tau_cmd[i] = 0.0
+        STATE_LAW(t, qa, qdc, qr, qdr, g, tau_cmd, s)
+        if consts.shape[0] > LOADS_AT and consts[LOADS_AT + 3] != 0.0:
+            # the loads' feed-forward in motor torques: each motor's own load tau_L, and the plate's weight W
+            # distributed by eq (18) (tau is scratch until the saturation writes it)
+            W = load_torques_at(consts, X, V, J, tau)
+            for i in range(m):
+                tau_cmd[i] += tau[i]
+            F[0] = 0.0
+            F[1] = 0.0
+            F[2] = W
+            DISTRIBUTE(J, F, consts[6], consts[9], tau)
+            for i in range(m):
+                tau_cmd[i] += tau[i]
+        saturate_torques(sat, consts[6], tau_cmd, tau)
+        if UPDATE_AFTER:
+            UPDATE(t, h, qa, qdc, qr, qdr, g, tau_cmd, tau, s)
+        return first_nonfinite(s)
+    if not UPDATE_AFTER:
+        UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
+    F[0] = 0.0
+    F[1] = 0.0
+    F[2] = 0.0
+    STATE_LAW(t, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, g, F, s)
+    if consts.shape[0] > LOADS_AT and consts[LOADS_AT + 3] != 0.0:  # as in command: the loads fed forward
+        W = load_torques_at(consts, X, V, J, tau_cmd)
+        add_load_force(J, tau_cmd, W, F)
+    DISTRIBUTE(J, F, consts[6], consts[9], tau_cmd)
+    saturate_torques(sat, consts[6], tau_cmd, tau)
+    if UPDATE_AFTER:
+        UPDATE(t, h, X, V, ref[row, 0:3], ref[row, 3:6], ref[row, 6:9], M, C, J, g, F, tau_cmd, tau, s)
+    return first_nonfinite(s)
+
+
+def joint_reference(geo, consts, ref, out):
+    """The reference's motor angles and rates at every row of a reference table: out[r] = (q (m), q' (m)).
+
+    The model's inverse kinematics (:func:`par4.model.terms.checked_model_terms`, the elbows-outward
+    branch) at the row's X_d, X_d'; q' = J_m X_d' (eq 5).
+    """
+    m = geo.shape[0]
+    q, qd, jdv, jqn = np.empty((2, m)), np.empty(m), np.empty(m), np.empty(m)
+    J, Jd, M, C = np.empty((m, 3)), np.empty((m, 3)), np.empty((3, 3)), np.empty((3, 3))
+    X, V, info = np.empty(3), np.empty(3), np.zeros(2)
+    for r in range(ref.shape[0]):
+        for i in range(3):
+            X[i] = ref[r, i]
+            V[i] = ref[r, 3 + i]
+        checked_model_terms(geo, consts, X, V, q, qd, jdv, J, Jd, M, C, jqn, info)
+        for i in range(m):
+            out[r, i] = joint_angle(q[0, i], q[1, i])
+            out[r, m + i] = qd[i]
+
+
+def first_nonfinite(s):
+    """The index of the first entry of ``s`` that is not finite, or -1."""
+    for i in range(s.shape[0]):
+        if not math.isfinite(s[i]):
+            return i
+    return -1
+
+
+def no_state_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
+    """``STATE_LAW`` of a stateless law's kernel (in the branch numba drops): nothing."""
+    return None
+
+
+def stateless_placeholder(t, X, V, Xr, Vr, Ar, M, C, g, F):
+    """``LAW`` of a stateful law's lockstep kernel, at the continuous-control stages it never runs: nothing."""
+    return None
+
+
+def no_joint_update(t, h, q, qd, qr, qdr, g, tau_cmd, tau, s):
+    """The update of a law on the motor angles without a state: nothing."""
+    return None
+
+
+def no_state_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
+    """``UPDATE`` of a stateless law's kernel (in the branch numba drops): nothing."""
+    return None
 
 
 def lyapunov(I_tot, g, X, V, acc, ref, row, M, J, Jd, e, ed):
@@ -228,7 +350,7 @@ def work_buffers(m, delay):
         np.empty((3, 3)),
         np.empty((3, 3)),
         np.empty(3),
-        np.empty(3),
+        np.zeros(3),  # F: zeros, what an update before the first command sees
         np.empty(3),
         np.empty(3),
         np.empty(3),
@@ -251,6 +373,9 @@ def work_buffers(m, delay):
         np.zeros((delay + 1, m)),
         np.zeros(2),
         np.empty(m),
+        np.empty(m),
+        np.zeros(0),
+        np.zeros((0, 0)),
     )
 
 
@@ -279,6 +404,9 @@ def closed_loop(
     info,
 ):
     """Run the loop for n steps of dt.  Returns (samples recorded, status code).
+
+    Runs stateless laws only (the per-sample ensemble): a single run of a law
+    with a state passes its state in the work buffers (:class:`par4.simulation.kernels`).
 
     consts = (R_tp, R_b, l_A, l_B, I_tot, M_tot, tau_max, squared speed limit, distribution code,
     distribution setting); ``g``
@@ -382,7 +510,11 @@ def loop_body(
         queue,
         sinfo,
         jdv,
+        qa,
+        state,
+        o_state,
     ) = work  # q, qm: cos q, sin q (terms.model_terms); jdv: J_m' X' (unused: X'' at a sample is eq 14 with C)
+    # state: a stateful law's state (its length 0 otherwise); o_state (N or 0, len(state)): its recorded series
     m = geo.shape[0]
     samples = n * 0  # 0, typed like n (a literal 0 would make numba compile the callees twice)
     k = n * 0
@@ -403,6 +535,7 @@ def loop_body(
                 return k, code
             # the controller sees the true state (code < 0: its terms are reused) or a measured one
             Xc, Vc, Jc, Mc, Cc = X, V, J, M, C
+            Qc, QDc = q, qd  # the joint angles (cos q, sin q) and rates there, for a law on the motor angles
             if PLANT_MEASURES and code == 0:  # a constant per plant: numba drops the branch for the model
                 code = MEASURED_TERMS(geo, consts, Xm, Vm, qm, qdm, jdv, Jm, Jdm, Mm, Cm, jqnm, sinfo)
                 if code != 0:
@@ -411,8 +544,19 @@ def loop_body(
                     info[4], info[5] = sinfo[0], sinfo[1]
                     return k, code
                 Xc, Vc, Jc, Mc, Cc = Xm, Vm, Jm, Mm, Cm
+                Qc, QDc = qm, qdm
             # one call site: each inlined copy of the law is compiled again (cold compilation time)
-            command(consts, g, sat, t, Xc, Vc, ref, row, Jc, Mc, Cc, G, y, F, tau_cmd, tau_new)
+            if STATEFUL:  # a law with a state (a constant per kernel: numba drops this branch for the others)
+                bad = stateful_command(
+                    consts, g, sat, t, hold * dt, Xc, Vc, ref, row, Jc, Mc, Cc, Qc, QDc, qa, F, tau_cmd, tau_new, state
+                )
+                if bad >= 0:
+                    info[0] = t
+                    info[1], info[2], info[3] = Xc[0], Xc[1], Xc[2]
+                    info[4], info[5] = bad, state[bad]
+                    return k, STATE_NONFINITE
+            else:
+                command(consts, g, sat, t, Xc, Vc, ref, row, Jc, Mc, Cc, G, y, F, tau_cmd, tau_new)
             # delay line: the torque applied now is the one computed `delay` samples ago
             w = samples % (delay + 1)
             for i in range(m):
@@ -448,6 +592,10 @@ def loop_body(
             metrics,
             prev,
         )
+        if STATEFUL:
+            if o_state.shape[0] > 0:  # --record-state: the state after sample k's update
+                for i in range(state.shape[0]):
+                    o_state[k, i] = state[i]
         PLANT_JOINTS(plant, k, q, qd, o_q, o_qd)
         code = PLANT_CHECK(plant, k, t)
         if code != 0:
@@ -583,4 +731,14 @@ def nan_potential(e, ed, g):
 
 
 #: The functions of the loop, specialised together per controller and plant.
-LOOP_FUNCTIONS = (command, lyapunov, accumulate_metrics, record, work_buffers, loop_body, closed_loop)
+LOOP_FUNCTIONS = (
+    command,
+    stateful_command,
+    first_nonfinite,
+    lyapunov,
+    accumulate_metrics,
+    record,
+    work_buffers,
+    loop_body,
+    closed_loop,
+)

@@ -90,6 +90,10 @@ class SimulationResult:
     #: samples the run recorded and its last time, before any thinning
     run_samples: int | None = None
     run_final_time: float | None = None
+    #: a stateful controller's state after each sample's update (N, size), with ``simulation.record_state``
+    state: np.ndarray | None = None
+    #: the names of the state's entries (its layout, ``Controller.state_labels``)
+    state_labels: tuple = ()
 
     SERIES = ("t", "X", "V", "A", "X_ref", "V_ref", "A_ref", "tau_cmd", "tau", "q", "qd", "lyapunov", "lyapunov_rate")
 
@@ -110,6 +114,8 @@ class SimulationResult:
                 setattr(self, name, getattr(self, name)[idx])
             if self.constraint_violation is not None:
                 self.constraint_violation = self.constraint_violation[idx]
+            if self.state is not None:
+                self.state = self.state[idx]
 
     @property
     def error(self) -> np.ndarray:
@@ -135,6 +141,8 @@ class SimulationResult:
         out = {k: getattr(self, k) for k in self.SERIES}
         if self.constraint_violation is not None:
             out["constraint_violation"] = self.constraint_violation
+        if self.state is not None:
+            out["state"] = self.state
         return out
 
     def summary(self) -> dict:
@@ -181,6 +189,7 @@ class SimulationResult:
         """Write the files of :meth:`save` into an existing directory ``d`` (not atomically)."""
         arrays = self.arrays()
         extra = {
+            **({"state_labels": np.array(self.state_labels, dtype=str)} if self.state is not None else {}),
             "status": self.status,
             "message": self.message,
             "config": dumps(self.config),
@@ -194,6 +203,9 @@ class SimulationResult:
                 cols.append(k)
             elif k in ("tau_cmd", "tau", "q", "qd"):  # one column per motor
                 cols.extend(f"{k}_{i + 1}" for i in range(a2.shape[1]))
+            elif k == "state":  # a controller's state: one column per entry, by its label
+                labels = list(self.state_labels) or [str(i) for i in range(a2.shape[1])]
+                cols.extend(f"state_{lab}" for lab in labels)
             else:
                 cols.extend(f"{k}_{s}" for s in "xyz"[: a2.shape[1]])
             data.append(a2)
@@ -229,11 +241,14 @@ class SimulationResult:
         with np.load(p, allow_pickle=False) as z:
             kw = {k: z[k] for k in cls.SERIES}
             cv = z["constraint_violation"] if "constraint_violation" in z.files else None
-            extra = {}
+            extra: dict = {}
+            if "state" in z.files:
+                extra["state"] = z["state"]
+                extra["state_labels"] = tuple(str(v) for v in z["state_labels"]) if "state_labels" in z.files else ()
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
                 m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
-                extra = dict(
+                extra.update(
                     full_metrics=Metrics(**m),  # type: ignore[arg-type]
                     run_samples=summ["samples"],
                     run_final_time=summ["final_time"],
