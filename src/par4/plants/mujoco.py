@@ -319,11 +319,11 @@ class MujocoPlant:
 
 
 def _measure(plant: MujocoPlant, rng, prev):
-    """What the controller sees: exact state, or FK of encoder-quantised, noisy angles."""
+    """What the controller sees: (X, V, None) exact, or (FK of encoder-quantised, noisy angles, X' estimate, angles)."""
     X, V, q, qd = plant.state()
     o = plant.options
     if not o.measured:
-        return X, V
+        return X, V, None
     qm = q.copy()
     if o.noise_std:
         qm = qm + rng.normal(scale=o.noise_std, size=q.size)
@@ -332,7 +332,7 @@ def _measure(plant: MujocoPlant, rng, prev):
         qm = np.round(qm / res) * res
     Xm = kinematics.forward_kinematics(plant.robot, qm, X0=prev[0] if prev else X, max_residual=0.05)
     Vm = (Xm - prev[0]) / prev[1] if prev else V
-    return Xm, Vm
+    return Xm, Vm, qm
 
 
 class MujocoRun:
@@ -347,6 +347,9 @@ class MujocoRun:
         self.prev = None
         self.hold_dt = s.hold_steps * s.dt
         self.violation: list[float] = []
+        #: the measured angles the controller saw at each sample (held between controller samples)
+        self.q_meas: list[np.ndarray] = []
+        self.q_seen: np.ndarray | None = None
         self.message = ""
         self.code_status = "plant_error"
 
@@ -363,6 +366,8 @@ def mujoco_joints(run, k, q, qd, o_q, o_qd):
     d, p = run.plant.data, run.plant
     o_q[k] = d.qpos[p.hinge_q]
     o_qd[k] = d.qvel[p.hinge_v]
+    if run.q_seen is not None:
+        run.q_meas.append(run.q_seen)
 
 
 def mujoco_measure(run, k, t, X, V, Xm, Vm):
@@ -370,7 +375,7 @@ def mujoco_measure(run, k, t, X, V, Xm, Vm):
     if not run.options.measured:
         return -1
     try:
-        xm, vm = _measure(run.plant, run.rng, run.prev)
+        xm, vm, run.q_seen = _measure(run.plant, run.rng, run.prev)
     except ForwardKinematicsError as exc:
         run.message = f"the measured pose has no solution at t = {t:.6g} s: {exc}"
         run.code_status = "left_workspace"
@@ -435,7 +440,10 @@ MUJOCO = PlantType(
     delay=lambda scenario: scenario.mujoco.delay,
     stop_message=lambda run, code: run.message,
     status=lambda run, code: run.code_status,
-    extras=lambda run, samples: {"constraint_violation": np.array(run.violation[:samples])},
+    extras=lambda run, samples: {
+        "constraint_violation": np.array(run.violation[:samples]),
+        **({"q_meas": np.array(run.q_meas[:samples]).reshape(-1, run.plant.robot.n)} if run.options.measured else {}),
+    },
     completed=lambda scenario: f"completed {scenario.settings.n_steps} MuJoCo RK4 steps of {scenario.settings.dt:g} s",
 )
 

@@ -478,13 +478,15 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
         scenario = scenario.replace(**changes)
     _warn_if_ill_conditioned(scenario)  # before the run: under -W error nothing computed is lost
     r = run_arrays(scenario)
+    extras = dict(r.extras)
     res = SimulationResult(
         **r.arrays,
         status=r.status,
         message=r.message,
         config=scenario.to_dict(),
         full_metrics=run_metrics(r, scenario.robot.n),
+        q_meas=extras.pop("q_meas", None),  # thinned with the series (``record_every``)
     )
-    for k, v in r.extras.items():
+    for k, v in extras.items():
         setattr(res, k, v)
     return res

@@ -55,6 +55,10 @@ class SimulationResult:
     lyapunov, lyapunov_rate : (N,) V(t) of eq (39) and its time derivative
     constraint_violation : (N,) largest loop-closure error [m] (MuJoCo plant),
         or None for the simplified model (closed by construction)
+    q_meas : (N, n) the measured joint angles the controller saw [rad] (the
+        MuJoCo plant with encoders or noise; held between controller samples,
+        so row k's ``tau_cmd`` was computed from row k's ``q_meas``), or None
+        where the controller sees the exact state
     status : str, one of :data:`STATUSES`
     message : str, what happened, when and where
     config : dict, the full scenario and par4 version
@@ -84,6 +88,7 @@ class SimulationResult:
     message: str = ""
     config: dict = field(default_factory=dict)
     constraint_violation: np.ndarray | None = None
+    q_meas: np.ndarray | None = None
     #: metrics of the full-resolution run (its loop's, or computed before any thinning)
     full_metrics: Metrics | None = field(default=None, repr=False)
     #: samples the run recorded and its last time, before any thinning
@@ -109,6 +114,8 @@ class SimulationResult:
                 setattr(self, name, getattr(self, name)[idx])
             if self.constraint_violation is not None:
                 self.constraint_violation = self.constraint_violation[idx]
+            if self.q_meas is not None:
+                self.q_meas = self.q_meas[idx]
 
     @property
     def error(self) -> np.ndarray:
@@ -134,6 +141,8 @@ class SimulationResult:
         out = {k: getattr(self, k) for k in self.SERIES}
         if self.constraint_violation is not None:
             out["constraint_violation"] = self.constraint_violation
+        if self.q_meas is not None:
+            out["q_meas"] = self.q_meas
         return out
 
     def summary(self) -> dict:
@@ -189,7 +198,7 @@ class SimulationResult:
             a2 = a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
             if a2.shape[1] == 1:
                 cols.append(k)
-            elif k in ("tau_cmd", "tau", "q", "qd"):  # one column per motor
+            elif k in ("tau_cmd", "tau", "q", "qd", "q_meas"):  # one column per motor
                 cols.extend(f"{k}_{i + 1}" for i in range(a2.shape[1]))
             else:
                 cols.extend(f"{k}_{s}" for s in "xyz"[: a2.shape[1]])
@@ -226,6 +235,7 @@ class SimulationResult:
         with np.load(p, allow_pickle=False) as z:
             kw = {k: z[k] for k in cls.SERIES}
             cv = z["constraint_violation"] if "constraint_violation" in z.files else None
+            qm = z["q_meas"] if "q_meas" in z.files else None
             extra = {}
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
@@ -241,6 +251,7 @@ class SimulationResult:
                 message=str(z["message"]),
                 config=json.loads(str(z["config"])),
                 constraint_violation=cv,
+                q_meas=qm,
                 **extra,
             )
 
