@@ -1,0 +1,381 @@
+"""Exporting a scenario's controller into a directory, loading the host library, replaying a run through it."""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from par4 import __version__
+from par4.errors import ConfigError
+from par4.export import build, csource
+from par4.export import kernel as K
+from par4.io import atomic_directory
+
+__all__ = [
+    "export_controller",
+    "Library",
+    "reference_step",
+    "replay",
+    "replay_rows",
+    "replay_native",
+    "benchmark",
+    "LIB_NAME",
+]
+
+LIB_NAME = "par4_controller"
+
+
+def export_constants(scenario) -> dict:
+    """The globals the kernel reads, fixed by the scenario: robot, gains, period, saturation, reference, start."""
+    from par4.control.distribution import DISTRIBUTION_CODES, check_distribution
+    from par4.control.saturation import saturation_code
+    from par4.model.terms import constants, geometry
+    from par4.simulation.engine import check_reference, initial_state, reference_table
+
+    s, robot = scenario.settings, scenario.robot
+    hold = s.hold_steps
+    if hold == 0:
+        raise ConfigError("simulation.control_dt = 0: an exported controller is sampled; give control_dt >= dt")
+    check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
+    check_reference(scenario)
+    ref = reference_table(scenario.trajectory, s.dt, s.n_steps)
+    rows = np.ascontiguousarray(ref[0 : 2 * s.n_steps + 1 : 2 * hold])  # the controller's samples t = j hold dt
+    _, V0 = initial_state(scenario)
+    c = dict(K.bindings(robot.n))
+    c.update(
+        GEO=geometry(robot),
+        CONSTS=np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload]),
+        GAINS=np.ascontiguousarray(scenario.controller.packed_gains()),
+        SAT=saturation_code(s.saturation),
+        REF=rows,
+        N_REF=int(rows.shape[0]),
+        PERIOD=float(hold * s.dt),
+        V_START=np.asarray(V0, dtype=float),
+    )
+    return c
+
+
+def _compiled(scenario):
+    from par4.control.distribution import DISTRIBUTIONS
+
+    law, _ = type(scenario.controller).laws()
+    dist = DISTRIBUTIONS[scenario.settings.distribution]
+    consts = export_constants(scenario)
+    fp = build.source_fingerprint(law, dist)
+    tag = "x" + fp[:10]
+    return build.compile_ir(consts, law, dist, tag), consts, fp, law
+
+
+def export_controller(scenario, out, target: str = "host", *, overwrite: bool = False) -> dict:
+    """Compile the scenario's controller into a C library in directory ``out``; returns the manifest.
+
+    ``out`` must not exist; it is written atomically (built beside it and
+    renamed), so a refusal or a failed build leaves nothing.  ``target`` is
+    one of :data:`par4.export.build.TARGETS`.
+    """
+    t = build.target(target)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise ConfigError(f"--out {str(out)!r}: exists; choose a new directory (nothing was written)")
+    gcc = build.toolchain(t, "gcc")  # refuse a missing toolchain before compiling anything
+    for tool in ("ar", "nm", "size") + (("ld",) if t.bare_metal else ()):
+        build.toolchain(t, tool)
+    comp, consts, fp, law = _compiled(scenario)
+    needs = build.check_declarations(comp.ir)
+    n = scenario.robot.n
+    work = K.work_length(n)
+    state_doubles = K.state_length(0)
+    from par4.model.kinematics import inverse_kinematics
+    from par4.simulation.engine import initial_state
+
+    X0, _ = initial_state(scenario)
+    q_start = inverse_kinematics(scenario.robot, X0)
+    with atomic_directory(out, overwrite=overwrite) as d:
+        d = Path(d)
+        (d / "par4_controller.h").write_text(
+            csource.header(
+                n, consts["PERIOD"], state_doubles, work, consts["N_REF"], scenario.robot.tau_max, q_start
+            )
+        )
+        (d / "par4_controller.c").write_text(csource.shim(work))
+        (d / "example_loop.c").write_text(csource.example_loop())
+        (d / "par4_replay.c").write_text(csource.replay_tool())
+        (d / "par4_kernel.ll").write_text(comp.ir)
+        obj = build.emit_object(comp.ir, t)
+        (d / "par4_kernel.o").write_bytes(obj)
+        flags = list(t.cflags) + ["-std=c99", "-Wall", "-Wextra", "-Werror", f"-I{d}"]
+        build.run_tool([gcc, *flags, "-c", d / "par4_controller.c", "-o", d / "par4_shim.o"], "compiling the shim")
+        files = {}
+        if t.bare_metal:
+            build.run_tool(
+                [build.toolchain(t, "ld"), "-r", d / "par4_shim.o", d / "par4_kernel.o", "-o", d / f"{LIB_NAME}.o"],
+                "linking the object",
+            )
+            files["object"] = f"{LIB_NAME}.o"
+            # a bare-metal image that calls the controller, linked against newlib's libm alone
+            (d / "image_main.c").write_text(_IMAGE_MAIN)
+            build.run_tool(
+                [gcc, *t.cflags, f"-I{d}", d / "image_main.c", d / f"{LIB_NAME}.o", "-lm", "--specs=nosys.specs",
+                 "-o", d / "par4_image.elf"],
+                "linking the bare-metal test image",
+            )
+            files["test_image"] = "par4_image.elf"
+            sizes = _sizes(t, d / f"{LIB_NAME}.o")
+        else:
+            build.run_tool(
+                [gcc, "-shared", "-o", d / f"lib{LIB_NAME}.so", d / "par4_shim.o", d / "par4_kernel.o", "-lm"],
+                "linking the shared library",
+            )
+            build.run_tool(
+                [build.toolchain(t, "ar"), "rcs", d / f"lib{LIB_NAME}.a", d / "par4_shim.o", d / "par4_kernel.o"],
+                "archiving the static library",
+            )
+            flags2 = ["-O2", "-std=c99", f"-I{d}"]
+            build.run_tool(
+                [gcc, *flags2, d / "example_loop.c", d / f"lib{LIB_NAME}.a", "-lm", "-o", d / "example_loop"],
+                "building the example loop",
+            )
+            build.run_tool(
+                [gcc, *flags2, d / "par4_replay.c", d / f"lib{LIB_NAME}.a", "-lm", "-o", d / "par4_replay"],
+                "building the replay tool",
+            )
+            files.update(shared=f"lib{LIB_NAME}.so", static=f"lib{LIB_NAME}.a", example="example_loop",
+                         replay="par4_replay")
+            sizes = _sizes(t, d / f"lib{LIB_NAME}.a")
+        (d / "par4_shim.o").unlink()
+        lib_file = d / (files.get("object") or files["static"])
+        undefined = build.undefined_symbols(lib_file, t)
+        extra = sorted(set(undefined) - build.ALLOWED_SYMBOLS)
+        if extra:
+            raise build.BuildError(
+                f"the library for {t.name} needs {', '.join(extra)}: outside libm; nothing was written"
+            )
+        manifest = {
+            "par4_version": __version__,
+            "target": t.name,
+            "triple": t.triple,
+            "cpu": t.cpu,
+            "scenario": scenario.to_dict(),
+            "controller": type(scenario.controller).key(),
+            "source_fingerprint": fp,
+            "kernel_ir_sha256": build.sha256(comp.ir.encode()),
+            "symbols": ["par4_controller_size", "par4_controller_init", "par4_controller_step",
+                        "par4_controller_fault"],
+            "needs": undefined,
+            "ir_declares": needs,
+            "files": files,
+            "sizes": sizes,
+            "n_motors": n,
+            "control_dt": consts["PERIOD"],
+            "reference_samples": consts["N_REF"],
+            "state_doubles": state_doubles,
+            "state_bytes": 8 * state_doubles,
+            "stack_doubles": work,
+            "time_tolerance": K.TIME_TOL,
+            "faults": {str(k): {"name": a, "words": b} for k, (a, b) in K.FAULTS.items()},
+            "optimised_for_target": True,
+        }
+        build.write_json(d / "manifest.json", manifest)
+    return manifest
+
+
+_IMAGE_MAIN = r"""#include "par4_controller.h"
+/* a bare-metal image: init and one step, so the linker keeps and resolves everything step needs */
+static double state[PAR4_STATE_DOUBLES];
+volatile double tau_out[PAR4_N_MOTORS];
+int main(void) {
+    static const double q[PAR4_N_MOTORS] = PAR4_Q_START;
+    double tau[PAR4_N_MOTORS];
+    int code = par4_controller_init(state, q);
+    code |= par4_controller_step(state, 0.0, q, tau);
+    for (int i = 0; i < PAR4_N_MOTORS; i++) tau_out[i] = tau[i];
+    return code;
+}
+"""
+
+
+def _sizes(t, path: Path) -> dict:
+    """text, data, bss bytes (``size``) of an object or library, summed over its members."""
+    out = build.run_tool([build.toolchain(t, "size"), "-t", path], "size")
+    last = out.strip().splitlines()[-1].split()
+    return {"text": int(last[0]), "data": int(last[1]), "bss": int(last[2]), "file_bytes": path.stat().st_size}
+
+
+def read_manifest(directory) -> dict:
+    p = Path(directory) / "manifest.json"
+    if not p.is_file():
+        raise ConfigError(f"exported:{directory}: no manifest.json there; export a controller with par4 export --out")
+    return json.loads(p.read_text())
+
+
+class Library:
+    """The host build of an exported controller, through ctypes.  One instance, many states (reentrant)."""
+
+    def __init__(self, directory):
+        self.directory = Path(directory)
+        self.manifest = read_manifest(directory)
+        if self.manifest["target"] != "host":
+            raise ConfigError(
+                f"exported:{directory}: built for {self.manifest['target']}; only a host build runs in this process"
+            )
+        self.n = int(self.manifest["n_motors"])
+        self.period = float(self.manifest["control_dt"])
+        lib = ctypes.CDLL(str(self.directory / f"lib{LIB_NAME}.so"))
+        d = ctypes.POINTER(ctypes.c_double)
+        lib.par4_controller_size.restype = ctypes.c_size_t
+        lib.par4_controller_init.argtypes = [ctypes.c_void_p, d]
+        lib.par4_controller_step.argtypes = [ctypes.c_void_p, ctypes.c_double, d, d]
+        lib.par4_controller_fault.restype = ctypes.c_char_p
+        lib.par4_controller_fault.argtypes = [ctypes.c_int]
+        self.lib = lib
+
+    def new_state(self) -> np.ndarray:
+        return np.zeros(self.lib.par4_controller_size() // 8)
+
+    @staticmethod
+    def _p(a: np.ndarray):
+        return a.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+
+    def init(self, state: np.ndarray, q0) -> int:
+        q0 = np.ascontiguousarray(q0, dtype=float)
+        return int(self.lib.par4_controller_init(state.ctypes.data, self._p(q0)))
+
+    def step(self, state: np.ndarray, t: float, q, tau: np.ndarray) -> int:
+        q = np.ascontiguousarray(q, dtype=float)
+        return int(self.lib.par4_controller_step(state.ctypes.data, float(t), self._p(q), self._p(tau)))
+
+    def fault(self, code: int) -> str:
+        return self.lib.par4_controller_fault(int(code)).decode()
+
+
+class ReferenceStep:
+    """The Python reference of the library: the kernel's own source, run by the interpreter, same constants."""
+
+    def __init__(self, scenario):
+        from numba.core.dispatcher import Dispatcher
+
+        from par4.control.distribution import DISTRIBUTIONS
+        from par4.export import kernel as Kmod
+        from par4.simulation import loop
+        from par4.simulation.kernels import interpreted
+
+        def plain(d: dict) -> dict:
+            return {k: interpreted(v) if isinstance(v, Dispatcher) else v for k, v in d.items()}
+
+        law, _ = type(scenario.controller).laws()
+        consts = export_constants(scenario)
+        cg = plain(vars(loop))
+        cg["LAW"] = interpreted(law)
+        cg["DISTRIBUTE"] = interpreted(DISTRIBUTIONS[scenario.settings.distribution])
+        g = plain(vars(Kmod))
+        g.update(consts)
+        g["COMMAND"] = build.with_globals(loop.command, cg, "command")
+        self.funcs = {f.__name__: build.with_globals(f, g, f.__name__) for f in Kmod.KERNEL_FUNCTIONS}
+        g.update(self.funcs)
+        self.n = scenario.robot.n
+        self.state_len = consts["STATE_LEN"]
+
+    def new_state(self) -> np.ndarray:
+        return np.zeros(self.state_len)
+
+    def init(self, state, q0) -> int:
+        n = self.n
+        return int(self.funcs["init_arrays"](state, np.asarray(q0, dtype=float), np.empty(3), np.empty((n, 3))))
+
+    def step(self, state, t, q, tau) -> int:
+        n = self.n
+        e = np.empty
+        return int(
+            self.funcs["step_arrays"](
+                state, float(t), np.asarray(q, dtype=float), tau,
+                e((2, n)), e(n), e(n), e((n, 3)), e((n, 3)), e((3, 3)), e((3, 3)), e((3, 3)), e(3), e(3), e(n),
+                e(2), e(n), e((1, 9)), e(3), e(3), e((n, 3)),
+            )
+        )
+
+
+def reference_step(scenario) -> ReferenceStep:
+    """The interpreted Python reference of the exported step for a scenario (same source, same constants)."""
+    return ReferenceStep(scenario)
+
+
+def replay_rows(result) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, q_meas, tau) at the controller's samples of a recorded run (q_meas recorded: encoders or noise)."""
+    if result.q_meas is None:
+        raise ConfigError(
+            "the run has no q_meas (the controller saw the exact state): record one with "
+            "par4 simulate --plant mujoco --mujoco encoder_counts=N --out RUN"
+        )
+    cfg = result.config.get("simulation", {})
+    dt = float(cfg["dt"])
+    hold = int(round(float(cfg["control_dt"]) / dt))
+    if (cfg.get("record_every", 1) or 1) != 1:
+        raise ConfigError("the run's series are thinned (record_every != 1): replay needs every controller sample")
+    k = np.arange(0, len(result.t), hold)
+    return result.t[k], result.q_meas[k], result.tau[k]
+
+
+def replay(stepper, t, q) -> tuple[np.ndarray, np.ndarray]:
+    """Torques and fault codes of a stepper (:class:`Library` or :class:`ReferenceStep`) fed (t_k, q_k)."""
+    state = stepper.new_state()
+    code = stepper.init(state, q[0])
+    if code:
+        raise ConfigError(f"init at the run's first angles faulted with code {code}")
+    tau = np.zeros((len(t), q.shape[1]))
+    codes = np.zeros(len(t), dtype=int)
+    for k in range(len(t)):
+        codes[k] = stepper.step(state, t[k], q[k], tau[k])
+    return tau, codes
+
+
+def replay_native(directory, t, q, *, emulator: list[str] | None = None, passes: int = 1):
+    """The directory's ``par4_replay`` tool fed (t, q): (torques, codes, step times [ns] of the last pass)."""
+    n = q.shape[1]
+    exe = Path(directory) / "par4_replay"
+    with tempfile.TemporaryDirectory() as tmp:
+        fin, fout = Path(tmp) / "in.bin", Path(tmp) / "out.bin"
+        np.ascontiguousarray(np.column_stack([t, q]), dtype="<f8").tofile(fin)
+        cmd = [*(emulator or []), str(exe), str(fin), str(fout), str(passes)]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode != 0:
+            raise ConfigError(f"{' '.join(cmd[:3])}: failed ({p.stderr.strip()[:500]})")
+        out = np.fromfile(fout, dtype="<f8").reshape(-1, n + 2)
+    return out[:, 1 : 1 + n], out[:, 0].astype(int), out[:, -1]
+
+
+def benchmark(directory, t, q, *, emulator: list[str] | None = None, passes: int = 20) -> dict:
+    """Median and worst step time [us] over a replayed run (the last of ``passes`` passes; the others warm up)."""
+    _, codes, ns = replay_native(directory, t, q, emulator=emulator, passes=passes)
+    us = ns / 1e3
+    return {
+        "steps": int(len(us)),
+        "passes": passes,
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "worst_us": float(np.max(us)),
+        "faults": int(np.count_nonzero(codes)),
+        "emulated": bool(emulator),
+    }
+
+
+def qemu_aarch64() -> list[str] | None:
+    """The qemu-user command that runs AArch64 Linux binaries here, or None where it is not installed."""
+    import shutil
+
+    exe = shutil.which("qemu-aarch64") or shutil.which("qemu-aarch64-static")
+    if exe is None or not os.path.isdir("/usr/aarch64-linux-gnu"):
+        return None
+    return [exe, "-L", "/usr/aarch64-linux-gnu"]
+
+
+def relative_error(a: np.ndarray, b: np.ndarray) -> float:
+    """max |a - b| over the run, relative to the run's largest |b| (per motor): the replay's agreement."""
+    scale = np.maximum(np.max(np.abs(b), axis=0), math.ulp(1.0))
+    return float(np.max(np.abs(a - b) / scale)) if len(a) else 0.0
