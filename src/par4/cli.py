@@ -188,9 +188,16 @@ _HEADER = (
 def _simulate(args) -> int:
     import contextlib
 
+    from par4.export.cli import exported_directory
     from par4.io import output_lock
     from par4.simulation import simulate
 
+    exported = exported_directory(args.controller)  # exported:DIR, the C library in the MuJoCo loop
+    if exported is not None:
+        from par4.export import read_manifest, run_in_loop
+
+        args.controller = read_manifest(exported)["controller"]
+        simulate = lambda sc: run_in_loop(exported, sc)  # noqa: E731
     sc, _ = _scenario(args, args.controller)
     _check_outputs(args)
     # --out is claimed for the whole command: a second par4 writing it is refused now, not after this run
@@ -216,6 +223,12 @@ def _simulate(args) -> int:
             print(f"saved to {args.out}/ (timeseries.csv, timeseries.npz, metrics.json, config.json, scenario.toml)")
     _write_report(args, res, quiet=args.json)
     return 0 if res.status == "completed" else 1
+
+
+def _export(args) -> int:
+    from par4.export.cli import run_export
+
+    return run_export(args, _scenario(args, args.controller)[0])
 
 
 def _compare(args) -> int:
@@ -550,6 +563,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("simulate", help="run one controller on a scenario")
     _add_run_options(sp)
     sp.set_defaults(func=_simulate)
+
+    sp = sub.add_parser("export", help="compile a controller into a C library for a real-time target")
+    _add_run_options(sp)
+    from par4.export.cli import add_options as _export_options
+
+    _export_options(sp)
+    sp.set_defaults(func=_export)
 
     sp = sub.add_parser("compare", help="run several controllers on the same scenario")
     _add_run_options(sp, many=True)

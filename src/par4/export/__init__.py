@@ -23,6 +23,7 @@ from par4.export.library import (
     replay,
     replay_native,
     replay_rows,
+    run_in_loop,
 )
 
 __all__ = [
@@ -38,4 +39,5 @@ __all__ = [
     "replay",
     "replay_native",
     "replay_rows",
+    "run_in_loop",
 ]

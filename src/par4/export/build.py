@@ -128,6 +128,11 @@ ALLOWED_SYMBOLS = frozenset(
 )
 
 
+def compiler_runtime(name: str, t: Target) -> bool:
+    """Whether ``name`` is a helper of the compiler's own runtime (libgcc's ARM EABI functions on bare metal)."""
+    return t.bare_metal and name.startswith("__aeabi_")
+
+
 def toolchain(t: Target, what: str = "gcc") -> str:
     """The path of the target's ``gcc`` (or ``ar``, ``nm``, ``size``, ``ld``); BuildError naming the package."""
     exe = t.prefix + what
@@ -187,19 +192,19 @@ def compile_ir(constants: dict, law, distribution, tag: str) -> Compiled:
     cg["DISTRIBUTE"] = inlined(distribution, "distribute")
     g = dict(vars(K))
     g.update(constants)
-    g["COMMAND"] = njit(**opts)(with_globals(loop.command, cg, f"command__{tag}"))
+    g["COMMAND"] = njit(**opts)(with_globals(loop.command, cg, f"command__{tag}"))  # type: ignore[call-overload]
     pyfuncs = {}
     for f in K.KERNEL_FUNCTIONS:
         pyfuncs[f.__name__] = with_globals(f, g, f"{f.__name__}__{tag}")
     for name in ("forward_kinematics_into", "init_arrays", "sample", "step_arrays"):
-        g[name] = njit(**opts)(pyfuncs[name])
+        g[name] = njit(**opts)(pyfuncs[name])  # type: ignore[call-overload]
     P = nt.CPointer(nt.float64)
     entry = {"error_model": "numpy", "_nrt": False, "no_cpython_wrapper": True, "no_cfunc_wrapper": True}
     sigs = {"init_kernel": nt.int64(P, P, P), "step_kernel": nt.int64(P, nt.float64, P, P, P)}
     irs = {}
     try:
         for name, sig in sigs.items():
-            d = njit(sig, **entry)(with_globals(getattr(K, name), g, f"{name}__{tag}"))
+            d = njit(sig, **entry)(with_globals(getattr(K, name), g, f"{name}__{tag}"))  # type: ignore[call-overload]
             ov = next(iter(d.overloads.values()))
             irs[name] = (ov.library.get_llvm_str(), ov.fndesc.mangled_name)
     except (NumbaError, UnsupportedBytecodeError, LawError) as exc:
@@ -300,7 +305,8 @@ def run_tool(args: list, what: str) -> str:
 def undefined_symbols(path: Path, t: Target) -> list[str]:
     """The symbols an object or library needs from outside (undefined in every member, ``nm``)."""
     out = run_tool([toolchain(t, "nm"), path], "nm")
-    undefined, defined = set(), set()
+    undefined: set[str] = set()
+    defined: set[str] = set()
     for ln in out.splitlines():
         parts = ln.split()
         if len(parts) >= 2 and not ln.endswith(":"):

@@ -96,6 +96,11 @@ FK_TOL = 1e-13
 FK_MAX_ITER = 50
 FK_MAX_RESIDUAL = 0.05
 COMMAND = loop.command
+# offsets into the state and work buffers (:func:`bindings`), placeholders here
+STATE_LEN = S_HEADER = S_MAGIC = S_SAMPLES = S_T_PREV = S_FAULT = S_X_PREV = S_V_EST = S_LAW_LEN = 0
+W_Q = W_QD = W_JQN = W_J = W_JD = W_M = W_C = W_G = W_Y = W_F = W_JDV = W_INFO = W_TAU_CMD = W_REF = W_X = W_V = 0
+W_CENTRES = 0
+STATE_MAGIC_VALUE = 0.0
 
 # The offsets of the work buffer's arrays (doubles), for n arms: (name, size) in order.
 
@@ -382,7 +387,7 @@ KERNEL_FUNCTIONS = (forward_kinematics_into, init_arrays, sample, step_arrays, i
 
 def bindings(n: int, law_len: int = 0) -> dict:
     """The offset constants the kernels read as globals, for n arms and a law state of ``law_len`` doubles."""
-    b = {f"W_{name.upper()}": offset(name, n) for name, _ in _work_layout(n)}
+    b: dict = {f"W_{name.upper()}": offset(name, n) for name, _ in _work_layout(n)}
     for name, _ in STATE_FIELDS:
         b[f"S_{name.upper()}"] = offset(name, n)
     b["S_HEADER"] = STATE_HEADER

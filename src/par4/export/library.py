@@ -26,6 +26,7 @@ __all__ = [
     "replay_rows",
     "replay_native",
     "benchmark",
+    "run_in_loop",
     "LIB_NAME",
 ]
 
@@ -100,9 +101,7 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
     with atomic_directory(out, overwrite=overwrite) as d:
         d = Path(d)
         (d / "par4_controller.h").write_text(
-            csource.header(
-                n, consts["PERIOD"], state_doubles, work, consts["N_REF"], scenario.robot.tau_max, q_start
-            )
+            csource.header(n, consts["PERIOD"], state_doubles, work, consts["N_REF"], scenario.robot.tau_max, q_start)
         )
         (d / "par4_controller.c").write_text(csource.shim(work))
         (d / "example_loop.c").write_text(csource.example_loop())
@@ -122,8 +121,17 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
             # a bare-metal image that calls the controller, linked against newlib's libm alone
             (d / "image_main.c").write_text(_IMAGE_MAIN)
             build.run_tool(
-                [gcc, *t.cflags, f"-I{d}", d / "image_main.c", d / f"{LIB_NAME}.o", "-lm", "--specs=nosys.specs",
-                 "-o", d / "par4_image.elf"],
+                [
+                    gcc,
+                    *t.cflags,
+                    f"-I{d}",
+                    d / "image_main.c",
+                    d / f"{LIB_NAME}.o",
+                    "-lm",
+                    "--specs=nosys.specs",
+                    "-o",
+                    d / "par4_image.elf",
+                ],
                 "linking the bare-metal test image",
             )
             files["test_image"] = "par4_image.elf"
@@ -146,13 +154,14 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
                 [gcc, *flags2, d / "par4_replay.c", d / f"lib{LIB_NAME}.a", "-lm", "-o", d / "par4_replay"],
                 "building the replay tool",
             )
-            files.update(shared=f"lib{LIB_NAME}.so", static=f"lib{LIB_NAME}.a", example="example_loop",
-                         replay="par4_replay")
+            files.update(
+                shared=f"lib{LIB_NAME}.so", static=f"lib{LIB_NAME}.a", example="example_loop", replay="par4_replay"
+            )
             sizes = _sizes(t, d / f"lib{LIB_NAME}.a")
         (d / "par4_shim.o").unlink()
         lib_file = d / (files.get("object") or files["static"])
         undefined = build.undefined_symbols(lib_file, t)
-        extra = sorted(set(undefined) - build.ALLOWED_SYMBOLS)
+        extra = sorted(u for u in set(undefined) - build.ALLOWED_SYMBOLS if not build.compiler_runtime(u, t))
         if extra:
             raise build.BuildError(
                 f"the library for {t.name} needs {', '.join(extra)}: outside libm; nothing was written"
@@ -166,8 +175,12 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
             "controller": type(scenario.controller).key(),
             "source_fingerprint": fp,
             "kernel_ir_sha256": build.sha256(comp.ir.encode()),
-            "symbols": ["par4_controller_size", "par4_controller_init", "par4_controller_step",
-                        "par4_controller_fault"],
+            "symbols": [
+                "par4_controller_size",
+                "par4_controller_init",
+                "par4_controller_step",
+                "par4_controller_fault",
+            ],
             "needs": undefined,
             "ir_declares": needs,
             "files": files,
@@ -294,9 +307,27 @@ class ReferenceStep:
         e = np.empty
         return int(
             self.funcs["step_arrays"](
-                state, float(t), np.asarray(q, dtype=float), tau,
-                e((2, n)), e(n), e(n), e((n, 3)), e((n, 3)), e((3, 3)), e((3, 3)), e((3, 3)), e(3), e(3), e(n),
-                e(2), e(n), e((1, 9)), e(3), e(3), e((n, 3)),
+                state,
+                float(t),
+                np.asarray(q, dtype=float),
+                tau,
+                e((2, n)),
+                e(n),
+                e(n),
+                e((n, 3)),
+                e((n, 3)),
+                e((3, 3)),
+                e((3, 3)),
+                e((3, 3)),
+                e(3),
+                e(3),
+                e(n),
+                e(2),
+                e(n),
+                e((1, 9)),
+                e(3),
+                e(3),
+                e((n, 3)),
             )
         )
 
@@ -379,3 +410,124 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
     """max |a - b| over the run, relative to the run's largest |b| (per motor): the replay's agreement."""
     scale = np.maximum(np.max(np.abs(b), axis=0), math.ulp(1.0))
     return float(np.max(np.abs(a - b) / scale)) if len(a) else 0.0
+
+
+def run_in_loop(directory, scenario):
+    """A MuJoCo run of the scenario with the exported host library as its controller (through ctypes).
+
+    Each controller sample: the plant's own measurement (encoders, noise:
+    :func:`par4.plants.mujoco.mujoco_measure`), the library's step on the
+    measured angles at t_k, the plant's delay line, then MuJoCo's RK4 steps
+    under the held torque, with the plant's loop-closure and warning stops.
+    The metrics accumulate as the simulation loop's do
+    (:func:`par4.simulation.loop.accumulate_metrics`).  The series record the
+    library's (saturated) torque as both ``tau_cmd`` and the command; V(t) is
+    not defined (NaN).  A fault stops the run with status ``controller_fault``.
+    """
+    from par4.plants import mujoco as mj
+    from par4.simulation.engine import initial_state, kernel_metrics, reference_table
+    from par4.simulation.loop import N_METRICS, accumulate_metrics
+    from par4.simulation.results import SimulationResult
+
+    lib = Library(directory)
+    s = scenario.settings
+    if s.plant != "mujoco":
+        raise ConfigError(
+            f"simulation.plant = {s.plant!r}: an exported controller runs in the loop of the MuJoCo plant"
+        )
+    if not scenario.mujoco.measured:
+        raise ConfigError(
+            "mujoco.encoder_counts = 0 and mujoco.noise_std = 0: the exported controller needs measured angles; "
+            "give --mujoco encoder_counts=N"
+        )
+    hold = s.hold_steps
+    if hold == 0 or abs(hold * s.dt - lib.period) > 1e-12 * lib.period:
+        raise ConfigError(
+            f"simulation.control_dt = {s.control_dt!r}: the library was exported for a period of {lib.period!r} s"
+        )
+    n, m = s.n_steps, scenario.robot.n
+    X0, V0 = initial_state(scenario)
+    run = mj.MujocoRun(scenario, X0, V0)
+    ref = reference_table(scenario.trajectory, s.dt, n)
+    consts = np.array([0, 0, 0, 0, 0, 0, scenario.robot.tau_max])
+    N = n + 1
+    o = {k: np.full((N, 3), np.nan) for k in ("X", "V", "A")}
+    o_t, o_tc, o_tau = np.zeros(N), np.zeros((N, m)), np.zeros((N, m))
+    o_q, o_qd = np.zeros((N, m)), np.zeros((N, m))
+    metrics, prev = np.zeros(N_METRICS + 2 * m), np.zeros(6)
+    X, V, Xm, Vm, acc = (np.zeros(3) for _ in range(5))
+    state = lib.new_state()
+    tau_new, tau = np.zeros(m), np.zeros(m)
+    queue = np.zeros((run.options.delay + 1, m))
+    status, message, samples, code = "completed", mj.MUJOCO.completed(scenario), 0, 0
+    k = 0
+    while True:
+        t = k * s.dt
+        mj.mujoco_observe(run, X, V)
+        if k % hold == 0:
+            code = mj.mujoco_measure(run, k, t, X, V, Xm, Vm)
+            if code > 0:
+                status, message = run.code_status, run.message
+                break
+            if samples == 0:
+                c0 = lib.init(state, run.q_seen)
+                if c0:
+                    status, message = "controller_fault", f"init at t = {t:.6g} s: {lib.fault(c0)}"
+                    break
+            c = lib.step(state, t, run.q_seen, tau_new)
+            if c:
+                status, message = "controller_fault", f"step at t = {t:.6g} s: fault {c}: {lib.fault(c)}"
+                break
+            w = samples % (run.options.delay + 1)
+            queue[w] = tau_new
+            tau[:] = queue[(samples + 1) % (run.options.delay + 1)]
+            samples += 1
+        acc[:] = run.plant.acceleration(tau)
+        o_t[k] = t
+        o["X"][k], o["V"][k], o["A"][k] = X, V, acc
+        o_tc[k], o_tau[k] = tau_new, tau
+        accumulate_metrics(k, s.dt, consts[6], X, tau_new, tau, ref, 2 * k, metrics, prev)
+        mj.mujoco_joints(run, k, None, None, o_q, o_qd)
+        code = mj.mujoco_check(run, k, t)
+        if code:
+            k += 1
+            status, message = run.code_status, run.message
+            break
+        if k == n:
+            k += 1
+            break
+        code = mj.mujoco_step(run, k, t, s.dt, hold, None, None, None, None, None, X, V, acc, tau_new, tau, None)
+        if code:
+            k += 1
+            status, message = run.code_status, run.message
+            break
+        k += 1
+    kept = k
+    res = SimulationResult(
+        t=o_t[:kept],
+        X=o["X"][:kept],
+        V=o["V"][:kept],
+        A=o["A"][:kept],
+        X_ref=ref[0 : 2 * kept : 2, 0:3].copy(),
+        V_ref=ref[0 : 2 * kept : 2, 3:6].copy(),
+        A_ref=ref[0 : 2 * kept : 2, 6:9].copy(),
+        tau_cmd=o_tc[:kept],
+        tau=o_tau[:kept],
+        q=o_q[:kept],
+        qd=o_qd[:kept],
+        lyapunov=np.full(kept, np.nan),
+        lyapunov_rate=np.full(kept, np.nan),
+        status=status,
+        message=message,
+        config={
+            **scenario.to_dict(),
+            "exported": {
+                "directory": str(directory),
+                **{k2: lib.manifest[k2] for k2 in ("par4_version", "source_fingerprint", "target", "controller")},
+            },
+        },
+        full_metrics=kernel_metrics(metrics, kept),
+        q_meas=np.array(run.q_meas[:kept]).reshape(-1, m),
+        constraint_violation=np.array(run.violation[:kept]),
+    )
+    return res
