@@ -38,9 +38,10 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 CI = bool(os.environ.get("CI"))
 LAWS = ("apd", "anpd", "nanpd", "napd", "ctc", "custom_controller:SlidingPD")
 #: Replay agreement, max |tau_lib - tau_sim| / max |tau_sim| per motor.  The library's forward kinematics
-#: (normal equations by cofactors) and the simulation's (NumPy's lstsq) reach the same pose to about an ulp;
-#: the velocity estimate divides that by the control period, and fal's |e'|^0.5 amplifies it near e' = 0.
-TOL = {"anpd": 1e-11, "nanpd": 1e-11}
+#: (normal equations by cofactors: it may call only libm) and the simulation's (NumPy's lstsq) stop at the same
+#: least-squares pose to about an ulp, and the velocity estimate divides that by the control period: measured
+#: up to 1.3e-12 (docs/deploy.md); many rows, and every row of ANPD and NANPD here, agree bit for bit.
+TOL = 2e-12
 
 
 def _scenario(name: str) -> Scenario:
@@ -85,7 +86,7 @@ def test_replay_gives_the_recorded_torques(built, name):
     t, q, tau = replay_rows(run)
     lt, codes = replay(Library(d), t, q)
     assert not codes.any()
-    assert relative_error(lt, tau) <= TOL.get(name, 1e-12)
+    assert relative_error(lt, tau) <= TOL
     assert np.any(np.all(lt == tau, axis=1))  # and rows bit for bit
     # the replay tool (C, the static library) gives the very numbers of the shared one through ctypes
     nt, nc, _ = replay_native(d, t, q)
@@ -125,7 +126,7 @@ def test_aarch64_under_qemu_replays_to_the_same_torques(built, tmp_path):
     host, _ = replay(Library(d), t, q)
     assert not codes.any()
     np.testing.assert_array_equal(at, host)  # same IR, same libm results here: the same torques
-    assert relative_error(at, tau) <= TOL["anpd"]
+    assert relative_error(at, tau) <= TOL
     assert set(m["needs"]) <= {"pow", "sincos", "sin", "cos", "sqrt"}
 
 

@@ -197,14 +197,13 @@ def _simulate(args) -> int:
         from par4.export import read_manifest, run_in_loop
 
         args.controller = read_manifest(exported)["controller"]
-        simulate = lambda sc: run_in_loop(exported, sc)  # noqa: E731
     sc, _ = _scenario(args, args.controller)
     _check_outputs(args)
     # --out is claimed for the whole command: a second par4 writing it is refused now, not after this run
     with output_lock(args.out) if args.out else contextlib.nullcontext():
         if args.out:
             _check_outputs(args)  # what another process may have written before the claim
-        res = simulate(sc)
+        res = simulate(sc) if exported is None else run_in_loop(exported, sc)
         summ = res.summary()
         if args.out:
             res.save(args.out, overwrite=args.overwrite)

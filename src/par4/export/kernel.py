@@ -86,7 +86,7 @@ FAULTS = {
 FAULT_WORDS = {code: words for code, (_, words) in FAULTS.items()}
 
 # Bound per export by par4.export.build (placeholders here).
-GEO = CONSTS = GAINS = REF = V_START = None
+GEO = CONSTS = GAINS = REF = V_START = X_START = None
 N_ARMS = 4
 N_REF = 1
 SAT = 0
@@ -255,24 +255,20 @@ def init_kernel(state_p, q0_p, work_p):
 
 
 def init_arrays(state, q0, X, centres):
-    """Initialise the state for measured angles q0: the pose guess FK(q0), no step taken; 0 or a fault code."""
+    """Initialise the state for measured angles q0: FK(q0) from the start pose, no step taken; 0 or a fault code.
+
+    init refuses angles whose pose does not solve (a robot far from where
+    the export expects it to start).
+    """
     n = N_ARMS
     for i in range(STATE_LEN):
         state[i] = 0.0
     for i in range(n):
         if not math.isfinite(q0[i]):
             return 2
-    # the guess of par4.model.kinematics.forward_kinematics: below the sphere centres
-    R_tp, l_A, l_B = CONSTS[0], CONSTS[2], CONSTS[3]
-    cx = cy = cz = 0.0
-    for i in range(n):
-        ex, ey, ez, bx, by, bz = arm_vectors(GEO[i, 0], GEO[i, 1], l_A, math.cos(q0[i]), math.sin(q0[i]))
-        cx += GEO[i, 3] + ex - R_tp * GEO[i, 0]
-        cy += GEO[i, 4] + ey - R_tp * GEO[i, 1]
-        cz += GEO[i, 5] + ez - R_tp * GEO[i, 2]
-    X[0] = cx / n
-    X[1] = cy / n
-    X[2] = cz / n - 0.9 * l_B
+    # the first guess: the scenario's start pose, as the measured path's first guess is the plant's pose there
+    for i in range(3):
+        X[i] = X_START[i]
     code = forward_kinematics_into(GEO, CONSTS, q0, X, centres)
     if code != 0:
         return code
@@ -345,8 +341,8 @@ def sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_c
     k = int(state[S_SAMPLES])
     if k > 0 and not abs(t - state[S_T_PREV] - PERIOD) <= TIME_TOL * PERIOD:
         return 3
-    for i in range(3):
-        X[i] = state[S_X_PREV + i]
+    for i in range(3):  # the guess: the last pose (the first step: the start pose, as the measured path's)
+        X[i] = state[S_X_PREV + i] if k > 0 else X_START[i]
     code = forward_kinematics_into(GEO, CONSTS, q, X, centres)
     if code != 0:
         return code

@@ -48,7 +48,7 @@ def export_constants(scenario) -> dict:
     check_reference(scenario)
     ref = reference_table(scenario.trajectory, s.dt, s.n_steps)
     rows = np.ascontiguousarray(ref[0 : 2 * s.n_steps + 1 : 2 * hold])  # the controller's samples t = j hold dt
-    _, V0 = initial_state(scenario)
+    X0, V0 = initial_state(scenario)
     c = dict(K.bindings(robot.n))
     c.update(
         GEO=geometry(robot),
@@ -59,6 +59,7 @@ def export_constants(scenario) -> dict:
         N_REF=int(rows.shape[0]),
         PERIOD=float(hold * s.dt),
         V_START=np.asarray(V0, dtype=float),
+        X_START=np.asarray(X0, dtype=float),
     )
     return c
 
