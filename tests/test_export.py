@@ -235,3 +235,31 @@ def test_a_law_that_allocates_is_refused(tmp_path):
     with pytest.raises(BuildError, match="cannot be compiled without allocation"):
         export_controller(sc, tmp_path / "z")
     assert not (tmp_path / "z").exists()
+
+
+def test_in_the_loop_refuses_another_scenario(built):
+    sc, _, d = built["apd"]
+    with pytest.raises(ConfigError, match="controller.kp"):
+        run_in_loop(d, sc.replace(controller=make_controller("apd", {"kp": 1.0})))
+    with pytest.raises(ConfigError, match="simulation.control_dt"):
+        run_in_loop(d, sc.replace(control_dt=5e-4))
+    with pytest.raises(ConfigError, match="encoder_counts"):
+        run_in_loop(d, sc.replace(mujoco=MujocoOptions()))
+
+
+def test_cli_export_benchmark_and_refusal(built, tmp_path, capsys):
+    import json
+
+    from par4.cli import main
+
+    args = ["--plant", "mujoco", "--mujoco", "encoder_counts=65536", "--duration", "0.02", "--control-dt", "1e-3"]
+    out = tmp_path / "cli"
+    assert main(["export", "--controller", "napd", *args, "--benchmark", "--json", "--out", str(out)]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    (b,) = rep["benchmark"]
+    assert b["steps"] == 21 and b["faults"] == 0 and 0 < b["median_us"] <= b["worst_us"]
+    assert rep["manifest"]["controller"] == "napd" and (out / "libpar4_controller.so").is_file()
+    before = sorted(p.name for p in out.iterdir())
+    assert main(["export", "--controller", "napd", *args, "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == before

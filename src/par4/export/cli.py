@@ -44,7 +44,9 @@ def run_export(args, scenario) -> int:
 
     if not args.out:
         raise ConfigError("par4 export: --out DIR is required (a new directory for the library)")
-    m = export_controller(scenario, args.out, args.target)
+    if getattr(args, "report", None):
+        raise ConfigError(f"--report {args.report!r}: par4 export writes no report; run par4 simulate for one")
+    m = export_controller(scenario, args.out, args.target, overwrite=bool(getattr(args, "overwrite", False)))
     lines = [
         f"exported {m['controller']} for {m['target']} ({m['triple']}, {m['cpu']}) to {args.out}/",
         f"  files: {', '.join(['par4_controller.h', 'manifest.json', 'example_loop.c', *m['files'].values()])}",

@@ -441,6 +441,7 @@ def run_in_loop(directory, scenario):
             "mujoco.encoder_counts = 0 and mujoco.noise_std = 0: the exported controller needs measured angles; "
             "give --mujoco encoder_counts=N"
         )
+    _check_same_scenario(lib.manifest["scenario"], scenario, directory)
     hold = s.hold_steps
     if hold == 0 or abs(hold * s.dt - lib.period) > 1e-12 * lib.period:
         raise ConfigError(
@@ -532,3 +533,25 @@ def run_in_loop(directory, scenario):
         constraint_violation=np.array(run.violation[:kept]),
     )
     return res
+
+
+#: What an export fixes, by the scenario file's tables (``simulation``: the settings compiled in).
+FIXED = {
+    "robot": None,
+    "trajectory": None,
+    "controller": None,
+    "simulation": ("saturation", "distribution", "preload", "max_speed", "start"),
+}
+
+
+def _check_same_scenario(exported: dict, scenario, directory) -> None:
+    """Refuse a run whose robot, trajectory, controller or fixed settings differ from the exported scenario's."""
+    here = json.loads(json.dumps(scenario.to_dict(), default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    for table, keys in FIXED.items():
+        a, b = exported.get(table) or {}, here.get(table) or {}
+        for k in keys or sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                raise ConfigError(
+                    f"{table}.{k} = {b.get(k)!r}: the controller in exported:{directory} was built with "
+                    f"{a.get(k)!r}; run it on its own scenario (its manifest.json), or export again"
+                )
