@@ -108,6 +108,11 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
         (d / "example_loop.c").write_text(csource.example_loop())
         (d / "par4_replay.c").write_text(csource.replay_tool())
         (d / "par4_kernel.ll").write_text(comp.ir)
+        from par4.simulation.configfile import config_toml
+
+        toml = config_toml(scenario.to_dict())  # None for a trajectory that is not a registered one
+        if toml is not None:
+            (d / "scenario.toml").write_text(toml)
         obj = build.emit_object(comp.ir, t)
         (d / "par4_kernel.o").write_bytes(obj)
         flags = list(t.cflags) + ["-std=c99", "-Wall", "-Wextra", "-Werror", f"-I{d}"]
@@ -553,5 +558,5 @@ def _check_same_scenario(exported: dict, scenario, directory) -> None:
             if a.get(k) != b.get(k):
                 raise ConfigError(
                     f"{table}.{k} = {b.get(k)!r}: the controller in exported:{directory} was built with "
-                    f"{a.get(k)!r}; run it on its own scenario (its manifest.json), or export again"
+                    f"{a.get(k)!r}; run it on its own scenario (--config {directory}/scenario.toml), or export again"
                 )
