@@ -542,6 +542,7 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
     _warn_if_ill_conditioned(scenario)  # before the run: under -W error nothing computed is lost
     r = run_arrays(scenario)
     state = {k: r.extras.pop(k) for k in ("state", "state_labels") if k in r.extras}  # thinned with the series
+    extras = dict(r.extras)
     res = SimulationResult(
         **r.arrays,
         **state,
@@ -549,7 +550,8 @@ def simulate(scenario: Scenario | None = None, **changes) -> SimulationResult:
         message=r.message,
         config=scenario.to_dict(),
         full_metrics=run_metrics(r, scenario.robot.n),
+        q_meas=extras.pop("q_meas", None),  # thinned with the series (``record_every``)
     )
-    for k, v in r.extras.items():
+    for k, v in extras.items():
         setattr(res, k, v)
     return res

@@ -56,6 +56,10 @@ class SimulationResult:
     lyapunov, lyapunov_rate : (N,) V(t) of eq (39) and its time derivative
     constraint_violation : (N,) largest loop-closure error [m] (MuJoCo plant),
         or None for the simplified model (closed by construction)
+    q_meas : (N, n) the measured joint angles the controller saw [rad] (the
+        MuJoCo plant with encoders or noise; held between controller samples,
+        so row k's ``tau_cmd`` was computed from row k's ``q_meas``), or None
+        where the controller sees the exact state
     status : str, one of :data:`STATUSES`
     message : str, what happened, when and where
     config : dict, the full scenario and par4 version
@@ -85,6 +89,7 @@ class SimulationResult:
     message: str = ""
     config: dict = field(default_factory=dict)
     constraint_violation: np.ndarray | None = None
+    q_meas: np.ndarray | None = None
     #: metrics of the full-resolution run (its loop's, or computed before any thinning)
     full_metrics: Metrics | None = field(default=None, repr=False)
     #: samples the run recorded and its last time, before any thinning
@@ -116,6 +121,8 @@ class SimulationResult:
                 self.constraint_violation = self.constraint_violation[idx]
             if self.state is not None:
                 self.state = self.state[idx]
+            if self.q_meas is not None:
+                self.q_meas = self.q_meas[idx]
 
     @property
     def error(self) -> np.ndarray:
@@ -143,6 +150,8 @@ class SimulationResult:
             out["constraint_violation"] = self.constraint_violation
         if self.state is not None:
             out["state"] = self.state
+        if self.q_meas is not None:
+            out["q_meas"] = self.q_meas
         return out
 
     def summary(self) -> dict:
@@ -201,7 +210,7 @@ class SimulationResult:
             a2 = a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
             if a2.shape[1] == 1:
                 cols.append(k)
-            elif k in ("tau_cmd", "tau", "q", "qd"):  # one column per motor
+            elif k in ("tau_cmd", "tau", "q", "qd", "q_meas"):  # one column per motor
                 cols.extend(f"{k}_{i + 1}" for i in range(a2.shape[1]))
             elif k == "state":  # a controller's state: one column per entry, by its label
                 labels = list(self.state_labels) or [str(i) for i in range(a2.shape[1])]
@@ -245,6 +254,7 @@ class SimulationResult:
             if "state" in z.files:
                 extra["state"] = z["state"]
                 extra["state_labels"] = tuple(str(v) for v in z["state_labels"]) if "state_labels" in z.files else ()
+            qm = z["q_meas"] if "q_meas" in z.files else None
             if "summary" in z.files:  # the series may be thinned: keep the run's own figures
                 summ = json.loads(str(z["summary"]))
                 m = {k: (tuple(v) if isinstance(v, list) else v) for k, v in summ["metrics"].items()}
@@ -259,6 +269,7 @@ class SimulationResult:
                 message=str(z["message"]),
                 config=json.loads(str(z["config"])),
                 constraint_violation=cv,
+                q_meas=qm,
                 **extra,
             )
 
