@@ -21,7 +21,16 @@ from par4.io import dumps, format_number, write_atomic
 from par4.report import animation, figures
 from par4.units import label as unit_label
 
-__all__ = ["build_report", "write_report", "check_report_path", "load_source", "RowsSource", "page", "figure_html", "escape"]
+__all__ = [
+    "build_report",
+    "write_report",
+    "check_report_path",
+    "load_source",
+    "RowsSource",
+    "page",
+    "figure_html",
+    "escape",
+]
 
 
 @dataclass

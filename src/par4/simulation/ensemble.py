@@ -66,7 +66,9 @@ def ensemble_key(scenario: Scenario):
     s = scenario.settings
     if s.engine != "compiled" or s.method != "rk4" or s.plant != "model":
         return None
-    if scenario.robot.has_loads or scenario.controller.output == "torque":  # gravity or friction, or a law on the motor angles: the single-run loop
+    if (
+        scenario.robot.has_loads or scenario.controller.output == "torque"
+    ):  # gravity or friction, or a law on the motor angles: the single-run loop
         return None
     law, potential = type(scenario.controller).laws()
     key: tuple = (

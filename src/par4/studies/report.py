@@ -81,7 +81,7 @@ def study_source(directory: str | Path):
         }
         for r in part.to_dict("records")
     ]
-    convergence = None
+    convergence: dict[str, list] | None = None
     if kind == "tune":
         from par4.studies.tune import trial_score
 
