@@ -175,3 +175,19 @@ def test_mujoco_plant_payload_and_friction_recovered():
     for i in range(4):
         assert p[f"viscous_{i + 1}"]["value"] == pytest.approx(viscous, rel=0.15)
     assert p["gravity"]["value"] == pytest.approx(9.81 * (DEFAULT_ROBOT.M_tot + payload), rel=0.02)
+
+
+def test_a_log_with_the_encoders_angles_is_read_from_them(tmp_path):
+    """q_meas_i (what the controller saw: encoders, noise) is the log's angles where saved; q_i otherwise."""
+    t = np.arange(400) * 1e-3
+    q = np.tile([0.3, 0.31, 0.32, 0.33], (t.size, 1)) + 1e-3 * np.sin(t)[:, None]
+    qm = np.round(q * 1e4) / 1e4  # encoder counts
+    tau = np.ones((t.size, 4))
+    cols = ["t"] + [f"q_{i} [rad]" for i in range(1, 5)] + [f"tau_{i} [N m]" for i in range(1, 5)]
+    np.savetxt(tmp_path / "a.csv", np.c_[t, q, tau], delimiter=",", header=",".join(cols), comments="")
+    np.testing.assert_array_equal(read_log(tmp_path / "a.csv", 4).q, q)
+    cols += [f"q_meas_{i} [rad]" for i in range(1, 5)]
+    np.savetxt(tmp_path / "b.csv", np.c_[t, q, tau, qm], delimiter=",", header=",".join(cols), comments="")
+    np.testing.assert_array_equal(read_log(tmp_path / "b.csv", 4).q, qm)
+    np.savez(tmp_path / "c.npz", t=t, q=q, tau=tau, q_meas=qm)
+    np.testing.assert_array_equal(read_log(tmp_path / "c.npz", 4).q, qm)

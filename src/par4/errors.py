@@ -91,7 +91,7 @@ class SimulationError(Par4Error, RuntimeError):
     """A simulation could not be set up or run."""
 
 
-class MissingDependencyError(RuntimeError):
+class MissingDependencyError(Par4Error, RuntimeError):
     """An optional dependency a command needs is not installed; the message names the extra to install."""
 
 

@@ -470,9 +470,9 @@ def out_dir(text: str) -> str:
 
 def needs_command(parser, commands):
     """The handler of a command given without its sub-command (``par4 config``): it refuses in one line,
-    naming the sub-commands (a ValueError, which the command line prints as its error)."""
+    naming the sub-commands (a ConfigError, which the command line prints as its error)."""
 
     def handler(args) -> int:
-        raise ValueError(f"choose a command: {' | '.join(commands)} ({parser.prog} COMMAND --help says more)")
+        raise ConfigError(f"choose a command: {' | '.join(commands)} ({parser.prog} COMMAND --help says more)")
 
     return handler

@@ -7,7 +7,11 @@ or ``DIR/timeseries.csv``), or any CSV or Parquet file with the columns
     q_1 .. q_n   measured motor angles [rad] (par4's convention: eq 1, arm i's angle from the base plane)
     tau_1 .. tau_n  applied motor torques [N m]
 
-A header may carry units (``q_1 [rad]``); other columns are ignored.
+A header may carry units (``q_1 [rad]``); other columns are ignored, except
+``q_meas_1 .. q_meas_n``: a par4 run on the MuJoCo plant with encoders or
+noise saves the angles its controller saw there, and a log that has them is
+read from them (what a real robot's encoders give), not from the plant's
+exact ``q_i``.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ def _columns(path: Path) -> dict[str, np.ndarray]:
                         continue
                     if a.ndim == 1:
                         out[k] = a.astype(float)
-                    elif a.ndim == 2 and k in ("q", "tau"):
+                    elif a.ndim == 2 and k in ("q", "tau", "q_meas"):
                         for i in range(a.shape[1]):
                             out[f"{k}_{i + 1}"] = a[:, i].astype(float)
                 return out
@@ -95,7 +99,8 @@ def read_log(path, n: int) -> Log:
             f"(found {', '.join(sorted(cols)) or 'none'})"
         )
     t = cols["t"]
-    q = np.column_stack([cols[f"q_{i + 1}"] for i in range(n)])
+    angles = "q_meas" if all(f"q_meas_{i + 1}" in cols for i in range(n)) else "q"  # the encoders' angles, if saved
+    q = np.column_stack([cols[f"{angles}_{i + 1}"] for i in range(n)])
     tau = np.column_stack([cols[f"tau_{i + 1}"] for i in range(n)])
     if t.size < MIN_SAMPLES:
         raise LogError(f"log {src!r}: {t.size} samples; expected at least {MIN_SAMPLES}")

@@ -132,7 +132,7 @@ def load_source(path: str | Path):
             resume=f"par4 batch ... --out {p} --resume",
         )
     if p.is_dir() and (p / "study.json").exists():
-        raise ValueError(
+        raise ConfigError(
             f"report source {str(p)!r}: a study directory; par4 report reads it (par4.studies.report.study_source)"
         )
     if p.is_dir():

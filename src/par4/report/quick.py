@@ -65,7 +65,7 @@ def plot_source(path: str | Path, out: str | Path | None = None, dpi: int = 120,
             runs = payload
             empty = [n for n, r in runs.items() if len(r.t) == 0]
             if empty:
-                raise ValueError(f"{str(d)!r}: the run {empty[0]} kept no samples; nothing to plot")
+                raise ConfigError(f"{str(d)!r}: the run {empty[0]} kept no samples; nothing to plot")
             o = _out_dir(d, out, fmt)
             return [
                 _save(plots.plot_overlay(runs, k), o / f"comparison_{k}.{fmt}", dpi, fmt) for k in plots.OVERLAY_KINDS
@@ -89,7 +89,7 @@ def plot_rows(source, out: str | Path, dpi: int = 120, fmt: str = "png", group: 
     o.mkdir(parents=True, exist_ok=True)
     rows = source.rows
     if not rows:
-        raise ValueError(f"{source.what}: no rows to plot")
+        raise ConfigError(f"{source.what}: no rows to plot")
     plt = _plt()
     groups = list(dict.fromkeys(str(r.get(group, "all")) for r in rows))
     metrics = [m for m in METRICS if any(is_number(r.get(m)) for r in rows)]
@@ -178,7 +178,7 @@ def _plt():
 
 def _out_dir(d: Path, out, fmt: str) -> Path:
     if fmt not in FORMATS:
-        raise ValueError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
+        raise ConfigError(f"--format {fmt!r}: expected one of {', '.join(FORMATS)}")
     o = Path(out) if out else d / "plots"
     if o.exists() and not o.is_dir():
         raise ConfigError(f"--out {str(o)!r}: exists and is not a directory; give a directory for the plots")
