@@ -591,3 +591,30 @@ def test_a_run_reuses_the_pages_of_the_last_runs_series():
     if min(untuned) < 100:
         pytest.skip(f"this C library keeps the pages without the tuning too ({untuned} faults a run)")
     assert max(tuned) <= 20 and max(tuned) * 4 < min(untuned), (tuned, untuned)
+
+
+def test_a_run_of_a_registered_user_controller_re_runs_from_its_scenario_toml(tmp_path, sliding, monkeypatch):
+    """scenario.toml names a user's registered controller by its import path: a fresh process re-runs it."""
+    import subprocess
+    import sys
+
+    from par4.cli import main
+
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "run"
+    args = ["--controller", "examples.custom_controller:SlidingPD", "--duration", "0.005"]
+    assert main(["simulate", *args, "--out", str(out)]) == 0
+    text = (out / "scenario.toml").read_text()
+    assert 'name = "examples.custom_controller:SlidingPD"' in text
+    again = tmp_path / "again"
+    code = "import sys; from par4.cli import main; sys.exit(main(sys.argv[1:]))"
+    p = subprocess.run(
+        [sys.executable, "-c", code, "simulate", "--config", str(out / "scenario.toml"), "--out", str(again)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 0, p.stderr
+    a, b = np.load(out / "timeseries.npz"), np.load(again / "timeseries.npz")
+    np.testing.assert_array_equal(a["tau"], b["tau"])
+    assert make_controller("apd").import_key() == "apd"

@@ -432,6 +432,18 @@ class Controller:
         return f"{cls.__module__}:{cls.__qualname__}"
 
     @classmethod
+    def import_key(cls) -> str:
+        """How a scenario file names this controller so that a fresh process finds it.
+
+        par4's own controllers by their registered name; any other class by
+        ``module:Class`` (a user's controller registered under a name is
+        known only to a process that has imported its module).
+        """
+        if CONTROLLERS.get(cls.name) is cls and cls.__module__.startswith("par4."):
+            return cls.name
+        return f"{cls.__module__}:{cls.__qualname__}"
+
+    @classmethod
     def law_fingerprint(cls) -> str:
         """A hash of the source files of the law and the potential (names a compiled kernel in the cache)."""
         h = hashlib.sha1()

@@ -10,6 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from par4.control import resolve_controller
+from par4.errors import ConfigError
+
 __all__ = ["config_toml", "scenario_toml", "file_dict"]
 
 
@@ -25,6 +28,7 @@ def file_dict(config: dict, *, grid: dict | None = None, controllers: list | Non
         return None
     ctrl = dict(config.get("controller") or {})
     name = ctrl.pop("name", "anpd")
+    name = _file_name(name)  # a user's controller registered under a name: its import path
     out: dict[str, Any] = {
         "robot": dict(config["robot"]),
         "trajectory": traj,
@@ -37,7 +41,7 @@ def file_dict(config: dict, *, grid: dict | None = None, controllers: list | Non
     if config.get("mujoco"):
         out["mujoco"] = dict(config["mujoco"])
     if controllers:
-        out["compare"] = {"controllers": list(controllers)}
+        out["compare"] = {"controllers": [_file_name(c) for c in controllers]}
     if grid:
         out["grid"] = {k: [list(v) if isinstance(v, tuple) else v for v in vals] for k, vals in grid.items()}
     return out
@@ -63,3 +67,11 @@ def config_toml(
 def scenario_toml(scenario, **kw) -> str | None:
     """TOML text of a :class:`~par4.simulation.scenario.Scenario` (see :func:`config_toml`)."""
     return config_toml(scenario.to_dict(), **kw)
+
+
+def _file_name(name: str) -> str:
+    """A controller's name as a scenario file gives it (:meth:`par4.control.Controller.import_key`)."""
+    try:
+        return resolve_controller(name).import_key()
+    except ConfigError:
+        return name
