@@ -368,3 +368,10 @@ def test_the_cli_prints_one_error_line_for_a_bad_key(tmp_path, capsys, key, word
 )
 def test_a_table_that_is_not_a_table_is_refused(data, words):
     assert refusal({"study": {"samples": 1}, **data}).startswith(words)
+
+
+@pytest.mark.parametrize("label", ["a/b", "../apd", ".hidden", " "])
+def test_a_controller_label_that_cannot_name_a_file_is_refused(label):
+    d = ensemble(**{"simulation.start[0]": NUDGE})
+    d["study"]["controllers"] = ["apd", label]
+    assert f"label {label!r} cannot name a file" in refusal(d)
