@@ -122,8 +122,11 @@ def test_a_law_that_allocates_runs_single_and_in_the_ensemble():
         name: ClassVar[str] = "alloc_pd_test"
         law: ClassVar = alloc_law
 
+    from par4.errors import PerformanceWarning
+
     sc = BASE.replace(controller=AllocPD(), duration=0.005)
-    single = run_arrays(sc)
+    with pytest.warns(PerformanceWarning, match=r"controller law .*alloc_law allocates"):  # said, once
+        single = run_arrays(sc)
     assert single.status == "completed"
     ens = run_ensemble([sc, sc.replace(start=(-0.148, 0.0, -0.53))])
     _same(ens[0], single)

@@ -6,6 +6,7 @@ __all__ = [
     "UnreachablePoseError",
     "SingularPoseError",
     "SingularityWarning",
+    "PerformanceWarning",
     "ForwardKinematicsError",
     "SimulationError",
     "LawError",
@@ -77,6 +78,10 @@ class SingularPoseError(Par4Error, ValueError):
 
 class InputFileError(Par4Error, FileNotFoundError):
     """A file or directory given as an input that is missing or is not what the command reads."""
+
+
+class PerformanceWarning(UserWarning):
+    """A run that works but slower than it could: a user's law that allocates, say (the message says why)."""
 
 
 class SingularityWarning(UserWarning):

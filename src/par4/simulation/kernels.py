@@ -35,7 +35,7 @@ from numba.core.errors import NumbaError, UnsupportedBytecodeError
 
 from par4.compiling import is_scalar_law, optimise_once, target_option, unrolling
 from par4.control.distribution import DISTRIBUTIONS
-from par4.errors import ConfigError, LawError
+from par4.errors import ConfigError, LawError, PerformanceWarning
 from par4.model import terms as _terms_module
 from par4.simulation import lockstep as _lockstep_module
 from par4.simulation import loop as _loop_module
@@ -455,7 +455,8 @@ def loop_for(
 
     run, g = make(False, "")
     if jit_all:
-        run = _WithFallback(run, lambda: make(True, "_nrt")[0])
+        py = getattr(law, "py_func", law)
+        run = _WithFallback(run, lambda: make(True, "_nrt")[0], f"controller law {py.__module__}.{py.__qualname__}")
     run = _HoldChecked(run, continuous)
     users = user_functions(law, potential, *stateful)
     if users:  # numba's refusal of a user's law, or its error as plain Python, in one line (par4's own: as raised)
@@ -703,14 +704,23 @@ class _WithFallback:
     fast as before that optimisation.
     """
 
-    def __init__(self, fast, make_slow):
-        self.fast, self.make_slow, self.slow = fast, make_slow, None
+    def __init__(self, fast, make_slow, what: str = "the law"):
+        self.fast, self.make_slow, self.slow, self.what = fast, make_slow, None, what
 
     def __call__(self, *args):
         if self.slow is None:
             try:
                 return self.fast(*args)
             except COMPILE_ERRORS:  # a law that allocates fails to type (np.zeros) or to lower (a dict) without it
+                import warnings
+
+                warnings.warn(
+                    f"{self.what} allocates (np.zeros, a list, a dict ...): its loop runs with numba's reference "
+                    "counting, several times slower per step; write into the arrays the law is given (F, its "
+                    "state) for the fast loop",
+                    PerformanceWarning,
+                    stacklevel=2,
+                )
                 self.slow = self.make_slow()
         return self.slow(*args)
 

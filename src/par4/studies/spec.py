@@ -539,7 +539,7 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
     if len(set(controllers)) != len(controllers):
         raise ConfigError(f"study.controllers = {controllers!r}: a label appears twice")
     for c in controllers:  # a label names files (best/LABEL.toml): no path separators, not hidden, not empty
-        if not c.strip() or any(ch in c for ch in '/\\\0') or c.startswith("."):
+        if not c.strip() or any(ch in c for ch in "/\\\0") or c.startswith("."):
             raise ConfigError(
                 f"study.controllers: label {c!r} cannot name a file; use letters, digits, '_', '-', '.' or ':' "
                 "(not '/', not a leading '.')"
