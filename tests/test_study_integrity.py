@@ -419,6 +419,7 @@ def test_a_dask_task_that_kills_its_worker_is_reported_not_raised():
     import os
 
     import dask
+    import distributed  # noqa: F401 - its defaults loaded first: config.set's exit restores them, not a dict without them
 
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         ex = make_executor("dask", workers=1)
@@ -427,6 +428,29 @@ def test_a_dask_task_that_kills_its_worker_is_reported_not_raised():
         finally:
             ex.close()
     assert isinstance(out[0], WorkerDied) and "KilledWorker" in out[0]
+
+
+def test_a_cluster_that_loses_every_worker_is_said_within_a_bounded_time(monkeypatch):
+    """No worker left for WORKER_WAIT s: ClusterLost (par4's own error, exit 2), not a wait for ever."""
+    import time
+
+    from par4.studies import runner
+
+    monkeypatch.setattr(runner, "WORKER_WAIT", 1.0)
+    monkeypatch.setattr(runner, "WORKER_POLL", 0.2)
+    ex = make_executor("dask", workers=1)
+    try:
+        tasks = ex.map_unordered(time.sleep, [(0.05,)] + [(30.0,)] * 3)
+        first = next(tasks)  # the cluster works: the short task finishes
+        assert first[0] == 0
+        for w in list(ex.cluster.workers.values()):  # every worker gone, its nanny too: none restarts it
+            ex.cluster.sync(w.close)
+        t0 = time.monotonic()
+        with pytest.raises(runner.ClusterLost, match="no worker for 1 s"):
+            next(tasks)
+        assert time.monotonic() - t0 < 15
+    finally:
+        ex.close()
 
 
 # ---- sizes checked before planning -------------------------------------------

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from par4.errors import ConfigError
+from par4.errors import ConfigError, Par4Error
 from par4.io import die_with_parent, sigint_deferred
 from par4.studies.distributions import sample_rng
 from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
@@ -39,6 +39,7 @@ from par4.studies.storage import StudyStore
 
 __all__ = [
     "StudyInterrupted",
+    "ClusterLost",
     "evaluate_units",
     "unpack_rows",
     "plan_chunks",
@@ -51,6 +52,13 @@ __all__ = [
 
 #: Ways to run the chunks: ``dask`` (default), ``processes`` (a plain process pool, for comparison), ``inline``.
 EXECUTORS = ("dask", "processes", "inline")
+
+
+class ClusterLost(Par4Error, RuntimeError):
+    """The Dask cluster a study runs on lost every worker, or its scheduler stopped answering.
+
+    The chunks finished before are stored: ``--resume`` on a working cluster runs the rest.
+    """
 
 
 class StudyInterrupted(KeyboardInterrupt):
@@ -562,7 +570,10 @@ class _Dask:
         self.futures = []
 
     def map_unordered(self, fn, args_list):
+        from concurrent.futures import CancelledError
+
         from dask.distributed import KilledWorker, as_completed
+        from distributed.comm.core import CommClosedError
 
         if not args_list:
             return
@@ -570,13 +581,43 @@ class _Dask:
         futs = self.client.map(fn, *zip(*args_list), pure=False)
         index = {f.key: i for i, f in enumerate(futs)}
         self.futures = futs
-        for f in as_completed(futs):
+        for f in self._completed(futs, as_completed):
             try:
                 res = f.result()
             except KilledWorker as exc:  # the task's runs killed each worker that took them (a user's law)
                 res = WorkerDied(f"{type(exc).__name__}: {' '.join(str(exc).split())}")
+            except (CancelledError, CommClosedError, OSError, TimeoutError) as exc:  # the scheduler has gone
+                raise ClusterLost(f"the Dask scheduler stopped answering ({type(exc).__name__}: {exc})") from None
             yield index[f.key], res
             f.release()
+
+    def _completed(self, futs, as_completed):
+        """The futures as they finish; :class:`ClusterLost` when the cluster has had no worker for
+        :data:`WORKER_WAIT` s (tasks would wait for ever) or its scheduler stops answering."""
+        import time
+
+        ac = as_completed(futs)
+        left, alone_since, looked = len(futs), None, time.monotonic()
+        while left:
+            batch = ac.next_batch(block=False)
+            if batch:
+                left -= len(batch)
+                yield from batch
+                continue
+            now = time.monotonic()
+            if now - looked >= WORKER_POLL:  # no task finished for a while: does the cluster still work?
+                looked = now
+                try:
+                    workers = len(self.client.nthreads())
+                except Exception as exc:  # noqa: BLE001 - the scheduler's connection is gone
+                    raise ClusterLost(f"the Dask scheduler stopped answering ({type(exc).__name__}: {exc})") from None
+                if workers:
+                    alone_since = None
+                elif alone_since is None:
+                    alone_since = now
+                elif now - alone_since > WORKER_WAIT:
+                    raise ClusterLost(f"the Dask cluster has had no worker for {WORKER_WAIT:g} s")
+            time.sleep(0.005)
 
     def cancel(self):
         """Cancel the tasks of the last map not yet finished (the cluster keeps running)."""
@@ -601,8 +642,11 @@ class _Dask:
 #: Seconds a ``tcp://`` scheduler has to greet a new connection (:func:`_check_greets`): Dask's client's own
 #: connection timeout, so that no scheduler it would reach is refused.
 GREETING_TIMEOUT = 30.0
-#: Seconds a study waits for a first worker to join a scheduler that has none (:func:`_check_workers`).
+#: Seconds a study waits for a first worker to join a scheduler that has none (:func:`_check_workers`), and
+#: for a worker again once a running study's cluster has lost every one (then :class:`ClusterLost`).
 WORKER_WAIT = 30.0
+#: Seconds between a running study's looks at its cluster's workers while no task finishes.
+WORKER_POLL = 1.0
 
 
 def _check_greets(scheduler: str) -> None:

@@ -17,7 +17,7 @@ from par4.compiling import fewer_collections
 from par4.errors import ConfigError
 from par4.io import output_lock, output_target
 from par4.studies.progress import Progress
-from par4.studies.runner import StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
+from par4.studies.runner import ClusterLost, StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
 from par4.studies.spec import StudySpec, check_size, load_study, parse_study
 from par4.studies.storage import StudyStore
 from par4.studies.tune import run_tune
@@ -198,6 +198,14 @@ def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, prog
             ex = None
         stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
         raise StudyInterrupted(stored, total, store.dir) from None
+    except ClusterLost as exc:
+        if progress is not None:
+            progress.close()
+        stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
+        raise ClusterLost(
+            f"{exc}: {stored} of {total} runs stored in {store.dir}; run the same command with --resume "
+            "on a cluster with workers"
+        ) from None
     finally:
         if ex is not None and not shared:
             ex.close()
