@@ -168,8 +168,15 @@ class Compiled:
     globals: dict
 
 
-def compile_ir(constants: dict, law, distribution, tag: str) -> Compiled:
+def compile_ir(
+    constants: dict, law, distribution, tag: str, update=None, update_after: bool = True, torque: bool = False
+) -> Compiled:
     """numba-compile init and step for the export's constants; their IR linked into one module.
+
+    ``update``, ``update_after``, ``torque``: a law with a state (its update,
+    run after the command or before it, on the motor angles), bound as the
+    loop binds it (:func:`par4.simulation.kernels.law_globals`); the step then
+    calls the loop's ``stateful_command``.
 
     Raises BuildError (a LawError's words) for a law numba cannot compile in
     the loop body's mode, or whose code calls anything outside libm.
@@ -180,6 +187,7 @@ def compile_ir(constants: dict, law, distribution, tag: str) -> Compiled:
 
     from par4.export import kernel as K
     from par4.simulation import loop
+    from par4.simulation.kernels import law_globals
 
     opts = {"error_model": "numpy", "inline": "always"}
 
@@ -188,11 +196,18 @@ def compile_ir(constants: dict, law, distribution, tag: str) -> Compiled:
         return njit(**opts)(with_globals(py, py.__globals__ if g is None else g, f"{name}__{tag}"))
 
     cg = dict(vars(loop))
-    cg["LAW"] = inlined(law, "law")
+    roles = iter(("law", "update"))  # law_globals wraps the law, then the update
+    cg.update(law_globals(law, update, update_after, torque, lambda f: inlined(f, next(roles))))
     cg["DISTRIBUTE"] = inlined(distribution, "distribute")
     g = dict(vars(K))
     g.update(constants)
-    g["COMMAND"] = njit(**opts)(with_globals(loop.command, cg, f"command__{tag}"))  # type: ignore[call-overload]
+    if update is None:
+        g["COMMAND"] = njit(**opts)(with_globals(loop.command, cg, f"command__{tag}"))  # type: ignore[call-overload]
+    else:
+        # the loop's own helper it calls, compiled as the loop compiles it (par4.simulation.loop.LOOP_FUNCTIONS)
+        cg["first_nonfinite"] = njit(**opts)(with_globals(loop.first_nonfinite, cg, f"first_nonfinite__{tag}"))  # type: ignore[call-overload]
+        copy = with_globals(loop.stateful_command, cg, f"stateful_command__{tag}")
+        g["STATE_COMMAND"] = njit(**opts)(copy)  # type: ignore[call-overload]
     pyfuncs = {}
     for f in K.KERNEL_FUNCTIONS:
         pyfuncs[f.__name__] = with_globals(f, g, f"{f.__name__}__{tag}")
@@ -319,8 +334,8 @@ def sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def source_fingerprint(law, distribution) -> str:
-    """sha256 of par4's sources the library is compiled from and the law's (and distribution's) source files."""
+def source_fingerprint(law, distribution, *more) -> str:
+    """sha256 of par4's sources the library is compiled from and the law's (distribution's, update's) sources."""
     import inspect
 
     h = hashlib.sha256()
@@ -329,7 +344,7 @@ def source_fingerprint(law, distribution) -> str:
         for f in sorted((root / sub).glob("*.py")):
             h.update(f.relative_to(root).as_posix().encode())
             h.update(f.read_bytes())
-    for fn in (law, distribution):
+    for fn in (law, distribution, *more):
         py = getattr(fn, "py_func", fn)
         try:
             h.update(Path(inspect.getfile(py)).read_bytes())

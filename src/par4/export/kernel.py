@@ -9,7 +9,10 @@ poses over the control period, the model terms at the measured state
 (:func:`par4.model.terms.checked_model_terms`, with its workspace,
 singularity, finiteness and speed checks), the reference row, and the
 loop's own :func:`par4.simulation.loop.command` (the law, the distribution
-of eq 18, the saturation).
+of eq 18, the saturation), or, for a law with a state
+(:class:`par4.control.Controller` ``update``), the loop's
+:func:`par4.simulation.loop.stateful_command` with the law's state kept in
+the caller's state buffer.
 
 The functions here read the export's constants through global names
 (``GEO``, ``CONSTS``, ``GAINS``, ``REF``, ...), which
@@ -19,7 +22,8 @@ The functions here read the export's constants through global names
 library's ``step``.
 
 The controller's state is a flat float64 buffer the caller owns
-(:data:`STATE_FIELDS`); the scratch arrays of one call live in a second
+(:data:`STATE_FIELDS`, then a law's state and its carry:
+:func:`state_length`); the scratch arrays of one call live in a second
 buffer (``work``, :func:`work_length` doubles), which the C interface puts
 on the caller's stack.
 """
@@ -42,6 +46,8 @@ __all__ = [
     "FAULT_WORDS",
     "work_length",
     "state_length",
+    "carry_length",
+    "CARRY_FIELDS",
     "offset",
     "init_kernel",
     "step_kernel",
@@ -63,6 +69,10 @@ STATE_FIELDS = (
     ("V_est", 3),  # the velocity estimate of the last step [m/s]
     ("law_len", 1),  # doubles of law state after the header (0 for a stateless law)
 )
+#: What a law with a state carries from one step to the next after its state (name, doubles for n motors): the
+#: last step's force F, distributed torques tau_cmd and saturated torques tau, which an update run before the
+#: command sees (zeros at the first step), as the loop's work buffers carry them.
+CARRY_FIELDS = (("F", lambda n: 3), ("tau_cmd", lambda n: n), ("tau", lambda n: n))
 #: Doubles before the law's state.
 STATE_HEADER = sum(n for _, n in STATE_FIELDS)
 #: Written into ``magic`` by init: 'P4C1' as a number (layout version 1).
@@ -82,6 +92,7 @@ FAULTS = {
     9: ("PAR4_FAULT_NONFINITE_OUTPUT", "the law gave a torque that is not finite"),
     10: ("PAR4_FAULT_INTERNAL", "the compiled step raised an internal error"),
     11: ("PAR4_FAULT_BAD_POINTER", "a null or misaligned pointer (the state must be aligned for double)"),
+    12: ("PAR4_FAULT_NONFINITE_LAW_STATE", "the law's own state became non-finite after its update"),
 }
 FAULT_WORDS = {code: words for code, (_, words) in FAULTS.items()}
 
@@ -96,16 +107,25 @@ FK_TOL = 1e-13
 FK_MAX_ITER = 50
 FK_MAX_RESIDUAL = 0.05
 COMMAND = loop.command
+# A law with a state: STATE_COMMAND is the loop's stateful_command bound for it (a constant STATEFUL, so numba
+# drops the branch of the other kind before typing it); STATE0 its initial state, written by init.
+STATEFUL = False
+STATE_COMMAND = loop.stateful_command
+STATE0 = None
+LAW_LEN = 0
+REF_COLS = 9  # columns of the reference table: 9, and 2 n more (the motor angles and rates) for a torque law
 # offsets into the state and work buffers (:func:`bindings`), placeholders here
 STATE_LEN = S_HEADER = S_MAGIC = S_SAMPLES = S_T_PREV = S_FAULT = S_X_PREV = S_V_EST = S_LAW_LEN = 0
+S_LAW = S_CARRY = 0
 W_Q = W_QD = W_JQN = W_J = W_JD = W_M = W_C = W_G = W_Y = W_F = W_JDV = W_INFO = W_TAU_CMD = W_REF = W_X = W_V = 0
-W_CENTRES = 0
+W_CENTRES = W_QA = W_S = 0
 STATE_MAGIC_VALUE = 0.0
 
-# The offsets of the work buffer's arrays (doubles), for n arms: (name, size) in order.
+# The offsets of the work buffer's arrays (doubles), for n arms: (name, size) in order; a law with a state
+# adds its motor angles and a copy of its state (committed to the state buffer when the step succeeds).
 
 
-def _work_layout(n):
+def _work_layout(n, law_len=0, ref_cols=9, stateful=False):
     return (
         ("q", 2 * n),  # cos q, sin q (terms.model_terms)
         ("qd", n),
@@ -120,32 +140,39 @@ def _work_layout(n):
         ("jdv", n),
         ("info", 2),
         ("tau_cmd", n),
-        ("ref", 9),
+        ("ref", ref_cols),
         ("X", 3),
         ("V", 3),
         ("centres", 3 * n),
+        ("qa", n if stateful else 0),
+        ("s", law_len if stateful else 0),
     )
 
 
-def work_length(n: int) -> int:
-    """Doubles of the work buffer for an n-armed robot."""
-    return sum(s for _, s in _work_layout(n))
+def work_length(n: int, law_len: int = 0, ref_cols: int = 9, stateful: bool = False) -> int:
+    """Doubles of the work buffer for an n-armed robot (and a law's state of ``law_len``, a reference's columns)."""
+    return sum(s for _, s in _work_layout(n, law_len, ref_cols, stateful))
 
 
-def state_length(law_len: int = 0) -> int:
-    """Doubles of the state buffer: the header and ``law_len`` of the law's state."""
-    return STATE_HEADER + law_len
+def carry_length(n: int) -> int:
+    """Doubles a law with a state carries after its state (:data:`CARRY_FIELDS`) for n motors."""
+    return sum(size(n) for _, size in CARRY_FIELDS)
 
 
-def offset(name: str, n: int) -> int:
-    """Offset (doubles) of a work array, or of a state field (``n`` unused for those)."""
+def state_length(law_len: int = 0, n: int = 0, stateful: bool = False) -> int:
+    """Doubles of the state buffer: the header, then for a law with a state its ``law_len`` and the carry."""
+    return STATE_HEADER + (law_len + carry_length(n) if stateful else 0)
+
+
+def offset(name: str, n: int, law_len: int = 0, ref_cols: int = 9, stateful: bool = False) -> int:
+    """Offset (doubles) of a work array, or of a state field (``n`` and the rest unused for those)."""
     at = 0
     for f, size in STATE_FIELDS:
         if f == name:
             return at
         at += size
     at = 0
-    for f, size in _work_layout(n):
+    for f, size in _work_layout(n, law_len, ref_cols, stateful):
         if f == name:
             return at
         at += size
@@ -258,7 +285,9 @@ def init_arrays(state, q0, X, centres):
     """Initialise the state for measured angles q0: FK(q0) from the start pose, no step taken; 0 or a fault code.
 
     init refuses angles whose pose does not solve (a robot far from where
-    the export expects it to start).
+    the export expects it to start).  A law's state is its initial state at
+    the scenario's start (``Controller.initial_state``, fixed at export), its
+    carry zeros.
     """
     n = N_ARMS
     for i in range(STATE_LEN):
@@ -275,7 +304,9 @@ def init_arrays(state, q0, X, centres):
     for i in range(3):
         state[S_X_PREV + i] = X[i]
     state[S_T_PREV] = math.nan
-    state[S_LAW_LEN] = float(STATE_LEN - S_HEADER)
+    for i in range(LAW_LEN):
+        state[S_LAW + i] = STATE0[i]
+    state[S_LAW_LEN] = float(LAW_LEN)
     state[S_MAGIC] = STATE_MAGIC_VALUE
     return 0
 
@@ -301,14 +332,16 @@ def step_kernel(state_p, t, q_p, tau_p, work_p):
         _view(work_p, W_JDV, (n,)),
         _view(work_p, W_INFO, (2,)),
         _view(work_p, W_TAU_CMD, (n,)),
-        _view(work_p, W_REF, (1, 9)),
+        _view(work_p, W_REF, (1, REF_COLS)),
         _view(work_p, W_X, (3,)),
         _view(work_p, W_V, (3,)),
         _view(work_p, W_CENTRES, (n, 3)),
+        _view(work_p, W_QA, (n if STATEFUL else 0,)),
+        _view(work_p, W_S, (LAW_LEN,)),
     )
 
 
-def step_arrays(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres):
+def step_arrays(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres, qa, ls):
     """One controller sample at time t for measured angles q: tau written; 0 or a fault code (tau zero).
 
     A fault latches: every later step returns it (zero torque) until init.
@@ -322,7 +355,7 @@ def step_arrays(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, 
     latched = int(state[S_FAULT])
     if latched != 0:
         return latched
-    code = sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres)
+    code = sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres, qa, ls)
     if code != 0:
         for i in range(n):
             tau[i] = 0.0
@@ -330,8 +363,12 @@ def step_arrays(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, 
     return code
 
 
-def sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres):
-    """The arithmetic of one step (no latching): 0 or a fault code."""
+def sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_cmd, ref, X, V, centres, qa, ls):
+    """The arithmetic of one step (no latching): 0 or a fault code.
+
+    A law with a state runs on a copy ``ls`` of it (and of the carry, in F,
+    tau_cmd and tau), written back into the state only when the step succeeds.
+    """
     n = N_ARMS
     if not math.isfinite(t):
         return 2
@@ -359,16 +396,37 @@ def sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_c
     if code != 0:
         return 8
     # the reference at sample k; past the table's end it holds the last pose at rest
+    # (a torque law's reference angles, columns 9 .. 9 + n, held too; the rates zero)
     if k < N_REF:
-        for c in range(9):
+        for c in range(REF_COLS):
             ref[0, c] = REF[k, c]
     else:
-        for c in range(9):
-            ref[0, c] = REF[N_REF - 1, c] if c < 3 else 0.0
-    COMMAND(CONSTS, GAINS, SAT, t, X, V, ref, 0, J, M, C, G, y, F, tau_cmd, tau)
+        for c in range(REF_COLS):
+            ref[0, c] = REF[N_REF - 1, c] if c < 3 or 9 <= c < 9 + n else 0.0
+    if STATEFUL:  # a constant per export: numba drops the other branch before typing
+        for i in range(LAW_LEN):
+            ls[i] = state[S_LAW + i]
+        for i in range(3):
+            F[i] = state[S_CARRY + i]
+        for i in range(n):
+            tau_cmd[i] = state[S_CARRY + 3 + i]
+            tau[i] = state[S_CARRY + 3 + n + i]
+        bad = STATE_COMMAND(CONSTS, GAINS, SAT, t, PERIOD, X, V, ref, 0, J, M, C, cs, qd, qa, F, tau_cmd, tau, ls)
+        if bad >= 0:
+            return 12
+    else:
+        COMMAND(CONSTS, GAINS, SAT, t, X, V, ref, 0, J, M, C, G, y, F, tau_cmd, tau)
     for i in range(n):
         if not math.isfinite(tau[i]):
             return 9
+    if STATEFUL:
+        for i in range(LAW_LEN):
+            state[S_LAW + i] = ls[i]
+        for i in range(3):
+            state[S_CARRY + i] = F[i]
+        for i in range(n):
+            state[S_CARRY + 3 + i] = tau_cmd[i]
+            state[S_CARRY + 3 + n + i] = tau[i]
     state[S_SAMPLES] = float(k + 1)
     state[S_T_PREV] = t
     for i in range(3):
@@ -381,13 +439,23 @@ def sample(state, t, q, tau, cs, qd, jqn, J, Jd, M, C, G, y, F, jdv, info, tau_c
 KERNEL_FUNCTIONS = (forward_kinematics_into, init_arrays, sample, step_arrays, init_kernel, step_kernel)
 
 
-def bindings(n: int, law_len: int = 0) -> dict:
-    """The offset constants the kernels read as globals, for n arms and a law state of ``law_len`` doubles."""
-    b: dict = {f"W_{name.upper()}": offset(name, n) for name, _ in _work_layout(n)}
+def bindings(n: int, law_len: int = 0, ref_cols: int = 9, stateful: bool = False) -> dict:
+    """The offset constants the kernels read as globals, for n arms and a law state of ``law_len`` doubles.
+
+    ``ref_cols``: the reference table's columns; ``stateful``: the law has a
+    state (its ``law_len`` doubles and the carry follow the header).
+    """
+    lay = (n, law_len, ref_cols, stateful)
+    b: dict = {f"W_{name.upper()}": offset(name, *lay) for name, _ in _work_layout(*lay)}
     for name, _ in STATE_FIELDS:
         b[f"S_{name.upper()}"] = offset(name, n)
     b["S_HEADER"] = STATE_HEADER
-    b["STATE_LEN"] = state_length(law_len)
+    b["S_LAW"] = STATE_HEADER
+    b["S_CARRY"] = STATE_HEADER + law_len
+    b["STATE_LEN"] = state_length(law_len, n, stateful)
+    b["LAW_LEN"] = law_len
+    b["REF_COLS"] = ref_cols
+    b["STATEFUL"] = bool(stateful)
     b["STATE_MAGIC_VALUE"] = STATE_MAGIC
     b["N_ARMS"] = n
     return b

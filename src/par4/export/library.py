@@ -33,46 +33,58 @@ __all__ = [
 LIB_NAME = "par4_controller"
 
 
-def export_constants(scenario) -> dict:
-    """The globals the kernel reads, fixed by the scenario: robot, gains, period, saturation, reference, start."""
-    from par4.control.distribution import DISTRIBUTION_CODES, check_distribution
-    from par4.control.saturation import saturation_code
-    from par4.model.terms import constants, geometry
-    from par4.simulation.engine import check_reference, initial_state, reference_table
+def _prepared(scenario):
+    """The scenario checked and packed as the simulation packs it (:func:`par4.simulation.engine.prepare`)."""
+    from par4.simulation.engine import prepare
 
+    if scenario.settings.hold_steps == 0:
+        raise ConfigError("simulation.control_dt = 0: an exported controller is sampled; give control_dt >= dt")
+    return prepare(scenario)
+
+
+def export_constants(scenario, prepared=None) -> dict:
+    """The globals the kernel reads, fixed by the scenario: robot, gains, period, saturation, reference, start.
+
+    They are the simulation's own (:func:`par4.simulation.engine.prepare`):
+    its constants (with the robot's gravity and friction, where it has
+    them), its reference table at the controller's samples (with the motor
+    angles and rates for a law on them), its start and a law's initial state.
+    """
+    p = _prepared(scenario) if prepared is None else prepared
     s, robot = scenario.settings, scenario.robot
     hold = s.hold_steps
-    if hold == 0:
-        raise ConfigError("simulation.control_dt = 0: an exported controller is sampled; give control_dt >= dt")
-    check_distribution(s.distribution, robot.n, s.preload, where="simulation.distribution")
-    check_reference(scenario)
-    ref = reference_table(scenario.trajectory, s.dt, s.n_steps)
-    rows = np.ascontiguousarray(ref[0 : 2 * s.n_steps + 1 : 2 * hold])  # the controller's samples t = j hold dt
-    X0, V0 = initial_state(scenario)
-    c = dict(K.bindings(robot.n))
+    rows = np.ascontiguousarray(p.ref[0 : 2 * s.n_steps + 1 : 2 * hold])  # the controller's samples t = j hold dt
+    stateful = p.update is not None
+    law_len = int(p.state0.size)
+    c = dict(K.bindings(robot.n, law_len, int(rows.shape[1]), stateful))
     c.update(
-        GEO=geometry(robot),
-        CONSTS=np.append(constants(robot, s.max_speed), [DISTRIBUTION_CODES[s.distribution], s.preload]),
-        GAINS=np.ascontiguousarray(scenario.controller.packed_gains()),
-        SAT=saturation_code(s.saturation),
+        GEO=np.ascontiguousarray(p.geo),
+        CONSTS=np.ascontiguousarray(p.consts),
+        GAINS=np.ascontiguousarray(p.gains),
+        SAT=int(p.sat),
         REF=rows,
         N_REF=int(rows.shape[0]),
         PERIOD=float(hold * s.dt),
-        V_START=np.asarray(V0, dtype=float),
-        X_START=np.asarray(X0, dtype=float),
+        V_START=np.asarray(p.V0, dtype=float),
+        X_START=np.asarray(p.X0, dtype=float),
+        STATE0=np.ascontiguousarray(p.state0, dtype=float) if stateful else np.zeros(0),
     )
     return c
 
 
-def _compiled(scenario):
-    from par4.control.distribution import DISTRIBUTIONS
+def _law_options(prepared) -> dict:
+    """How the loop runs the law: its update (None: no state), update_after, torque (on the motor angles)."""
+    return {"update": prepared.update, "update_after": prepared.update_after, "torque": prepared.torque}
 
-    law, _ = type(scenario.controller).laws()
-    dist = DISTRIBUTIONS[scenario.settings.distribution]
-    consts = export_constants(scenario)
-    fp = build.source_fingerprint(law, dist)
+
+def _compiled(scenario):
+    p = _prepared(scenario)
+    law, dist = p.law, p.distribution
+    consts = export_constants(scenario, p)
+    extra = () if p.update is None else (p.update,)
+    fp = build.source_fingerprint(law, dist, *extra)
     tag = "x" + fp[:10]
-    return build.compile_ir(consts, law, dist, tag), consts, fp, law
+    return build.compile_ir(consts, law, dist, tag, **_law_options(p)), consts, fp, law
 
 
 def export_controller(scenario, out, target: str = "host", *, overwrite: bool = False) -> dict:
@@ -92,8 +104,10 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
     comp, consts, fp, law = _compiled(scenario)
     needs = build.check_declarations(comp.ir)
     n = scenario.robot.n
-    work = K.work_length(n)
-    state_doubles = K.state_length(0)
+    stateful = consts["STATEFUL"]
+    law_len = consts["LAW_LEN"]
+    work = K.work_length(n, law_len, consts["REF_COLS"], stateful)
+    state_doubles = consts["STATE_LEN"]
     from par4.model.kinematics import inverse_kinematics
     from par4.simulation.engine import initial_state
 
@@ -102,7 +116,17 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
     with atomic_directory(out, overwrite=overwrite) as d:
         d = Path(d)
         (d / "par4_controller.h").write_text(
-            csource.header(n, consts["PERIOD"], state_doubles, work, consts["N_REF"], scenario.robot.tau_max, q_start)
+            csource.header(
+                n,
+                consts["PERIOD"],
+                state_doubles,
+                work,
+                consts["N_REF"],
+                scenario.robot.tau_max,
+                q_start,
+                law_len=law_len if stateful else 0,
+                carry=K.carry_length(n) if stateful else 0,
+            )
         )
         (d / "par4_controller.c").write_text(csource.shim(work))
         (d / "example_loop.c").write_text(csource.example_loop())
@@ -196,6 +220,7 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
             "reference_samples": consts["N_REF"],
             "state_doubles": state_doubles,
             "state_bytes": 8 * state_doubles,
+            "law_state": _law_state_manifest(scenario, consts),
             "stack_doubles": work,
             "time_tolerance": K.TIME_TOL,
             "faults": {str(k): {"name": a, "words": b} for k, (a, b) in K.FAULTS.items()},
@@ -203,6 +228,24 @@ def export_controller(scenario, out, target: str = "host", *, overwrite: bool = 
         }
         build.write_json(d / "manifest.json", manifest)
     return manifest
+
+
+def _law_state_manifest(scenario, consts) -> dict:
+    """The manifest's words on the law's state: its size, layout in the state buffer, labels, initial values."""
+    ctrl, n = scenario.controller, scenario.robot.n
+    if not consts["STATEFUL"]:
+        return {"stateful": False, "doubles": 0}
+    return {
+        "stateful": True,
+        "doubles": int(consts["LAW_LEN"]),
+        "offset": int(consts["S_LAW"]),
+        "labels": list(ctrl.state_labels(scenario.robot)),
+        "initial": [float(v) for v in consts["STATE0"]],
+        "update_order": ctrl.update_order,
+        "output": ctrl.output,
+        "carry_offset": int(consts["S_CARRY"]),
+        "carry": {name: size(n) for name, size in K.CARRY_FIELDS},
+    }
 
 
 _IMAGE_MAIN = r"""#include "par4_controller.h"
@@ -288,18 +331,22 @@ class ReferenceStep:
         def plain(d: dict) -> dict:
             return {k: interpreted(v) if isinstance(v, Dispatcher) else v for k, v in d.items()}
 
-        law, _ = type(scenario.controller).laws()
-        consts = export_constants(scenario)
+        from par4.simulation.kernels import law_globals
+
+        p = _prepared(scenario)
+        consts = export_constants(scenario, p)
         cg = plain(vars(loop))
-        cg["LAW"] = interpreted(law)
+        cg.update(law_globals(p.law, wrap=interpreted, **_law_options(p)))
         cg["DISTRIBUTE"] = interpreted(DISTRIBUTIONS[scenario.settings.distribution])
         g = plain(vars(Kmod))
         g.update(consts)
         g["COMMAND"] = build.with_globals(loop.command, cg, "command")
+        g["STATE_COMMAND"] = build.with_globals(loop.stateful_command, cg, "stateful_command")
         self.funcs = {f.__name__: build.with_globals(f, g, f.__name__) for f in Kmod.KERNEL_FUNCTIONS}
         g.update(self.funcs)
         self.n = scenario.robot.n
         self.state_len = consts["STATE_LEN"]
+        self.law_len, self.ref_cols, self.stateful = consts["LAW_LEN"], consts["REF_COLS"], consts["STATEFUL"]
 
     def new_state(self) -> np.ndarray:
         return np.zeros(self.state_len)
@@ -330,10 +377,12 @@ class ReferenceStep:
                 e(n),
                 e(2),
                 e(n),
-                e((1, 9)),
+                e((1, self.ref_cols)),
                 e(3),
                 e(3),
                 e((n, 3)),
+                e(n if self.stateful else 0),
+                e(self.law_len),
             )
         )
 

@@ -50,6 +50,7 @@ __all__ = [
     "user_functions",
     "MODES",
     "joint_reference_table",
+    "law_globals",
 ]
 
 #: How the loop can run.
@@ -325,6 +326,35 @@ def _unmeasured():
     return njit(cache=True, error_model="numpy", inline="always")(_loop_module.unmeasured_terms)
 
 
+def law_globals(law, update=None, update_after: bool = True, torque: bool = False, wrap=None, placeholder=None):
+    """The loop's names for a controller's law: ``LAW``, or ``STATEFUL``, ``STATE_LAW``, ``UPDATE``, ... of a state.
+
+    A stateless law binds ``LAW`` (and the placeholders of the branch numba
+    drops as ``STATE_LAW`` and ``UPDATE``); a law with a state binds
+    ``STATEFUL``, ``UPDATE_AFTER``, ``TORQUE_LAW``, ``STATE_LAW`` and
+    ``UPDATE``, which :func:`par4.simulation.loop.stateful_command` reads.
+    ``wrap`` makes the bound copy of a law or update (compiled to be inlined,
+    say), ``placeholder`` that of a placeholder; both are the function itself
+    by default.  Used by :func:`loop_for` and by :mod:`par4.export`.
+    """
+    wrap = wrap or (lambda f: f)
+    placeholder = placeholder or (lambda f: f)
+    if update is None:
+        return {
+            "LAW": wrap(law),
+            "STATE_LAW": placeholder(_loop_module.no_state_law),
+            "UPDATE": placeholder(_loop_module.no_state_update),
+        }
+    # a law with a state: loop.stateful_command calls STATE_LAW and UPDATE (loop.STATEFUL)
+    return {
+        "STATEFUL": True,
+        "UPDATE_AFTER": bool(update_after),
+        "TORQUE_LAW": bool(torque),
+        "STATE_LAW": wrap(law),
+        "UPDATE": wrap(update),
+    }
+
+
 _globals: dict[tuple, dict] = {}
 
 
@@ -396,15 +426,16 @@ def loop_for(
         g.update(_interpreted_globals(vars(_loop_module)) if mode == "interpreted" else vars(_loop_module))
         if jit_all:  # one kernel: the scalar laws compiled once each and called (LLVM inlines them)
             g = {k: _called(v) for k, v in g.items()}
-        if update is None:
-            g["LAW"] = _inlined(law, tag + suffix, called=True) if jit_all else prepare(law)
-        else:  # a law with a state: loop.stateful_command calls STATE_LAW and UPDATE (loop.STATEFUL)
-            g["STATEFUL"], g["UPDATE_AFTER"], g["TORQUE_LAW"] = True, bool(update_after), bool(torque)
-            for name, f in (("STATE_LAW", law), ("UPDATE", update)):
-                g[name] = _inlined(f, tag + suffix, called=True) if jit_all else prepare(f)
-        if not g.get("STATEFUL"):
-            for name, f in (("STATE_LAW", _loop_module.no_state_law), ("UPDATE", _loop_module.no_state_update)):
-                g[name] = _no_state(f) if mode != "interpreted" else f
+        g.update(
+            law_globals(
+                law,
+                update,
+                update_after,
+                torque,
+                (lambda f: _inlined(f, tag + suffix, called=True)) if jit_all else prepare,
+                _no_state if mode != "interpreted" else (lambda f: f),
+            )
+        )
         g["POTENTIAL"] = _inlined(potential, tag + suffix, called=True) if jit_all else prepare(potential)
         g["DISTRIBUTE"] = _inlined(distribution, tag + suffix, called=True) if jit_all else prepare(distribution)
         g["PLANT_MEASURES"] = bool(plant.measures)
