@@ -98,7 +98,7 @@ def test_fewer_than_two_samples_give_null_metrics(tmp_path):
     one = SimulationResult(t=np.zeros(1), X=z3, V=z3, A=z3, X_ref=z3 + 1, V_ref=z3, A_ref=z3, tau_cmd=z4,
                            tau=z4, q=z4, qd=z4, lyapunov=np.zeros(1), lyapunov_rate=np.zeros(1), status="diverged")
     m = compute_metrics(one, 90.0)
-    assert m == Metrics.empty() and m.rmse is None and m.iae == (None, None, None)
+    assert m == Metrics.empty(4) and m.rmse is None and m.iae == (None, None, None)
     one.save(tmp_path / "one")
     assert _strict((tmp_path / "one" / "metrics.json").read_text())["metrics"]["rmse"] is None
 

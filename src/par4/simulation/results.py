@@ -300,8 +300,9 @@ class Metrics:
     saturated_fraction: float | None
 
     @classmethod
-    def empty(cls, n_motors: int = 4) -> Metrics:
-        """The metrics of a run with fewer than two samples: every figure None."""
+    def empty(cls, n_motors: int) -> Metrics:
+        """The metrics of a run with fewer than two samples (of a robot with ``n_motors`` motors): every
+        figure None."""
         return cls(
             None,
             None,
@@ -338,10 +339,23 @@ def compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
         return _compute_metrics(result, tau_max)
 
 
+def _motor_count(result: SimulationResult) -> int:
+    """Motors of the robot that ran: the torque series' columns, else its configuration's arms, else the
+    default robot's."""
+    if np.ndim(result.tau) == 2:
+        return int(np.shape(result.tau)[1])
+    robot = result.config.get("robot") if isinstance(result.config, dict) else None
+    if isinstance(robot, dict) and isinstance(robot.get("alpha"), (list, tuple)):
+        return len(robot["alpha"])
+    from par4.model.robot import Robot
+
+    return Robot().n
+
+
 def _compute_metrics(result: SimulationResult, tau_max: float) -> Metrics:
     e = result.error
     if len(e) < 2:
-        return Metrics.empty(result.tau.shape[1] if result.tau.ndim == 2 else 4)
+        return Metrics.empty(_motor_count(result))
     n = len(e)
     rmse = float(np.sqrt(np.sum(e**2) / n))
     rmse_xz = float(np.sqrt(np.sum(e[:, [0, 2]] ** 2) / n))

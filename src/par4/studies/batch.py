@@ -53,31 +53,25 @@ from par4.model.robot import Robot
 from par4.simulation.scenario import Scenario, Settings
 from par4.units import label, units_of
 
-__all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS"]
+__all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS", "metric_columns"]
 
-#: Metric columns of a batch row (vectors are split per axis / motor).
-METRIC_COLUMNS = (
-    "rmse",
-    "rmse_xz",
-    "rmse_x",
-    "rmse_y",
-    "rmse_z",
-    "iae_x",
-    "iae_y",
-    "iae_z",
-    "ise_x",
-    "ise_y",
-    "ise_z",
-    "max_abs_error_x",
-    "max_abs_error_y",
-    "max_abs_error_z",
-    "peak_torque",
-    "rms_torque_1",
-    "rms_torque_2",
-    "rms_torque_3",
-    "rms_torque_4",
-    "saturated_fraction",
-)
+
+def metric_columns(n_motors: int) -> tuple[str, ...]:
+    """Metric columns of a batch or study row of a robot with ``n_motors`` motors (vectors split per
+    axis / motor: ``rmse_x`` ... ``rmse_z``, ``rms_torque_1`` ... ``rms_torque_<n_motors>``)."""
+    return (
+        "rmse",
+        "rmse_xz",
+        *(f"{name}_{ax}" for name in ("rmse", "iae", "ise", "max_abs_error") for ax in "xyz"),
+        "peak_torque",
+        *(f"rms_torque_{i + 1}" for i in range(n_motors)),
+        "saturated_fraction",
+    )
+
+
+#: Metric columns of a row of the default robot (:class:`~par4.model.robot.Robot`, the Par4's four motors);
+#: :func:`metric_columns` gives those of another motor count.
+METRIC_COLUMNS = metric_columns(Robot().n)
 
 
 def apply_change(sc: Scenario, key: str, value: Any, *, what: str = "grid key") -> Scenario:

@@ -33,8 +33,9 @@ import numpy as np
 
 from par4.errors import ConfigError
 from par4.io import die_with_parent, sigint_deferred
+from par4.studies.batch import metric_columns
 from par4.studies.distributions import sample_rng
-from par4.studies.spec import METRICS, StudySpec, get_value, parse_study, set_value
+from par4.studies.spec import StudySpec, get_value, parse_study, set_value
 from par4.studies.storage import StudyStore
 
 __all__ = [
@@ -80,7 +81,7 @@ def _metric_columns(m) -> dict:
             d[f"{name}_{ax}"] = float(v)
     for i, v in enumerate(m.rms_torque_motor):
         d[f"rms_torque_{i + 1}"] = float(v)
-    return {k: float(d[k]) for k in METRICS}
+    return {k: float(d[k]) for k in metric_columns(len(m.rms_torque_motor))}
 
 
 def _cell(v):
@@ -193,8 +194,13 @@ def _failed(row: dict, exc: BaseException) -> dict:
     return row
 
 
-def _finish_row(row: dict) -> dict:
-    for m in METRICS:
+def _finish_row(row: dict, spec: StudySpec, sc) -> dict:
+    """The row with every metric column of its robot (NaN where the run gave none).
+
+    The robot is the run's (``sc``), or the base scenario's where the run's scenario was refused.
+    """
+    n = sc.robot.n if not isinstance(sc, BaseException) else spec.n_motors()
+    for m in metric_columns(n):
         row.setdefault(m, math.nan)
     return row
 
@@ -212,12 +218,12 @@ def run_unit(spec: StudySpec, unit: tuple) -> dict:
     """
     row, sc = unit_scenario(spec, unit)
     if isinstance(sc, BaseException):
-        return _finish_row(_failed(row, sc))
+        return _finish_row(_failed(row, sc), spec, sc)
     try:
         row.update(_simulate(sc))
     except Exception as exc:  # noqa: BLE001 - a study never loses a row
         _failed(row, exc)
-    return _finish_row(row)
+    return _finish_row(row, spec, sc)
 
 
 def run_units(spec: StudySpec, units: list) -> list[dict]:
@@ -236,7 +242,7 @@ def run_units(spec: StudySpec, units: list) -> list[dict]:
         if r is not None and not isinstance(r, BaseException):  # a refused sample runs alone, for its words
             row = dict(built[j][0])
             row.update(_run_columns(r, built[j][1]))
-            rows[j] = _finish_row(row)
+            rows[j] = _finish_row(row, spec, built[j][1])
     return [r if r is not None else run_unit(spec, u) for r, u in zip(rows, units)]
 
 
@@ -264,9 +270,9 @@ def died_rows(spec: StudySpec, units: list, why: str) -> list[dict]:
     """The rows of a task whose worker died: each unit's inputs, status ``error`` and the reason."""
     rows = []
     for u in units:
-        row, _ = unit_scenario(spec, tuple(u))
+        row, sc = unit_scenario(spec, tuple(u))
         row.update(status="error", message=f"the worker process running it died ({why})", samples=0)
-        rows.append(_finish_row(row))
+        rows.append(_finish_row(row, spec, sc))
     return rows
 
 

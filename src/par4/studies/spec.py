@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError, read_toml
-from par4.studies.batch import METRIC_COLUMNS
+from par4.studies.batch import METRIC_COLUMNS, metric_columns
 from par4.studies.distributions import parse_distribution
 
 __all__ = [
@@ -76,7 +76,8 @@ __all__ = [
 
 #: Kinds of study.
 KINDS = ("grid", "ensemble", "tune")
-#: Metric columns of a study row (vectors split per axis / motor): those of a batch row.
+#: Metric columns of a study row of the default robot (vectors split per axis / motor): those of a batch row;
+#: a study of another robot has ``rms_torque_1`` ... ``rms_torque_<n>`` (:meth:`StudySpec.n_motors`).
 METRICS = METRIC_COLUMNS
 DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
@@ -182,6 +183,10 @@ class StudySpec:
         return replace(self, samples=n)
 
     # ---- scenarios -----------------------------------------------------
+
+    def n_motors(self) -> int:
+        """Motors of the base scenario's robot: a row's metric columns are ``metric_columns(n_motors)``."""
+        return _motors(self.scenario)
 
     def user_code(self) -> dict:
         """{controller name: SHA-256 of its module's source} of the users' controllers (``module:Class``).
@@ -502,9 +507,6 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
     metrics = st.get("metrics", list(DEFAULT_METRICS))
     if not isinstance(metrics, list) or not metrics:
         raise ConfigError(f"study.metrics = {metrics!r}: expected a non-empty list; accepted: {', '.join(METRICS)}")
-    for m in metrics:
-        if m not in METRICS:
-            raise ConfigError(f"study.metrics: {m!r} is unknown; accepted: {', '.join(METRICS)}")
 
     sc = dict(data.get("scenario", {}))
     for k in sc:
@@ -526,6 +528,7 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
     for k in ("trajectory", "simulation", "mujoco"):  # a table each (robot: Robot.from_dict says so)
         if not isinstance(sc.get(k, {}), dict):
             raise ConfigError(f"scenario.{k} = {sc[k]!r}: expected a table [scenario.{k}]")
+    _check_metrics(metrics, "study.metrics:", sc)
     ctables = sc.get("controllers", {})
     if not isinstance(ctables, dict) or not all(isinstance(v, dict) for v in ctables.values()):
         raise ConfigError(f"scenario.controllers = {ctables!r}: expected tables [scenario.controllers.LABEL]")
@@ -574,6 +577,26 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
         spec = replace(spec, tune=check_tune(spec))
     _check_keys(spec)
     return spec.with_samples(samples)
+
+
+_PER_MOTOR = re.compile(r"^rms_torque_\d+$")
+
+
+def _motors(tables: dict) -> int:
+    """Motors of the robot of a study's ``[scenario]`` tables."""
+    from par4.model.robot import Robot
+
+    return Robot.from_dict(tables.get("robot", {}), "scenario.robot").n
+
+
+def _check_metrics(names, where: str, tables: dict) -> None:
+    """Refuse a metric name that is no column of a row of the robot of ``tables`` (``where`` names the input)."""
+    for m in names:
+        if m in METRICS and not _PER_MOTOR.match(m):
+            continue
+        accepted = metric_columns(_motors(tables))
+        if m not in accepted:
+            raise ConfigError(f"{where} {m!r} is unknown; accepted: {', '.join(accepted)}")
 
 
 def _read_base_file(path: Path) -> dict:
@@ -878,8 +901,7 @@ def check_tune(spec) -> dict:
     if not isinstance(weights, dict) or not weights:
         raise ConfigError(f"tune.objective.weights = {weights!r}: expected a table metric = weight")
     for m, wv in weights.items():
-        if m not in METRICS:
-            raise ConfigError(f"tune.objective: metric {m!r} is unknown; accepted: {', '.join(METRICS)}")
+        _check_metrics([m], "tune.objective: metric", spec.scenario)
         num_setting(f"tune.objective.weights.{m}", wv)
     agg = obj.get("aggregate", "mean")
     if agg not in AGGREGATES:
