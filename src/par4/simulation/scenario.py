@@ -47,9 +47,10 @@ is a commented one.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -61,7 +62,17 @@ from par4.plants import PLANTS
 from par4.plants.mujoco import MujocoOptions
 from par4.trajectories import Sinusoid, make_trajectory
 
-__all__ = ["Settings", "Scenario", "METHODS", "ENGINES", "PLANTS", "load_scenario_file", "parse_scenario"]
+__all__ = [
+    "Settings",
+    "Scenario",
+    "METHODS",
+    "ENGINES",
+    "PLANTS",
+    "load_scenario_file",
+    "parse_scenario",
+    "ScenarioKey",
+    "parse_key",
+]
 
 #: Integration methods: fixed-step RK4, or scipy's adaptive solvers.
 METHODS = ("rk4", "DOP853", "Radau")
@@ -342,6 +353,64 @@ def _trajectory_dict(trajectory) -> dict:
 
 
 _TOP = {"robot", "trajectory", "simulation", "controller", "controllers", "compare", "grid", "mujoco"}
+
+#: The parts of a scenario a key names by its head (``robot.m_tp``); ``controllers.<label>.<gain>`` is
+#: a gain of one controller label.
+KEY_TABLES = ("controller", "robot", "trajectory", "simulation", "mujoco")
+_INDEX = re.compile(r"^(.*)\[(\d+)\]$")
+
+
+class ScenarioKey(NamedTuple):
+    """A scenario key taken apart by :func:`parse_key` (its form only: nothing is looked up).
+
+    key : the key as given; base : the key without its element index (``simulation.start`` of
+    ``simulation.start[0]``); index : the element, or None; table : the part it names
+    (:data:`KEY_TABLES`, ``simulation`` for a bare name such as ``duration``), or None for a head that
+    names none; name : the gain, field, option or setting ("" where there is none: ``controller``
+    itself, ``robot``); label : the controller label of ``controllers.<label>.<gain>``, else None;
+    bare : the key is a single name without a head (``duration``, ``foo``).
+    """
+
+    key: str
+    base: str
+    index: int | None
+    table: str | None
+    name: str
+    label: str | None = None
+    bare: bool = False
+
+    @property
+    def unlabelled(self) -> str:
+        """The base key with ``controllers.<label>.<gain>`` as ``controller.<gain>``."""
+        return f"controller.{self.name}" if self.label is not None else self.base
+
+    @property
+    def canonical(self) -> str:
+        """The base key of what it sets: :attr:`unlabelled`, and ``simulation.<setting>`` for a bare
+        setting name."""
+        return f"simulation.{self.base}" if self.bare else self.unlabelled
+
+
+def parse_key(key: str, *, elements: bool = True) -> ScenarioKey:
+    """The parts of a scenario key: ``controller``, ``controller.<gain>``, ``controllers.<label>.<gain>``,
+    ``robot.<field>``, ``trajectory.<field>``, ``mujoco.<option>``, ``simulation.<setting>`` or a bare
+    setting name (``duration``), each optionally with an element ``[i]`` (``simulation.start[0]``).
+
+    The single resolver of these forms (``par4 batch``'s grid keys, a study's keys); it checks the form
+    only, so each caller refuses what names nothing in its own words.  With ``elements=False`` a
+    trailing ``[i]`` is part of the last name (a caller that takes no element refuses it as a name).
+    """
+    m = _INDEX.match(key) if elements else None
+    base, index = (m.group(1), int(m.group(2))) if m else (key, None)
+    head, _, tail = base.partition(".")
+    if head == "controllers":
+        label, _, gain = tail.partition(".")
+        return ScenarioKey(key, base, index, "controller", gain, label=label)
+    if head in KEY_TABLES:
+        return ScenarioKey(key, base, index, head, tail)
+    if not tail:
+        return ScenarioKey(key, base, index, "simulation", base, bare=True)
+    return ScenarioKey(key, base, index, None, tail)
 
 
 def load_scenario_file(path: str | Path) -> dict:

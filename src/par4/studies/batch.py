@@ -50,7 +50,7 @@ from par4.io import (
     write_atomic,
 )
 from par4.model.robot import Robot
-from par4.simulation.scenario import Scenario, Settings
+from par4.simulation.scenario import Scenario, Settings, parse_key
 from par4.units import label, units_of
 
 __all__ = ["grid", "apply_change", "run_batch", "BatchResult", "BatchInterrupted", "METRIC_COLUMNS", "metric_columns"]
@@ -78,7 +78,8 @@ def apply_change(sc: Scenario, key: str, value: Any, *, what: str = "grid key") 
     """One variant: ``key`` is ``controller``, ``controller.<gain>``, ``robot.<field>``,
     ``simulation.<setting>`` (or a bare setting name), or ``trajectory.<field>``; ``what`` names the
     key in a refusal (``grid key``, as of ``par4 batch``)."""
-    head, _, tail = key.partition(".")
+    k = parse_key(key, elements=False)
+    head, tail = (k.table, k.name) if k.label is None else (None, "")
     if head == "controller" and not tail:
         return replace(sc, controller=make_controller(value))
     if head == "controller":

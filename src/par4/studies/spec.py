@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError, read_toml
+from par4.simulation.scenario import parse_key
 from par4.studies.batch import METRIC_COLUMNS, metric_columns
 from par4.studies.distributions import parse_distribution
 
@@ -84,7 +85,6 @@ DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 _STUDY_KEYS = {"kind", "name", "seed", "samples", "controllers", "metrics", "chunk_size", "bootstrap"}
 _TOP = {"study", "scenario", "distributions", "grid", "tune"}
 _SCENARIO_KEYS = {"file", "robot", "trajectory", "simulation", "controllers", "mujoco"}
-_INDEX = re.compile(r"^(.*)\[(\d+)\]$")
 
 
 @dataclass(frozen=True)
@@ -278,11 +278,6 @@ _KEY_FORMS = (
 _BRACKETS = re.compile(r"^(.*)\[([^\[\]]*)\]$")
 
 
-def _split(key: str):
-    m = _INDEX.match(key)
-    return (m.group(1), int(m.group(2))) if m else (key, None)
-
-
 def _check_element(where: str, base: str, v, idx: int, gain: bool) -> None:
     """Refuse element ``idx`` of ``base``'s value ``v`` where it has none (a ConfigError naming ``where``).
 
@@ -332,7 +327,8 @@ def _check_key(
     scenarios : dict, optional
         label -> scenario of every controller, to name those that have a gain ``sc``'s has not.
     """
-    base, idx = _split(key)
+    k = parse_key(key)
+    base, idx = k.base, k.index
     if "[" in base or "]" in base:
         m = _BRACKETS.match(key)
         if m and "[" not in m.group(1) and "]" not in m.group(1):
@@ -340,10 +336,10 @@ def _check_key(
                 f"{where}: index {m.group(2)!r} of {m.group(1)}: expected a whole number >= 0 ({m.group(1)}[0])"
             )
         raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
-    head, _, tail = base.partition(".")
-    gain, one = False, head == "controllers"
-    if head == "controllers":
-        lab, _, g = tail.partition(".")
+    head, tail = k.table, k.name
+    gain, one = False, k.label is not None
+    if one:
+        lab, g = k.label, k.name
         if not lab or not g or "." in g:
             raise ConfigError(f"{where}: unknown {what} {key!r}; one controller's gain is controllers.<label>.<gain>")
         if lab not in controllers:
@@ -373,10 +369,8 @@ def _check_key(
             "simulation": (sc.settings, "simulation setting", "setting"),
         }
         known_settings = [f.name for f in fields(sc.settings)]
-        if head not in parts or not tail:  # a bare setting name (duration), or not a key at all
-            if tail or base not in known_settings:
-                raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
-            head, tail = "simulation", base
+        if (base not in known_settings) if k.bare else (head not in parts or not tail):
+            raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")  # not a key at all
         part, kind, placeholder = parts[head]
         known = [f.name for f in fields(part)]
         if tail not in known:
@@ -395,11 +389,8 @@ def get_value(sc, key: str, label: str | None = None):
     An element the value has not (an index past its end, an index of a single value) is a
     ConfigError naming the key.
     """
-    base, idx = _split(key)
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        _, _, gain = tail.partition(".")
-        base, head, tail = f"controller.{gain}", "controller", gain
+    k = parse_key(key)
+    base, idx, head, tail = k.unlabelled, k.index, k.table, k.name
     if head == "controller" and tail:
         v = getattr(sc.controller.gains, tail, None)
     elif head == "controller":
@@ -410,8 +401,10 @@ def get_value(sc, key: str, label: str | None = None):
         v = getattr(sc.trajectory, tail, None)
     elif head == "mujoco":
         v = getattr(sc.mujoco, tail, None)
-    else:
-        v = getattr(sc.settings, tail if head == "simulation" else base, None)
+    elif head == "simulation":
+        v = getattr(sc.settings, tail, None)
+    else:  # names nothing
+        v = None
     if idx is not None and v is not None:
         _check_element(key, base, v, idx, gain=head == "controller" and bool(tail))
         v = v[idx] if np.ndim(v) else v  # a single-number gain is the same on every axis
@@ -425,15 +418,12 @@ def set_value(sc, key: str, value, label: str | None = None):
     """
     from par4.studies.batch import apply_change
 
-    base, idx = _split(key)
-    if "[" in base or "]" in base:
+    k = parse_key(key)
+    if "[" in k.base or "]" in k.base:
         raise ConfigError(f"{key}: unknown key; accepted: {_KEY_FORMS}")
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        lab, _, gain = tail.partition(".")
-        if lab != label:
-            return sc
-        base, head, tail = f"controller.{gain}", "controller", gain
+    if k.label is not None and k.label != label:
+        return sc
+    base, idx, head, tail = k.unlabelled, k.index, k.table, k.name
     if idx is not None:
         cur = get_value(sc, base)
         _check_element(key, base, cur, idx, gain=head == "controller" and bool(tail))
@@ -740,7 +730,7 @@ def _check_keys(spec: StudySpec) -> None:
             where = f"distributions.{d.key}"
             _check_key(sc, d.key, label, spec.controllers, where, "distribution key", scenarios=scenarios)
         for k in spec.grid:  # an element of a key another axis sets is checked in the cells
-            own = _split(k)[0] not in spec.grid
+            own = parse_key(k).base not in spec.grid
             _check_key(sc, k, label, spec.controllers, f"grid.{k}", "grid key", elements=own, scenarios=scenarios)
     _check_one_setter(spec)
     if mujoco and any(sc.settings.plant != "mujoco" for sc in scenarios.values()) and not plant_varies:
@@ -794,16 +784,10 @@ def _setters(spec: StudySpec) -> list[tuple[str, str]]:
 
 def _targets(key: str, controllers) -> list[tuple[str, str, int | None]]:
     """What a (checked) key sets: (controller label, the value's canonical key, element or None for all)."""
-    base, idx = _split(key)
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        lab, _, gain = tail.partition(".")
-        return [(lab, f"controller.{gain}", idx)]
-    if head == "controller":
-        return [(lab, base, idx) for lab in controllers]
-    if not tail:  # a bare setting name: duration is simulation.duration
-        base = f"simulation.{base}"
-    return [(lab, base, idx) for lab in controllers]
+    k = parse_key(key)
+    if k.label is not None:
+        return [(k.label, k.canonical, k.index)]
+    return [(lab, k.canonical, k.index) for lab in controllers]  # a bare setting: duration is simulation.duration
 
 
 def _check_one_setter(spec: StudySpec) -> None:
@@ -815,7 +799,7 @@ def _check_one_setter(spec: StudySpec) -> None:
     """
     seen: dict = {}
     for where, key in _setters(spec):
-        if _split(key)[0] == "controller":
+        if parse_key(key).base == "controller":
             raise ConfigError(
                 f"{where}: the controller is not drawn or swept; list the controllers in study.controllers "
                 "(every sample runs each of them, paired) and give variants their own labels in "
