@@ -27,6 +27,7 @@ on the caller's stack.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from numba import types
 from numba.core.extending import intrinsic
@@ -86,7 +87,12 @@ FAULTS = {
 FAULT_WORDS = {code: words for code, (_, words) in FAULTS.items()}
 
 # Bound per export by par4.export.build (placeholders here).
-GEO = CONSTS = GAINS = REF = V_START = X_START = None
+GEO: Any = None
+CONSTS: Any = None
+GAINS: Any = None
+REF: Any = None
+V_START: Any = None
+X_START: Any = None
 N_ARMS = 4
 N_REF = 1
 SAT = 0
@@ -153,7 +159,7 @@ def offset(name: str, n: int) -> int:
 
 
 @intrinsic
-def _view(typingctx, ptr, off, shape):
+def _view_intrinsic(typingctx, ptr, off, shape):
     """The C-contiguous float64 array of ``shape`` at ptr + off (elements): a view of the caller's buffer.
 
     numba's ``carray`` builds its array in a function that returns it, which
@@ -174,7 +180,7 @@ def _view(typingctx, ptr, off, shape):
         data = builder.gep(p, [o])
         dims = cgutils.unpack_tuple(builder, shp, shape.count)
         intp = context.get_value_type(types.intp)
-        strides = []
+        strides: list = []
         stride = intp(8)
         for d in reversed(dims):
             strides.insert(0, stride)
@@ -184,6 +190,10 @@ def _view(typingctx, ptr, off, shape):
         return ary._getvalue()
 
     return arrty(ptr, off, shape), codegen
+
+
+#: The intrinsic as the kernels call it (typed Any: numba gives its call the typing context).
+_view: Any = _view_intrinsic
 
 
 def forward_kinematics_into(geo, consts, q, X, centres):

@@ -15,6 +15,8 @@ interpreter.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import njit
 
@@ -36,7 +38,7 @@ from par4.plants.base import PlantType
 
 __all__ = ["MODEL", "ADAPTIVE", "build_model_plant", "AdaptiveModel"]
 
-COMMAND = None  # bound to the loop's command function by par4.simulation.kernels
+COMMAND: Any = None  # bound to the loop's command function by par4.simulation.kernels
 
 
 def build_model_plant(scenario, X0, V0):

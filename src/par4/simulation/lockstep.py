@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 from functools import cache
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -92,11 +93,13 @@ __all__ = [
     "LOCKSTEP_FUNCTIONS",
 ]
 
-LAW = DISTRIBUTE = None  # bound per controller by par4.simulation.kernels
+LAW: Any = None  # bound per controller by par4.simulation.kernels
+DISTRIBUTE: Any = None
 # a law with a state (par4.simulation.loop.stateful_command): bound per controller; STATEFUL is a constant, so the
 # stateless kernels drop its branch before typing it
 STATEFUL = False
-STATE_LAW = UPDATE = None
+STATE_LAW: Any = None
+UPDATE: Any = None
 UPDATE_AFTER = True
 PINV = False  # whether DISTRIBUTE is eq (18), par4.control.distribution.pinv (bound with it)
 

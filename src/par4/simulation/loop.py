@@ -21,6 +21,7 @@ or run entirely by the interpreter (``engine = "reference"``).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import prange
@@ -74,16 +75,23 @@ STOP_CODES = {
 STATE_NONFINITE = 7
 
 # Names bound per controller and plant by par4.simulation.kernels (placeholders here).
-LAW = POTENTIAL = DISTRIBUTE = PLANT_OBSERVE = PLANT_JOINTS = PLANT_MEASURE = PLANT_ACCEL = PLANT_CHECK = PLANT_STEP = (
-    None
-)
-PLANT_NEW = None
+LAW: Any = None
+POTENTIAL: Any = None
+DISTRIBUTE: Any = None
+PLANT_OBSERVE: Any = None
+PLANT_JOINTS: Any = None
+PLANT_MEASURE: Any = None
+PLANT_ACCEL: Any = None
+PLANT_CHECK: Any = None
+PLANT_STEP: Any = None
+PLANT_NEW: Any = None
 PLANT_MEASURES = True  # PlantType.measures, bound per plant
-MEASURED_TERMS = None  # the model terms at a measured state: terms.checked_model_terms, or unmeasured_terms
+MEASURED_TERMS: Any = None  # the model terms at a measured state: terms.checked_model_terms, or unmeasured_terms
 # A law with a state (par4.control.Controller.update), bound per controller like LAW: STATEFUL is a constant,
 # so numba drops the stateful branch of a stateless law's kernel before typing it (its code is unchanged).
 STATEFUL = False
-STATE_LAW = UPDATE = None  # law(..., F, s) and update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
+STATE_LAW: Any = None  # law(..., F, s)
+UPDATE: Any = None  # update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s)
 UPDATE_AFTER = True  # the update runs after the command (True) or before it (False)
 # A law on the motor angles (Controller.output = "torque"): law(t, q, q', q_d, q_d', g, tau, s) writes the motor
 # torques, the distribution skipped; update(t, h, q, q', q_d, q_d', g, tau_cmd, tau, s).  The reference angles

@@ -86,7 +86,7 @@ def study_source(directory: str | Path):
         from par4.studies.tune import trial_score
 
         tune_rows = df[df["phase"] == "tune"]
-        convergence = {}
+        convergence: dict = {}
         for (label, trial), g in tune_rows.groupby(["controller", "trial"], sort=True):
             value, _ = trial_score(g.sort_values("sample_id").to_dict("records"), spec["tune"])
             convergence.setdefault(str(label), []).append((int(trial), float(value)))

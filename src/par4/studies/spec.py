@@ -371,7 +371,7 @@ def _check_key(
         known_settings = [f.name for f in fields(sc.settings)]
         if (base not in known_settings) if k.bare else (head not in parts or not tail):
             raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")  # not a key at all
-        part, kind, placeholder = parts[head]
+        part, kind, placeholder = parts[str(head)]  # a table of parts, checked above
         known = [f.name for f in fields(part)]
         if tail not in known:
             raise ConfigError(
