@@ -81,12 +81,12 @@ def study_source(directory: str | Path):
         }
         for r in part.to_dict("records")
     ]
-    convergence = None
+    convergence: dict | None = None
     if kind == "tune":
         from par4.studies.tune import trial_score
 
         tune_rows = df[df["phase"] == "tune"]
-        convergence: dict = {}
+        convergence = {}
         for (label, trial), g in tune_rows.groupby(["controller", "trial"], sort=True):
             value, _ = trial_score(g.sort_values("sample_id").to_dict("records"), spec["tune"])
             convergence.setdefault(str(label), []).append((int(trial), float(value)))
