@@ -31,6 +31,7 @@ on the caller's stack.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from numba import types
 from numba.core.extending import intrinsic
@@ -97,7 +98,12 @@ FAULTS = {
 FAULT_WORDS = {code: words for code, (_, words) in FAULTS.items()}
 
 # Bound per export by par4.export.build (placeholders here).
-GEO = CONSTS = GAINS = REF = V_START = X_START = None
+GEO: Any = None
+CONSTS: Any = None
+GAINS: Any = None
+REF: Any = None
+V_START: Any = None
+X_START: Any = None
 N_ARMS = 4
 N_REF = 1
 SAT = 0
@@ -180,7 +186,7 @@ def offset(name: str, n: int, law_len: int = 0, ref_cols: int = 9, stateful: boo
 
 
 @intrinsic
-def _view(typingctx, ptr, off, shape):
+def _view_intrinsic(typingctx, ptr, off, shape):
     """The C-contiguous float64 array of ``shape`` at ptr + off (elements): a view of the caller's buffer.
 
     numba's ``carray`` builds its array in a function that returns it, which
@@ -201,7 +207,7 @@ def _view(typingctx, ptr, off, shape):
         data = builder.gep(p, [o])
         dims = cgutils.unpack_tuple(builder, shp, shape.count)
         intp = context.get_value_type(types.intp)
-        strides = []
+        strides: list = []
         stride = intp(8)
         for d in reversed(dims):
             strides.insert(0, stride)
@@ -211,6 +217,10 @@ def _view(typingctx, ptr, off, shape):
         return ary._getvalue()
 
     return arrty(ptr, off, shape), codegen
+
+
+#: The intrinsic as the kernels call it (typed Any: numba gives its call the typing context).
+_view: Any = _view_intrinsic
 
 
 def forward_kinematics_into(geo, consts, q, X, centres):

@@ -52,7 +52,8 @@ from typing import Any
 import numpy as np
 
 from par4.errors import ConfigError, read_toml
-from par4.studies.batch import METRIC_COLUMNS
+from par4.simulation.scenario import parse_key
+from par4.studies.batch import METRIC_COLUMNS, metric_columns
 from par4.studies.distributions import parse_distribution
 
 __all__ = [
@@ -76,14 +77,14 @@ __all__ = [
 
 #: Kinds of study.
 KINDS = ("grid", "ensemble", "tune")
-#: Metric columns of a study row (vectors split per axis / motor): those of a batch row.
+#: Metric columns of a study row of the default robot (vectors split per axis / motor): those of a batch row;
+#: a study of another robot has ``rms_torque_1`` ... ``rms_torque_<n>`` (:meth:`StudySpec.n_motors`).
 METRICS = METRIC_COLUMNS
 DEFAULT_METRICS = ("rmse", "rmse_xz", "peak_torque", "saturated_fraction")
 
 _STUDY_KEYS = {"kind", "name", "seed", "samples", "controllers", "metrics", "chunk_size", "bootstrap"}
 _TOP = {"study", "scenario", "distributions", "grid", "tune"}
 _SCENARIO_KEYS = {"file", "robot", "trajectory", "simulation", "controllers", "mujoco"}
-_INDEX = re.compile(r"^(.*)\[(\d+)\]$")
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,10 @@ class StudySpec:
 
     # ---- scenarios -----------------------------------------------------
 
+    def n_motors(self) -> int:
+        """Motors of the base scenario's robot: a row's metric columns are ``metric_columns(n_motors)``."""
+        return _motors(self.scenario)
+
     def user_code(self) -> dict:
         """{controller name: SHA-256 of its module's source} of the users' controllers (``module:Class``).
 
@@ -273,11 +278,6 @@ _KEY_FORMS = (
 _BRACKETS = re.compile(r"^(.*)\[([^\[\]]*)\]$")
 
 
-def _split(key: str):
-    m = _INDEX.match(key)
-    return (m.group(1), int(m.group(2))) if m else (key, None)
-
-
 def _check_element(where: str, base: str, v, idx: int, gain: bool) -> None:
     """Refuse element ``idx`` of ``base``'s value ``v`` where it has none (a ConfigError naming ``where``).
 
@@ -327,7 +327,8 @@ def _check_key(
     scenarios : dict, optional
         label -> scenario of every controller, to name those that have a gain ``sc``'s has not.
     """
-    base, idx = _split(key)
+    k = parse_key(key)
+    base, idx = k.base, k.index
     if "[" in base or "]" in base:
         m = _BRACKETS.match(key)
         if m and "[" not in m.group(1) and "]" not in m.group(1):
@@ -335,10 +336,10 @@ def _check_key(
                 f"{where}: index {m.group(2)!r} of {m.group(1)}: expected a whole number >= 0 ({m.group(1)}[0])"
             )
         raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
-    head, _, tail = base.partition(".")
-    gain, one = False, head == "controllers"
-    if head == "controllers":
-        lab, _, g = tail.partition(".")
+    head, tail = k.table, k.name
+    gain, one = False, k.label is not None
+    if one:
+        lab, g = k.label, k.name
         if not lab or not g or "." in g:
             raise ConfigError(f"{where}: unknown {what} {key!r}; one controller's gain is controllers.<label>.<gain>")
         if lab not in controllers:
@@ -368,11 +369,9 @@ def _check_key(
             "simulation": (sc.settings, "simulation setting", "setting"),
         }
         known_settings = [f.name for f in fields(sc.settings)]
-        if head not in parts or not tail:  # a bare setting name (duration), or not a key at all
-            if tail or base not in known_settings:
-                raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")
-            head, tail = "simulation", base
-        part, kind, placeholder = parts[head]
+        if (base not in known_settings) if k.bare else (head not in parts or not tail):
+            raise ConfigError(f"{where}: unknown {what} {key!r}; accepted: {_KEY_FORMS}")  # not a key at all
+        part, kind, placeholder = parts[str(head)]  # a table of parts, checked above
         known = [f.name for f in fields(part)]
         if tail not in known:
             raise ConfigError(
@@ -390,11 +389,8 @@ def get_value(sc, key: str, label: str | None = None):
     An element the value has not (an index past its end, an index of a single value) is a
     ConfigError naming the key.
     """
-    base, idx = _split(key)
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        _, _, gain = tail.partition(".")
-        base, head, tail = f"controller.{gain}", "controller", gain
+    k = parse_key(key)
+    base, idx, head, tail = k.unlabelled, k.index, k.table, k.name
     if head == "controller" and tail:
         v = getattr(sc.controller.gains, tail, None)
     elif head == "controller":
@@ -405,8 +401,10 @@ def get_value(sc, key: str, label: str | None = None):
         v = getattr(sc.trajectory, tail, None)
     elif head == "mujoco":
         v = getattr(sc.mujoco, tail, None)
-    else:
-        v = getattr(sc.settings, tail if head == "simulation" else base, None)
+    elif head == "simulation":
+        v = getattr(sc.settings, tail, None)
+    else:  # names nothing
+        v = None
     if idx is not None and v is not None:
         _check_element(key, base, v, idx, gain=head == "controller" and bool(tail))
         v = v[idx] if np.ndim(v) else v  # a single-number gain is the same on every axis
@@ -420,15 +418,12 @@ def set_value(sc, key: str, value, label: str | None = None):
     """
     from par4.studies.batch import apply_change
 
-    base, idx = _split(key)
-    if "[" in base or "]" in base:
+    k = parse_key(key)
+    if "[" in k.base or "]" in k.base:
         raise ConfigError(f"{key}: unknown key; accepted: {_KEY_FORMS}")
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        lab, _, gain = tail.partition(".")
-        if lab != label:
-            return sc
-        base, head, tail = f"controller.{gain}", "controller", gain
+    if k.label is not None and k.label != label:
+        return sc
+    base, idx, head, tail = k.unlabelled, k.index, k.table, k.name
     if idx is not None:
         cur = get_value(sc, base)
         _check_element(key, base, cur, idx, gain=head == "controller" and bool(tail))
@@ -502,9 +497,6 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
     metrics = st.get("metrics", list(DEFAULT_METRICS))
     if not isinstance(metrics, list) or not metrics:
         raise ConfigError(f"study.metrics = {metrics!r}: expected a non-empty list; accepted: {', '.join(METRICS)}")
-    for m in metrics:
-        if m not in METRICS:
-            raise ConfigError(f"study.metrics: {m!r} is unknown; accepted: {', '.join(METRICS)}")
 
     sc = dict(data.get("scenario", {}))
     for k in sc:
@@ -526,6 +518,7 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
     for k in ("trajectory", "simulation", "mujoco"):  # a table each (robot: Robot.from_dict says so)
         if not isinstance(sc.get(k, {}), dict):
             raise ConfigError(f"scenario.{k} = {sc[k]!r}: expected a table [scenario.{k}]")
+    _check_metrics(metrics, "study.metrics:", sc)
     ctables = sc.get("controllers", {})
     if not isinstance(ctables, dict) or not all(isinstance(v, dict) for v in ctables.values()):
         raise ConfigError(f"scenario.controllers = {ctables!r}: expected tables [scenario.controllers.LABEL]")
@@ -580,6 +573,26 @@ def parse_study(data: dict, where: Path | None = None, *, samples: int | None = 
         spec = replace(spec, tune=check_tune(spec))
     _check_keys(spec)
     return spec.with_samples(samples)
+
+
+_PER_MOTOR = re.compile(r"^rms_torque_\d+$")
+
+
+def _motors(tables: dict) -> int:
+    """Motors of the robot of a study's ``[scenario]`` tables."""
+    from par4.model.robot import Robot
+
+    return Robot.from_dict(tables.get("robot", {}), "scenario.robot").n
+
+
+def _check_metrics(names, where: str, tables: dict) -> None:
+    """Refuse a metric name that is no column of a row of the robot of ``tables`` (``where`` names the input)."""
+    for m in names:
+        if m in METRICS and not _PER_MOTOR.match(m):
+            continue
+        accepted = metric_columns(_motors(tables))
+        if m not in accepted:
+            raise ConfigError(f"{where} {m!r} is unknown; accepted: {', '.join(accepted)}")
 
 
 def _read_base_file(path: Path) -> dict:
@@ -723,7 +736,7 @@ def _check_keys(spec: StudySpec) -> None:
             where = f"distributions.{d.key}"
             _check_key(sc, d.key, label, spec.controllers, where, "distribution key", scenarios=scenarios)
         for k in spec.grid:  # an element of a key another axis sets is checked in the cells
-            own = _split(k)[0] not in spec.grid
+            own = parse_key(k).base not in spec.grid
             _check_key(sc, k, label, spec.controllers, f"grid.{k}", "grid key", elements=own, scenarios=scenarios)
     _check_one_setter(spec)
     if mujoco and any(sc.settings.plant != "mujoco" for sc in scenarios.values()) and not plant_varies:
@@ -777,16 +790,10 @@ def _setters(spec: StudySpec) -> list[tuple[str, str]]:
 
 def _targets(key: str, controllers) -> list[tuple[str, str, int | None]]:
     """What a (checked) key sets: (controller label, the value's canonical key, element or None for all)."""
-    base, idx = _split(key)
-    head, _, tail = base.partition(".")
-    if head == "controllers":
-        lab, _, gain = tail.partition(".")
-        return [(lab, f"controller.{gain}", idx)]
-    if head == "controller":
-        return [(lab, base, idx) for lab in controllers]
-    if not tail:  # a bare setting name: duration is simulation.duration
-        base = f"simulation.{base}"
-    return [(lab, base, idx) for lab in controllers]
+    k = parse_key(key)
+    if k.label is not None:
+        return [(k.label, k.canonical, k.index)]
+    return [(lab, k.canonical, k.index) for lab in controllers]  # a bare setting: duration is simulation.duration
 
 
 def _check_one_setter(spec: StudySpec) -> None:
@@ -798,7 +805,7 @@ def _check_one_setter(spec: StudySpec) -> None:
     """
     seen: dict = {}
     for where, key in _setters(spec):
-        if _split(key)[0] == "controller":
+        if parse_key(key).base == "controller":
             raise ConfigError(
                 f"{where}: the controller is not drawn or swept; list the controllers in study.controllers "
                 "(every sample runs each of them, paired) and give variants their own labels in "
@@ -884,8 +891,7 @@ def check_tune(spec) -> dict:
     if not isinstance(weights, dict) or not weights:
         raise ConfigError(f"tune.objective.weights = {weights!r}: expected a table metric = weight")
     for m, wv in weights.items():
-        if m not in METRICS:
-            raise ConfigError(f"tune.objective: metric {m!r} is unknown; accepted: {', '.join(METRICS)}")
+        _check_metrics([m], "tune.objective: metric", spec.scenario)
         num_setting(f"tune.objective.weights.{m}", wv)
     agg = obj.get("aggregate", "mean")
     if agg not in AGGREGATES:
