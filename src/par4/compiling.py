@@ -527,7 +527,7 @@ def _install_flag_values() -> bool:
                 a, b = self._values, other._values
                 if a == b:
                     return True  # the same options stored: the same values
-                options = self.options
+                options = self.options  # type: ignore[attr-defined]  # numba sets it on each subclass
                 for k in a.keys() | b.keys():  # an option stored in neither has its default in both
                     o = options.get(k)
                     if o is None:  # not an option of the class: numba's comparison
@@ -695,7 +695,7 @@ def _install_direct_list_vars() -> bool:
         elif isinstance(val, (list, tuple)):
             items = val
         elif isinstance(val, dict):
-            items = val.values()
+            items = list(val.values())
         else:
             return []
         lst = []

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -74,7 +75,7 @@ class TimeScaled:
         Time-scale factor (> 0); k > 1 is slower.
     """
 
-    trajectory: object
+    trajectory: Any
     k: float = 1.0
 
     @property

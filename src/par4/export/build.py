@@ -37,6 +37,7 @@ import subprocess
 import types
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -189,7 +190,7 @@ def compile_ir(
     from par4.simulation import loop
     from par4.simulation.kernels import law_globals
 
-    opts = {"error_model": "numpy", "inline": "always"}
+    opts: dict[str, Any] = {"error_model": "numpy", "inline": "always"}
 
     def inlined(f, name, g=None):
         py = getattr(f, "py_func", f)

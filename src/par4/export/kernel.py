@@ -117,7 +117,7 @@ COMMAND = loop.command
 # drops the branch of the other kind before typing it); STATE0 its initial state, written by init.
 STATEFUL = False
 STATE_COMMAND = loop.stateful_command
-STATE0 = None
+STATE0: Any = None
 LAW_LEN = 0
 REF_COLS = 9  # columns of the reference table: 9, and 2 n more (the motor angles and rates) for a torque law
 # offsets into the state and work buffers (:func:`bindings`), placeholders here

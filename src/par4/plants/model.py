@@ -242,6 +242,8 @@ class AdaptiveModel:
     """
 
     CHUNK = 100
+    ref_fn: Any = None  # the reference's row function, set by the builder
+    index: int = 0  # the next grid state of the chunk to read
 
     def __init__(self, scenario, X0, V0):
         s = scenario.settings

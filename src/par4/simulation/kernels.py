@@ -27,6 +27,7 @@ import types
 from dataclasses import fields
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -736,7 +737,8 @@ class _WithFallback:
     """
 
     def __init__(self, fast, make_slow, what: str = "the law"):
-        self.fast, self.make_slow, self.slow, self.what = fast, make_slow, None, what
+        self.fast, self.make_slow, self.what = fast, make_slow, what
+        self.slow: Any = None
 
     def __call__(self, *args):
         if self.slow is None:

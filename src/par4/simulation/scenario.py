@@ -208,7 +208,7 @@ class Settings:
             )
         if self.memory_budget is not None:
             object.__setattr__(self, "memory_budget", _num(f"{w}.memory_budget", self.memory_budget, positive=True))
-        r = self.record_every
+        r: Any = self.record_every
         if isinstance(r, float) and r.is_integer():
             r = int(r)
         if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r <= 2**53:  # past 2^53: not an index NumPy takes
@@ -373,7 +373,7 @@ class ScenarioKey(NamedTuple):
 
     key: str
     base: str
-    index: int | None
+    index: int | None  # type: ignore[assignment]  # the field, not tuple.index (unused on a key)
     table: str | None
     name: str
     label: str | None = None
