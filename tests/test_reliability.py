@@ -399,7 +399,8 @@ def test_every_json_output_is_strict(tmp_path, capsys):
     assert r["feasible"] is False and r["period"] is None
     assert main(["workspace", "--grid", "5", "--out", str(tmp_path / "w"), "--json"]) == 0
     strict(capsys.readouterr().out)
-    strict((tmp_path / "w" / "workspace.json").read_text())
+    saved = strict((tmp_path / "w" / "workspace.json").read_text())
+    assert saved["units"] and set(saved["units"]) <= set(saved)  # the file says its units, as --json does
 
 
 def test_workspace_out_is_complete_or_refused(tmp_path, capsys):

@@ -342,7 +342,9 @@ def save_workspace(maps: dict, out, title: str = "", record: dict | None = None)
     np.savez(out / "workspace.npz", **{k: np.asarray(v) for k, v in maps.items()})  # type: ignore[arg-type]
     summ = _summary(maps)
     record = {"par4_version": __version__, **(record or {})}
-    (out / "workspace.json").write_text(dumps({**summ, "config": record}, indent=2))
+    from par4.units import units_of
+
+    (out / "workspace.json").write_text(dumps({**summ, "units": units_of(summ), "config": record}, indent=2))
     panels = [
         ("isotropic_force", "isotropic force, null space [N]"),
         ("isotropic_force_pinv", "isotropic force, pinv only [N]"),

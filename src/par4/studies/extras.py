@@ -19,7 +19,7 @@ STUDY_MODULES = ("dask", "distributed", "pandas", "pyarrow", "optuna", "cmaes", 
 #: What reading a stored study needs (``par4 study report``, ``par4 report|plot STUDY_DIR``).
 READ_MODULES = ("pandas", "pyarrow")
 
-INSTALL = "pip install 'par4[studies]'"
+INSTALL = "pip install 'par4[studies]' (from a clone of par4: pip install '.[studies]')"
 
 
 def missing(modules=STUDY_MODULES) -> list[str]:
