@@ -157,7 +157,6 @@ def _lockstep_agrees(ctrls, **kw):
     for sc, o in zip(scs, outs):
         r = simulate(sc)
         assert o.samples == len(r.t)
-        np.testing.assert_array_equal(o.metrics[:3] * 0 + r.metrics().rmse_axis, r.metrics().rmse_axis)
         from par4.simulation.engine import run_arrays
 
         np.testing.assert_array_equal(o.metrics, run_arrays(sc).metrics)
