@@ -140,3 +140,22 @@ def test_cycle_gravity_is_the_models(tmp_path, capsys):
     assert main(["cycle", "--gravity", str(g), "--samples", "200", "--write-scenario", str(path), "--json"]) == 0
     json.loads(capsys.readouterr().out)
     assert load_scenario_file(path)["robot"].gravity == g
+
+
+@pytest.mark.parametrize("name", ["apd", "ctc", "pid", "joint_pd", "joint_pid"])
+def test_the_feed_forward_is_the_models_load_force_while_moving(name):
+    """On the circle (moving from the first sample), the loaded robot's command less the unloaded one's is
+    G(X) + J_m^T tau_f(q') of the NumPy API, friction's sign included, for each law that compensates."""
+    from par4.trajectories import Circle
+
+    loaded = Robot(gravity=9.81, viscous=0.05, coulomb=0.1)
+    a, b = (
+        simulate(Scenario(robot=r, trajectory=Circle(), controller=make_controller(name)), duration=0.001, start=None)
+        for r in (loaded, Robot())
+    )
+    X0, V0 = a.X[0], a.V[0]
+    assert np.linalg.norm(V0) > 1.0 and np.array_equal(X0, b.X[0])
+    J = dynamics.model_state(loaded, X0, V0).J
+    expected = dynamics.load_force(loaded, X0, V0)
+    assert np.sort(np.abs(J @ V0))[-2] > 0.1  # two motors move (the circle starts along y): Coulomb +-c there
+    np.testing.assert_allclose(J.T @ (a.tau_cmd[0] - b.tau_cmd[0]), expected, rtol=1e-9, atol=1e-9)
