@@ -75,3 +75,33 @@ def test_missing_columns_and_workspace(tmp_path):
     tr = make_trajectory(f"file:{_write(tmp_path / 'b.csv', t, far)}", {"max_step": 0.1})
     with pytest.raises(UnreachablePoseError, match="unreachable"):
         simulate(Scenario(trajectory=tr), duration=0.2)
+
+
+def test_the_command_line_runs_a_file_path_and_saves_a_state_that_reads_back(tmp_path):
+    """par4 simulate --trajectory file:PATH --controller pid --record-state --out D: the run is the library's,
+    its scenario.toml re-runs it, and the state's columns read back (timeseries.npz and .csv)."""
+    import csv
+
+    from par4.cli import main
+    from par4.control import make_controller
+    from par4.simulation.results import SimulationResult
+
+    t = np.arange(0.0, 1.0 + 1e-9, 0.005)
+    path = _write(tmp_path / "p.csv", t, _path(t)[0])
+    out = tmp_path / "run"
+    args = ["--controller", "pid", "--duration", "0.01", "--record-state"]
+    assert main(["simulate", "--trajectory", f"file:{path}", *args, "--out", str(out)]) == 0
+    lib = simulate(
+        Scenario(trajectory=FileTrajectory(path=str(path)), controller=make_controller("pid")),
+        duration=0.01,
+        record_state=True,
+    )
+    saved = SimulationResult.load(out)
+    np.testing.assert_array_equal(saved.tau, lib.tau)
+    np.testing.assert_array_equal(saved.state, lib.state)
+    assert saved.state_labels == tuple(lib.state_labels) and saved.state.shape == (len(lib.t), 3)
+    with open(out / "timeseries.csv") as fh:
+        header = next(csv.reader(fh))
+    assert [h.split(" [")[0] for h in header if h.startswith("state_")] == [f"state_{x}" for x in lib.state_labels]
+    assert main(["simulate", "--config", str(out / "scenario.toml"), "--out", str(tmp_path / "again")]) == 0
+    np.testing.assert_array_equal(SimulationResult.load(tmp_path / "again").tau, lib.tau)
