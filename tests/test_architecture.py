@@ -19,7 +19,7 @@ def _modules():
 
 def test_no_import_cycles():
     grimp = pytest.importorskip("grimp")
-    graph = grimp.build_graph("par4")
+    graph = grimp.build_graph("par4", exclude_type_checking_imports=True)  # par4/__init__ types its lazy names
     for mod in graph.modules:
         for dep in graph.find_modules_directly_imported_by(mod):
             if dep == mod or mod.startswith(dep + ".") or dep.startswith(mod + "."):

@@ -128,7 +128,7 @@ def test_bad_scenario_files(tmp_path, text, pattern):
 @pytest.mark.parametrize(
     "argv, pattern",
     [
-        (["--controller", "pid"], r"controller 'pid': unknown"),
+        (["--controller", "pidd"], r"controller 'pidd': unknown"),
         (["--controller", "apd", "--start", "0,0"], r"--start '0,0': expected 3"),
         (["--controller", "apd", "--saturation", "soft"], r"simulation.saturation = 'soft'"),
         (["--controller", "apd", "--control-dt", "1.5e-4"], r"whole multiple of dt"),

@@ -160,7 +160,7 @@ def test_registry_and_defaults():
 @pytest.mark.parametrize(
     "call, pattern",
     [
-        (lambda: make_controller("pid"), r"controller 'pid': unknown; choose one of apd, anpd, nanpd, napd, ctc"),
+        (lambda: make_controller("pidd"), r"controller 'pidd': unknown; choose one of apd, anpd, nanpd, napd, ctc, pid"),
         (lambda: make_controller("apd", {"kp": -1.0}), r"controllers.apd.kp = -1.0: expected values > 0"),
         (lambda: make_controller("apd", {"ki": 1.0}), r"controllers.apd.ki: unknown gain"),
         (lambda: make_controller("anpd", {"alpha1": 2.5}), r"controllers.anpd.alpha1 = 2.5: expected values <= 2"),

@@ -59,8 +59,14 @@ def test_compiled_matches_interpreted(ctrl, sat):
 
 
 @pytest.mark.parametrize("traj", list(TRAJECTORIES))
-def test_compiled_matches_interpreted_trajectories(traj):
-    tr = make_trajectory(traj)
+def test_compiled_matches_interpreted_trajectories(traj, tmp_path):
+    if traj == "file":  # a path read from a file: the circle, sampled every 5 ms
+        t = np.arange(0.0, 1.0 + 1e-9, 0.005)
+        X, _, _ = make_trajectory("circle").evaluate(t)
+        np.savetxt(tmp_path / "p.csv", np.c_[t, X], delimiter=",", header="t,x,y,z", comments="")
+        tr = make_trajectory(f"file:{tmp_path / 'p.csv'}")
+    else:
+        tr = make_trajectory(traj)
     sc = Scenario(controller=make_controller("anpd"), trajectory=tr).replace(duration=0.01, start=_offset_start(tr))
     assert_same_run(simulate(sc, engine="reference"), simulate(sc, engine="compiled"))
 
@@ -438,7 +444,8 @@ def test_reference_tables_of_builtin_trajectories_are_reused_and_bounded():
     assert REFERENCE_CACHE.get(ReferenceCache.key(sc)) is p.ref  # the checked table, kept
     again = simulate(sc)
     assert np.array_equal(first.X, again.X) and first.full_metrics == again.full_metrics
-    assert again.X_ref.base is None or again.X_ref.base is not p.ref  # a result owns copies of its rows
+    # a result's reference rows are views of the kept table, not copies, and read-only: no result can change it
+    assert np.shares_memory(again.X_ref, p.ref) and not again.X_ref.flags.writeable
     # another robot, dt or horizon is another table
     assert ReferenceCache.key(sc.replace(dt=5e-5)) != ReferenceCache.key(sc)
     # a user's trajectory object is tabulated afresh every time (its functions may change)
@@ -618,3 +625,26 @@ def test_a_run_of_a_registered_user_controller_re_runs_from_its_scenario_toml(tm
     a, b = np.load(out / "timeseries.npz"), np.load(again / "timeseries.npz")
     np.testing.assert_array_equal(a["tau"], b["tau"])
     assert make_controller("apd").import_key() == "apd"
+
+
+def test_one_controller_file_imported_under_two_module_names_registers_once(monkeypatch):
+    """examples.custom_controller and custom_controller (examples/ on the path) are one definition: accepted;
+    another class under a taken name is still refused."""
+    from dataclasses import dataclass
+    from typing import ClassVar
+
+    from par4.control import register
+    from par4.errors import ConfigError
+
+    monkeypatch.syspath_prepend(str(ROOT / "examples"))
+    monkeypatch.chdir(ROOT)
+    a = make_controller("examples.custom_controller:SlidingPD")
+    b = make_controller("custom_controller:SlidingPD")
+    assert type(a).__module__ != type(b).__module__ and type(a).__qualname__ == type(b).__qualname__
+
+    @dataclass(frozen=True)
+    class Other(type(a)):
+        name: ClassVar[str] = "sliding_pd"
+
+    with pytest.raises(ConfigError, match="already registered"):
+        register(Other)

@@ -29,8 +29,9 @@ from par4.simulation.scenario import Scenario, Settings, parse_scenario
 PAR4_ERRORS = (ConfigError, UnreachablePoseError, SingularPoseError, ForwardKinematicsError)
 EXAMPLES = int(os.environ.get("PAR4_FUZZ_EXAMPLES", "2000"))
 # the deadline catches a run that does not end; an example may also compile a kernel on first use (a
-# controller's continuous-control kernel, hold 0, is a kernel of its own: up to about 8 s on 2 cores)
-FUZZ = settings(max_examples=EXAMPLES, deadline=15000, derandomize=True, database=None,
+# controller's continuous-control kernel, hold 0, is a kernel of its own: up to about 8 s on 2 quiet cores, 23 s
+# on 2 shared ones, a law with a state more)
+FUZZ = settings(max_examples=EXAMPLES, deadline=60000, derandomize=True, database=None,
                 suppress_health_check=list(HealthCheck))
 
 magnitudes = st.builds(lambda m, e, s: s * m * 10.0**e, st.floats(1.0, 9.99), st.integers(-300, 299),

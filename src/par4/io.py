@@ -24,12 +24,11 @@ import json
 import math
 import os
 import shutil
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from par4.errors import ConfigError
 
@@ -63,15 +62,23 @@ def sanitize(obj: Any) -> Any:
         return {str(k): sanitize(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [sanitize(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return sanitize(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
+    np = sys.modules.get("numpy")  # a numpy object exists only where numpy is loaded: io does not load it
+    if np is not None:
+        if isinstance(obj, np.ndarray):
+            return sanitize(obj.tolist())
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+        if isinstance(obj, np.integer):
+            return int(obj)
+        if isinstance(obj, np.floating):
+            f = float(obj)
+            return f if math.isfinite(f) else None
+    if isinstance(obj, bool):
+        return obj
+    if isinstance(obj, int):
         return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
     return obj
 
 

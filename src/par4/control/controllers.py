@@ -523,6 +523,18 @@ CONTROLLERS: dict[str, type[Controller]] = {}
 DEFAULT_CONTROLLERS = ("apd", "anpd", "nanpd", "napd", "ctc")
 
 
+def _same_definition(a: type, b: type) -> bool:
+    """Whether two classes are one definition: the same module re-imported, or one file imported under two
+    module names (``examples.custom_controller`` and ``custom_controller`` with ``examples/`` on the path)."""
+    if (a.__module__, a.__qualname__) == (b.__module__, b.__qualname__):
+        return True
+    try:
+        fa, fb = inspect.getsourcefile(a), inspect.getsourcefile(b)
+        return a.__qualname__ == b.__qualname__ and fa is not None and fb is not None and Path(fa).samefile(fb)
+    except (TypeError, OSError):  # a class without a file (defined in an interpreter), a file gone
+        return False
+
+
 def register(cls: type[Controller]) -> type[Controller]:
     """Add a controller class to :data:`CONTROLLERS` under ``cls.name`` (usable as a decorator).
 
@@ -541,7 +553,7 @@ def register(cls: type[Controller]) -> type[Controller]:
             "':' and '.' mean MODULE:CLASS"
         )
     old = CONTROLLERS.get(cls.name)
-    if old is not None and old is not cls and old.key() != f"{cls.__module__}:{cls.__qualname__}":
+    if old is not None and old is not cls and not _same_definition(old, cls):
         raise ConfigError(f"controller name {cls.name!r} is already registered for {old.__module__}.{old.__qualname__}")
     CONTROLLERS[cls.name] = cls
     return cls

@@ -19,6 +19,8 @@ import json
 
 import numpy as np
 
+from par4.errors import ConfigError
+
 __all__ = ["mechanism_points", "animation_data", "ANIMATION_JS"]
 
 #: Frames per run at most; a 1 s run at 1e-4 s is shown at 2.5 ms a frame.
@@ -48,9 +50,9 @@ def mechanism_points(robot, q, X) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     X = np.atleast_2d(np.asarray(X, dtype=float))
     n = len(u)
     if q.shape[1:] != (n,):
-        raise ValueError(f"q has shape {q.shape}: expected (N, {n}) for a robot with {n} arms")
+        raise ConfigError(f"q has shape {q.shape}: expected (N, {n}) for a robot with {n} arms")
     if X.shape != (len(q), 3):
-        raise ValueError(f"X has shape {X.shape}: expected ({len(q)}, 3), one plate position per sample of q")
+        raise ConfigError(f"X has shape {X.shape}: expected ({len(q)}, 3), one plate position per sample of q")
     ez = np.array([0.0, 0.0, 1.0])
     P_B = P_A[None] + robot.l_A * (np.cos(q)[..., None] * u[None] + np.sin(q)[..., None] * ez)
     P_C = X[:, None, :] + robot.R_tp * u[None]

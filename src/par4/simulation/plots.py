@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from par4.errors import ConfigError
+
 __all__ = ["columns", "to_pandas", "plot_result", "plot_overlay", "KINDS", "OVERLAY_KINDS"]
 
 #: What :func:`plot_result` can draw.
@@ -127,7 +129,7 @@ def _draw(ax, kind: str, r) -> None:
                 ax.set_ylim(np.percentile(tail, 0.5) / 2, tail.max() * 2)
         ax.set_ylabel("V(t) [J] (log; axis past t = 0)")
     else:
-        raise ValueError(f"kind = {kind!r}: expected one of {', '.join(KINDS)}")
+        raise ConfigError(f"kind = {kind!r}: expected one of {', '.join(KINDS)}")
     ax.grid(alpha=0.3, which="both")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="best")
@@ -159,12 +161,12 @@ def plot_result(result, kind: str = "overview", ax=None):
     matplotlib.figure.Figure
     """
     if kind not in KINDS:
-        raise ValueError(f"kind = {kind!r}: expected one of {', '.join(KINDS)}")
+        raise ConfigError(f"kind = {kind!r}: expected one of {', '.join(KINDS)}")
     plt = _plt()
     name = result.config.get("controller", {}).get("name", "run") if result.config else "run"
     if kind == "overview":
         if ax is not None:
-            raise ValueError("ax: an overview draws its own 2 x 2 grid; pass kind= one panel to use ax")
+            raise ConfigError("ax: an overview draws its own 2 x 2 grid; pass kind= one panel to use ax")
         fig, axs = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
         for a, k in zip(axs.flat, ("path", "errors_log", "torques", "lyapunov")):
             _draw(a, k, result)
@@ -202,9 +204,9 @@ def plot_overlay(runs: dict, kind: str = "path"):
     matplotlib.figure.Figure
     """
     if kind not in OVERLAY_KINDS:
-        raise ValueError(f"kind = {kind!r}: expected one of {', '.join(OVERLAY_KINDS)}")
+        raise ConfigError(f"kind = {kind!r}: expected one of {', '.join(OVERLAY_KINDS)}")
     if not runs:
-        raise ValueError("runs: expected at least one run to plot")
+        raise ConfigError("runs: expected at least one run to plot")
     plt = _plt()
     n = max(r.tau.shape[1] for r in runs.values()) if kind == "torques" else 3 if kind != "lyapunov" else 1
     fig, axs = plt.subplots(n, 1, figsize=(8, 1.9 * n + 1.2), sharex=True, squeeze=False)

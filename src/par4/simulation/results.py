@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from par4.errors import ConfigError
 from par4.io import atomic_directory, dumps
 from par4.units import label, units_of
 
@@ -240,7 +241,7 @@ class SimulationResult:
             return cls._load(p)
         except (ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
             # a damaged or foreign file: say which, not NumPy's advice to load pickles
-            raise ValueError(
+            raise ConfigError(
                 f"{str(p)!r}: not a par4 run's series file ({type(exc).__name__}); rewrite it with "
                 "par4 simulate --out, or point at another run"
             ) from None

@@ -190,7 +190,7 @@ def paired_comparison(
     """
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if a.shape != b.shape:
-        raise ValueError(f"paired samples of different sizes: {a.shape} and {b.shape}")
+        raise ConfigError(f"paired samples of different sizes: {a.shape} and {b.shape}")
     ok_a = np.isfinite(a) if ok_a is None else np.asarray(ok_a, dtype=bool) & np.isfinite(a)
     ok_b = np.isfinite(b) if ok_b is None else np.asarray(ok_b, dtype=bool) & np.isfinite(b)
     n = len(a)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from par4.errors import ConfigError
 from par4.model.robot import Robot
 
 __all__ = [
@@ -92,7 +93,7 @@ class Offscreen:
         import mujoco
 
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
-            raise ValueError(
+            raise ConfigError(
                 f"image {width}x{height} larger than the model's offscreen buffer "
                 f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
             )
