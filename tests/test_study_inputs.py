@@ -375,3 +375,20 @@ def test_a_controller_label_that_cannot_name_a_file_is_refused(label):
     d = ensemble(**{"simulation.start[0]": NUDGE})
     d["study"]["controllers"] = ["apd", label]
     assert f"label {label!r} cannot name a file" in refusal(d)
+
+
+@pytest.mark.parametrize(
+    ("dist", "words"),
+    [
+        ({"dist": "uniform", "low": 0.001, "high": 0.001, "mode": "offset"}, "draws one value"),
+        ({"dist": "normal", "mean": 0.0, "std": 0.0, "mode": "offset"}, "draws one value"),
+        ({"dist": "choice", "values": [0.001, 0.001], "mode": "offset"}, "draws one value"),
+        ({"dist": "uniform", "low": -0.1, "high": 0.1, "mode": "relative"}, "relative of a base value of 0"),
+    ],
+)
+def test_a_study_whose_draws_vary_nothing_is_said(dist, words):
+    from par4.studies.spec import degenerate_inputs
+
+    spec = parse_study(ensemble(**{"simulation.start[1]": dist}))  # the shipped start's y is 0
+    assert any(words in line and "simulation.start[1]" in line for line in degenerate_inputs(spec))
+    assert degenerate_inputs(parse_study(ensemble(**{"simulation.start[1]": NUDGE}))) == []

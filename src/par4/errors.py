@@ -7,6 +7,7 @@ __all__ = [
     "SingularPoseError",
     "SingularityWarning",
     "PerformanceWarning",
+    "StudyWarning",
     "ForwardKinematicsError",
     "SimulationError",
     "LawError",
@@ -78,6 +79,10 @@ class SingularPoseError(Par4Error, ValueError):
 
 class InputFileError(Par4Error, FileNotFoundError):
     """A file or directory given as an input that is missing or is not what the command reads."""
+
+
+class StudyWarning(UserWarning):
+    """A study that runs but may not measure what it means to: inputs that vary nothing, say."""
 
 
 class PerformanceWarning(UserWarning):

@@ -57,6 +57,7 @@ from par4.studies.batch import METRIC_COLUMNS, metric_columns
 from par4.studies.distributions import parse_distribution
 
 __all__ = [
+    "degenerate_inputs",
     "StudySpec",
     "KINDS",
     "METRICS",
@@ -963,3 +964,31 @@ def check_tune(spec) -> dict:
 
 
 # ---- scoring ---------------------------------------------------------------
+
+
+def degenerate_inputs(spec: StudySpec) -> list[str]:
+    """What in a spec varies nothing: a distribution that draws one value (std 0, low == high, one choice),
+    or a relative draw of a value that is 0 in the base scenario (every run's value is 0 then).
+
+    Each is a line for a warning: the study runs, its samples alike in that input.
+    """
+    out = []
+    for d in spec.distributions:
+        p, w = d.params, f"distributions.{d.key}"
+        if (
+            (d.dist == "normal" and float(p["std"]) == 0.0)
+            or (d.dist in ("uniform", "loguniform", "integers") and p["low"] == p["high"])
+            or (d.dist == "choice" and len({repr(v) for v in p["values"]}) == 1)
+        ):
+            out.append(f"{w}: draws one value, so every sample has it; a constant belongs in [scenario]")
+        elif d.mode == "relative":
+            for label in spec.controllers:
+                base = get_value(build_scenario(spec.scenario, label), d.key, label)
+                values = base if isinstance(base, (list, tuple)) else [base]
+                if any(isinstance(v, (int, float)) and v == 0 for v in values):
+                    out.append(
+                        f"{w}: mode = relative of a base value of 0 ({d.key} = {base!r}): every draw is 0; "
+                        "use mode = offset"
+                    )
+                    break
+    return out

@@ -9,16 +9,17 @@ from __future__ import annotations
 import contextlib
 import sys
 import types
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from par4.compiling import fewer_collections
-from par4.errors import ConfigError
+from par4.errors import ConfigError, StudyWarning
 from par4.io import output_lock, output_target
 from par4.studies.progress import Progress
 from par4.studies.runner import ClusterLost, StudyInterrupted, done_pairs, make_executor, plan_chunks, run_chunks
-from par4.studies.spec import StudySpec, check_size, load_study, parse_study
+from par4.studies.spec import StudySpec, check_size, degenerate_inputs, load_study, parse_study
 from par4.studies.storage import StudyStore
 from par4.studies.tune import run_tune
 
@@ -87,6 +88,8 @@ def run_study(
         spec = parse_study(spec, samples=samples)
     spec = spec.with_samples(samples)
     check_size(spec)  # before anything is planned or written
+    for line in degenerate_inputs(spec):  # runs that would all be alike: said, once, in the caller's process
+        warnings.warn(line, StudyWarning, stacklevel=2)
     _refuse_in_a_starting_worker()
     store = StudyStore(out)
     # one writer at a time: a second par4 on this --out is refused at once (the lock simulate and batch hold)
