@@ -200,8 +200,10 @@ mode = "offset"
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL, signal.SIGINT, "twice"])
 def test_a_stopped_study_leaves_no_process_and_resumes(tmp_path, sig):
+    """Stopped by SIGTERM, SIGKILL, Ctrl-C or Ctrl-C twice (the second while it stops: no effect, the same
+    one line with the count and --resume)."""
     import psutil
 
     spec = tmp_path / "spec.toml"
@@ -216,7 +218,13 @@ def test_a_stopped_study_leaves_no_process_and_resumes(tmp_path, sig):
         time.sleep(0.02)
     assert proc.poll() is None, "the study ended before it could be stopped"
     kids = psutil.Process(proc.pid).children(recursive=True)
-    os.kill(proc.pid, sig)
+    if sig == "twice":
+        os.kill(proc.pid, signal.SIGINT)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGINT)
+        sig = signal.SIGINT
+    else:
+        os.kill(proc.pid, sig)
     _, stderr = proc.communicate(timeout=60)
     if sig == signal.SIGKILL:
         assert proc.returncode == -signal.SIGKILL

@@ -194,12 +194,13 @@ def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, prog
             chunks = plan_chunks(spec, done, ex.workers)  # enough tasks for every worker
             run_chunks(ex, store, spec, phase, chunks, progress, on_chunk)
     except KeyboardInterrupt:
-        if progress is not None:
-            progress.close()
-        if ex is not None:
-            ex.close()
-            ex = None
-        stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
+        with _interrupts_ignored():  # a second Ctrl-C (or SIGTERM) while the study stops in order: no effect
+            if progress is not None:
+                progress.close()
+            if ex is not None:
+                ex.close()
+                ex = None
+            stored = total - sum(len(u) for _, u in plan_chunks(spec, done_pairs(store, spec)))
         raise StudyInterrupted(stored, total, store.dir) from None
     except ClusterLost as exc:
         if progress is not None:
@@ -215,3 +216,22 @@ def _run_opened(spec, store, workers, scheduler, quiet, executor, on_chunk, prog
     if progress is not None:
         progress.close()
     return store.dir
+
+
+@contextlib.contextmanager
+def _interrupts_ignored():
+    """SIGINT and SIGTERM ignored in the block (main thread only): the study is already stopping, in order,
+    and says what it kept when it has stopped."""
+    import signal
+
+    saved = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            saved[sig] = signal.signal(sig, signal.SIG_IGN)
+    except ValueError:  # not the main thread: signals reach the main thread only
+        pass
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
