@@ -137,3 +137,16 @@ def test_an_out_that_is_a_link_to_a_directory_is_written_there_and_stays_a_link(
     err = capsys.readouterr().err
     assert "a symbolic link to" in err and "which does not exist" in err and ".tmp" not in err
     assert (tmp_path / "runlink").is_symlink() and not (tmp_path / "runreal").exists()
+
+
+def test_an_out_in_a_directory_without_write_rights_names_the_out_not_a_temporary(tmp_path, capsys, monkeypatch):
+    import errno
+    import tempfile
+
+    def refused(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied", str(tmp_path / ".run.tmp-abcd"))
+
+    monkeypatch.setattr(tempfile, "mkdtemp", refused)  # what a read-only directory answers (root is exempt)
+    assert main(["simulate", "--controller", "apd", "--duration", "0.002", "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert f"{str(tmp_path / 'run')!r}: cannot write it" in err and "Permission denied" in err and ".tmp" not in err

@@ -98,10 +98,27 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
+#: The errors of a directory that takes no new entry for want of rights (a full disk stays an OSError).
+_UNWRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+def _cannot_write(path: Path, parent: Path, exc: OSError) -> OutputError:
+    """An OutputError naming the path the user gave and why its directory takes no new entry."""
+    return OutputError(
+        f"{str(path)!r}: cannot write it: its directory {str(parent) or '.'!r} takes no new file "
+        f"({exc.strerror or type(exc).__name__}); choose a directory you can write"
+    )
+
+
 def temporary_sibling(path: str | Path) -> Path:
     """A new empty directory next to ``path`` (``.NAME.tmp-XXXX``), with the permissions mkdir would give it."""
     path = Path(path)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    except OSError as exc:  # the user's path and the reason, not the temporary name par4 chose
+        if exc.errno not in _UNWRITABLE:
+            raise
+        raise _cannot_write(path, path.parent, exc) from None
     with contextlib.suppress(OSError):  # a file system without modes (vfat, some mounts): as it comes
         os.chmod(tmp, 0o777 & ~_UMASK)
     return tmp
@@ -114,7 +131,12 @@ def write_atomic(path: str | Path, text: str | bytes) -> Path:
         mode = path.stat().st_mode & 0o777  # a file replaced keeps its mode
     except OSError:
         mode = 0o666 & ~_UMASK  # a new one gets open()'s, not tempfile's 0600
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    except OSError as exc:
+        if exc.errno not in _UNWRITABLE:
+            raise
+        raise _cannot_write(path, path.parent, exc) from None
     try:
         with contextlib.suppress(OSError):  # a file system without modes: as it comes
             os.fchmod(fd, mode)
