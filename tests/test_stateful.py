@@ -168,6 +168,8 @@ def test_every_lockstep_sample_is_its_single_run_bit_for_bit():
         [PID(), make_controller("pid", {"tt": 0.01}), saturating, make_controller("pid", {"kp": 3e4, "tt": 0.02})]
     )
     _lockstep_agrees([ADRC(), make_controller("adrc", {"eso": 1.0}), make_controller("adrc", {"model": 0.0}), ADRC()])
+    td = make_controller("adrc", {"td": 80.0})
+    _lockstep_agrees([td, make_controller("adrc", {"td": 80.0, "eso": 1.0}), td, td])
     _lockstep_agrees([PID(), saturating, PID(), make_controller("pid", {"ki": 1e5})], control_dt=3e-4)
 
 
@@ -353,3 +355,33 @@ def test_on_the_mujoco_plant_a_state_sees_delay_and_hold_as_any_law_does():
     z = np.cumsum(3e-4 * r.error[0::3], axis=0)  # the controller sees the plate's state (no noise, no encoder)
     np.testing.assert_allclose(r.state[0::3], z, rtol=1e-9, atol=1e-16)
     np.testing.assert_array_equal(r.state, simulate(sc, engine="reference").state)
+
+
+def test_adrcs_tracking_differentiator_follows_its_discrete_and_continuous_closed_forms():
+    """td > 0: v1, v2 (state 9..14) are forward Euler of v1'' = -td^2 (v1 - X_d) - 2 td v1' from the start at
+    rest, close to the continuous (1 + td t) e^(-td t) approach; the first command has no kick from the offset."""
+    td, h = 80.0, 1e-4
+    start = (HOLD[0] - 0.004, HOLD[1] + 0.002, HOLD[2])
+    r = _hold(make_controller("adrc", {"td": td}), 0.08, start=start, control_dt=h, record_state=True)
+    assert r.success and r.state.shape == (len(r.t), 15)
+    assert r.state_labels[9:] == ("v1_x", "v1_y", "v1_z", "v2_x", "v2_y", "v2_z")
+    v1, v2 = np.array(start, dtype=float), np.zeros(3)
+    expect = []
+    for _ in range(len(r.t)):  # the state after each sample's update
+        v1, v2 = v1 + h * v2, v2 + h * (-td * td * (v1 - np.array(HOLD)) - 2 * td * v2)
+        expect.append(np.r_[v1, v2])
+    np.testing.assert_allclose(r.state[:, 9:], np.array(expect), rtol=1e-12, atol=1e-15)
+    t = r.t + h
+    cont = np.array(HOLD) + np.outer((1 + td * t) * np.exp(-td * t), np.array(start) - np.array(HOLD))
+    assert np.abs(r.state[:, 9:12] - cont).max() < 2e-3 * 0.004  # forward Euler at td h = 0.008: O(td h)
+    # the first command: no feedback (the error to v1 starts at 0), only the TD's acceleration through the model,
+    # F = M (-td^2 (X0 - X_d)), smaller than the plain law's kick kp (X_d - X0) for td^2 < kp
+    from par4.model import dynamics
+
+    ms = dynamics.model_state(Robot(), np.array(start), np.zeros(3))
+    F = ms.M @ (-td * td * (np.array(start) - np.array(HOLD)))
+    np.testing.assert_allclose(ms.J.T @ r.tau_cmd[0], F, rtol=1e-9, atol=1e-9)
+    plain = _hold(make_controller("adrc"), 0.001, start=start, control_dt=h)
+    assert np.abs(r.tau_cmd[0]).max() < 0.7 * np.abs(plain.tau_cmd[0]).max()
+    np.testing.assert_array_equal(r.tau, _hold(make_controller("adrc", {"td": td}), 0.08, start=start,
+                                               control_dt=h, engine="reference").tau)

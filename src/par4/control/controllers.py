@@ -719,6 +719,12 @@ class ADRCGains(Gains):
         |e| <= delta0).
     delta0 : float or 3 floats
         The nonlinear ESO's linear region [m], > 0.  Default 1e-3.
+    td : float or 3 floats
+        The tracking differentiator's speed [rad/s], >= 0: 0 (default) none, the law sees the
+        reference as it is; > 0, the reference through v1'' = -td^2 (v1 - X_d) - 2 td v1'
+        (critically damped, both poles at -td, from the start pose at rest), whose v1, v1' and
+        v1'' the feedback and the feed-forward use: a step of the reference becomes a smooth
+        transition instead of a kick.
     """
 
     kp: Any = 1e4
@@ -732,6 +738,7 @@ class ADRCGains(Gains):
     model: Any = 1.0
     eso: Any = 0.0
     delta0: Any = 1e-3
+    td: Any = 0.0
     limits: ClassVar = {
         "kp": {"positive": True},
         "kd": {"positive": True},
@@ -742,6 +749,7 @@ class ADRCGains(Gains):
         "wo": {"positive": True},
         "b0": {"positive": True},
         "delta0": {"positive": True},
+        "td": {"nonneg": True},
     }
 
     def __post_init__(self) -> None:
@@ -778,7 +786,8 @@ class ADRC(Controller):
 
     State (9 entries, the ESO's estimates): ``z1_x, z1_y, z1_z`` (position [m]), ``z2_x, z2_y, z2_z``
     (velocity [m/s]), ``z3_x, z3_y, z3_z`` (disturbance [m/s^2]); from (X0, X0', 0), advanced after each
-    command by forward Euler.
+    command by forward Euler.  With the tracking differentiator (``td`` > 0 on an axis) 6 more:
+    ``v1_x .. v1_z`` and ``v2_x .. v2_z``, the reference as the law sees it, from (X0, X0').
     """
 
     gains: ADRCGains = field(default_factory=ADRCGains)
@@ -787,17 +796,23 @@ class ADRC(Controller):
     update: ClassVar = laws.adrc_update
     update_order: ClassVar[str] = "after"
 
+    @property
+    def _has_td(self) -> bool:
+        return any(v > 0 for v in self.gains.td)
+
     def state_size(self, robot) -> int:
-        """9: z1, z2, z3 per axis."""
-        return 9
+        """9: z1, z2, z3 per axis; 15 with the tracking differentiator (v1, v2 per axis)."""
+        return 15 if self._has_td else 9
 
     def initial_state(self, robot, X0, V0) -> np.ndarray:
-        """z1 = X0, z2 = X0', z3 = 0."""
-        return np.concatenate([X0, V0, np.zeros(3)]).astype(float)
+        """z1 = X0, z2 = X0', z3 = 0 (and v1 = X0, v2 = X0')."""
+        parts = [X0, V0, np.zeros(3)] + ([X0, V0] if self._has_td else [])
+        return np.concatenate(parts).astype(float)
 
     def state_labels(self, robot) -> list[str]:
-        """``z1_x`` ... ``z3_z``."""
-        return [f"z{j}_{a}" for j in (1, 2, 3) for a in "xyz"]
+        """``z1_x`` ... ``z3_z`` (then ``v1_x`` ... ``v2_z``)."""
+        z = [f"z{j}_{a}" for j in (1, 2, 3) for a in "xyz"]
+        return z + ([f"v{j}_{a}" for j in (1, 2) for a in "xyz"] if self._has_td else [])
 
 
 @dataclass(frozen=True)

@@ -326,21 +326,33 @@ def pid_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
             s[r] = s[r] + h * e
 
 
-# ADRCGains: kp, kd, alpha1, alpha2, delta1, delta2, wo, b0, model, eso, delta0, then derived rows
-# 11 fal_slope(alpha1, delta1), 12 fal_slope(alpha2, delta2), 13-15 beta1..3 = 3 wo, 3 wo^2, wo^3,
-# 16-17 fal_slope(0.5, delta0), fal_slope(0.25, delta0), 18-19 delta0^0.5, delta0^0.75.
+# ADRCGains: kp, kd, alpha1, alpha2, delta1, delta2, wo, b0, model, eso, delta0, td (rows 0-11), then derived
+# rows 12 fal_slope(alpha1, delta1), 13 fal_slope(alpha2, delta2), 14-16 beta1..3 = 3 wo, 3 wo^2, wo^3,
+# 17-18 fal_slope(0.5, delta0), fal_slope(0.25, delta0), 19-20 delta0^0.5, delta0^0.75.
 # State (9): the extended state observer's estimates per axis: s[0:3] z1 ~ X, s[3:6] z2 ~ X', s[6:9] z3 ~ the
-# total disturbance as a plate acceleration [m/s^2].
+# total disturbance as a plate acceleration [m/s^2]; with the tracking differentiator (td > 0, 15): s[9:12]
+# v1 ~ X_d and s[12:15] v2 ~ X_d', the reference as the law sees it.
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _td_acceleration(xr, v1, v2, td):
+    # the linear tracking differentiator, v1'' = -td^2 (v1 - x_d) - 2 td v1': critically damped at -td
+    return -td * td * (v1 - xr) - 2.0 * td * v2
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _adrc_acceleration(Xr, Vr, Ar, g, s, i):
     # eq (20)'s fal error feedback on the observer's estimates, the reference's acceleration fed forward and the
-    # estimated disturbance z3 cancelled: a = X_d'' + k_p fal(X_d - z1) + k_d fal(X_d' - z2) - z3
-    u0 = g[0, i] * fal_sloped(Xr[i] - s[i], g[2, i], g[4, i], g[11, i]) + g[1, i] * fal_sloped(
-        Vr[i] - s[3 + i], g[3, i], g[5, i], g[12, i]
+    # estimated disturbance z3 cancelled: a = X_d'' + k_p fal(X_d - z1) + k_d fal(X_d' - z2) - z3; with the
+    # tracking differentiator the reference is its (v1, v2, v2')
+    xr, vr, ar = Xr[i], Vr[i], Ar[i]
+    td = g[11, i]
+    if td > 0.0:
+        xr, vr, ar = s[9 + i], s[12 + i], _td_acceleration(Xr[i], s[9 + i], s[12 + i], td)
+    u0 = g[0, i] * fal_sloped(xr - s[i], g[2, i], g[4, i], g[12, i]) + g[1, i] * fal_sloped(
+        vr - s[3 + i], g[3, i], g[5, i], g[13, i]
     )
-    return Ar[i] + u0 - s[6 + i]
+    return ar + u0 - s[6 + i]
 
 
 @njit(cache=True, error_model="numpy")
@@ -363,22 +375,27 @@ def adrc_law(t, X, V, Xr, Vr, Ar, M, C, g, F, s):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _eso_step(h, y, u, g, s, i):
+def _eso_step(h, y, u, Xr, g, s, i):
     # one forward-Euler step of axis i's third-order ESO, y'' = z3 + u:
     #   e = z1 - y;  z1 += h (z2 - beta1 e);  z2 += h (z3 - beta2 f2(e) + u);  z3 += -h beta3 f3(e)
     # linear (eso = 0): f2 = f3 = e, poles at -wo (Gao 2003); nonlinear (eso = 1, Han): f2 = delta0^0.5 fal(e,
     # 0.5, delta0), f3 = delta0^0.75 fal(e, 0.25, delta0): the linear ESO inside |e| <= delta0
     e = s[i] - y
     if g[9, i] != 0.0:
-        f2 = g[18, i] * fal_sloped(e, 0.5, g[10, i], g[16, i])
-        f3 = g[19, i] * fal_sloped(e, 0.25, g[10, i], g[17, i])
+        f2 = g[19, i] * fal_sloped(e, 0.5, g[10, i], g[17, i])
+        f3 = g[20, i] * fal_sloped(e, 0.25, g[10, i], g[18, i])
     else:
         f2 = e
         f3 = e
     z1, z2, z3 = s[i], s[3 + i], s[6 + i]
-    s[i] = z1 + h * (z2 - g[13, i] * e)
-    s[3 + i] = z2 + h * (z3 - g[14, i] * f2 + u)
-    s[6 + i] = z3 - h * g[15, i] * f3
+    s[i] = z1 + h * (z2 - g[14, i] * e)
+    s[3 + i] = z2 + h * (z3 - g[15, i] * f2 + u)
+    s[6 + i] = z3 - h * g[16, i] * f3
+    td = g[11, i]
+    if td > 0.0:  # the tracking differentiator, forward Euler, toward this sample's reference
+        v1, v2 = s[9 + i], s[12 + i]
+        s[9 + i] = v1 + h * v2
+        s[12 + i] = v2 + h * _td_acceleration(Xr, v1, v2, td)
 
 
 @njit(cache=True, error_model="numpy")
@@ -408,9 +425,9 @@ def adrc_update(t, h, X, V, Xr, Vr, Ar, M, C, J, g, F, tau_cmd, tau, s):
         )
     else:
         u0, u1, u2 = g[7, 0] * f0, g[7, 1] * f1, g[7, 2] * f2
-    _eso_step(h, X[0], u0, g, s, 0)
-    _eso_step(h, X[1], u1, g, s, 1)
-    _eso_step(h, X[2], u2, g, s, 2)
+    _eso_step(h, X[0], u0, Xr[0], g, s, 0)
+    _eso_step(h, X[1], u1, Xr[1], g, s, 1)
+    _eso_step(h, X[2], u2, Xr[2], g, s, 2)
 
 
 # ---- laws on the motor angles (Controller.output = "torque"): the distribution skipped -------------------------
