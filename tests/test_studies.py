@@ -457,6 +457,19 @@ def test_shipped_mujoco_tune_is_the_realism_studys_every_option_with_a_noise_see
         spec.scenario, spec.distributions, spec.seed, spec.controllers)
 
 
+
+def test_shipped_stateful_tune_is_the_mujoco_tune_with_the_laws_with_memory_beside():
+    spec = load_study(EXAMPLES / "tune_stateful.toml")
+    mj = load_study(EXAMPLES / "tune_mujoco.toml")
+    assert spec.controllers == ("apd", "anpd", "ctc", "pid", "adrc", "joint_pid")
+    assert (spec.scenario, spec.distributions, spec.seed, spec.metrics) == (
+        mj.scenario, mj.distributions, mj.seed, mj.metrics)
+    drop = lambda t: {k: v for k, v in t.items() if k != "space"}  # noqa: E731
+    assert drop(spec.tune) == drop(mj.tune)  # the same budget, sampler, objective and constraints
+    assert set(spec.tune["space"]) == set(spec.controllers)
+    for law in ("apd", "anpd", "ctc"):  # the laws of both studies search the same box
+        assert spec.tune["space"][law] == mj.tune["space"][law]
+
 def test_tune_resume_after_an_interrupt_equals_an_uninterrupted_campaign(tmp_path):
     spec = load_study(EXAMPLES / "tune.toml")
     spec = replace(spec, controllers=("apd", "nanpd"),
