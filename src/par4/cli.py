@@ -951,7 +951,7 @@ EXIT_SIGINT = 130  #: interrupted by Ctrl-C (SIGINT); what finished is kept
 EXIT_SIGTERM = 143  #: terminated by SIGTERM, handled as Ctrl-C
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, exiting: bool = False) -> int:
     """Run one command; its exit status (:data:`EXIT_OK` ... :data:`EXIT_SIGTERM`).
 
     0: every run completed; 1: some run stopped early; 2: refused (par4's own
@@ -959,6 +959,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     written, memory); 3: a defect in par4 (any other exception: one line
     saying so, its traceback written to a file whose path is printed);
     130 (SIGINT) or 143 (SIGTERM): interrupted, what finished kept.
+
+    ``exiting``: the caller ends the process next (the ``par4`` command,
+    :func:`run`): once the command has returned, Ctrl-C is ignored, so that
+    one typed during the exit (an interrupted study's second, say) cannot
+    add a traceback to what the command said.  A caller in its own process
+    keeps its handlers.
     """
     from par4.errors import Par4Error
     from par4.io import interrupt_status, sigterm_as_sigint
@@ -987,7 +993,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
                 args.out = os.path.normpath(args.out)  # "run/" is run: the messages name run/still.png, not run//
             _own_process(args)
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+            if exiting:  # the par4 command: its work is done, what is left is the exit (a Ctrl-C now changes nothing)
+                _ignore_interrupts()
+            return code
     except KeyboardInterrupt as exc:
         _ignore_interrupts()  # a second Ctrl-C or SIGTERM must not turn into a traceback
         print(f"interrupted: {exc}" if str(exc) else "interrupted", file=sys.stderr)
@@ -1169,7 +1178,7 @@ def run() -> None:
         from par4.compiling import fewer_collections
 
         with fewer_collections():  # the command's process: the collector every 200,000 allocations, not 700
-            code = main()
+            code = main(exiting=True)
     except KeyboardInterrupt:  # a signal before main's own answer to it is in place: the same answer
         from par4.io import interrupt_status
 
