@@ -473,9 +473,9 @@ def test_the_par4_command_runs_with_fewer_collections(monkeypatch):
     from par4.compiling import COMPILE_GC_THRESHOLD
 
     seen = []
-    monkeypatch.setattr(cli, "main", lambda: seen.append(gc.get_threshold()[0]) or 3)
+    monkeypatch.setattr(cli, "main", lambda exiting=False: seen.append((gc.get_threshold()[0], exiting)) or 3)
     before = gc.get_threshold()
     with pytest.raises(SystemExit) as info:
         cli.run()
-    assert info.value.code == 3 and seen == [max(before[0], COMPILE_GC_THRESHOLD)]
+    assert info.value.code == 3 and seen == [(max(before[0], COMPILE_GC_THRESHOLD), True)]  # exiting: run() ends next
     assert gc.get_threshold() == before
