@@ -747,6 +747,8 @@ class _WithFallback:
             except COMPILE_ERRORS:  # a law that allocates fails to type (np.zeros) or to lower (a dict) without it
                 import warnings
 
+                self.slow = self.make_slow()
+                out = self.slow(*args)  # a law that compiles in neither loop is refused here, with no warning
                 warnings.warn(
                     f"{self.what} allocates (np.zeros, a list, a dict ...): its loop runs with numba's reference "
                     "counting, several times slower per step; write into the arrays the law is given (F, its "
@@ -754,7 +756,7 @@ class _WithFallback:
                     PerformanceWarning,
                     stacklevel=2,
                 )
-                self.slow = self.make_slow()
+                return out
         return self.slow(*args)
 
     def __getattr__(self, name):
